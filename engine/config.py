@@ -1,0 +1,139 @@
+"""One typed configuration: a nested model per stage. Load from TOML, dump resolved.
+
+Each stage's factory takes only its own model (for example `make_stereo_matcher(cfg.depth)`).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from engine.errors import InputError
+
+
+class _Stage(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class TrackingConfig(_Stage):
+    """Feature tracking and PnP against the local map."""
+
+    max_features: int = Field(600, description="features kept per frame")
+    min_distance_px: int = Field(10, description="minimum spacing between features")
+    quality_level: float = 0.005
+    klt_window: int = 21
+    klt_levels: int = 3
+    klt_fb_max_px: float = Field(1.0, description="forward-backward KLT check")
+    stereo_max_dy_px: float = Field(1.5, description="max row offset of a rectified stereo match")
+    min_disparity_px: float = 1.0
+    pnp_reprojection_px: float = 2.0
+    pnp_min_inliers: int = 12
+    specular_threshold: int = Field(245, description="grey level above which pixels are highlights")
+    max_depth_m: float = 0.3
+
+
+class KeyframeConfig(_Stage):
+    """Keyframe decision by parallax and overlap."""
+
+    min_tracked_ratio: float = Field(0.6, description="new keyframe when fewer landmarks remain")
+    max_translation_m: float = 0.004
+    max_rotation_deg: float = 5.0
+    max_interval_frames: int = 15
+
+
+class PoseGraphConfig(_Stage):
+    """GTSAM iSAM2 (fixed-lag) over a bounded window of keyframes with stereo factors."""
+
+    window_keyframes: int = 12
+    pixel_sigma: float = 1.0
+    huber_k: float = 1.345
+    prior_rot_sigma: float = 1e-4
+    prior_trans_sigma: float = 1e-5
+    odom_rot_sigma: float = 0.05
+    odom_trans_sigma: float = 0.005
+    relinearize_threshold: float = 0.01
+
+
+class StereoDepthConfig(_Stage):
+    """Dense stereo matching for keyframes."""
+
+    max_disparity: int = Field(128, description="disparity search range in pixels (multiple of 16)")
+    block_size: int = 5
+    min_confidence: float = 0.05
+    filter: Literal["wls", "none"] = "wls"
+    wls_lambda: float = 8000.0
+    wls_sigma: float = 1.5
+    lr_max_diff: float = 1.0
+
+
+class FusionConfig(_Stage):
+    """TSDF fusion (Open3D VoxelBlockGrid on CPU)."""
+
+    voxel_size_m: float = 0.0008
+    sdf_trunc_voxels: float = 4.0
+    block_resolution: int = 16
+    block_count: int = 40000
+    max_depth_m: float = 0.12
+    min_confidence: float = 0.2
+    depth_stride: int = 1
+    min_weight: float = 1.0
+
+
+class RunConfig(_Stage):
+    """The driver: what runs, outputs."""
+
+    mode: Literal["stereo", "rgbd", "mono"] = "stereo"
+    dense_every_keyframe: bool = True
+    checkpoint_every_keyframes: int = 20
+    max_frames: int | None = None
+
+
+class Config(_Stage):
+    """The whole configuration, one model per stage."""
+
+    tracking: TrackingConfig = TrackingConfig()
+    keyframes: KeyframeConfig = KeyframeConfig()
+    pose_graph: PoseGraphConfig = PoseGraphConfig()
+    depth: StereoDepthConfig = StereoDepthConfig()
+    fusion: FusionConfig = FusionConfig()
+    run: RunConfig = RunConfig()
+
+    @classmethod
+    def load(cls, path: str | Path | None) -> Config:
+        """Load a TOML file (missing keys take defaults); None gives the defaults."""
+        if path is None:
+            return cls()
+        p = Path(path)
+        if not p.is_file():
+            raise InputError("config file not found", path=p)
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise InputError(f"not valid TOML: {e}", path=p) from e
+        try:
+            return cls.model_validate(data)
+        except Exception as e:  # pydantic.ValidationError, one line for the CLI
+            raise InputError(f"invalid config: {str(e).splitlines()[0]}", path=p) from e
+
+    def to_toml(self) -> str:
+        """The resolved configuration as TOML (every key, every section)."""
+        lines: list[str] = []
+        for section, model in self:
+            lines.append(f"[{section}]")
+            for key, value in model:
+                if value is None:
+                    continue
+                lines.append(f"{key} = {_toml_value(value)}")
+            lines.append("")
+        return "\n".join(lines)
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'

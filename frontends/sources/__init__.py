@@ -1,0 +1,1 @@
+"""Frame sources (readers). See `frontends.sources.base` for the protocol and the registry."""

@@ -1,0 +1,1 @@
+"""endofuse texturing: view scoring and selection, colour correction, atlas, bake, export."""
