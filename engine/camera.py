@@ -57,10 +57,12 @@ def project_distorted(cam: CameraModel, points_cam: npt.ArrayLike) -> F64:
 def undistort_points(cam: CameraModel, uv: npt.ArrayLike) -> F64:
     """Map distorted pixels to normalised undistorted image coordinates (x/z, y/z), Nx2."""
     pts = np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2)
+    # Iterate to convergence: OpenCV's default 5 iterations leave ~0.3 px in wide-angle corners.
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
     if cam.model == "fisheye":
-        out = cv2.fisheye.undistortPoints(pts, cam.K, cam.D[:4])
+        out = cv2.fisheye.undistortPoints(pts, cam.K, cam.D[:4], criteria=crit)
     else:
-        out = cv2.undistortPoints(pts, cam.K, cam.D)
+        out = cv2.undistortPoints(pts, cam.K, cam.D, criteria=crit)
     return out.reshape(-1, 2)
 
 
