@@ -232,18 +232,32 @@ class RerunSink:
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(str(self.path)))
-        if spawn:
-            rr.spawn(connect=False)
-            sinks.append(rr.GrpcSink())
-        if serve:
-            server = rr.GrpcServerSink(port=grpc_port or (9877 if spawn else 9876))
-            sinks.append(server)
+        server = None
+        try:
+            # A viewer that cannot start must not stop the run: warn and keep the other sinks.
+            if spawn:
+                rr.spawn(connect=False)
+                sinks.append(rr.GrpcSink())
+            if serve:
+                server = rr.GrpcServerSink(port=grpc_port or (9877 if spawn else 9876))
+                sinks.append(server)
+        except Exception:
+            log.warning(
+                "could not start the rerun viewer (spawn=%s serve=%s)", spawn, serve, exc_info=True
+            )
         if sinks:
             self.stream.set_sinks(*sinks)
-        if serve:
-            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=server.uri)
-            self.web_url = f"http://localhost:{web_port}/?url={server.uri}"
-            log.info("rerun web viewer at %s", self.web_url)
+        if server is not None:
+            # The server binds all interfaces; a local browser connects through localhost.
+            uri = server.uri.replace("0.0.0.0", "127.0.0.1")
+            try:
+                rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
+                self.web_url = f"http://localhost:{web_port}/?url={uri}"
+                log.info("rerun web viewer at %s", self.web_url)
+            except Exception:
+                log.warning(
+                    "could not start the rerun web viewer on port %d", web_port, exc_info=True
+                )
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -264,7 +278,8 @@ class RerunSink:
         ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)])
         if not ok:
             raise ValueError("JPEG encoding failed")
-        return rr.EncodedImage(contents=buf.tobytes(), media_type=rr.components.MediaType.JPEG)
+        # Pass the blob as a numpy array: Python bytes cost ~10 ms more per image in rerun 0.41.
+        return rr.EncodedImage(contents=buf.reshape(-1), media_type=rr.components.MediaType.JPEG)
 
     def _log_pinhole(self, K: npt.NDArray[np.float64], size: tuple[int, int]) -> None:
         """Log the display camera's Pinhole (static) and remember it for the keyframe frusta."""
@@ -423,7 +438,7 @@ class RerunSink:
         self.stream.log(
             DEPTH,
             rr.EncodedDepthImage(
-                png.tobytes(), media_type=rr.components.MediaType.PNG, meter=1.0 / DEPTH_UNIT_M
+                png.reshape(-1), media_type=rr.components.MediaType.PNG, meter=1.0 / DEPTH_UNIT_M
             ),
         )
         # Confidence, colour-mapped (viridis) in [0, 1].

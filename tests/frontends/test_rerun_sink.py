@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import io
 import logging
+import shutil
+import subprocess
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -341,3 +344,15 @@ def test_open_sink(tmp_path: Path) -> None:
     assert isinstance(sink, rs.RerunSink) and sink.image_stride == 2
     sink.close()
     assert (tmp_path / "sub" / "x.rrd").is_file()
+
+
+def test_rerun_cli_verifies_the_file(recording: tuple) -> None:
+    exe = Path(sys.executable).with_name("rerun")
+    if not exe.is_file():
+        exe = Path(shutil.which("rerun") or "")
+    if not exe.is_file():
+        pytest.skip("rerun CLI not installed")
+    out = subprocess.run(
+        [str(exe), "rrd", "verify", str(recording[3])], capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
