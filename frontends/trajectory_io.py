@@ -119,7 +119,7 @@ def _numeric_rows(
 
 
 def _check_timestamps(t: F64, line_nos: list[int], path: Path) -> None:
-    """Require non-decreasing timestamps (real files repeat a stamp now and then; that is logged)."""
+    """Require non-decreasing timestamps (real files repeat a stamp now and then: logged)."""
     d = np.diff(t)
     bad = np.flatnonzero(d < 0.0)
     if bad.size:

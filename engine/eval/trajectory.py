@@ -128,7 +128,8 @@ def umeyama_alignment(
     # Cross-covariance of the centred point sets (Umeyama eq. 38).
     cov = yc.T @ xc / n
     U, d, Vt = np.linalg.svd(cov)
-    if np.count_nonzero(d > np.finfo(np.float64).eps) < 2:
+    # Rank below 2 (all points on a line or one point): the rotation is undetermined.
+    if not d[0] > 0.0 or d[1] <= 1e-10 * d[0]:
         raise ValueError("degenerate point configuration (fewer than 3 non-collinear points)")
     # Reflection guard (eq. 43) and rotation (eq. 40).
     S = np.eye(3)
