@@ -46,7 +46,8 @@ import cv2
 import numpy as np
 
 from engine.camera import pose_inverse
-from engine.errors import CalibrationError
+from engine.errors import CalibrationError, InputError
+from engine.masks import check_mask
 from engine.types import F64, CameraModel, StereoRig
 
 log = logging.getLogger(__name__)
@@ -189,6 +190,28 @@ def check_image_size(calib: Calibration, width: int, height: int, path: object =
     elif abs(rx - 1.0) < 0.02 and abs(ry - 2.0) < 0.02:
         msg += " (double height: calibrated on de-interlaced fields?)"
     raise CalibrationError(msg, path=path)
+
+
+def load_mask(path: str | Path, width: int, height: int) -> np.ndarray:
+    """Read a mask image (PNG, BMP...) and check it matches the frames.
+
+    Args:
+        path: the mask file (any non-zero grey above 127 is valid).
+        width, height: the frame size.
+
+    Returns:
+        HxW uint8 mask with values 0 and 255.
+
+    Raises:
+        InputError: missing/unreadable file, or a size that differs from width x height.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError("mask file not found", path=p)
+    m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise InputError("not a readable image (expected a PNG/BMP mask)", path=p)
+    return check_mask(m, width, height, path=p)
 
 
 def _load_folder(d: Path, image_size: ImageSize | None) -> Calibration:
