@@ -1,0 +1,1 @@
+"""Surface fusion: the TSDF volume (tsdf.TsdfVolume) and Poisson meshing."""
