@@ -11,7 +11,7 @@ Entity tree:
     world/camera/image/features    Points2D (colour and class id from the track id)
     world/trajectory/<block>       LineStrips3D of tracked positions, one strip per block of frames
     world/keyframes                Points3D of the optimised keyframe positions (ids as labels)
-    world/keyframes/frusta         LineStrips3D camera frusta of the keyframes
+    world/keyframes/frusta         LineStrips3D camera frusta of the newest FRUSTA_WINDOW keyframes
     world/keyframe_graph           LineStrips3D through consecutive keyframes (optimised poses)
     world/depth_keyframe           Transform3D T_world_cam of the keyframe the depth belongs to
     world/depth_keyframe/depth     Transform3D R_cam_depth + Pinhole(depth.K) + PNG depth image
@@ -67,6 +67,7 @@ LOG = "log"
 FRAME_TIMELINE = "frame"
 TIME_TIMELINE = "time"
 
+FRUSTA_WINDOW = 50  # frusta are drawn for the newest keyframes only (bounded cost)
 TRAJ_BLOCK = 64  # frames per trajectory strip: each frame re-logs at most this many points
 DEPTH_UNIT_M = 1e-4  # depth is stored as uint16 PNG in units of 0.1 mm (max 6.55 m)
 
@@ -162,31 +163,31 @@ def _track_colors(track_ids: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
     return (rgb.astype(np.uint8) // 2 + 127).astype(np.uint8)
 
 
-def _frustum_strips(
-    T_world_cam: npt.NDArray[np.float64],
+def _frustum_segments(
+    Ts_world_cam: npt.NDArray[np.float64],
     K: npt.NDArray[np.float64],
     size: tuple[int, int],
     scale: float,
-) -> list[npt.NDArray[np.float64]]:
-    """Wireframe of a camera frustum in world coordinates: apex-to-corner lines, far rectangle.
+) -> npt.NDArray[np.float32]:
+    """Wireframes of camera frusta in world coordinates, as line segments (vectorised).
 
     Args:
-        T_world_cam: 4x4 world-from-camera pose.
+        Ts_world_cam: Mx4x4 world-from-camera poses.
         K: 3x3 intrinsics. size: (width, height) pixels. scale: depth of the far plane in metres.
 
     Returns:
-        Five line strips (4 edges from the apex, 1 closed rectangle), each Mx3.
+        (M*8)x2x3 segments: 4 from the apex to the image corners, 4 around the far rectangle.
     """
     w, h = size
     uv = np.array([[0, 0], [w, 0], [w, h], [0, h]], dtype=np.float64)
     rays = np.column_stack(
         [(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(4)]
     )
-    corners = (T_world_cam[:3, :3] @ (rays * scale).T).T + T_world_cam[:3, 3]
-    apex = T_world_cam[:3, 3]
-    strips = [np.stack([apex, c]) for c in corners]
-    strips.append(np.vstack([corners, corners[:1]]))
-    return strips
+    apex = Ts_world_cam[:, None, :3, 3]  # Mx1x3
+    corners = np.einsum("mij,cj->mci", Ts_world_cam[:, :3, :3], rays * scale) + apex  # Mx4x3
+    spokes = np.stack([np.broadcast_to(apex, corners.shape), corners], axis=2)  # Mx4x2x3
+    rim = np.stack([corners, np.roll(corners, -1, axis=1)], axis=2)  # Mx4x2x3
+    return np.concatenate([spokes, rim], axis=1).reshape(-1, 2, 3).astype(np.float32)
 
 
 class RerunSink:
@@ -384,27 +385,22 @@ class RerunSink:
         ids = sorted(poses)
         Ts = np.stack([np.asarray(poses[i], dtype=np.float64) for i in ids])
         centres = Ts[:, :3, 3]
-        # Keyframe centres, labelled with their ids.
-        self.stream.log(
-            KEYFRAMES,
-            rr.Points3D(
-                centres, colors=[[80, 160, 255]], labels=[str(i) for i in ids], show_labels=False
-            ),
-        )
+        # Keyframe centres (instance index = position in id order).
+        self.stream.log(KEYFRAMES, rr.Points3D(centres, colors=[[80, 160, 255]]))
         # Graph edges between consecutive keyframes.
         if len(ids) >= 2:
             self.stream.log(GRAPH, rr.LineStrips3D([centres], colors=[[80, 160, 255]]))
-        # Frusta sized from the spacing of the keyframes.
+        # Frusta of the newest keyframes, sized from the spacing of the keyframes.
         steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
         scale = float(0.5 * np.median(steps)) if len(steps) and np.median(steps) > 0 else 0.005
         K = (
             self._K
             if self._K is not None
-            else np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+            else np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
         )
         size = self._size if self._size is not None else (640, 480)
-        strips = [s for T in Ts for s in _frustum_strips(T, K, size, scale)]
-        self.stream.log(FRUSTA, rr.LineStrips3D(strips, colors=[[80, 160, 255]]))
+        segments = _frustum_segments(Ts[-FRUSTA_WINDOW:], K, size, scale)
+        self.stream.log(FRUSTA, rr.LineStrips3D(segments, colors=[[80, 160, 255]]))
 
     @_guarded
     def on_depth(self, keyframe: Keyframe, depth: DepthMap) -> None:

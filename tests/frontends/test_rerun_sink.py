@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import rerun as rr
 
-from engine.camera import rectify_rig
+from engine.camera import pose_inverse, project, rectify_rig, transform_points
 from engine.sinks import NullSink
 from engine.types import CameraModel, DepthMap, Frame, Keyframe, StepResult, StereoRig
 from frontends import rerun_sink as rs
@@ -262,6 +262,14 @@ def test_keyframes_graph_depth_and_mesh(recording: tuple) -> None:
     )
     graph = _rows(temporal, rs.GRAPH, "LineStrips3D:strips")
     assert len(graph[6]) == 1 and len(graph[6][0]) == 2
+    # Frusta: apex at each keyframe centre, far corners project onto the image corners.
+    segs = np.asarray(_rows(temporal, rs.FRUSTA, "LineStrips3D:strips")[6]).reshape(2, 8, 2, 3)
+    K_rect = rectify_rig(_rig()).K
+    for kf_, seg in zip(run.keyframes, segs, strict=True):
+        np.testing.assert_allclose(seg[:4, 0], np.tile(kf_.T_world_cam[:3, 3], (4, 1)), atol=1e-7)
+        corners_cam = transform_points(pose_inverse(kf_.T_world_cam), seg[:4, 1])
+        uv = project(K_rect, corners_cam)
+        np.testing.assert_allclose(uv, [[0, 0], [W, 0], [W, H], [0, H]], atol=1e-3)
     # Depth: its keyframe's pose, the depth rotation, its own K and the values (0.1 mm steps).
     kf_T = _rows(temporal, rs.DEPTH_KF, "Transform3D:translation")
     np.testing.assert_allclose(kf_T[6][0], run.keyframes[1].T_world_cam[:3, 3], atol=1e-7)
