@@ -37,6 +37,7 @@ import json
 import logging
 import os
 import re
+import struct
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -533,7 +534,11 @@ def _load_text(p: Path, image_size: ImageSize | None) -> Calibration:
     try:
         text = p.read_text()
     except UnicodeDecodeError as exc:
-        raise CalibrationError("not a text calibration file", path=p) from exc
+        raise CalibrationError(
+            "binary file: not a supported calibration (expected OpenCV YAML/XML, Kalibr/EuRoC"
+            " YAML, JSON or text)",
+            path=p,
+        ) from exc
     if re.search(r"^cam0\s*=", text, re.M):
         return _from_middlebury(text, p, image_size)
     if re.search(r"^P0\s*:", text, re.M):
@@ -601,13 +606,13 @@ def _size_from_images(d: Path, image_size: ImageSize | None, p: Path) -> ImageSi
             candidates = sorted(f for f in s.iterdir() if f.suffix.lower() in _IMAGE_EXTS)
             if candidates:
                 break
-    # Read up to 12 images spread over the sorted list and take the most common size.
+    # Read the headers of up to 12 images spread over the sorted list; take the most common size.
     picks = candidates[:: max(1, len(candidates) // 12)][:12]
     sizes: dict[ImageSize, list[Path]] = {}
     for f in picks:
-        img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if img is not None:
-            sizes.setdefault((int(img.shape[1]), int(img.shape[0])), []).append(f)
+        size = _image_file_size(f)
+        if size is not None:
+            sizes.setdefault(size, []).append(f)
     if sizes:
         size, files = max(sizes.items(), key=lambda kv: len(kv[1]))
         log.info("%s: image size %dx%d taken from %s", p, size[0], size[1], files[0])
@@ -618,3 +623,26 @@ def _size_from_images(d: Path, image_size: ImageSize | None, p: Path) -> ImageSi
         "the file has no image size and no image was found beside it: pass image_size=(w, h)",
         path=p,
     )
+
+
+def _image_file_size(f: Path) -> ImageSize | None:
+    """(width, height) from a PNG/BMP/JPEG header, else by decoding; None if unreadable."""
+    with open(f, "rb") as fh:
+        head = fh.read(65536)
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24:
+        w, h = struct.unpack(">II", head[16:24])
+        return (int(w), int(h))
+    if head[:2] == b"BM" and len(head) >= 26:
+        w, h = struct.unpack("<ii", head[18:26])
+        return (int(w), abs(int(h)))
+    if head[:2] == b"\xff\xd8":
+        i = 2
+        while i + 9 < len(head) and head[i] == 0xFF:
+            marker = head[i + 1]
+            seg = struct.unpack(">H", head[i + 2 : i + 4])[0]
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                h, w = struct.unpack(">HH", head[i + 5 : i + 9])
+                return (int(w), int(h))
+            i += 2 + seg
+    img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+    return None if img is None else (int(img.shape[1]), int(img.shape[0]))

@@ -539,3 +539,46 @@ def test_save_is_atomic_and_leaves_no_temp(tmp_path):
     np.testing.assert_allclose(
         pose_inverse(load_calibration(out).T_right_left)[:3, 3], [0.005, 0, 0]
     )
+
+
+_CALIB_PATTERNS = ("calib*", "*intrinsic*", "*.yml", "*.yaml", "*camchain*", "*.npz", "*.xml")
+
+
+def test_every_calibration_looking_file_loads_or_fails_cleanly():
+    """Sweep ../shared/data: every calibration-looking file either loads or raises a
+    CalibrationError naming it (never another exception); the known calibrations all load."""
+    root = require_data()
+    files = sorted(
+        {f for pat in _CALIB_PATTERNS for f in root.rglob(pat) if f.is_file()}
+        - set(root.rglob("algorithms/*"))
+    )
+    loaded, rejected = set(), set()
+    for f in files:
+        try:
+            load_calibration(f)
+            loaded.add(f.relative_to(root).as_posix())
+        except CalibrationError as e:
+            assert str(f) in str(e), f"{f}: error does not name the file: {e}"
+            rejected.add(f.relative_to(root).as_posix())
+    must_load = {
+        "calib/opencv-stereo-chessboard/intrinsics.yml",
+        "calib/opencv-stereo-chessboard/left_intrinsics.yml",
+        "calib/laparoscope-stereo-chessboard/calib.r2l.txt",
+        "calib/laparoscope-stereo-chessboard/calib.left.intrinsic.txt",
+        "calib/davinci-stereo-chessboard/left_output.xml",
+        "stereo-endo/hamlyn-f7-heart/calib.l2r.4x4",
+        "stereo-endo/hamlyn-f7-heart/calib.right.distortion.txt",
+        "trajectories/euroc-v101-micro/mav0/cam0/sensor.yaml",
+        "trajectories/euroc-v101-micro/mav0/cam1/sensor.yaml",
+        "trajectories/kitti07-mono-160/calib.txt",
+        "stereo-gt/middlebury-2014-motorcycle-quarter/calib.txt",
+        "rgbd/7scenes-redkitchen-150/camera-intrinsics.txt",
+    }
+    assert must_load <= loaded, sorted(must_load - loaded)
+    must_reject = {
+        "trajectories/euroc-v101-micro/mav0/imu0/sensor.yaml",
+        "trajectories/euroc-v101-micro/mav0/body.yaml",
+        "calib/davinci-stereo-chessboard/stereo_calib.xml",
+        "stereo-gt/flow-homography/H1to3p.xml",
+    }
+    assert must_reject <= rejected, sorted(must_reject - rejected)
