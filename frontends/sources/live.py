@@ -183,6 +183,8 @@ class LiveSource:
             self._cond.notify_all()
 
     def __iter__(self) -> Iterator[Frame]:
+        if self._stop.is_set():
+            return
         if self._thread is None:
             self._thread = threading.Thread(target=self._reader, name="LiveSource", daemon=True)
             self._thread.start()
@@ -235,7 +237,9 @@ class LiveSource:
         """
         self._stop.set()
         self._finish("closed")
-        if self._thread is not None and self._thread is not threading.current_thread():
+        if self._thread is None:
+            self._cap.release()  # never iterated: the reader thread would have released it
+        elif self._thread is not threading.current_thread():
             self._thread.join(timeout_s)
 
     def __enter__(self) -> LiveSource:

@@ -130,7 +130,8 @@ def _build(
         name = detect_folder(path)
         if layout is not None:
             raise InputError(f"layout= applies to videos, not to a {name} folder", path=path)
-        kwargs = {"fps": fps} if fps is not None and name in ("stereo-folder", "folder") else {}
+        takes_fps = name in ("stereo-folder", "folder", "7scenes", "hamlyn", "scared")
+        kwargs = {"fps": fps} if fps is not None and takes_fps else {}
         return reader(name)(path, **kwargs), name
     if path.suffix.lower() not in VIDEO_EXTS:
         log.info("%s: unknown extension, trying it as a video", path)

@@ -82,12 +82,13 @@ class _Video:
             count = cap.get(cv2.CAP_PROP_FRAME_COUNT)
             self.count = int(count) if 0 < count < 1e9 else 0
             container_fps = cap.get(cv2.CAP_PROP_FPS)
-            self.width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
-            self.height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+            # The size of a decoded frame (props can disagree, e.g. with rotation metadata).
+            ok, first = cap.read()
         finally:
             cap.release()
-        if self.width <= 0 or self.height <= 0:
-            raise InputError("video has no decodable picture size", path=self.path)
+        if not ok or first is None:
+            raise InputError("video opens but its first frame cannot be decoded", path=self.path)
+        self.height, self.width = first.shape[:2]
         self.fixed_fps = fps
         self.fps = float(fps) if fps else (container_fps if 0 < container_fps < 1000 else 25.0)
 

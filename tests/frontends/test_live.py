@@ -144,6 +144,12 @@ def test_slow_consumer_drops_oldest_and_stays_bounded(clip: Path, serve) -> None
         if len(seen) == 12:
             break
         time.sleep(0.12)  # the engine is ~3x slower than the 25 fps stream
+    # after a long pause the queue holds the NEWEST frames (the oldest were dropped)
+    time.sleep(0.5)
+    with src._cond:
+        queued = [f.index for f in src._queue]
+        received = src.received
+    assert queued == list(range(received - 3, received))
     src.close()
     assert src.dropped > 0 and max_queued <= 3
     # every received frame was either yielded, dropped, or is still queued
