@@ -142,8 +142,12 @@ def save_calibration(calib: Calibration, path: str | Path, unit: str = "mm") -> 
     if unit not in _UNIT_TO_M:
         raise CalibrationError(f"unit must be 'mm' or 'm', got {unit!r}", path=path)
     p = Path(path)
+    if p.suffix.lower() not in (".yaml", ".yml", ".xml"):
+        raise CalibrationError("calibrations are saved as .yaml/.yml (or .xml)", path=p)
+    if not p.parent.is_dir():
+        raise CalibrationError("output folder does not exist", path=p)
     cams = [calib.left, calib.right] if isinstance(calib, StereoRig) else [calib]
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix or ".yaml", dir=p.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix, dir=p.parent)
     os.close(fd)
     try:
         fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
@@ -371,7 +375,10 @@ def _model_of(data: Mapping[str, Any], p: Path) -> str:
 
 
 def _matrix(value: Any, shape: tuple[int, ...], name: str, p: Path) -> F64:
-    """A float64 array of the given shape from nested lists, flat lists or numpy arrays."""
+    """A float64 array of the given shape from nested/flat lists, numpy arrays or OpenCV
+    matrix mappings ({"rows", "cols", "data"}, as in FileStorage JSON)."""
+    if isinstance(value, Mapping) and "data" in value:
+        value = value["data"]
     try:
         a = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -386,7 +393,13 @@ def _matrix(value: Any, shape: tuple[int, ...], name: str, p: Path) -> F64:
 def _camera(K: Any, D: Any, size: ImageSize, p: Path, model: str = "pinhole") -> CameraModel:
     """Build a CameraModel, checking K and the distortion length."""
     Km = _matrix(K, (3, 3), "K", p)
-    Dv = np.zeros(4 if model == "fisheye" else 5) if D is None else np.asarray(D, np.float64)
+    if D is None:
+        Dv = np.zeros(4 if model == "fisheye" else 5)
+    else:
+        try:
+            Dv = np.asarray(D["data"] if isinstance(D, Mapping) else D, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise CalibrationError("distortion coefficients are not numeric", path=p) from exc
     Dv = np.ascontiguousarray(Dv.reshape(-1))
     allowed = (4,) if model == "fisheye" else (4, 5, 8, 12, 14)
     if Dv.size not in allowed:

@@ -473,6 +473,11 @@ def test_bad_distortion_length_and_rotation(tmp_path):
     with pytest.raises(CalibrationError, match="3 distortion coefficients"):
         load_calibration(p)
     d = _json_calib()
+    d["D1"] = ["a", "b", "c", "d"]
+    p.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match="not numeric"):
+        load_calibration(p)
+    d = _json_calib()
     d["R"] = (2 * np.eye(3)).tolist()
     p.write_text(json.dumps(d))
     with pytest.raises(CalibrationError, match="not a rotation"):
@@ -519,6 +524,34 @@ def test_hamlyn_real_frames_match_and_mismatch():
     # The full interlaced frames would be 360x576: reported as a de-interlacing mismatch.
     with pytest.raises(CalibrationError, match="de-interlaced"):
         check_image_size(rig, 360, 576, path=d)
+
+
+def test_opencv_filestorage_json(tmp_path):
+    """JSON written by OpenCV's FileStorage (matrices as {type_id, rows, cols, dt, data})."""
+    p = str(tmp_path / "cv.json")
+    fs = cv2.FileStorage(p, cv2.FILE_STORAGE_WRITE)
+    fs.write("K1", np.array([[400.0, 0, 200], [0, 401, 150], [0, 0, 1]]))
+    fs.write("D1", np.array([[0.01, 0.02, 0.0, 0.0, 0.001]]))
+    fs.write("image_width", 400)
+    fs.write("image_height", 300)
+    fs.release()
+    cam = load_calibration(p)
+    np.testing.assert_allclose(cam.K[1, 1], 401.0)
+    np.testing.assert_allclose(cam.D, [0.01, 0.02, 0.0, 0.0, 0.001])
+
+
+def test_save_rejects_other_formats(tmp_path):
+    cam = load_calibration(_write_json(tmp_path)).left
+    with pytest.raises(CalibrationError, match=".yaml"):
+        save_calibration(cam, tmp_path / "c.json")
+    with pytest.raises(CalibrationError, match="folder does not exist"):
+        save_calibration(cam, tmp_path / "nope" / "c.yaml")
+
+
+def _write_json(tmp_path: Path) -> Path:
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(_json_calib()))
+    return p
 
 
 def test_save_is_atomic_and_leaves_no_temp(tmp_path):
