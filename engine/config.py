@@ -67,6 +67,17 @@ class StereoDepthConfig(_Stage):
     wls_lambda: float = 8000.0
     wls_sigma: float = 1.5
     lr_max_diff: float = 1.0
+    method: Literal["lrfill", "sgbm_wls"] = Field(
+        "lrfill",
+        description="lrfill: SGBM both ways, LR check, background fill, weighted median; "
+        "sgbm_wls: the OpenCV SGBM + WLS baseline (filter/block_size/wls_* apply)",
+    )
+    lrfill_block_size: int = Field(3, description="SGBM block size of the lrfill matcher")
+    p1_per_px: int = Field(8, description="SGM small-jump penalty per pixel of the block")
+    p2_per_px: int = Field(32, description="SGM large-jump penalty per pixel of the block")
+    uniqueness_ratio: int = Field(10, description="SGBM uniqueness margin in percent")
+    median_radius: int = Field(7, description="weighted-median window radius in pixels")
+    median_sigma: float = Field(25.5, description="weighted-median colour sigma (grey levels)")
 
 
 class FusionConfig(_Stage):

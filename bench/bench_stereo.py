@@ -1,0 +1,141 @@
+"""Dense stereo benchmark: ours (lrfill) against OpenCV SGBM + WLS on real data with GT.
+
+Scenes: the 8 Middlebury 2001/2003 pairs (im2 left, im6 right, disp2 GT / scale from
+datasets.xml, max disparity 256 / scale) and the SCARED sample (max disparity 96). Dense
+evaluation: every pixel with valid GT counts, holes are errors. Timing: both matchers on the
+same pairs in the same run, plus a 640x480 pair (SCARED resized) for the streaming budget.
+
+Run: python -m bench.bench_stereo [out_dir]
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from engine.config import StereoDepthConfig
+from engine.depth.stereo import make_stereo_matcher, peer_sgbm_wls
+from engine.eval.disparity import disparity_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+MIDDLEBURY = DATA / "stereo-gt" / "middlebury-2001-2003" / "datasets"
+SCARED = DATA / "stereo-endo" / "scared-sample" / "SCARED" / "train"
+SCARED_NAME = "dataset_1_keyframe_2_frame_data000000"
+SCARED_MAX_DISP = 96
+
+
+def middlebury_scales(datasets_dir: Path = MIDDLEBURY) -> dict[str, int]:
+    """Scene name -> disparity scale factor, from datasets.xml."""
+    text = (datasets_dir / "datasets.xml").read_text()
+    return {m[0]: int(m[1]) for m in re.findall(r'(\w+) "(\d+)" "\d+"', text)}
+
+
+def load_middlebury_2001(scene_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """One Middlebury 2001/2003 scene.
+
+    Returns:
+        (left BGR, right BGR, GT disparity float32 px with NaN unknown, max disparity px).
+    """
+    scale = middlebury_scales(scene_dir.parent)[scene_dir.name]
+    left = cv2.imread(str(scene_dir / "im2.png"), cv2.IMREAD_COLOR)
+    right = cv2.imread(str(scene_dir / "im6.png"), cv2.IMREAD_COLOR)
+    gt = cv2.imread(str(scene_dir / "disp2.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / scale
+    gt[gt <= 0] = np.nan
+    return left, right, gt, 256 // scale
+
+
+def load_scared(train_dir: Path = SCARED) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The SCARED keyframe sample: (left, right, GT disparity px NaN unknown, max disparity)."""
+    left = cv2.imread(str(train_dir / "left" / f"{SCARED_NAME}.png"), cv2.IMREAD_COLOR)
+    right = cv2.imread(str(train_dir / "right" / f"{SCARED_NAME}.png"), cv2.IMREAD_COLOR)
+    gt = cv2.imread(str(train_dir / "disparity" / f"{SCARED_NAME}.tiff"), cv2.IMREAD_UNCHANGED)
+    gt = gt.astype(np.float32)
+    gt[~(gt > 0)] = np.nan
+    return left, right, gt, SCARED_MAX_DISP
+
+
+def scenes() -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, int]]:
+    """All benchmark scenes as (name, left, right, gt, max_disparity)."""
+    out = []
+    for name in sorted(middlebury_scales()):
+        out.append((name, *load_middlebury_2001(MIDDLEBURY / name)))
+    out.append(("scared", *load_scared()))
+    return out
+
+
+def ours(left: np.ndarray, right: np.ndarray, max_disp: int) -> np.ndarray:
+    """Our default matcher at the given search range (the only per-data-set parameter)."""
+    return make_stereo_matcher(StereoDepthConfig(max_disparity=max_disp)).compute(left, right)[0]
+
+
+def _timed(fn, *args, repeats: int = 3) -> tuple[np.ndarray, float]:
+    fn(*args)  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn(*args)
+        best = min(best, time.perf_counter() - t)
+    return out, 1000.0 * best
+
+
+def main(out_dir: Path = ROOT / "bench" / "results") -> dict:
+    """Run the benchmark, print a table and write bench_stereo.json.
+
+    Args:
+        out_dir: folder for bench_stereo.json.
+
+    Returns:
+        the result dict (per scene ours/peer metrics and ms, ratios, 640x480 timing).
+    """
+    cv2.setNumThreads(2)
+    result: dict = {"scenes": {}, "evaluation": "dense: all GT-valid pixels, holes count as bad"}
+    print(
+        f"{'scene':9s} {'bad2 ours':>9s} {'peer':>6s} {'ratio':>6s} {'EPE ours':>8s} {'peer':>6s}"
+        f" {'ms ours':>7s} {'peer':>5s}"
+    )
+    for name, left, right, gt, max_disp in scenes():
+        d_ours, t_ours = _timed(ours, left, right, max_disp)
+        d_peer, t_peer = _timed(peer_sgbm_wls, left, right, max_disp)
+        m_ours = disparity_metrics(d_ours, gt) | {"ms": t_ours}
+        m_peer = disparity_metrics(d_peer, gt) | {"ms": t_peer}
+        ratio = m_ours["bad2.0"] / m_peer["bad2.0"]
+        result["scenes"][name] = {
+            "max_disparity": max_disp,
+            "ours": m_ours,
+            "peer": m_peer,
+            "ratio_bad2": ratio,
+            "ratio_epe": m_ours["epe"] / m_peer["epe"],
+            "ratio_epe_dense": m_ours["epe_dense"] / m_peer["epe_dense"],
+        }
+        print(
+            f"{name:9s} {m_ours['bad2.0']:9.2f} {m_peer['bad2.0']:6.2f} {ratio:6.2f}"
+            f" {m_ours['epe']:8.3f} {m_peer['epe']:6.3f} {t_ours:7.0f} {t_peer:5.0f}"
+        )
+    ratios = [s["ratio_bad2"] for s in result["scenes"].values()]
+    result["max_ratio_bad2"] = max(ratios)
+    # streaming budget: a 640x480 pair (SCARED resized), search range 64 and 96
+    left, right, _, _ = load_scared()
+    left = cv2.resize(left, (640, 480), interpolation=cv2.INTER_AREA)
+    right = cv2.resize(right, (640, 480), interpolation=cv2.INTER_AREA)
+    result["ms_640x480"] = {}
+    for max_disp in (64, 96):
+        _, t_ours = _timed(ours, left, right, max_disp)
+        _, t_peer = _timed(peer_sgbm_wls, left, right, max_disp)
+        result["ms_640x480"][f"D{max_disp}"] = {"ours": t_ours, "peer": t_peer}
+        print(f"640x480 D={max_disp}: ours {t_ours:.0f} ms, peer {t_peer:.0f} ms")
+    print(f"max bad-2 ratio ours/peer: {result['max_ratio_bad2']:.2f}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "bench_stereo.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "bench" / "results")
