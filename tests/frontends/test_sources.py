@@ -554,3 +554,26 @@ def test_read_tum_matches_numpy() -> None:
         poses[:, :3, :3], Rotation.from_quat(data[:, 4:8]).as_matrix(), atol=1e-9
     )
     np.testing.assert_allclose(poses[:, :3, 3], data[:, 1:4])
+
+
+def test_seven_scenes_nominal_intrinsics(tmp_path: Path) -> None:
+    root = require_data("rgbd", "7scenes-redkitchen-150")
+    for i in (0, 1):
+        for kind in ("color.jpg", "depth.png", "pose.txt"):
+            (tmp_path / f"frame-{i:06d}.{kind}").symlink_to(root / f"frame-{i:06d}.{kind}")
+    src = open_source(tmp_path, fps=15)
+    assert isinstance(src, SevenScenesSource) and len(src) == 2
+    np.testing.assert_allclose(src.calibration.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
+    np.testing.assert_allclose([f.timestamp for f in src], [0.0, 1 / 15], atol=1e-12)
+    (tmp_path / "frame-000001.pose.txt").unlink()
+    assert src.ground_truth() is None
+
+
+def test_euroc_without_groundtruth(tmp_path: Path) -> None:
+    root = require_data("trajectories", "euroc-v101-micro")
+    (tmp_path / "mav0").mkdir()
+    for cam in ("cam0", "cam1"):
+        (tmp_path / "mav0" / cam).symlink_to(root / "mav0" / cam)
+    src = open_source(tmp_path / "mav0", mode="mono")
+    assert src.mode == "mono" and src.ground_truth() is None
+    assert src.calibration.size == (752, 480)
