@@ -11,6 +11,7 @@ Run: python -m bench.bench_stereo [out_dir]
 from __future__ import annotations
 
 import json
+import os
 import re
 import sys
 import time
@@ -95,10 +96,15 @@ def main(out_dir: Path = ROOT / "bench" / "results") -> dict:
         the result dict (per scene ours/peer metrics and ms, ratios, 640x480 timing).
     """
     cv2.setNumThreads(2)
-    result: dict = {"scenes": {}, "evaluation": "dense: all GT-valid pixels, holes count as bad"}
+    result: dict = {
+        "scenes": {},
+        "evaluation": "dense: all GT-valid pixels, holes count as bad; epe over own valid "
+        "pixels, epe_dense with holes = |gt|, epe_common over pixels both matchers filled",
+        "load_average_1min": os.getloadavg()[0],
+    }
     print(
         f"{'scene':9s} {'bad2 ours':>9s} {'peer':>6s} {'ratio':>6s} {'EPE ours':>8s} {'peer':>6s}"
-        f" {'ms ours':>7s} {'peer':>5s}"
+        f" {'EPEc ours':>9s} {'peer':>6s} {'ms ours':>7s} {'peer':>5s}"
     )
     for name, left, right, gt, max_disp in scenes():
         d_ours, t_ours = _timed(ours, left, right, max_disp)
@@ -106,6 +112,10 @@ def main(out_dir: Path = ROOT / "bench" / "results") -> dict:
         m_ours = disparity_metrics(d_ours, gt) | {"ms": t_ours}
         m_peer = disparity_metrics(d_peer, gt) | {"ms": t_peer}
         ratio = m_ours["bad2.0"] / m_peer["bad2.0"]
+        # EPE on the pixels both matchers filled (the peer leaves its left border empty)
+        common = (d_peer > 0) & np.isfinite(d_ours)
+        m_ours["epe_common"] = disparity_metrics(d_ours, gt, valid_mask=common)["epe"]
+        m_peer["epe_common"] = disparity_metrics(d_peer, gt, valid_mask=common)["epe"]
         result["scenes"][name] = {
             "max_disparity": max_disp,
             "ours": m_ours,
@@ -113,10 +123,12 @@ def main(out_dir: Path = ROOT / "bench" / "results") -> dict:
             "ratio_bad2": ratio,
             "ratio_epe": m_ours["epe"] / m_peer["epe"],
             "ratio_epe_dense": m_ours["epe_dense"] / m_peer["epe_dense"],
+            "ratio_epe_common": m_ours["epe_common"] / m_peer["epe_common"],
         }
         print(
             f"{name:9s} {m_ours['bad2.0']:9.2f} {m_peer['bad2.0']:6.2f} {ratio:6.2f}"
-            f" {m_ours['epe']:8.3f} {m_peer['epe']:6.3f} {t_ours:7.0f} {t_peer:5.0f}"
+            f" {m_ours['epe']:8.3f} {m_peer['epe']:6.3f} {m_ours['epe_common']:9.3f}"
+            f" {m_peer['epe_common']:6.3f} {t_ours:7.0f} {t_peer:5.0f}"
         )
     ratios = [s["ratio_bad2"] for s in result["scenes"].values()]
     result["max_ratio_bad2"] = max(ratios)
