@@ -149,6 +149,8 @@ class TsdfVolume:
         if self.cfg.integrate_color:
             names += ("color",)
         channels = tuple((3 if n == "color" else 1) for n in names)
+        # release the old grid first: its buffers are as large as the new one's
+        self.vbg = None
         self.vbg = o3d.t.geometry.VoxelBlockGrid(
             names,
             (o3c.float32,) * len(names),
