@@ -32,6 +32,7 @@ class TrackingConfig(_Stage):
     pnp_reprojection_px: float = 2.0
     pnp_min_inliers: int = 12
     specular_threshold: int = Field(245, description="grey level above which pixels are highlights")
+    auto_mask: bool = Field(True, description="detect the valid region from the dark border")
     max_depth_m: float = 0.3
 
 
@@ -45,16 +46,16 @@ class KeyframeConfig(_Stage):
 
 
 class PoseGraphConfig(_Stage):
-    """GTSAM iSAM2 (fixed-lag) over a bounded window of keyframes with stereo factors."""
+    """GTSAM sliding-window stereo bundle adjustment over the newest keyframes."""
 
-    window_keyframes: int = 12
+    window_keyframes: int = 8
+    max_iterations: int = 8
     pixel_sigma: float = 1.0
     huber_k: float = 1.345
     prior_rot_sigma: float = 1e-4
     prior_trans_sigma: float = 1e-5
     odom_rot_sigma: float = 0.05
     odom_trans_sigma: float = 0.005
-    relinearize_threshold: float = 0.01
 
 
 class StereoDepthConfig(_Stage):

@@ -1,0 +1,306 @@
+"""The streaming core: Engine.step(frame) -> StepResult.
+
+Per frame: prepare (rectify) -> track (KLT) -> pose (PnP against the local map) -> keyframe?
+-> stereo landmarks -> pose graph (iSAM2 window) -> dense depth -> fuse keyframes whose pose has settled.
+The Runner in frontends/runner.py drives a source through it and writes the outputs.
+
+Frames: tracking runs in the rectified left camera ("rect"); poses that leave the engine are of the
+unrectified left camera ("cam"), world = the first frame's camera: T_world_cam = T_world_rect @ T_rect_cam.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from engine import tracking as trk
+from engine.camera import Rectification, pose_inverse, rectify_rig, unproject
+from engine.config import Config
+from engine.depth.stereo import depth_from_stereo, make_stereo_matcher
+from engine.errors import FrameError, InputError
+from engine.fusion.tsdf import TsdfVolume
+from engine.masks import specular_mask, valid_region_mask
+from engine.pose_graph import PoseGraph, StereoObservation, relative_pose
+from engine.types import CameraModel, DepthMap, Frame, Keyframe, StepResult, StereoRig
+
+log = logging.getLogger(__name__)
+
+RGBD_VIRTUAL_BASELINE_M = 0.08  # RGB-D depth enters the stereo factors as a virtual rectified pair
+
+
+@dataclass
+class _Pending:
+    """A keyframe waiting for its pose to settle before fusion."""
+
+    keyframe: Keyframe
+    depth: DepthMap
+    color: np.ndarray
+
+
+class Engine:
+    """Tracks frames, builds keyframes, runs the pose graph, dense depth and TSDF fusion.
+
+    Args:
+        cfg: the whole config (each stage's factory takes its own section).
+        calibration: a StereoRig for stereo, a CameraModel for RGB-D.
+        mask: optional uint8 valid-region mask (255 valid) in the raw left image.
+    """
+
+    def __init__(self, cfg: Config, calibration: StereoRig | CameraModel,
+                 mask: np.ndarray | None = None):
+        self.cfg = cfg
+        self.mode = cfg.run.mode
+        if self.mode == "mono":
+            raise InputError("--mode mono is not implemented yet (the monocular issue adds it)")
+        if self.mode == "stereo":
+            if not isinstance(calibration, StereoRig):
+                raise InputError("stereo mode needs a stereo calibration (K1, D1, K2, D2, R, T)")
+            self.rect: Rectification | None = rectify_rig(calibration)
+            self.K = self.rect.K
+            self.baseline = self.rect.baseline
+            self.size = self.rect.size
+            self.T_rect_cam = np.eye(4)
+            self.T_rect_cam[:3, :3] = self.rect.R1
+            self.matcher = make_stereo_matcher(cfg.depth)
+        else:
+            cam = calibration.left if isinstance(calibration, StereoRig) else calibration
+            self.rect = None
+            self.K = cam.K
+            self.baseline = RGBD_VIRTUAL_BASELINE_M
+            self.size = cam.size
+            self.T_rect_cam = np.eye(4)
+            self.matcher = None
+        self.mask = self._prepare_mask(mask)
+        self.graph = PoseGraph(cfg.pose_graph, self.K[0, 0], self.K[1, 1], self.K[0, 2],
+                               self.K[1, 2], self.baseline)
+        self.tsdf = TsdfVolume(cfg.fusion)
+        self.map = trk.LocalMap.empty()
+        self.prev_pyr: tuple | None = None
+        self.T_world_rect = pose_inverse(self.T_rect_cam)  # world = first camera frame
+        self.velocity = np.eye(4)  # T_prev_curr of the last step (constant-velocity guess)
+        self.kf_times: dict[int, float] = {}  # keyframe id -> timestamp (images are not kept)
+        self.kf_rect_poses: dict[int, np.ndarray] = {}  # keyframe id -> T_world_rect
+        self.frame_refs: list[tuple[float, int, np.ndarray]] = []  # (t, kf id, T_kf_rect_frame)
+        self.pending: list[_Pending] = []
+        self.last_kf: int | None = None
+        self.n_at_kf = 0
+        self.frames_since_kf = 0
+        self.tracking_losses = 0
+        self.fused_keyframes = 0
+
+    def _prepare_mask(self, mask: np.ndarray | None) -> np.ndarray | None:
+        if mask is None:
+            return None
+        if self.rect is None:
+            return mask
+        return cv2.remap(mask, self.rect.map1x, self.rect.map1y, cv2.INTER_NEAREST)
+
+    def T_world_cam(self, T_world_rect: np.ndarray) -> np.ndarray:
+        """Pose of the unrectified camera from the pose of the rectified one."""
+        return T_world_rect @ self.T_rect_cam
+
+    def step(self, frame: Frame) -> StepResult:
+        """Process one frame. Returns the pose and what this step produced."""
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        # 1. Prepare: rectify the pair (stereo) and build the KLT pyramid once.
+        left, right = self._prepare(frame)
+        if self.mask is None and self.cfg.tracking.auto_mask:
+            self.mask = self._prepare_mask(valid_region_mask(frame.image))
+        grey = trk.to_grey(left)
+        pyr = trk.build_pyramid(grey, self.cfg.tracking)
+        feat_mask = self._feature_mask(left)
+        t1 = time.perf_counter()
+        timings["prepare"] = 1e3 * (t1 - t0)
+        # 2. Track the local map's features from the previous image.
+        guess = self.T_world_rect @ self.velocity
+        tracked = True
+        n_inliers = 0
+        if self.prev_pyr is not None and len(self.map.track_ids):
+            uv, ok = trk.track_klt(self.prev_pyr, pyr, self.map.track_uv, self.cfg.tracking)
+            self.map.keep_tracks(uv, ok)
+            # 3. Pose by PnP against the tracked landmarks (constant-velocity guess).
+            T, inl = trk.solve_pnp(self.map.world_points(self.map.track_ids), self.map.track_uv,
+                                   self.K, guess, self.cfg.tracking)
+            if T is None:
+                tracked = False
+                self.tracking_losses += 1
+                log.warning("tracking lost at frame %d (%d tracks)", frame.index,
+                            len(self.map.track_ids))
+                T = guess
+                self.map.keep_tracks(self.map.track_uv, np.zeros(len(self.map.track_ids), bool))
+            else:
+                self.map.keep_tracks(self.map.track_uv, inl)
+                n_inliers = int(inl.sum())
+            self.velocity = pose_inverse(self.T_world_rect) @ T
+            self.T_world_rect = T
+        t2 = time.perf_counter()
+        timings["track"] = 1e3 * (t2 - t1)
+        # 4. Keyframe decision by overlap, parallax and interval.
+        self.frames_since_kf += 1
+        keyframe = None
+        depth = None
+        kf_poses = None
+        T_kf_curr = (relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)
+                     if self.last_kf is not None else np.eye(4))
+        if trk.need_keyframe(T_kf_curr, len(self.map.track_ids), self.n_at_kf,
+                             self.frames_since_kf, self.cfg.keyframes):
+            keyframe, depth, kf_poses = self._make_keyframe(frame, left, right, pyr, feat_mask,
+                                                            T_kf_curr, timings)
+        self.frame_refs.append((frame.timestamp, self.last_kf,
+                                relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)))
+        self.prev_pyr = pyr
+        timings["total"] = 1e3 * (time.perf_counter() - t0)
+        return StepResult(
+            frame_index=frame.index, timestamp=frame.timestamp,
+            T_world_cam=self.T_world_cam(self.T_world_rect), tracked=tracked, keyframe=keyframe,
+            depth=depth, features=self.map.track_uv.copy(), track_ids=self.map.track_ids.copy(),
+            timings_ms=timings, rectified=left, n_inliers=n_inliers, keyframe_poses=kf_poses,
+        )
+
+    def _prepare(self, frame: Frame) -> tuple[np.ndarray, np.ndarray | None]:
+        w, h = self.size
+        if frame.image.shape[1] != w or frame.image.shape[0] != h:
+            raise FrameError(
+                f"image is {frame.image.shape[1]}x{frame.image.shape[0]}, the calibration expects "
+                f"{w}x{h}", frame=frame.index)
+        if self.mode == "stereo":
+            if frame.right is None:
+                raise FrameError("stereo mode needs a right image", frame=frame.index)
+            return self.rect.rectify(frame.image, frame.right)
+        if frame.depth is None:
+            raise FrameError("rgbd mode needs a depth image", frame=frame.index)
+        return frame.image, None
+
+    def _feature_mask(self, image: np.ndarray) -> np.ndarray:
+        m = 255 - specular_mask(image, threshold=self.cfg.tracking.specular_threshold)
+        if self.mask is not None:
+            m = cv2.bitwise_and(m, self.mask)
+        if self.rect is not None:
+            # Rectification leaves black borders: keep features off them.
+            valid = cv2.remap(np.full(image.shape[:2], 255, np.uint8), self.rect.map1x,
+                              self.rect.map1y, cv2.INTER_NEAREST)
+            m = cv2.bitwise_and(m, cv2.erode(valid, np.ones((9, 9), np.uint8)))
+        return m
+
+    def _feature_depths(self, frame: Frame, pyr: tuple, right: np.ndarray | None,
+                        uv: np.ndarray, disp_guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Disparity of features in the (virtual) rectified pair: stereo KLT, or sensor depth."""
+        if self.mode == "stereo":
+            rpyr = trk.build_pyramid(trk.to_grey(right), self.cfg.tracking)
+            return trk.stereo_match(pyr, rpyr, uv, disp_guess, self.cfg.tracking)
+        d = frame.depth
+        ij = np.round(uv).astype(int)
+        z = d[np.clip(ij[:, 1], 0, d.shape[0] - 1), np.clip(ij[:, 0], 0, d.shape[1] - 1)]
+        ok = np.isfinite(z) & (z > 0.05) & (z < self.cfg.tracking.max_depth_m)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            disp = np.where(ok, self.K[0, 0] * self.baseline / z, 0).astype(np.float32)
+        return disp, ok
+
+    def _make_keyframe(self, frame: Frame, left: np.ndarray, right: np.ndarray | None,
+                       pyr: tuple, feat_mask: np.ndarray, T_kf_curr: np.ndarray,
+                       timings: dict[str, float]):
+        t0 = time.perf_counter()
+        cfg = self.cfg.tracking
+        f = float(self.K[0, 0])
+        # 5a. Stereo-match the tracked features (seeded by their landmarks) and new detections.
+        ids = self.map.track_ids
+        pred = trk.predicted_disparity(self.map.world_points(ids), self.T_world_rect, f,
+                                       self.baseline)
+        new_uv = trk.detect_features(trk.to_grey(left), feat_mask, self.map.track_uv,
+                                     cfg.max_features - len(ids), cfg)
+        seed = float(np.median(pred)) if len(pred) else f * self.baseline / 0.05
+        uv_all = np.vstack([self.map.track_uv, new_uv]).astype(np.float32)
+        guess = np.concatenate([pred, np.full(len(new_uv), seed, np.float32)])
+        disp, ok = self._feature_depths(frame, pyr, right, uv_all, guess)
+        z = np.where(ok, f * self.baseline / np.maximum(disp, 1e-6), 0)
+        ok &= (z > 0) & (z < cfg.max_depth_m)
+        # 5b. New landmarks from the matched new features.
+        n_old = len(ids)
+        new_ok = ok[n_old:]
+        P_rect = unproject(self.K, new_uv[new_ok], z[n_old:][new_ok])
+        P_world = P_rect @ self.T_world_rect[:3, :3].T + self.T_world_rect[:3, 3]
+        new_ids = self.map.add(P_world, new_uv[new_ok])
+        obs_ids = np.concatenate([ids[ok[:n_old]], new_ids])
+        obs_uv = np.vstack([uv_all[:n_old][ok[:n_old]], new_uv[new_ok]])
+        obs_d = np.concatenate([disp[:n_old][ok[:n_old]], disp[n_old:][new_ok]])
+        t1 = time.perf_counter()
+        timings["stereo_features"] = 1e3 * (t1 - t0)
+        # 5c. Pose graph: one iSAM2 step; optimised poses and landmarks flow back into the map.
+        kf_id = len(self.kf_times)
+        T_prev_curr = T_kf_curr if self.last_kf is not None else None
+        poses, points = self.graph.add_keyframe(
+            kf_id, self.T_world_rect,
+            StereoObservation(obs_ids, obs_uv[:, 0], obs_uv[:, 0] - obs_d, obs_uv[:, 1]),
+            {int(j): p for j, p in zip(new_ids, P_world, strict=True)}, T_prev_curr)
+        for j, p in points.items():
+            if j in self.map.positions:
+                self.map.positions[j] = p
+        self.kf_rect_poses.update(poses)
+        self.T_world_rect = poses[kf_id]
+        self.map.prune(set(points))
+        keyframe = Keyframe(kf_id, frame.index, frame.timestamp,
+                            self.T_world_cam(self.T_world_rect), left)
+        self.kf_times[kf_id] = frame.timestamp
+        self.last_kf = kf_id
+        self.n_at_kf = len(self.map.track_ids)
+        self.frames_since_kf = 0
+        t2 = time.perf_counter()
+        timings["pose_graph"] = 1e3 * (t2 - t1)
+        # 5d. Dense depth of the keyframe.
+        depth = self._dense_depth(frame, left, right)
+        t3 = time.perf_counter()
+        timings["depth"] = 1e3 * (t3 - t2)
+        # 5e. Fuse the keyframes whose poses have left the optimisation window.
+        self.pending.append(_Pending(keyframe, depth, left))
+        self._fuse_settled(set(self.graph.window))
+        timings["fusion"] = 1e3 * (time.perf_counter() - t3)
+        return keyframe, depth, {k: self.T_world_cam(T) for k, T in poses.items()}
+
+    def _dense_depth(self, frame: Frame, left: np.ndarray, right: np.ndarray | None) -> DepthMap:
+        if self.mode == "stereo":
+            return depth_from_stereo(left, right, self.rect, self.matcher)
+        d = np.where(np.isfinite(frame.depth) & (frame.depth > 0), frame.depth, np.nan)
+        d = d.astype(np.float32)
+        conf = np.isfinite(d).astype(np.float32)
+        return DepthMap(depth=d, confidence=conf, K=self.K)
+
+    def _fuse_settled(self, window: set[int], everything: bool = False) -> None:
+        keep = []
+        for p in self.pending:
+            kf = p.keyframe.id
+            settled = everything or (kf not in window) or (
+                self.last_kf is not None and self.last_kf - kf >= self.cfg.pose_graph.window_keyframes)
+            if settled:
+                T = self.T_world_cam(self.kf_rect_poses[kf])
+                self.tsdf.integrate(p.depth, T, p.color)
+                self.fused_keyframes += 1
+            else:
+                keep.append(p)
+        self.pending = keep
+
+    def finish(self) -> None:
+        """Fuse every keyframe still waiting (call once at the end of a run)."""
+        self._fuse_settled(set(), everything=True)
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every frame's pose with the latest keyframe estimates.
+
+        Returns:
+            (timestamps (N,) s, poses (N,4,4) T_world_cam, metres).
+        """
+        ts = np.array([t for t, _, _ in self.frame_refs], dtype=np.float64)
+        poses = np.array([self.T_world_cam(self.kf_rect_poses[k] @ T) for _, k, T in
+                          self.frame_refs]).reshape(-1, 4, 4)
+        return ts, poses
+
+    def keyframe_trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """Keyframe timestamps (s) and T_world_cam poses (latest estimates)."""
+        ids = sorted(self.kf_times)
+        ts = np.array([self.kf_times[k] for k in ids], dtype=np.float64)
+        poses = np.array([self.T_world_cam(self.kf_rect_poses[k]) for k in ids]).reshape(-1, 4, 4)
+        return ts, poses

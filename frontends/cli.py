@@ -1,0 +1,164 @@
+"""The endofuse command line (typer): run, stereo, eval."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from engine.errors import EndofuseError, InputError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="endofuse: streaming SLAM and texture fusion for close-range video.")
+eval_app = typer.Typer(no_args_is_help=True, help="Evaluate trajectories and disparities.")
+app.add_typer(eval_app, name="eval")
+log = logging.getLogger("endofuse")
+
+
+def _fail(e: EndofuseError) -> None:
+    typer.echo(f"endofuse: error: {e}", err=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def run(
+    source: Annotated[str | None, typer.Argument(
+        help="video, image folder, dataset folder, recording folder, device index or stream URL; "
+             "default: the embedded recording")] = None,
+    right: Annotated[Path | None, typer.Option(help="right video/folder for stereo")] = None,
+    layout: Annotated[str | None, typer.Option(
+        help="one video holding both views: side-by-side or top-bottom")] = None,
+    mode: Annotated[str | None, typer.Option(help="stereo, rgbd or mono (default: the source's)")] = None,
+    calib: Annotated[Path | None, typer.Option(help="calibration file (overrides the source's)")] = None,
+    mask: Annotated[Path | None, typer.Option(help="valid-region mask PNG (255 = valid)")] = None,
+    fps: Annotated[float | None, typer.Option(help="frame rate for sources without timestamps")] = None,
+    out: Annotated[Path, typer.Option(help="run directory")] = Path("out/run"),
+    rerun: Annotated[Path | None, typer.Option("--rerun", help="save a Rerun recording (.rrd)")] = None,
+    spawn: Annotated[bool, typer.Option(help="open a Rerun viewer")] = False,
+    serve: Annotated[bool, typer.Option(help="serve the Rerun web viewer")] = False,
+    max_frames: Annotated[int | None, typer.Option(help="stop after N frames")] = None,
+    config: Annotated[Path | None, typer.Option(help="TOML config (missing keys: defaults)")] = None,
+    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+) -> None:
+    """Track, build keyframes, compute dense depth and fuse a mesh; write the run directory."""
+    from engine.config import Config
+    from engine.pipeline import Engine
+    from frontends.calib_io import save_calibration
+    from frontends.rerun_sink import open_sink
+    from frontends.runner import Runner
+    from frontends.sources.registry import open_source
+
+    try:
+        if mode == "mono":
+            raise InputError("--mode mono is not available yet: the monocular issue adds it")
+        cfg = Config.load(config)
+        src = open_source(source, right=right, layout=layout, mode=mode, calib=calib, fps=fps,
+                          mask=mask)
+        cfg.run.mode = mode or src.mode
+        if cfg.run.mode == "mono":
+            raise InputError("this source is monocular; --mode mono is not available yet")
+        if src.calibration is None:
+            raise InputError("the source has no calibration: pass --calib FILE", path=source)
+        engine = Engine(cfg, src.calibration, mask=getattr(src, "mask", None))
+        out.mkdir(parents=True, exist_ok=True)
+        save_calibration(src.calibration, out / "calibration.yaml")
+        sink = open_sink(rerun, spawn=spawn, serve=serve)
+        runner = Runner(engine, src, out, cfg, sink=sink, max_frames=max_frames or cfg.run.max_frames,
+                        progress=progress, source_name=str(source or "default recording"))
+        s = runner.run()
+    except EndofuseError as e:
+        _fail(e)
+    fps_ = s.frames / s.wall_s if s.wall_s else 0
+    typer.echo(f"{s.status}: {s.frames} frames, {s.keyframes} keyframes, {s.tracking_losses} "
+               f"tracking losses, {s.dropped_frames} dropped, {fps_:.1f} fps -> {out}")
+
+
+@app.command()
+def stereo(
+    left: Annotated[Path, typer.Argument(help="left image")],
+    right: Annotated[Path, typer.Argument(help="right image")],
+    out: Annotated[Path, typer.Option(help="output folder")],
+    calib: Annotated[Path | None, typer.Option(help="stereo calibration; none: pair is rectified")] = None,
+    max_disparity: Annotated[int, typer.Option(help="disparity search range (px)")] = 128,
+    config: Annotated[Path | None, typer.Option(help="TOML config")] = None,
+) -> None:
+    """Dense stereo on one pair: disparity.pfm (+ depth.npy, points.ply with a calibration)."""
+    from frontends.stereo_cmd import run_stereo
+
+    try:
+        written = run_stereo(left, right, out, calib=calib, max_disparity=max_disparity,
+                             config=config)
+    except EndofuseError as e:
+        _fail(e)
+    for p in written:
+        typer.echo(str(p))
+
+
+@eval_app.command("traj")
+def eval_traj(
+    est: Annotated[Path, typer.Argument(help="estimated trajectory (TUM)")],
+    gt: Annotated[Path, typer.Argument(help="reference trajectory (TUM)")],
+    align: Annotated[str, typer.Option(help="se3, sim3 or none")] = "se3",
+    max_diff: Annotated[float, typer.Option(help="max timestamp difference (s)")] = 0.02,
+    out: Annotated[Path | None, typer.Option(help="JSON output (default: EST.eval.json)")] = None,
+) -> None:
+    """ATE RMSE and RPE of EST against GT, associated by timestamp."""
+    from engine.eval.trajectory import evaluate
+    from frontends.atomic import write_text
+    from frontends.trajectory_io import read_tum
+
+    try:
+        if align not in ("se3", "sim3", "none"):
+            raise InputError(f"--align must be se3, sim3 or none, not {align!r}")
+        te, Pe = read_tum(est)
+        tg, Pg = read_tum(gt)
+        res = evaluate(te, Pe, tg, Pg, align=align, max_diff=max_diff)
+    except EndofuseError as e:
+        _fail(e)
+    res = {"estimate": str(est), "reference": str(gt), **res}
+    dest = out or est.with_suffix(".eval.json")
+    write_text(dest, json.dumps(res, indent=2))
+    a = res["ate"]
+    rpe = res["rpe"] or {}
+    line = (f"ATE RMSE {a['rmse'] * 1e3:.3f} mm ({res['ate_percent'] or float('nan'):.3f} % of a "
+            f"{res['path_length_ref_m']:.3f} m path) over {res['n_matched']} poses, align {align}")
+    if rpe:
+        line += (f"; RPE trans RMSE {rpe['trans']['rmse'] * 1e3:.3f} mm, "
+                 f"rot RMSE {rpe['rot_deg']['rmse']:.3f} deg")
+    typer.echo(f"{line} -> {dest}")
+
+
+@eval_app.command("disparity")
+def eval_disparity(
+    est: Annotated[Path, typer.Argument(help="estimated disparity (PFM, NaN = unknown)")],
+    gt: Annotated[Path, typer.Argument(help="ground-truth disparity (PFM, PNG or TIFF)")],
+    scale: Annotated[float, typer.Option(help="GT image value per pixel of disparity")] = 1.0,
+    out: Annotated[Path | None, typer.Option(help="JSON output (default: EST.eval.json)")] = None,
+) -> None:
+    """EPE and bad-1/2/4 (holes count as errors) of EST against GT."""
+    from frontends.atomic import write_text
+    from frontends.stereo_cmd import evaluate_disparity_files
+
+    try:
+        res = evaluate_disparity_files(est, gt, scale)
+    except EndofuseError as e:
+        _fail(e)
+    dest = out or est.with_suffix(".eval.json")
+    write_text(dest, json.dumps(res, indent=2))
+    typer.echo(" ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+                        for k, v in res.items() if not isinstance(v, dict | str)) + f" -> {dest}")
+
+
+def main() -> None:
+    """Console-script entry point."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    app()
+
+
+if __name__ == "__main__":
+    main()

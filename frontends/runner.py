@@ -1,0 +1,196 @@
+"""The driver: iterates a source through Engine.step, times the stages, reports to sinks, writes
+checkpoints and the run directory. (DESIGN puts Runner in engine/pipeline.py; it lives here because it
+does file I/O, which engine/ never does.)
+
+Run directory (all lengths in metres, poses world-from-camera, world = the first frame's camera):
+  trajectory.tum   every frame            keyframes.tum   keyframes (latest estimates)
+  mesh.ply         fused TSDF mesh        run.json        counts, timings, fps, peak RSS, units
+  config.toml      resolved config        keyframes/      keyframe images (PNG, rectified left)
+  calibration.yaml the rig used           run.rrd         when asked (--rerun)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import resource
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from engine.config import Config
+from engine.errors import EndofuseError
+from engine.pipeline import Engine
+from engine.sinks import NullSink, Sink
+from frontends.atomic import write_text
+from frontends.ply import write_ply
+from frontends.sources.base import FrameSource
+from frontends.trajectory_io import write_tum
+
+log = logging.getLogger(__name__)
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process in MiB."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+@dataclass
+class RunSummary:
+    """What a run did; written as run.json."""
+
+    frames: int = 0
+    keyframes: int = 0
+    dropped_frames: int = 0
+    tracking_losses: int = 0
+    wall_s: float = 0.0
+    stage_ms: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    status: str = "running"
+    error: str | None = None
+    rss_mb_at: dict[str, float] = field(default_factory=dict)
+    mesh_vertices: int = 0
+    mesh_triangles: int = 0
+
+    def to_json(self, mode: str, source: str) -> dict:
+        stages = {}
+        for name, v in self.stage_ms.items():
+            a = np.asarray(v, dtype=np.float64)
+            stages[name] = {"mean_ms": round(float(a.mean()), 3),
+                            "p95_ms": round(float(np.percentile(a, 95)), 3), "count": len(a)}
+        return {
+            "source": source, "mode": mode, "status": self.status, "error": self.error,
+            "frames": self.frames, "keyframes": self.keyframes,
+            "dropped_frames": self.dropped_frames, "tracking_losses": self.tracking_losses,
+            "wall_s": round(self.wall_s, 3),
+            "fps": round(self.frames / self.wall_s, 2) if self.wall_s > 0 else 0.0,
+            "stages": stages, "peak_rss_mb": round(peak_rss_mb(), 1),
+            "rss_mb_at_frame": self.rss_mb_at,
+            "mesh": {"vertices": self.mesh_vertices, "triangles": self.mesh_triangles},
+            "units": {"length": "m", "time": "s", "poses": "T_world_cam (world = first camera)",
+                      "timings": "ms"},
+        }
+
+
+class Runner:
+    """Drives a FrameSource through an Engine and writes the run directory.
+
+    Args:
+        engine: the streaming core. source: where frames come from. out_dir: the run directory.
+        sink: observer (RerunSink or NullSink). cfg: the resolved config (written as config.toml).
+        max_frames: stop after this many frames. progress: show a progress bar.
+        save_keyframes: write keyframe images (for `endofuse texture`).
+    """
+
+    def __init__(self, engine: Engine, source: FrameSource, out_dir: Path, cfg: Config,
+                 sink: Sink | None = None, max_frames: int | None = None, progress: bool = True,
+                 save_keyframes: bool = True, source_name: str = ""):
+        self.engine = engine
+        self.source = source
+        self.out = Path(out_dir)
+        self.cfg = cfg
+        self.sink = sink or NullSink()
+        self.max_frames = max_frames
+        self.progress = progress
+        self.save_keyframes = save_keyframes
+        self.source_name = source_name
+        self.summary = RunSummary()
+
+    def run(self) -> RunSummary:
+        """Run to the end of the source (or max_frames, Ctrl-C, or an input error).
+
+        Outputs computed so far are always written; an input error is re-raised after writing.
+        """
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.save_keyframes:
+            (self.out / "keyframes").mkdir(exist_ok=True)
+        write_text(self.out / "config.toml", self.cfg.to_toml())
+        self.sink.on_start(self.source.calibration, self.engine.mode)
+        total = len(self.source) or None
+        if self.max_frames is not None:
+            total = min(total or self.max_frames, self.max_frames)
+        bar = tqdm(total=total, unit="frame", disable=not self.progress, dynamic_ncols=True)
+        t_start = time.perf_counter()
+        s = self.summary
+        error: EndofuseError | None = None
+        try:
+            for frame in self.source:
+                if self.max_frames is not None and s.frames >= self.max_frames:
+                    break
+                self._one(frame)
+                bar.update(1)
+                if s.frames % 25 == 0:
+                    bar.set_postfix(kf=s.keyframes, lost=s.tracking_losses,
+                                    fps=f"{s.frames / (time.perf_counter() - t_start):.1f}")
+            s.status = "complete"
+        except KeyboardInterrupt:
+            s.status = "interrupted"
+            log.warning("interrupted: writing the outputs computed so far")
+        except EndofuseError as e:
+            s.status = "error"
+            s.error = str(e)
+            error = e
+        finally:
+            bar.close()
+            s.wall_s = time.perf_counter() - t_start
+            s.dropped_frames = int(getattr(self.source, "dropped", 0))
+            self._finish()
+            self.sink.close()
+        if error is not None:
+            raise error
+        return s
+
+    def _one(self, frame) -> None:
+        s = self.summary
+        r = self.engine.step(frame)
+        s.frames += 1
+        for k, v in r.timings_ms.items():
+            s.stage_ms[k].append(v)
+        if not r.tracked:
+            s.tracking_losses += 1
+        self.sink.on_frame(frame, r)
+        if r.keyframe is not None:
+            s.keyframes += 1
+            if self.save_keyframes:
+                cv2.imwrite(str(self.out / "keyframes" / f"kf_{r.keyframe.id:06d}.png"),
+                            r.keyframe.image)
+            self.sink.on_keyframe(r.keyframe, r.keyframe_poses or {})
+            if r.depth is not None:
+                self.sink.on_depth(r.keyframe, r.depth)
+            pts = self.engine.map.world_points(np.array(sorted(self.engine.map.positions)))
+            self.sink.on_map(pts, None)
+            if s.keyframes % self.cfg.run.checkpoint_every_keyframes == 0:
+                self._write_trajectories()
+                write_text(self.out / "run.json", json.dumps(
+                    s.to_json(self.engine.mode, self.source_name), indent=2))
+        if s.frames in (1500, 15000) or s.frames % 1500 == 0:
+            s.rss_mb_at[str(s.frames)] = round(peak_rss_mb(), 1)
+
+    def _write_trajectories(self) -> None:
+        if not self.engine.frame_refs:
+            return
+        t, P = self.engine.trajectory()
+        write_tum(self.out / "trajectory.tum", t, P, header="every frame; metres")
+        tk, Pk = self.engine.keyframe_trajectory()
+        write_tum(self.out / "keyframes.tum", tk, Pk, header="keyframes; metres")
+
+    def _finish(self) -> None:
+        s = self.summary
+        self._write_trajectories()
+        try:
+            self.engine.finish()
+            V, F, C = self.engine.tsdf.extract_mesh()
+            s.mesh_vertices, s.mesh_triangles = len(V), len(F)
+            if len(V):
+                write_ply(self.out / "mesh.ply", V, F, C,
+                          comments=("unit metres", "endofuse TSDF mesh, world = first camera"))
+                self.sink.on_mesh(V, F, C)
+        except Exception as e:  # a failed mesh must not lose the trajectories already written
+            log.error("mesh extraction failed: %s", e)
+            s.error = (s.error or "") + f" mesh extraction failed: {e}"
+        write_text(self.out / "run.json", json.dumps(
+            s.to_json(self.engine.mode, self.source_name), indent=2))
