@@ -12,7 +12,6 @@ import cv2
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
-import pytest
 from scipy.spatial import cKDTree
 
 from engine.camera import pose_inverse
@@ -254,6 +253,10 @@ def test_real_7scenes_matches_open3d_vbg() -> None:
         min_confidence=0.5,
     )
     ours = TsdfVolume(cfg)
+    # Open3D truncates u, v to pick the pixel where we round to the nearest (OpenCV) pixel
+    # centre; shifting cx, cy by -0.5 px emulates its lookup, which must then match it exactly
+    ours_o3d_px = TsdfVolume(cfg)
+    K7_o3d_px = K7 - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
     peer = o3d.t.geometry.VoxelBlockGrid(
         ("tsdf", "weight", "color"), (o3c.float32,) * 3, (1, 1, 3), voxel, 8, 4000
     )
@@ -262,7 +265,9 @@ def test_real_7scenes_matches_open3d_vbg() -> None:
         raw, color, T = _read_7scenes(folder, i)
         raw = np.where(raw == 65535, 0, raw).astype(np.uint16)
         depth = np.where(raw > 0, raw / 1000.0, np.nan).astype(np.float32)
-        ours.integrate(DepthMap(depth, np.isfinite(depth).astype(np.float32), K7), T, color)
+        conf = np.isfinite(depth).astype(np.float32)
+        ours.integrate(DepthMap(depth, conf, K7), T, color)
+        ours_o3d_px.integrate(DepthMap(depth, conf, K7_o3d_px), T, color)
         # Open3D's own integration of the same frame
         d_img = o3d.t.geometry.Image(o3c.Tensor(raw))
         c_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(color[..., ::-1])))
@@ -271,7 +276,8 @@ def test_real_7scenes_matches_open3d_vbg() -> None:
             d_img, intr, ext, 1000.0, max_depth, trunc_vox
         )
         peer.integrate(coords, d_img, c_img, intr, ext, 1000.0, max_depth, trunc_vox)
-    v_ours, t_ours, c_ours = ours.extract_mesh(3.0)
+    # weights are whole numbers here: ours keeps weight >= 3.5, Open3D weight > 3, the same voxels
+    v_ours, t_ours, c_ours = ours.extract_mesh(3.5)
     peer_mesh = peer.extract_triangle_mesh(3.0)
     assert len(v_ours) > 10000 and c_ours is not None
     scene = o3d.t.geometry.RaycastingScene()
@@ -285,6 +291,10 @@ def test_real_7scenes_matches_open3d_vbg() -> None:
         d_to_ours.mean(),
     )
     assert np.median(d_to_peer) < 0.1 * voxel
+    v_px, _, _ = ours_o3d_px.extract_mesh(3.5)
+    d_px = scene.compute_distance(o3c.Tensor(v_px.astype(np.float32))).numpy()
+    # all but the image-border column (we accept u in [w-1, w), Open3D does not) coincide
+    assert np.mean(d_px < 0.01 * voxel) > 0.97, np.mean(d_px < 0.01 * voxel)
     # vertex colours agree with Open3D's (both RGB; peer in 0..1)
     peer_c = peer_mesh.vertex["colors"].numpy() * 255.0
     _, j = cKDTree(peer_mesh.vertex["positions"].numpy()).query(v_ours)
@@ -292,9 +302,8 @@ def test_real_7scenes_matches_open3d_vbg() -> None:
     assert np.median(np.abs(c_ours[close].astype(float) - peer_c[j[close]])) < 3.0
 
 
-@pytest.mark.parametrize("stride", [2])
-def test_depth_stride_keeps_surface(stride: int) -> None:
-    vol = TsdfVolume(_cfg(depth_stride=stride))
+def test_depth_stride_keeps_surface() -> None:
+    vol = TsdfVolume(_cfg(depth_stride=2))
     for T in _sphere_poses()[:3]:
         d = _render_sphere(T)
         vol.integrate(DepthMap(d, _full_conf(d), K), T)
