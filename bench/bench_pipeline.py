@@ -66,14 +66,8 @@ def depth_mae_against_gt(engine: Engine, source, gt_depth: dict[int, np.ndarray]
 def run_recording(folder: Path | None, out: Path, mode: str | None = None, profile: bool = False,
                   max_frames: int | None = None) -> tuple[dict, Engine, object]:
     """Run the pipeline on a source into out; returns (run.json contents, engine, source)."""
-    cfg = Config()
     src = open_source(folder, mode=mode)
-    cfg.run.mode = src.mode
-    if src.mode == "rgbd":
-        cfg.fusion.voxel_size_m = 0.01
-        cfg.fusion.max_depth_m = 4.0
-        cfg.tracking.max_depth_m = 4.0
-        cfg.keyframes.max_translation_m = 0.05
+    cfg = Config.load(None, src.mode)
     engine = Engine(cfg, src.calibration, mask=getattr(src, "mask", None))
     runner = Runner(engine, src, out, cfg, max_frames=max_frames, progress=False,
                     source_name=str(folder))

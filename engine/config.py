@@ -118,19 +118,32 @@ class Config(_Stage):
     run: RunConfig = RunConfig()
 
     @classmethod
-    def load(cls, path: str | Path | None) -> Config:
-        """Load a TOML file (missing keys take defaults); None gives the defaults."""
-        if path is None:
-            return cls()
-        p = Path(path)
-        if not p.is_file():
-            raise InputError("config file not found", path=p)
+    def load(cls, path: str | Path | None, mode: str | None = None) -> Config:
+        """Load a TOML file over the defaults of a mode (missing keys take those defaults).
+
+        Args:
+            path: TOML file, or None for the defaults.
+            mode: "stereo" (endoscope scale, the default), "rgbd" (room scale) or "mono".
+        """
+        data: dict = {}
+        p = None if path is None else Path(path)
+        if p is not None:
+            if not p.is_file():
+                raise InputError("config file not found", path=p)
+            try:
+                data = tomllib.loads(p.read_text())
+            except tomllib.TOMLDecodeError as e:
+                raise InputError(f"not valid TOML: {e}", path=p) from e
+        merged = {k: dict(v) for k, v in MODE_DEFAULTS.get(mode or "stereo", {}).items()}
+        for section, values in data.items():
+            if isinstance(values, dict):
+                merged.setdefault(section, {}).update(values)
+            else:
+                merged[section] = values
+        if mode is not None:
+            merged.setdefault("run", {})["mode"] = mode
         try:
-            data = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as e:
-            raise InputError(f"not valid TOML: {e}", path=p) from e
-        try:
-            return cls.model_validate(data)
+            return cls.model_validate(merged)
         except Exception as e:  # pydantic.ValidationError, one line for the CLI
             raise InputError(f"invalid config: {str(e).splitlines()[0]}", path=p) from e
 
@@ -145,6 +158,16 @@ class Config(_Stage):
                 lines.append(f"{key} = {_toml_value(value)}")
             lines.append("")
         return "\n".join(lines)
+
+
+# Defaults that differ by mode: stereo is endoscope scale (mm), RGB-D is room scale (Kinect).
+MODE_DEFAULTS: dict[str, dict[str, dict[str, object]]] = {
+    "rgbd": {
+        "tracking": {"max_depth_m": 4.0},
+        "keyframes": {"max_translation_m": 0.08, "max_rotation_deg": 8.0},
+        "fusion": {"voxel_size_m": 0.01, "max_depth_m": 4.0},
+    },
+}
 
 
 def _toml_value(v: object) -> str:

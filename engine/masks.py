@@ -34,7 +34,9 @@ def _brightness(img: np.ndarray) -> np.ndarray:
     a = np.asarray(img)
     if a.dtype != np.uint8:
         raise InputError(f"expected uint8 images, got {a.dtype}")
-    return a[..., :3].max(axis=2) if a.ndim == 3 else a
+    if a.ndim != 3:
+        return a
+    return cv2.max(cv2.max(a[..., 0], a[..., 1]), a[..., 2])
 
 
 def _disk(radius: int) -> np.ndarray:
@@ -124,12 +126,15 @@ def specular_mask(
     """
     a = np.asarray(image)
     v = _brightness(a)
-    bright = v >= threshold
-    if a.ndim == 3:
-        lo = a[..., :3].min(axis=2).astype(np.float32)
-        sat = (v.astype(np.float32) - lo) / np.maximum(v.astype(np.float32), 1.0)
-        bright &= sat <= max_saturation
-    mask = np.where(bright, 255, 0).astype(np.uint8)
+    mask = np.zeros(v.shape, np.uint8)
+    ys, xs = np.nonzero(v >= threshold)  # saturation is only needed at the (few) bright pixels
+    if len(ys):
+        if a.ndim == 3:
+            px = a[ys, xs, :3].astype(np.float32)
+            hi = px.max(axis=1)
+            ok = (hi - px.min(axis=1)) / np.maximum(hi, 1.0) <= max_saturation
+            ys, xs = ys[ok], xs[ok]
+        mask[ys, xs] = 255
     if dilate_px > 0:
         mask = cv2.dilate(mask, _disk(dilate_px))
     return mask

@@ -79,7 +79,7 @@ class Engine:
                                self.K[1, 2], self.baseline)
         self.tsdf = TsdfVolume(cfg.fusion)
         self.map = trk.LocalMap.empty()
-        self.prev_pyr: tuple | None = None
+        self.prev_grey: np.ndarray | None = None
         self.T_world_rect = pose_inverse(self.T_rect_cam)  # world = first camera frame
         self.velocity = np.eye(4)  # T_prev_curr of the last step (constant-velocity guess)
         self.kf_times: dict[int, float] = {}  # keyframe id -> timestamp (images are not kept)
@@ -107,12 +107,11 @@ class Engine:
         """Process one frame. Returns the pose and what this step produced."""
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        # 1. Prepare: rectify the pair (stereo) and build the KLT pyramid once.
+        # 1. Prepare: rectify the pair (stereo), grey image and feature mask.
         left, right = self._prepare(frame)
         if self.mask is None and self.cfg.tracking.auto_mask:
             self.mask = self._prepare_mask(valid_region_mask(frame.image))
         grey = trk.to_grey(left)
-        pyr = trk.build_pyramid(grey, self.cfg.tracking)
         feat_mask = self._feature_mask(left)
         t1 = time.perf_counter()
         timings["prepare"] = 1e3 * (t1 - t0)
@@ -120,8 +119,8 @@ class Engine:
         guess = self.T_world_rect @ self.velocity
         tracked = True
         n_inliers = 0
-        if self.prev_pyr is not None and len(self.map.track_ids):
-            uv, ok = trk.track_klt(self.prev_pyr, pyr, self.map.track_uv, self.cfg.tracking)
+        if self.prev_grey is not None and len(self.map.track_ids):
+            uv, ok = trk.track_klt(self.prev_grey, grey, self.map.track_uv, self.cfg.tracking)
             self.map.keep_tracks(uv, ok)
             # 3. Pose by PnP against the tracked landmarks (constant-velocity guess).
             T, inl = trk.solve_pnp(self.map.world_points(self.map.track_ids), self.map.track_uv,
@@ -149,11 +148,11 @@ class Engine:
                      if self.last_kf is not None else np.eye(4))
         if trk.need_keyframe(T_kf_curr, len(self.map.track_ids), self.n_at_kf,
                              self.frames_since_kf, self.cfg.keyframes):
-            keyframe, depth, kf_poses = self._make_keyframe(frame, left, right, pyr, feat_mask,
+            keyframe, depth, kf_poses = self._make_keyframe(frame, left, right, grey, feat_mask,
                                                             T_kf_curr, timings)
         self.frame_refs.append((frame.timestamp, self.last_kf,
                                 relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)))
-        self.prev_pyr = pyr
+        self.prev_grey = grey
         timings["total"] = 1e3 * (time.perf_counter() - t0)
         return StepResult(
             frame_index=frame.index, timestamp=frame.timestamp,
@@ -187,12 +186,11 @@ class Engine:
             m = cv2.bitwise_and(m, cv2.erode(valid, np.ones((9, 9), np.uint8)))
         return m
 
-    def _feature_depths(self, frame: Frame, pyr: tuple, right: np.ndarray | None,
+    def _feature_depths(self, frame: Frame, grey: np.ndarray, right: np.ndarray | None,
                         uv: np.ndarray, disp_guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Disparity of features in the (virtual) rectified pair: stereo KLT, or sensor depth."""
         if self.mode == "stereo":
-            rpyr = trk.build_pyramid(trk.to_grey(right), self.cfg.tracking)
-            return trk.stereo_match(pyr, rpyr, uv, disp_guess, self.cfg.tracking)
+            return trk.stereo_match(grey, trk.to_grey(right), uv, disp_guess, self.cfg.tracking)
         d = frame.depth
         ij = np.round(uv).astype(int)
         z = d[np.clip(ij[:, 1], 0, d.shape[0] - 1), np.clip(ij[:, 0], 0, d.shape[1] - 1)]
@@ -202,7 +200,7 @@ class Engine:
         return disp, ok
 
     def _make_keyframe(self, frame: Frame, left: np.ndarray, right: np.ndarray | None,
-                       pyr: tuple, feat_mask: np.ndarray, T_kf_curr: np.ndarray,
+                       grey: np.ndarray, feat_mask: np.ndarray, T_kf_curr: np.ndarray,
                        timings: dict[str, float]):
         t0 = time.perf_counter()
         cfg = self.cfg.tracking
@@ -211,12 +209,12 @@ class Engine:
         ids = self.map.track_ids
         pred = trk.predicted_disparity(self.map.world_points(ids), self.T_world_rect, f,
                                        self.baseline)
-        new_uv = trk.detect_features(trk.to_grey(left), feat_mask, self.map.track_uv,
+        new_uv = trk.detect_features(grey, feat_mask, self.map.track_uv,
                                      cfg.max_features - len(ids), cfg)
         seed = float(np.median(pred)) if len(pred) else f * self.baseline / 0.05
         uv_all = np.vstack([self.map.track_uv, new_uv]).astype(np.float32)
         guess = np.concatenate([pred, np.full(len(new_uv), seed, np.float32)])
-        disp, ok = self._feature_depths(frame, pyr, right, uv_all, guess)
+        disp, ok = self._feature_depths(frame, grey, right, uv_all, guess)
         z = np.where(ok, f * self.baseline / np.maximum(disp, 1e-6), 0)
         ok &= (z > 0) & (z < cfg.max_depth_m)
         # 5b. New landmarks from the matched new features.

@@ -55,16 +55,10 @@ def detect_features(
     return pts.reshape(-1, 2).astype(np.float32)
 
 
-def build_pyramid(grey: np.ndarray, cfg: TrackingConfig) -> tuple:
-    """KLT image pyramid, built once per image and reused for every call on it."""
-    _, pyr = cv2.buildOpticalFlowPyramid(grey, (cfg.klt_window, cfg.klt_window), cfg.klt_levels)
-    return tuple(pyr)
-
-
 def track_klt(
-    prev_pyr: tuple, curr_pyr: tuple, pts: F32, cfg: TrackingConfig, guess: F32 | None = None
+    prev: np.ndarray, curr: np.ndarray, pts: F32, cfg: TrackingConfig, guess: F32 | None = None
 ) -> tuple[F32, npt.NDArray[np.bool_]]:
-    """Track points from prev to curr with pyramidal KLT and a forward-backward check.
+    """Track points from the grey image prev to curr with pyramidal KLT and a forward-backward check.
 
     Returns:
         (Nx2 tracked positions, N bool ok).
@@ -81,14 +75,14 @@ def track_klt(
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     p1, st, _ = cv2.calcOpticalFlowPyrLK(
-        prev_pyr, curr_pyr, p0, p1, winSize=win, maxLevel=cfg.klt_levels, criteria=crit, flags=flags
+        prev, curr, p0, p1, winSize=win, maxLevel=cfg.klt_levels, criteria=crit, flags=flags
     )
     pb, stb, _ = cv2.calcOpticalFlowPyrLK(
-        curr_pyr, prev_pyr, p1, p0.copy(), winSize=win, maxLevel=1, criteria=crit,
+        curr, prev, p1, p0.copy(), winSize=win, maxLevel=1, criteria=crit,
         flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
     )
     fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
-    h, w = curr_pyr[0].shape[:2]
+    h, w = curr.shape[:2]
     q = p1.reshape(-1, 2)
     inside = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < w - 1) & (q[:, 1] < h - 1)
     ok = (st.ravel() == 1) & (stb.ravel() == 1) & (fb < cfg.klt_fb_max_px) & inside
@@ -96,9 +90,9 @@ def track_klt(
 
 
 def stereo_match(
-    left_pyr: tuple, right_pyr: tuple, pts: F32, disp_guess: F32, cfg: TrackingConfig
+    left: np.ndarray, right: np.ndarray, pts: F32, disp_guess: F32, cfg: TrackingConfig
 ) -> tuple[F32, npt.NDArray[np.bool_]]:
-    """Find each left feature in the rectified right image (KLT seeded by a disparity guess).
+    """Find each left feature in the rectified right grey image (KLT seeded by a disparity guess).
 
     Returns:
         (N disparities in pixels, N bool ok: same row within stereo_max_dy_px, disparity >= min).
@@ -107,7 +101,7 @@ def stereo_match(
         return np.zeros(0, np.float32), np.zeros(0, bool)
     guess = pts.copy()
     guess[:, 0] -= disp_guess
-    q, ok = track_klt(left_pyr, right_pyr, pts, cfg, guess=guess)
+    q, ok = track_klt(left, right, pts, cfg, guess=guess)
     disp = pts[:, 0] - q[:, 0]
     ok &= np.abs(q[:, 1] - pts[:, 1]) < cfg.stereo_max_dy_px
     ok &= disp >= cfg.min_disparity_px

@@ -55,10 +55,9 @@ def run(
     try:
         if mode == "mono":
             raise InputError("--mode mono is not available yet: the monocular issue adds it")
-        cfg = Config.load(config)
         src = open_source(source, right=right, layout=layout, mode=mode, calib=calib, fps=fps,
                           mask=mask)
-        cfg.run.mode = mode or src.mode
+        cfg = Config.load(config, mode or src.mode)
         if cfg.run.mode == "mono":
             raise InputError("this source is monocular; --mode mono is not available yet")
         if src.calibration is None:
