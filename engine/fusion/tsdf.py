@@ -188,7 +188,13 @@ class TsdfVolume:
         """
         d, conf, K, bgr = self._prepare(depth, color)
         self.has_color |= bgr is not None
-        T_world_depth = np.asarray(T_world_cam, np.float64) @ _rot4(depth.R_cam_depth)
+        T_world_cam = np.asarray(T_world_cam, np.float64)
+        if T_world_cam.shape != (4, 4) or not np.all(np.isfinite(T_world_cam)):
+            raise FrameError(
+                f"T_world_cam must be a finite 4x4 pose, got {T_world_cam.shape}",
+                frame=self.n_frames,
+            )
+        T_world_depth = T_world_cam @ _rot4(depth.R_cam_depth)
         T_depth_world = pose_inverse(T_world_depth)
         if not np.any(d > 0):
             log.debug("frame %d: no valid depth, nothing fused", self.n_frames)

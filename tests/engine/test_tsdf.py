@@ -12,10 +12,12 @@ import cv2
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
+import pytest
 from scipy.spatial import cKDTree
 
 from engine.camera import pose_inverse
 from engine.config import FusionConfig
+from engine.errors import FrameError
 from engine.fusion.tsdf import TsdfVolume
 from engine.types import DepthMap
 from tests.conftest import require_data
@@ -230,6 +232,11 @@ def test_invalid_depth_ignored() -> None:
     vol.reset()
     vol.integrate(DepthMap(np.full((H, W), np.nan, np.float32), np.zeros((H, W), np.float32), K), T)
     assert vol.n_blocks == 0 and len(vol.extract_mesh(0.5)[0]) == 0
+    # a malformed pose or a colour image of another size is refused with the frame named
+    with pytest.raises(FrameError, match="frame 1"):
+        vol.integrate(DepthMap(d, np.ones_like(d), K), np.eye(3))
+    with pytest.raises(FrameError, match="colour image"):
+        vol.integrate(DepthMap(d, np.ones_like(d), K), T, np.zeros((H // 2, W, 3), np.uint8))
 
 
 def _read_7scenes(folder: Path, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
