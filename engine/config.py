@@ -102,7 +102,7 @@ class RunConfig(_Stage):
     """The driver: what runs, outputs."""
 
     mode: Literal["stereo", "rgbd", "mono"] = "stereo"
-    dense_every_keyframe: bool = True
+    async_backend: bool = Field(True, description="dense depth and fusion on a worker thread")
     checkpoint_every_keyframes: int = 20
     max_frames: int | None = None
 

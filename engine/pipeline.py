@@ -11,8 +11,11 @@ unrectified left camera ("cam"), world = the first frame's camera: T_world_cam =
 from __future__ import annotations
 
 import logging
+import threading
 import time
-from dataclasses import dataclass
+from collections import defaultdict
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -34,11 +37,57 @@ RGBD_VIRTUAL_BASELINE_M = 0.08  # RGB-D depth enters the stereo factors as a vir
 
 @dataclass
 class _Pending:
-    """A keyframe waiting for its pose to settle before fusion."""
+    """A keyframe whose depth is being computed and whose pose has not settled for fusion yet."""
 
     keyframe: Keyframe
-    depth: DepthMap
+    depth: Future
     color: np.ndarray
+    reported: bool = False
+    fused: Future | None = None
+
+
+@dataclass
+class _Backend:
+    """Dense depth and fusion, run in order on one worker thread beside tracking (OpenCV, numba
+    and Open3D release the GIL, so on 2 cores they overlap with the next frames' tracking).
+    With `threaded=False` every job runs at once in the caller (deterministic, for tests)."""
+
+    threaded: bool
+    max_in_flight: int = 3
+    ms: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    _pool: ThreadPoolExecutor | None = None
+    _jobs: list[Future] = field(default_factory=list)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def submit(self, name: str, fn, *args) -> Future:
+        def timed():
+            t0 = time.perf_counter()
+            out = fn(*args)
+            with self._lock:
+                self.ms[name].append(1e3 * (time.perf_counter() - t0))
+            return out
+
+        if not self.threaded:
+            f: Future = Future()
+            f.set_result(timed())
+            return f
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="endofuse-backend")
+        # Back-pressure: never more than max_in_flight jobs queued (bounded memory and latency).
+        self._jobs = [j for j in self._jobs if not j.done()]
+        while len(self._jobs) >= self.max_in_flight:
+            self._jobs.pop(0).result()
+        f = self._pool.submit(timed)
+        self._jobs.append(f)
+        return f
+
+    def drain(self) -> None:
+        for j in self._jobs:
+            j.result()
+        self._jobs = []
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
 
 class Engine:
@@ -86,6 +135,8 @@ class Engine:
         self.kf_rect_poses: dict[int, np.ndarray] = {}  # keyframe id -> T_world_rect
         self.frame_refs: list[tuple[float, int, np.ndarray]] = []  # (t, kf id, T_kf_rect_frame)
         self.pending: list[_Pending] = []
+        self.backend = _Backend(threaded=cfg.run.async_backend)
+        self._fused_unreported: list[_Pending] = []
         self.last_kf: int | None = None
         self.n_at_kf = 0
         self.frames_since_kf = 0
@@ -142,24 +193,33 @@ class Engine:
         # 4. Keyframe decision by overlap, parallax and interval.
         self.frames_since_kf += 1
         keyframe = None
-        depth = None
         kf_poses = None
         T_kf_curr = (relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)
                      if self.last_kf is not None else np.eye(4))
         if trk.need_keyframe(T_kf_curr, len(self.map.track_ids), self.n_at_kf,
                              self.frames_since_kf, self.cfg.keyframes):
-            keyframe, depth, kf_poses = self._make_keyframe(frame, left, right, grey, feat_mask,
+            keyframe, kf_poses = self._make_keyframe(frame, left, right, grey, feat_mask,
                                                             T_kf_curr, timings)
         self.frame_refs.append((frame.timestamp, self.last_kf,
                                 relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)))
         self.prev_grey = grey
+        # 6. Report the oldest keyframe whose dense depth has finished (on the worker thread).
+        depth_kf, depth = self._finished_depth()
         timings["total"] = 1e3 * (time.perf_counter() - t0)
         return StepResult(
             frame_index=frame.index, timestamp=frame.timestamp,
             T_world_cam=self.T_world_cam(self.T_world_rect), tracked=tracked, keyframe=keyframe,
-            depth=depth, features=self.map.track_uv.copy(), track_ids=self.map.track_ids.copy(),
-            timings_ms=timings, rectified=left, n_inliers=n_inliers, keyframe_poses=kf_poses,
+            depth=depth, depth_keyframe=depth_kf, features=self.map.track_uv.copy(),
+            track_ids=self.map.track_ids.copy(), timings_ms=timings, rectified=left,
+            n_inliers=n_inliers, keyframe_poses=kf_poses,
         )
+
+    def _finished_depth(self) -> tuple[Keyframe | None, DepthMap | None]:
+        for p in self.pending + self._fused_unreported:
+            if not p.reported and p.depth.done():
+                p.reported = True
+                return p.keyframe, p.depth.result()
+        return None, None
 
     def _prepare(self, frame: Frame) -> tuple[np.ndarray, np.ndarray | None]:
         w, h = self.size
@@ -249,15 +309,13 @@ class Engine:
         self.frames_since_kf = 0
         t2 = time.perf_counter()
         timings["pose_graph"] = 1e3 * (t2 - t1)
-        # 5d. Dense depth of the keyframe.
-        depth = self._dense_depth(frame, left, right)
-        t3 = time.perf_counter()
-        timings["depth"] = 1e3 * (t3 - t2)
-        # 5e. Fuse the keyframes whose poses have left the optimisation window.
+        # 5d. Dense depth of the keyframe (on the back-end worker).
+        depth = self.backend.submit("depth", self._dense_depth, frame, left, right)
+        # 5e. Fuse the keyframes whose poses have left the optimisation window (worker, in order).
         self.pending.append(_Pending(keyframe, depth, left))
         self._fuse_settled(set(self.graph.window))
-        timings["fusion"] = 1e3 * (time.perf_counter() - t3)
-        return keyframe, depth, {k: self.T_world_cam(T) for k, T in poses.items()}
+        timings["backend_submit"] = 1e3 * (time.perf_counter() - t2)
+        return keyframe, {k: self.T_world_cam(T) for k, T in poses.items()}
 
     def _dense_depth(self, frame: Frame, left: np.ndarray, right: np.ndarray | None) -> DepthMap:
         if self.mode == "stereo":
@@ -267,23 +325,27 @@ class Engine:
         conf = np.isfinite(d).astype(np.float32)
         return DepthMap(depth=d, confidence=conf, K=self.K)
 
+    def _integrate(self, p: _Pending, T_world_cam: np.ndarray) -> None:
+        self.tsdf.integrate(p.depth.result(), T_world_cam, p.color)
+        self.fused_keyframes += 1
+
     def _fuse_settled(self, window: set[int], everything: bool = False) -> None:
         keep = []
+        self._fused_unreported = [p for p in self._fused_unreported if not p.reported]
         for p in self.pending:
-            kf = p.keyframe.id
-            settled = everything or (kf not in window) or (
-                self.last_kf is not None and self.last_kf - kf >= self.cfg.pose_graph.window_keyframes)
-            if settled:
-                T = self.T_world_cam(self.kf_rect_poses[kf])
-                self.tsdf.integrate(p.depth, T, p.color)
-                self.fused_keyframes += 1
+            if everything or p.keyframe.id not in window:
+                T = self.T_world_cam(self.kf_rect_poses[p.keyframe.id])
+                p.fused = self.backend.submit("fusion", self._integrate, p, T)
+                if not p.reported:
+                    self._fused_unreported.append(p)
             else:
                 keep.append(p)
         self.pending = keep
 
     def finish(self) -> None:
-        """Fuse every keyframe still waiting (call once at the end of a run)."""
+        """Fuse every keyframe still waiting and wait for the worker (once, at the end of a run)."""
         self._fuse_settled(set(), everything=True)
+        self.backend.drain()
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Every frame's pose with the latest keyframe estimates.

@@ -125,7 +125,8 @@ class StepResult:
     """What Engine.step returns for one frame (the sinks observe it).
 
     T_world_cam: the current pose estimate (4x4, metres). tracked: False when tracking was lost.
-    keyframe: the new keyframe if this frame became one. depth: its dense depth, if computed.
+    keyframe: the new keyframe if this frame became one. depth: a keyframe's dense depth that
+    finished since the last step (computed beside tracking), with depth_keyframe its keyframe.
     features: Nx2 pixel positions of the tracked features in the (rectified) left image.
     track_ids: N landmark ids of those features. timings_ms: stage name -> milliseconds.
     rectified: the rectified left image (or the input image) the features refer to.
@@ -137,6 +138,7 @@ class StepResult:
     tracked: bool
     keyframe: Keyframe | None = None
     depth: DepthMap | None = None
+    depth_keyframe: Keyframe | None = None
     features: F32 | None = None
     track_ids: npt.NDArray[np.int64] | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)

@@ -159,15 +159,15 @@ class Runner:
                 cv2.imwrite(str(self.out / "keyframes" / f"kf_{r.keyframe.id:06d}.png"),
                             r.keyframe.image)
             self.sink.on_keyframe(r.keyframe, r.keyframe_poses or {})
-            if r.depth is not None:
-                self.sink.on_depth(r.keyframe, r.depth)
             pts = self.engine.map.world_points(np.array(sorted(self.engine.map.positions)))
             self.sink.on_map(pts, None)
             if s.keyframes % self.cfg.run.checkpoint_every_keyframes == 0:
                 self._write_trajectories()
                 write_text(self.out / "run.json", json.dumps(
                     s.to_json(self.engine.mode, self.source_name), indent=2))
-        if s.frames in (1500, 15000) or s.frames % 1500 == 0:
+        if r.depth is not None and r.depth_keyframe is not None:
+            self.sink.on_depth(r.depth_keyframe, r.depth)
+        if s.frames % 1500 == 0:
             s.rss_mb_at[str(s.frames)] = round(peak_rss_mb(), 1)
 
     def _write_trajectories(self) -> None:
@@ -183,6 +183,8 @@ class Runner:
         self._write_trajectories()
         try:
             self.engine.finish()
+            for k, v in self.engine.backend.ms.items():
+                s.stage_ms[k].extend(v)
             V, F, C = self.engine.tsdf.extract_mesh()
             s.mesh_vertices, s.mesh_triangles = len(V), len(F)
             if len(V):
