@@ -86,8 +86,8 @@ class FusionConfig(_Stage):
 
     voxel_size_m: float = 0.0008
     sdf_trunc_voxels: float = 4.0
-    block_resolution: int = 16
-    block_count: int = 40000
+    block_resolution: int = 8
+    block_count: int = Field(4000, description="initial hash-map capacity (it grows)")
     max_depth_m: float = 0.12
     min_confidence: float = 0.2
     depth_stride: int = 1

@@ -1,0 +1,172 @@
+"""End-to-end smoke test of `endofuse run` (and the other commands) as a user calls them."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+import rerun as rr
+
+from engine.eval.trajectory import evaluate
+from frontends.sources.synthetic import render_recording
+from frontends.trajectory_io import read_tum
+
+ROOT = Path(__file__).resolve().parents[2]
+N = 40
+
+
+def _cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    p = subprocess.run([sys.executable, "-m", "frontends.cli", *args], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    if check and p.returncode != 0:
+        raise AssertionError(f"endofuse {' '.join(args)} failed:\n{p.stdout}\n{p.stderr}")
+    return p
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> Path:
+    # A short cut of the default scene (other seed), rendered with its ground truth.
+    return render_recording(tmp_path_factory.mktemp("rec") / "rec", seed=3, n_frames=N,
+                            depth_every=20)
+
+
+@pytest.fixture(scope="module")
+def run_dir(recording: Path, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("run") / "out"
+    _cli("run", str(recording), "--out", str(out), "--rerun", str(out / "run.rrd"), "--no-progress")
+    return out
+
+
+def test_run_writes_every_output(run_dir: Path, recording: Path):
+    for name in ("trajectory.tum", "keyframes.tum", "mesh.ply", "run.json", "config.toml",
+                 "calibration.yaml", "run.rrd"):
+        assert (run_dir / name).is_file(), name
+    run = json.loads((run_dir / "run.json").read_text())
+    assert run["status"] == "complete" and run["frames"] == N
+    assert run["keyframes"] >= 2 and run["tracking_losses"] == 0
+    for stage in ("prepare", "track", "pose_graph", "depth", "fusion"):
+        assert run["stages"][stage]["mean_ms"] > 0
+    assert run["units"]["length"] == "m" and run["peak_rss_mb"] > 0
+    assert len(list((run_dir / "keyframes").glob("*.png"))) == run["keyframes"]
+
+
+def test_run_trajectory_matches_ground_truth(run_dir: Path, recording: Path):
+    t, P = read_tum(run_dir / "trajectory.tum")
+    tg, Pg = read_tum(recording / "groundtruth.tum")
+    assert len(t) == N
+    ev = evaluate(t, P, tg, Pg, align="se3")
+    assert ev["n_matched"] == N
+    assert ev["ate"]["rmse"] < 0.005 * max(ev["path_length_ref_m"], 0.002)
+    # World = the first camera: the first pose is the identity.
+    np.testing.assert_allclose(P[0], np.eye(4), atol=1e-9)
+
+
+def test_run_mesh_lies_on_the_true_surface(run_dir: Path, recording: Path):
+    mesh = o3d.io.read_triangle_mesh(str(run_dir / "mesh.ply"))
+    V = np.asarray(mesh.vertices)
+    assert len(V) > 1000 and len(mesh.triangles) > 1000
+    assert b"unit metres" in (run_dir / "mesh.ply").read_bytes()[:300]
+    # Ground-truth depth of frame 0 (world = camera 0) back-projected: the mesh must lie near it.
+    from frontends.sources.recording import RecordingSource
+
+    src = RecordingSource(recording)
+    gt = src.gt_depth()[0]
+    cam = src.calibration.left
+    from engine.camera import undistort_points
+
+    h, w = gt.shape
+    u, v = np.meshgrid(np.arange(0, w, 4), np.arange(0, h, 4))
+    z = gt[v, u]
+    ok = np.isfinite(z)
+    xy = undistort_points(cam, np.stack([u[ok], v[ok]], 1))
+    pts = np.column_stack([xy * z[ok, None], z[ok]])
+    tree = o3d.geometry.KDTreeFlann(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+    d = np.array([np.sqrt(tree.search_knn_vector_3d(p, 1)[2][0]) for p in V[::20]])
+    near = np.isfinite(d) & (d < 0.01)
+    assert near.mean() > 0.3  # a good part of the mesh is what frame 0 sees
+    assert np.median(d[near]) < 0.0006  # sub-millimetre agreement there
+
+
+def test_rrd_loads_back_with_the_rerun_sdk(run_dir: Path):
+    entities = set()
+    frames = set()
+    for chunk in rr.chunk.RrdReader(run_dir / "run.rrd").stream():
+        entities.add(chunk.entity_path)
+        table = chunk.to_record_batch().to_pydict()
+        if chunk.entity_path == "/world/camera" and "frame" in table:
+            frames.update(table["frame"])
+    for e in ("/world/camera", "/world/camera/image", "/world/map", "/world/mesh",
+              "/world/keyframes"):
+        assert e in entities, (e, sorted(entities))
+    assert len(frames) == N
+
+
+def test_run_bad_inputs_give_one_line_errors(tmp_path: Path, recording: Path):
+    p = _cli("run", str(tmp_path / "missing"), "--out", str(tmp_path / "o"), check=False)
+    assert p.returncode != 0 and "missing" in p.stderr and "Traceback" not in p.stderr
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    p = _cli("run", str(empty), "--out", str(tmp_path / "o2"), check=False)
+    assert p.returncode != 0 and "empty" in p.stderr and "Traceback" not in p.stderr
+    # A calibration of the wrong image size.
+    bad = tmp_path / "bad_calib.yaml"
+    text = (recording / "calib.yaml").read_text()
+    bad.write_text(text.replace("image_width: 640", "image_width: 1280"))
+    p = _cli("run", str(recording), "--calib", str(bad), "--out", str(tmp_path / "o3"), check=False)
+    assert p.returncode != 0 and "1280" in p.stderr and "Traceback" not in p.stderr
+    p = _cli("run", str(recording), "--mode", "mono", "--out", str(tmp_path / "o4"), check=False)
+    assert p.returncode != 0 and "mono" in p.stderr
+
+
+def test_run_truncated_video_keeps_what_was_written(tmp_path: Path, recording: Path):
+    rec = tmp_path / "trunc"
+    shutil.copytree(recording, rec)
+    for side in ("left.mp4", "right.mp4"):
+        data = (rec / side).read_bytes()
+        (rec / side).write_bytes(data[: len(data) // 2])
+    out = tmp_path / "out"
+    p = _cli("run", str(rec), "--out", str(out), "--no-progress", check=False)
+    assert p.returncode != 0 and "Traceback" not in p.stderr
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "error" and 0 < run["frames"] < N
+    t, _ = read_tum(out / "trajectory.tum")
+    assert len(t) == run["frames"]
+
+
+def test_stereo_command_and_disparity_eval(tmp_path: Path, recording: Path):
+    import cv2
+
+    cap_l = cv2.VideoCapture(str(recording / "left.mp4"))
+    cap_r = cv2.VideoCapture(str(recording / "right.mp4"))
+    ok_l, left = cap_l.read()
+    ok_r, right = cap_r.read()
+    assert ok_l and ok_r
+    cv2.imwrite(str(tmp_path / "l.png"), left)
+    cv2.imwrite(str(tmp_path / "r.png"), right)
+    out = tmp_path / "st"
+    _cli("stereo", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--calib",
+         str(recording / "calib.yaml"), "--out", str(out))
+    depth = np.load(out / "depth.npy")
+    assert depth.shape == (480, 640) and np.isfinite(depth).mean() > 0.5
+    pcd = o3d.io.read_point_cloud(str(out / "points.ply"))
+    P = np.asarray(pcd.points)
+    # Points are in the unrectified left camera frame: compare z with the GT depth of frame 0.
+    from frontends.sources.recording import RecordingSource
+
+    src = RecordingSource(recording)
+    from engine.camera import project_distorted
+
+    uv = np.round(project_distorted(src.calibration.left, P[::50])).astype(int)
+    gt = src.gt_depth()[0]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
+    g = gt[uv[inside, 1], uv[inside, 0]]
+    rel = np.abs(P[::50][inside, 2] - g) / g
+    assert np.nanmedian(rel) < 0.01
+    p = _cli("eval", "disparity", str(out / "disparity.pfm"), str(out / "disparity.pfm"))
+    assert "bad2.0 0.000" in p.stdout
