@@ -33,8 +33,9 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, Slerp
 
 from engine.camera import pose_inverse
-from engine.errors import InputError, StreamError
+from engine.errors import FrameError, InputError, StreamError
 from engine.types import F32, F64, U8, CameraModel, Frame, StereoRig
+from frontends.sources.base import FrameSource
 
 log = logging.getLogger(__name__)
 
@@ -715,7 +716,7 @@ class SyntheticStereoSource:
     def render(self, i: int) -> tuple[U8, U8 | None, F32]:
         """Left image, right image (None in mono mode) and left GT depth of frame i (cached)."""
         if not 0 <= i < len(self):
-            raise StreamError(f"frame index {i} out of range 0..{len(self) - 1}", frame=i)
+            raise FrameError(f"frame index out of range 0..{len(self) - 1}", frame=i)
         if i not in self._cache:
             self._cache[i] = self.renderer.render(self.poses[i], i, right=not self.mono)
             while len(self._cache) > 3:
@@ -778,7 +779,7 @@ def _write_tum(path: Path, timestamps: F64, poses: F64) -> None:
 
 
 def write_recording(
-    source: SyntheticStereoSource,
+    source: FrameSource,
     out_dir: str | Path,
     crf: int = 16,
     depth_every: int = 25,

@@ -269,3 +269,15 @@ def test_recording_depth_matches_its_video_and_calib() -> None:
     err = np.abs(meas / gt - 1.0)
     np.testing.assert_allclose(np.median(meas / gt), 1.0, atol=0.003)
     assert np.mean(err < 0.02) >= 0.9
+
+
+def test_recording_matches_generator() -> None:
+    meta = json.loads((REC / "meta.json").read_text())
+    # Geometry and trajectory do not depend on the texture resolution: a tiny atlas suffices.
+    src = SyntheticStereoSource(seed=meta["seed"], n_frames=meta["n_frames"], atlas_width=256)
+    gt = np.loadtxt(REC / "groundtruth.tum")
+    _, poses = src.ground_truth()
+    np.testing.assert_allclose(gt[:, 1:4], poses[:, :3, 3], atol=1e-8)
+    dz = np.load(REC / "depth_gt.npz")
+    for k in (0, len(dz["frames"]) - 1):
+        np.testing.assert_allclose(src.depth(int(dz["frames"][k])), dz["depth"][k], rtol=1e-6)
