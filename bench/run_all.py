@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-BENCHES = ["bench_stereo", "bench_fusion", "bench_pipeline"]
+BENCHES = ["bench_stereo", "bench_fusion", "bench_pipeline", "bench_memory"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -103,6 +103,8 @@ class Rectification:
     map2x: npt.NDArray[np.float32]
     map2y: npt.NDArray[np.float32]
     size: tuple[int, int]
+    fixed1: tuple[np.ndarray, np.ndarray] | None = None  # fixed-point maps (2x faster remap)
+    fixed2: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def focal(self) -> float:
@@ -110,8 +112,10 @@ class Rectification:
 
     def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Remap a raw left/right pair into the rectified frame (bilinear)."""
-        rl = cv2.remap(left, self.map1x, self.map1y, cv2.INTER_LINEAR)
-        rr = cv2.remap(right, self.map2x, self.map2y, cv2.INTER_LINEAR)
+        m1 = self.fixed1 or (self.map1x, self.map1y)
+        m2 = self.fixed2 or (self.map2x, self.map2y)
+        rl = cv2.remap(left, m1[0], m1[1], cv2.INTER_LINEAR)
+        rr = cv2.remap(right, m2[0], m2[1], cv2.INTER_LINEAR)
         return rl, rr
 
     def disparity_to_depth(self, disparity: np.ndarray) -> np.ndarray:
@@ -160,6 +164,8 @@ def rectify_rig(rig: StereoRig, alpha: float = 0.0) -> Rectification:
     return Rectification(
         K=K, baseline=baseline, R1=R1, R2=R2, P1=P1, P2=P2, Q=Q,
         map1x=m1[0], map1y=m1[1], map2x=m2[0], map2y=m2[1], size=size,
+        fixed1=cv2.convertMaps(m1[0], m1[1], cv2.CV_16SC2),
+        fixed2=cv2.convertMaps(m2[0], m2[1], cv2.CV_16SC2),
     )
 
 

@@ -24,7 +24,7 @@ class TrackingConfig(_Stage):
     max_features: int = Field(600, description="features kept per frame")
     min_distance_px: int = Field(10, description="minimum spacing between features")
     quality_level: float = 0.005
-    klt_window: int = 21
+    klt_window: int = 15
     klt_levels: int = 3
     klt_fb_max_px: float = Field(1.0, description="forward-backward KLT check")
     stereo_max_dy_px: float = Field(1.5, description="max row offset of a rectified stereo match")

@@ -124,6 +124,13 @@ class Engine:
             self.T_rect_cam = np.eye(4)
             self.matcher = None
         self.mask = self._prepare_mask(mask)
+        self.rect_valid = None
+        if self.rect is not None:
+            # Rectification leaves black borders: keep features off them (computed once).
+            w, h = self.size
+            valid = cv2.remap(np.full((h, w), 255, np.uint8), self.rect.map1x, self.rect.map1y,
+                              cv2.INTER_NEAREST)
+            self.rect_valid = cv2.erode(valid, np.ones((9, 9), np.uint8))
         self.graph = PoseGraph(cfg.pose_graph, self.K[0, 0], self.K[1, 1], self.K[0, 2],
                                self.K[1, 2], self.baseline)
         self.tsdf = TsdfVolume(cfg.fusion)
@@ -158,12 +165,11 @@ class Engine:
         """Process one frame. Returns the pose and what this step produced."""
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        # 1. Prepare: rectify the pair (stereo), grey image and feature mask.
+        # 1. Prepare: rectify the pair (stereo) and take the grey image.
         left, right = self._prepare(frame)
         if self.mask is None and self.cfg.tracking.auto_mask:
             self.mask = self._prepare_mask(valid_region_mask(frame.image))
         grey = trk.to_grey(left)
-        feat_mask = self._feature_mask(left)
         t1 = time.perf_counter()
         timings["prepare"] = 1e3 * (t1 - t0)
         # 2. Track the local map's features from the previous image.
@@ -198,7 +204,7 @@ class Engine:
                      if self.last_kf is not None else np.eye(4))
         if trk.need_keyframe(T_kf_curr, len(self.map.track_ids), self.n_at_kf,
                              self.frames_since_kf, self.cfg.keyframes):
-            keyframe, kf_poses = self._make_keyframe(frame, left, right, grey, feat_mask,
+            keyframe, kf_poses = self._make_keyframe(frame, left, right, grey,
                                                             T_kf_curr, timings)
         self.frame_refs.append((frame.timestamp, self.last_kf,
                                 relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)))
@@ -239,11 +245,8 @@ class Engine:
         m = 255 - specular_mask(image, threshold=self.cfg.tracking.specular_threshold)
         if self.mask is not None:
             m = cv2.bitwise_and(m, self.mask)
-        if self.rect is not None:
-            # Rectification leaves black borders: keep features off them.
-            valid = cv2.remap(np.full(image.shape[:2], 255, np.uint8), self.rect.map1x,
-                              self.rect.map1y, cv2.INTER_NEAREST)
-            m = cv2.bitwise_and(m, cv2.erode(valid, np.ones((9, 9), np.uint8)))
+        if self.rect_valid is not None:
+            m = cv2.bitwise_and(m, self.rect_valid)
         return m
 
     def _feature_depths(self, frame: Frame, grey: np.ndarray, right: np.ndarray | None,
@@ -260,7 +263,7 @@ class Engine:
         return disp, ok
 
     def _make_keyframe(self, frame: Frame, left: np.ndarray, right: np.ndarray | None,
-                       grey: np.ndarray, feat_mask: np.ndarray, T_kf_curr: np.ndarray,
+                       grey: np.ndarray, T_kf_curr: np.ndarray,
                        timings: dict[str, float]):
         t0 = time.perf_counter()
         cfg = self.cfg.tracking
@@ -269,7 +272,7 @@ class Engine:
         ids = self.map.track_ids
         pred = trk.predicted_disparity(self.map.world_points(ids), self.T_world_rect, f,
                                        self.baseline)
-        new_uv = trk.detect_features(grey, feat_mask, self.map.track_uv,
+        new_uv = trk.detect_features(grey, self._feature_mask(left), self.map.track_uv,
                                      cfg.max_features - len(ids), cfg)
         seed = float(np.median(pred)) if len(pred) else f * self.baseline / 0.05
         uv_all = np.vstack([self.map.track_uv, new_uv]).astype(np.float32)
