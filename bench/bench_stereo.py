@@ -132,16 +132,24 @@ def main(out_dir: Path = ROOT / "bench" / "results") -> dict:
         )
     ratios = [s["ratio_bad2"] for s in result["scenes"].values()]
     result["max_ratio_bad2"] = max(ratios)
-    # streaming budget: a 640x480 pair (SCARED resized), search range 64 and 96
+    # streaming budget: a 640x480 pair (SCARED resized), search range 64, 96 and 128; at 128
+    # also without the range preview (the full range searched)
     left, right, _, _ = load_scared()
     left = cv2.resize(left, (640, 480), interpolation=cv2.INTER_AREA)
     right = cv2.resize(right, (640, 480), interpolation=cv2.INTER_AREA)
     result["ms_640x480"] = {}
-    for max_disp in (64, 96):
-        _, t_ours = _timed(ours, left, right, max_disp)
-        _, t_peer = _timed(peer_sgbm_wls, left, right, max_disp)
-        result["ms_640x480"][f"D{max_disp}"] = {"ours": t_ours, "peer": t_peer}
-        print(f"640x480 D={max_disp}: ours {t_ours:.0f} ms, peer {t_peer:.0f} ms")
+    for max_disp in (64, 96, 128):
+        _, t_ours = _timed(ours, left, right, max_disp, repeats=5)
+        _, t_peer = _timed(peer_sgbm_wls, left, right, max_disp, repeats=5)
+        row = {"ours": t_ours, "peer": t_peer}
+        msg = f"640x480 D={max_disp}: ours {t_ours:.0f} ms, peer {t_peer:.0f} ms"
+        if max_disp == 128:
+            full = make_stereo_matcher(StereoDepthConfig(max_disparity=128, range_preview=False))
+            _, row["ours_full_range"] = _timed(full.compute, left, right, repeats=5)
+            msg += f", ours without range preview {row['ours_full_range']:.0f} ms"
+        result["ms_640x480"][f"D{max_disp}"] = row
+        print(msg)
+    result["load_average_1min_end"] = os.getloadavg()[0]
     print(f"max bad-2 ratio ours/peer: {result['max_ratio_bad2']:.2f}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

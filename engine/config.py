@@ -75,10 +75,14 @@ class StereoDepthConfig(_Stage):
     )
     lrfill_block_size: int = Field(3, description="SGBM block size of the lrfill matcher")
     p1_per_px: int = Field(8, description="SGM small-jump penalty per pixel of the block")
-    p2_per_px: int = Field(32, description="SGM large-jump penalty per pixel of the block")
-    uniqueness_ratio: int = Field(10, description="SGBM uniqueness margin in percent")
-    median_radius: int = Field(7, description="weighted-median window radius in pixels")
-    median_sigma: float = Field(25.5, description="weighted-median colour sigma (grey levels)")
+    p2_per_px: int = Field(16, description="SGM large-jump penalty per pixel of the block")
+    uniqueness_ratio: int = Field(5, description="SGBM uniqueness margin in percent")
+    median_radius: int = Field(12, description="weighted-median window radius in pixels")
+    median_step: int = Field(2, description="weighted-median window sampling step in pixels")
+    median_sigma: float = Field(10.0, description="weighted-median colour sigma (grey levels)")
+    range_preview: bool = Field(
+        True, description="lrfill: narrow the search range to what a quarter-size match finds"
+    )
 
 
 class FusionConfig(_Stage):

@@ -1,10 +1,12 @@
 """Dense stereo depth for keyframes on rectified pairs.
 
-The default matcher ("lrfill") runs OpenCV's semi-global matcher in both directions on images
-padded by the search range (so the left border gets disparities too), keeps only the
-left-right consistent pixels, fills the holes from the background side along each scanline
-(occlusions belong to the farther surface) and cleans the result with a colour-guided weighted
-median that keeps the sub-pixel value wherever the median agrees with it. The OpenCV baseline
+The default matcher ("lrfill") first matches a quarter-size copy of the pair to find the
+disparity range the scene really spans, then runs OpenCV's semi-global matcher over that range
+in both directions on images padded by the search range (so the left border gets disparities
+too), keeps only the left-right consistent pixels, fills the holes from the background side
+along each scanline (occlusions belong to the farther surface) and cleans the filled pixels and
+the disparity edges with a colour-guided weighted median (a numba kernel over a sparse window)
+that keeps the sub-pixel value wherever the median agrees with it. The OpenCV baseline
 (SGBM + WLS, `peer_sgbm_wls`) is kept for comparison and as the "sgbm_wls" method.
 
 Disparity is in pixels of the rectified left image (left reference view), NaN where unknown.
@@ -16,6 +18,7 @@ import logging
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -30,6 +33,16 @@ F32 = npt.NDArray[np.float32]
 
 # confidence given to pixels the left-right check rejected and the fill supplied
 _FILLED_CONFIDENCE = 0.3
+# the range preview: downscale factor, share of its pixels that must be matched, percentiles kept
+_PREVIEW_SCALE = 4
+_PREVIEW_MIN_VALID = 0.2
+_PREVIEW_PERCENTILES = (1.0, 99.5)
+# margin in full-resolution pixels added on both sides of the previewed range
+_PREVIEW_MARGIN = 8.0
+# preview columns at the right border left out of the range
+_PREVIEW_RIGHT_BORDER = 4
+# disparity quantum of the weighted median's histogram, as a share of the search range
+_MEDIAN_BINS = 256
 
 
 def peer_sgbm_wls(left: np.ndarray, right: np.ndarray, num_disp: int) -> F32:
@@ -66,10 +79,12 @@ def peer_sgbm_wls(left: np.ndarray, right: np.ndarray, num_disp: int) -> F32:
     return out.astype(np.float32) / 16.0
 
 
-def _sgbm(num_disp: int, block: int, channels: int, cfg: StereoDepthConfig) -> cv2.StereoSGBM:
+def _sgbm(
+    min_disp: int, num_disp: int, block: int, channels: int, cfg: StereoDepthConfig
+) -> cv2.StereoSGBM:
     area = channels * block * block
     return cv2.StereoSGBM_create(
-        minDisparity=0,
+        minDisparity=min_disp,
         numDisparities=num_disp,
         blockSize=block,
         P1=cfg.p1_per_px * area,
@@ -87,8 +102,37 @@ def _padded_disparity(sgbm: cv2.StereoSGBM, ref: np.ndarray, other: np.ndarray, 
     ref_p = cv2.copyMakeBorder(ref, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
     oth_p = cv2.copyMakeBorder(other, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
     d = sgbm.compute(ref_p, oth_p)[:, pad:].astype(np.float32) / 16.0
-    d[d < 0] = np.nan
+    d[d < sgbm.getMinDisparity()] = np.nan
     return d
+
+
+def _search_range(
+    left: np.ndarray, right: np.ndarray, num_disp: int, cfg: StereoDepthConfig
+) -> tuple[int, int]:
+    """(min disparity, number of disparities) the pair needs, from SGBM on a quarter-size copy:
+    the previewed 1st..99.5th percentile widened by a margin, within [0, num_disp); the full
+    range when the preview matched too few pixels or the range would not shrink."""
+    f = _PREVIEW_SCALE
+    small = [
+        cv2.resize(im, None, fx=1 / f, fy=1 / f, interpolation=cv2.INTER_AREA)
+        for im in (left, right)
+    ]
+    pd = max(16, int(np.ceil(num_disp / f / 16.0)) * 16)
+    channels = 1 if left.ndim == 2 else 3
+    d = _padded_disparity(_sgbm(0, pd, 3, channels, cfg), small[0], small[1], pd)
+    # the left border columns see only the replicated padding and SGBM zeroes the last
+    # columns: leave both out
+    d = d[:, min(pd, d.shape[1] // 2) : -_PREVIEW_RIGHT_BORDER]
+    v = d[np.isfinite(d)]
+    if v.size < _PREVIEW_MIN_VALID * d.size:
+        return 0, num_disp
+    lo_p, hi_p = np.percentile(v, _PREVIEW_PERCENTILES) * f
+    lo = max(0, int(np.floor(lo_p - _PREVIEW_MARGIN)))
+    hi = min(num_disp, int(np.ceil(hi_p + _PREVIEW_MARGIN)))
+    n = int(np.ceil(max(hi - lo, 1) / 16.0)) * 16
+    if n >= num_disp:
+        return 0, num_disp
+    return lo, n
 
 
 def _lr_consistent(disp_l: F32, disp_r: F32, max_diff: float) -> npt.NDArray[np.bool_]:
@@ -102,34 +146,117 @@ def _lr_consistent(disp_l: F32, disp_r: F32, max_diff: float) -> npt.NDArray[np.
         return inside & (np.abs(dr - disp_l) <= max_diff)
 
 
+@numba.njit(parallel=True, cache=True)
 def _fill_background(disp: F32) -> F32:
     """Fill NaN runs of each row with the smaller (farther) of the nearest valid values to the
     left and right; a row without any valid pixel stays NaN."""
     h, w = disp.shape
-    ok = np.isfinite(disp)
-    cols = np.arange(w)[None, :]
-    rows = np.arange(h)[:, None]
-    # index of the nearest valid pixel at or left of each pixel (-1 if none)
-    left = np.maximum.accumulate(np.where(ok, cols, -1), axis=1)
-    # index of the nearest valid pixel at or right of each pixel (w if none)
-    right = np.minimum.accumulate(np.where(ok, cols, w)[:, ::-1], axis=1)[:, ::-1]
-    lv = np.where(left >= 0, disp[rows, np.clip(left, 0, w - 1)], np.inf)
-    rv = np.where(right < w, disp[rows, np.clip(right, 0, w - 1)], np.inf)
-    filled = np.where(ok, disp, np.minimum(lv, rv)).astype(np.float32)
-    filled[~np.isfinite(filled)] = np.nan
-    return filled
+    out = disp.copy()
+    for y in numba.prange(h):
+        # nearest valid value at or left of each pixel (inf if none)
+        left = np.full(w, np.inf, np.float32)
+        last = np.float32(np.inf)
+        for x in range(w):
+            if np.isfinite(disp[y, x]):
+                last = disp[y, x]
+            left[x] = last
+        # sweep back from the right, taking the smaller of the two sides
+        last = np.float32(np.inf)
+        for x in range(w - 1, -1, -1):
+            if np.isfinite(disp[y, x]):
+                last = disp[y, x]
+            else:
+                v = min(last, left[x])
+                out[y, x] = v if np.isfinite(v) else np.nan
+    return out
 
 
-def _weighted_median(guide: np.ndarray, disp: F32, num_disp: int, radius: int, sigma: float) -> F32:
-    """Colour-guided weighted median on a uint8-quantised copy of `disp`; where the median is
-    within one quantum of the input the sub-pixel input value is kept."""
-    scale = 255.0 / num_disp
-    q = np.clip(np.round(np.nan_to_num(disp, nan=0.0) * scale), 0, 255).astype(np.uint8)
-    med = cv2.ximgproc.weightedMedianFilter(guide, q, radius, sigma).astype(np.float32) / scale
-    with np.errstate(invalid="ignore"):
-        keep = np.abs(med - disp) <= 1.0 / scale
-    out = np.where(keep, disp, med).astype(np.float32)
-    out[~np.isfinite(disp)] = np.nan
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _median_kernel(guide, disp, ys, xs, radius, step, lut, lo, quantum, nbins):
+    """Weighted median of `disp` around each (ys[k], xs[k]) over every `step`-th pixel of a
+    (2 radius + 1)^2 window, weights lut[dB] lut[dG] lut[dR] of the guide's colour difference;
+    the result is the weighted mean of the values in the median's histogram bin."""
+    h, w = disp.shape
+    out = np.empty(ys.shape[0], np.float32)
+    inv_q = np.float32(1.0 / quantum)
+    for k in numba.prange(ys.shape[0]):
+        y = ys[k]
+        x = xs[k]
+        y0, y1 = max(0, y - radius), min(h, y + radius + 1)
+        x0, x1 = max(0, x - radius), min(w, x + radius + 1)
+        hist = np.zeros(nbins, np.float32)
+        vsum = np.zeros(nbins, np.float32)
+        c0 = np.int32(guide[y, x, 0]) - 255
+        c1 = np.int32(guide[y, x, 1]) - 255
+        c2 = np.int32(guide[y, x, 2]) - 255
+        total = np.float32(0.0)
+        # weighted histogram of the window's disparities
+        for yy in range(y0, y1, step):
+            for xx in range(x0, x1, step):
+                d = disp[yy, xx]
+                if not d >= lo:
+                    continue
+                wt = (
+                    lut[np.int32(guide[yy, xx, 0]) - c0]
+                    * lut[np.int32(guide[yy, xx, 1]) - c1]
+                    * lut[np.int32(guide[yy, xx, 2]) - c2]
+                )
+                b = min(np.int32((d - lo) * inv_q + np.float32(0.5)), nbins - 1)
+                hist[b] += wt
+                vsum[b] += wt * d
+                total += wt
+        out[k] = disp[y, x]
+        # the bin where the cumulative weight passes half the total
+        acc = np.float32(0.0)
+        for b in range(nbins):
+            acc += hist[b]
+            if total > 0 and acc >= 0.5 * total:
+                out[k] = vsum[b] / hist[b]
+                break
+    return out
+
+
+def _median_targets(filled: F32, consistent: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+    """Pixels the weighted median revisits: those the fill supplied and those next to a jump of
+    more than 1 px, dilated by 2 px (elsewhere the median agrees with SGBM anyway)."""
+    kernel = np.ones((3, 3), np.uint8)
+    jump = cv2.morphologyEx(np.nan_to_num(filled), cv2.MORPH_GRADIENT, kernel) > 1.0
+    targets = (~consistent | jump).astype(np.uint8)
+    return cv2.dilate(targets, np.ones((5, 5), np.uint8)) > 0
+
+
+def _weighted_median(
+    guide: np.ndarray,
+    disp: F32,
+    targets: npt.NDArray[np.bool_],
+    lo: float,
+    num_disp: int,
+    cfg: StereoDepthConfig,
+) -> F32:
+    """Colour-guided weighted median of `disp` at the `targets` pixels (disparities in
+    [lo, lo + num_disp)); where the median is within one histogram bin of the input the
+    sub-pixel input value is kept."""
+    if guide.ndim == 2:
+        guide = cv2.cvtColor(guide, cv2.COLOR_GRAY2BGR)
+    ys, xs = np.nonzero(targets)
+    quantum = num_disp / (_MEDIAN_BINS - 1)
+    diff = np.arange(-255, 256, dtype=np.float32)
+    lut = np.exp(-diff * diff / (2.0 * cfg.median_sigma**2)).astype(np.float32)
+    med = _median_kernel(
+        guide,
+        disp,
+        ys.astype(np.int32),
+        xs.astype(np.int32),
+        cfg.median_radius,
+        cfg.median_step,
+        lut,
+        np.float32(lo),
+        quantum,
+        _MEDIAN_BINS + 1,
+    )
+    cur = disp[ys, xs]
+    out = disp.copy()
+    out[ys, xs] = np.where(np.abs(med - cur) <= quantum, cur, med)
     return out
 
 
@@ -167,19 +294,25 @@ class StereoMatcher:
             conf = np.where(np.isfinite(disp), 0.5 + 0.5 * _texture(grey), 0.0)
             return disp, conf.astype(np.float32)
         channels = 1 if left.ndim == 2 else 3
-        sgbm = _sgbm(num_disp, self.cfg.lrfill_block_size, channels, self.cfg)
+        # the disparity range the scene needs, from a quarter-size preview
+        lo, n = (
+            _search_range(left, right, num_disp, self.cfg)
+            if self.cfg.range_preview
+            else (0, num_disp)
+        )
+        sgbm = _sgbm(lo, n, self.cfg.lrfill_block_size, channels, self.cfg)
         # match left->right and right->left (mirrored so the right view is the reference)
-        disp_l = _padded_disparity(sgbm, left, right, num_disp)
-        disp_r = _padded_disparity(sgbm, cv2.flip(right, 1), cv2.flip(left, 1), num_disp)
+        disp_l = _padded_disparity(sgbm, left, right, lo + n)
+        disp_r = _padded_disparity(sgbm, cv2.flip(right, 1), cv2.flip(left, 1), lo + n)
         disp_r = np.ascontiguousarray(disp_r[:, ::-1])
         # keep only left-right consistent pixels
         consistent = _lr_consistent(disp_l, disp_r, self.cfg.lr_max_diff)
         sparse = np.where(consistent, disp_l, np.nan).astype(np.float32)
-        # fill holes from the background side, then a colour-guided weighted median
+        # fill holes from the background side, then a colour-guided weighted median at the
+        # filled pixels and the disparity edges
         filled = _fill_background(sparse)
-        disp = _weighted_median(
-            left, filled, num_disp, self.cfg.median_radius, self.cfg.median_sigma
-        )
+        targets = _median_targets(filled, consistent)
+        disp = _weighted_median(left, filled, targets, lo, n, self.cfg)
         # confidence: LR consistency (kept by the median) times texture
         with np.errstate(invalid="ignore"):
             agrees = consistent & (np.abs(disp - disp_l) <= self.cfg.lr_max_diff)

@@ -10,14 +10,20 @@ import pytest
 from bench.bench_stereo import load_middlebury_2001, load_scared, middlebury_scales
 from engine.camera import Rectification
 from engine.config import StereoDepthConfig
-from engine.depth.stereo import depth_from_stereo, make_stereo_matcher, peer_sgbm_wls
+from engine.depth.stereo import (
+    _search_range,
+    depth_from_stereo,
+    make_stereo_matcher,
+    peer_sgbm_wls,
+)
 from engine.eval.disparity import disparity_metrics
 from frontends.pfm import read_pfm, write_pfm
 from tests.conftest import require_data
 
-# bad-2 ratio ours / peer achieved on every scene (0.6 asked); Tsukuba is the exception, below
-RATIO = 0.6
-TSUKUBA_RATIO = 0.85
+# bad-2 ratio ours / peer: at most 0.39 achieved on the 8 other scenes and 0.55 on Tsukuba
+# (0.6 asked everywhere)
+RATIO = 0.45
+TSUKUBA_RATIO = 0.6
 
 
 def _synthetic_pair(disp: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -50,6 +56,24 @@ def test_synthetic_disparity_recovered(kind):
     err = np.abs(disp - truth)[inner]
     within = np.isfinite(err) & (err <= 0.5)
     assert within.mean() >= 0.95, f"only {within.mean():.3f} of pixels within 0.5 px"
+    np.testing.assert_allclose(np.median(disp[inner] - truth[inner]), 0.0, atol=0.1)
+
+
+def test_range_preview_narrows_to_the_scene():
+    # a slanted plane at 30..44 px searched with a range of 128: the preview keeps the truth
+    # inside a much narrower range, and the result is as accurate as with the full range
+    h, w = 240, 320
+    xs, ys = np.meshgrid(np.arange(w), np.arange(h))
+    truth = 30.0 + 0.03 * xs + 0.02 * ys
+    left, right = _synthetic_pair(truth, seed=3)
+    cfg = StereoDepthConfig(max_disparity=128)
+    lo, n = _search_range(left, right, 128, cfg)
+    assert lo <= truth.min() and truth.max() < lo + n, (lo, n)
+    assert n <= 48, n
+    disp, _ = make_stereo_matcher(cfg).compute(left, right)
+    inner = xs >= 64
+    err = np.abs(disp - truth)[inner]
+    assert np.mean(np.isfinite(err) & (err <= 0.5)) >= 0.95
     np.testing.assert_allclose(np.median(disp[inner] - truth[inner]), 0.0, atol=0.1)
 
 
