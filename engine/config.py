@@ -24,7 +24,8 @@ class TrackingConfig(_Stage):
     max_features: int = Field(600, description="features kept per frame")
     min_distance_px: int = Field(10, description="minimum spacing between features")
     quality_level: float = 0.005
-    klt_window: int = 15
+    klt_window: int = Field(21, description="KLT window between frames (px)")
+    stereo_klt_window: int = Field(21, description="KLT window between the left and right image")
     klt_levels: int = 3
     klt_fb_max_px: float = Field(1.0, description="forward-backward KLT check")
     stereo_max_dy_px: float = Field(1.5, description="max row offset of a rectified stereo match")
@@ -33,14 +34,15 @@ class TrackingConfig(_Stage):
     pnp_min_inliers: int = 12
     specular_threshold: int = Field(245, description="grey level above which pixels are highlights")
     auto_mask: bool = Field(True, description="detect the valid region from the dark border")
-    max_depth_m: float = 0.3
+    max_depth_m: float | None = Field(None, description="ignore features beyond (None: no limit)")
 
 
 class KeyframeConfig(_Stage):
     """Keyframe decision by parallax and overlap."""
 
     min_tracked_ratio: float = Field(0.6, description="new keyframe when fewer landmarks remain")
-    max_translation_m: float = 0.004
+    max_translation_m: float | None = Field(None, description="None: ratio x scene depth")
+    max_translation_ratio: float = Field(0.08, description="of the median feature depth")
     max_rotation_deg: float = 5.0
     max_interval_frames: int = 15
 
@@ -88,11 +90,11 @@ class StereoDepthConfig(_Stage):
 class FusionConfig(_Stage):
     """TSDF fusion (Open3D VoxelBlockGrid on CPU)."""
 
-    voxel_size_m: float = 0.0008
+    voxel_size_m: float | None = Field(None, description="None: first keyframe's median depth / 70")
     sdf_trunc_voxels: float = 4.0
     block_resolution: int = 8
     block_count: int = Field(4000, description="initial hash-map capacity (it grows)")
-    max_depth_m: float = 0.12
+    max_depth_m: float | None = Field(None, description="None: 2.5 x first keyframe's median depth")
     min_confidence: float = 0.2
     depth_stride: int = 1
     min_weight: float = 1.0
@@ -168,7 +170,7 @@ class Config(_Stage):
 MODE_DEFAULTS: dict[str, dict[str, dict[str, object]]] = {
     "rgbd": {
         "tracking": {"max_depth_m": 4.0},
-        "keyframes": {"max_translation_m": 0.08, "max_rotation_deg": 8.0},
+        "keyframes": {"max_rotation_deg": 8.0},
         "fusion": {"voxel_size_m": 0.01, "max_depth_m": 4.0},
     },
 }

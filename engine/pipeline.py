@@ -22,7 +22,7 @@ import numpy as np
 
 from engine import tracking as trk
 from engine.camera import Rectification, pose_inverse, rectify_rig, unproject
-from engine.config import Config
+from engine.config import Config, FusionConfig
 from engine.depth.stereo import depth_from_stereo, make_stereo_matcher
 from engine.errors import FrameError, InputError
 from engine.fusion.tsdf import TsdfVolume
@@ -90,6 +90,19 @@ class _Backend:
             self._pool = None
 
 
+def resolve_fusion_scale(cfg: FusionConfig, depth: DepthMap) -> FusionConfig:
+    """Fill an automatic voxel size / depth limit from a depth map's median depth."""
+    upd: dict[str, float] = {}
+    med = float(np.nanmedian(depth.depth)) if np.isfinite(depth.depth).any() else 0.05
+    if cfg.voxel_size_m is None:
+        upd["voxel_size_m"] = med / 70.0
+    if cfg.max_depth_m is None:
+        upd["max_depth_m"] = 2.5 * med
+    if upd:
+        log.info("fusion scale from the first keyframe (median depth %.4f m): %s", med, upd)
+    return cfg.model_copy(update=upd)
+
+
 class Engine:
     """Tracks frames, builds keyframes, runs the pose graph, dense depth and TSDF fusion.
 
@@ -133,7 +146,8 @@ class Engine:
             self.rect_valid = cv2.erode(valid, np.ones((9, 9), np.uint8))
         self.graph = PoseGraph(cfg.pose_graph, self.K[0, 0], self.K[1, 1], self.K[0, 2],
                                self.K[1, 2], self.baseline)
-        self.tsdf = TsdfVolume(cfg.fusion)
+        self.tsdf: TsdfVolume | None = None  # made at the first fusion (its scale from the depth)
+        self.scene_depth = 0.05  # median feature depth at the last keyframe, metres
         self.map = trk.LocalMap.empty()
         self.prev_grey: np.ndarray | None = None
         self.T_world_rect = pose_inverse(self.T_rect_cam)  # world = first camera frame
@@ -203,7 +217,7 @@ class Engine:
         T_kf_curr = (relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)
                      if self.last_kf is not None else np.eye(4))
         if trk.need_keyframe(T_kf_curr, len(self.map.track_ids), self.n_at_kf,
-                             self.frames_since_kf, self.cfg.keyframes):
+                             self.frames_since_kf, self.cfg.keyframes, self.scene_depth):
             keyframe, kf_poses = self._make_keyframe(frame, left, right, grey,
                                                             T_kf_curr, timings)
         self.frame_refs.append((frame.timestamp, self.last_kf,
@@ -257,7 +271,7 @@ class Engine:
         d = frame.depth
         ij = np.round(uv).astype(int)
         z = d[np.clip(ij[:, 1], 0, d.shape[0] - 1), np.clip(ij[:, 0], 0, d.shape[1] - 1)]
-        ok = np.isfinite(z) & (z > 0.05) & (z < self.cfg.tracking.max_depth_m)
+        ok = np.isfinite(z) & (z > 0)
         with np.errstate(divide="ignore", invalid="ignore"):
             disp = np.where(ok, self.K[0, 0] * self.baseline / z, 0).astype(np.float32)
         return disp, ok
@@ -274,12 +288,24 @@ class Engine:
                                        self.baseline)
         new_uv = trk.detect_features(grey, self._feature_mask(left), self.map.track_uv,
                                      cfg.max_features - len(ids), cfg)
-        seed = float(np.median(pred)) if len(pred) else f * self.baseline / 0.05
+        # New features are seeded by a coarse dense disparity (any scene scale), tracked ones by
+        # their landmarks.
+        seeds = np.zeros(len(new_uv), np.float32)
+        if self.mode == "stereo" and len(new_uv):
+            seeds = trk.coarse_disparity_at(grey, trk.to_grey(right), new_uv,
+                                            self.cfg.depth.max_disparity)
+            fallback = float(np.nanmedian(seeds)) if np.isfinite(seeds).any() else (
+                float(np.median(pred)) if len(pred) else 0.0)
+            seeds = np.where(np.isfinite(seeds), seeds, fallback).astype(np.float32)
         uv_all = np.vstack([self.map.track_uv, new_uv]).astype(np.float32)
-        guess = np.concatenate([pred, np.full(len(new_uv), seed, np.float32)])
+        guess = np.concatenate([pred, seeds])
         disp, ok = self._feature_depths(frame, grey, right, uv_all, guess)
         z = np.where(ok, f * self.baseline / np.maximum(disp, 1e-6), 0)
-        ok &= (z > 0) & (z < cfg.max_depth_m)
+        ok &= z > 0
+        if cfg.max_depth_m is not None:
+            ok &= z < cfg.max_depth_m
+        if ok.any():
+            self.scene_depth = float(np.median(z[ok]))
         # 5b. New landmarks from the matched new features.
         n_old = len(ids)
         new_ok = ok[n_old:]
@@ -329,7 +355,10 @@ class Engine:
         return DepthMap(depth=d, confidence=conf, K=self.K)
 
     def _integrate(self, p: _Pending, T_world_cam: np.ndarray) -> None:
-        self.tsdf.integrate(p.depth.result(), T_world_cam, p.color)
+        depth = p.depth.result()
+        if self.tsdf is None:
+            self.tsdf = TsdfVolume(resolve_fusion_scale(self.cfg.fusion, depth))
+        self.tsdf.integrate(depth, T_world_cam, p.color)
         self.fused_keyframes += 1
 
     def _fuse_settled(self, window: set[int], everything: bool = False) -> None:
@@ -349,6 +378,12 @@ class Engine:
         """Fuse every keyframe still waiting and wait for the worker (once, at the end of a run)."""
         self._fuse_settled(set(), everything=True)
         self.backend.drain()
+
+    def extract_mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The fused mesh so far: (vertices Nx3 world metres, triangles Mx3, RGB colours or None)."""
+        if self.tsdf is None:
+            return np.zeros((0, 3)), np.zeros((0, 3), np.int64), None
+        return self.tsdf.extract_mesh()
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Every frame's pose with the latest keyframe estimates.

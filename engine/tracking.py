@@ -56,7 +56,8 @@ def detect_features(
 
 
 def track_klt(
-    prev: np.ndarray, curr: np.ndarray, pts: F32, cfg: TrackingConfig, guess: F32 | None = None
+    prev: np.ndarray, curr: np.ndarray, pts: F32, cfg: TrackingConfig, guess: F32 | None = None,
+    window: int | None = None,
 ) -> tuple[F32, npt.NDArray[np.bool_]]:
     """Track points from the grey image prev to curr with pyramidal KLT and a forward-backward check.
 
@@ -66,7 +67,7 @@ def track_klt(
     n = len(pts)
     if n == 0:
         return pts.copy(), np.zeros(0, bool)
-    win = (cfg.klt_window, cfg.klt_window)
+    win = (window or cfg.klt_window,) * 2
     p0 = pts.reshape(-1, 1, 2).astype(np.float32)
     flags = 0
     p1 = None
@@ -101,11 +102,31 @@ def stereo_match(
         return np.zeros(0, np.float32), np.zeros(0, bool)
     guess = pts.copy()
     guess[:, 0] -= disp_guess
-    q, ok = track_klt(left, right, pts, cfg, guess=guess)
+    q, ok = track_klt(left, right, pts, cfg, guess=guess, window=cfg.stereo_klt_window)
     disp = pts[:, 0] - q[:, 0]
     ok &= np.abs(q[:, 1] - pts[:, 1]) < cfg.stereo_max_dy_px
     ok &= disp >= cfg.min_disparity_px
     return disp.astype(np.float32), ok
+
+
+def coarse_disparity_at(
+    left: np.ndarray, right: np.ndarray, pts: F32, max_disparity: int, scale: int = 4
+) -> F32:
+    """Disparity seeds (px, full resolution) for features from a coarse SGBM on a downscaled pair.
+
+    Lets stereo KLT start near the answer at any scene scale (endoscope or room). NaN where the
+    coarse matcher found nothing.
+    """
+    h, w = left.shape[:2]
+    ls = cv2.resize(left, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
+    rs = cv2.resize(right, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
+    nd = max(16, int(np.ceil(max_disparity / scale / 16)) * 16)
+    sgbm = cv2.StereoSGBM_create(0, nd, 5, P1=8 * 25, P2=32 * 25, uniquenessRatio=5,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    d = sgbm.compute(ls, rs).astype(np.float32) / 16.0
+    d[d <= 0] = np.nan
+    ij = np.clip((pts / scale).astype(int), 0, [ls.shape[1] - 1, ls.shape[0] - 1])
+    return (d[ij[:, 1], ij[:, 0]] * scale).astype(np.float32)
 
 
 def solve_pnp(
@@ -152,14 +173,20 @@ def rotation_angle_deg(R: F64) -> float:
 
 
 def need_keyframe(
-    T_kf_cam: F64, n_tracked: int, n_at_keyframe: int, frames_since: int, cfg: KeyframeConfig
+    T_kf_cam: F64, n_tracked: int, n_at_keyframe: int, frames_since: int, cfg: KeyframeConfig,
+    scene_depth: float = 0.05,
 ) -> bool:
-    """Keyframe decision by overlap (tracked landmark ratio), parallax (motion) and interval."""
+    """Keyframe decision by overlap (tracked landmark ratio), parallax (motion) and interval.
+
+    The translation limit is cfg.max_translation_m, or max_translation_ratio x scene_depth (the
+    median feature depth, metres) when that is None: parallax scales with the scene.
+    """
     if n_at_keyframe == 0:
         return True
     if n_tracked < cfg.min_tracked_ratio * n_at_keyframe:
         return True
-    if np.linalg.norm(T_kf_cam[:3, 3]) > cfg.max_translation_m:
+    max_t = cfg.max_translation_m or cfg.max_translation_ratio * scene_depth
+    if np.linalg.norm(T_kf_cam[:3, 3]) > max_t:
         return True
     if rotation_angle_deg(T_kf_cam[:3, :3]) > cfg.max_rotation_deg:
         return True

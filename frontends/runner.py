@@ -185,7 +185,7 @@ class Runner:
             self.engine.finish()
             for k, v in self.engine.backend.ms.items():
                 s.stage_ms[k].extend(v)
-            V, F, C = self.engine.tsdf.extract_mesh()
+            V, F, C = self.engine.extract_mesh()
             s.mesh_vertices, s.mesh_triangles = len(V), len(F)
             if len(V):
                 write_ply(self.out / "mesh.ply", V, F, C,
