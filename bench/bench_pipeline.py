@@ -68,6 +68,8 @@ def run_recording(folder: Path | None, out: Path, mode: str | None = None, profi
     """Run the pipeline on a source into out; returns (run.json contents, engine, source)."""
     src = open_source(folder, mode=mode)
     cfg = Config.load(None, src.mode)
+    # cProfile sees one thread: the profiled run keeps depth and fusion on the main thread.
+    cfg.run.async_backend = not profile
     engine = Engine(cfg, src.calibration, mask=getattr(src, "mask", None))
     runner = Runner(engine, src, out, cfg, max_frames=max_frames, progress=False,
                     source_name=str(folder))
