@@ -65,7 +65,7 @@ class StereoDepthConfig(_Stage):
 
     max_disparity: int = Field(128, description="disparity search range in pixels (multiple of 16)")
     block_size: int = 5
-    min_confidence: float = 0.05
+    min_confidence: float = Field(0.3, description="depth is NaN below (filled pixels score < 0.3)")
     filter: Literal["wls", "none"] = "wls"
     wls_lambda: float = 8000.0
     wls_sigma: float = 1.5

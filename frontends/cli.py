@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import threading
 from pathlib import Path
 from typing import Annotated
 
@@ -74,6 +75,14 @@ def run(
     fps_ = s.frames / s.wall_s if s.wall_s else 0
     typer.echo(f"{s.status}: {s.frames} frames, {s.keyframes} keyframes, {s.tracking_losses} "
                f"tracking losses, {s.dropped_frames} dropped, {fps_:.1f} fps -> {out}")
+    if serve and s.status == "complete":
+        typer.echo(f"serving the Rerun web viewer at {getattr(sink, 'web_url', '?')}; Ctrl-C to stop")
+        try:
+            threading.Event().wait()
+        except KeyboardInterrupt:
+            pass
+    if s.status == "interrupted":
+        raise typer.Exit(130)
 
 
 @app.command()

@@ -170,3 +170,26 @@ def test_stereo_command_and_disparity_eval(tmp_path: Path, recording: Path):
     assert np.nanmedian(rel) < 0.01
     p = _cli("eval", "disparity", str(out / "disparity.pfm"), str(out / "disparity.pfm"))
     assert "bad2.0 0.000" in p.stdout
+
+
+def test_ctrl_c_keeps_the_outputs_so_far(tmp_path: Path):
+    import signal
+    import time
+
+    out = tmp_path / "int"
+    p = subprocess.Popen([sys.executable, "-m", "frontends.cli", "run", "--out", str(out),
+                          "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    # Wait until the run has written its first checkpoint-independent files, then press Ctrl-C.
+    deadline = time.monotonic() + 120
+    while not (out / "config.toml").exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(4.0)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "interrupted" and 0 < run["frames"] < 250
+    t, _ = read_tum(out / "trajectory.tum")
+    assert len(t) == run["frames"]
+    assert (out / "mesh.ply").is_file()
