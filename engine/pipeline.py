@@ -385,6 +385,27 @@ class Engine:
             return np.zeros((0, 3)), np.zeros((0, 3), np.int64), None
         return self.tsdf.extract_mesh()
 
+    def extract_points(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """Fused surface points so far: (Nx3 world metres, Nx3 RGB uint8 or None)."""
+        if self.tsdf is None:
+            return np.zeros((0, 3)), None
+        return self.tsdf.extract_points()
+
+    def keyframe_cameras(self) -> dict:
+        """The cameras of the keyframe images (rectified left for stereo), JSON-ready.
+
+        K is the images' undistorted pinhole; T_world_image maps image-camera coordinates to world
+        (latest estimates); metres.
+        """
+        w, h = self.size
+        return {
+            "K": self.K.tolist(), "width": w, "height": h, "unit": "m",
+            "convention": "T_world_image: world-from-camera of the saved image, OpenCV axes",
+            "keyframes": [{"id": k, "timestamp": self.kf_times[k],
+                           "file": f"kf_{k:06d}.png", "T_world_image": self.kf_rect_poses[k].tolist()}
+                          for k in sorted(self.kf_times)],
+        }
+
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Every frame's pose with the latest keyframe estimates.
 

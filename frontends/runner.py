@@ -5,7 +5,8 @@ does file I/O, which engine/ never does.)
 Run directory (all lengths in metres, poses world-from-camera, world = the first frame's camera):
   trajectory.tum   every frame            keyframes.tum   keyframes (latest estimates)
   mesh.ply         fused TSDF mesh        run.json        counts, timings, fps, peak RSS, units
-  config.toml      resolved config        keyframes/      keyframe images (PNG, rectified left)
+  points.ply       fused surface points   config.toml     resolved config
+  keyframes/       keyframe images (PNG, rectified left) + cameras.json (their K and poses)
   calibration.yaml the rig used           run.rrd         when asked (--rerun)
 """
 
@@ -181,6 +182,9 @@ class Runner:
     def _finish(self) -> None:
         s = self.summary
         self._write_trajectories()
+        if self.save_keyframes and self.engine.kf_times:
+            write_text(self.out / "keyframes" / "cameras.json",
+                       json.dumps(self.engine.keyframe_cameras(), indent=1))
         try:
             self.engine.finish()
             for k, v in self.engine.backend.ms.items():
@@ -191,6 +195,10 @@ class Runner:
                 write_ply(self.out / "mesh.ply", V, F, C,
                           comments=("unit metres", "endofuse TSDF mesh, world = first camera"))
                 self.sink.on_mesh(V, F, C)
+            P, PC = self.engine.extract_points()
+            if len(P):
+                write_ply(self.out / "points.ply", P, colors=PC,
+                          comments=("unit metres", "endofuse fused TSDF surface points, world"))
         except Exception as e:  # a failed mesh must not lose the trajectories already written
             log.error("mesh extraction failed: %s", e)
             s.error = (s.error or "") + f" mesh extraction failed: {e}"

@@ -44,8 +44,8 @@ def run_dir(recording: Path, tmp_path_factory) -> Path:
 
 
 def test_run_writes_every_output(run_dir: Path, recording: Path):
-    for name in ("trajectory.tum", "keyframes.tum", "mesh.ply", "run.json", "config.toml",
-                 "calibration.yaml", "run.rrd"):
+    for name in ("trajectory.tum", "keyframes.tum", "mesh.ply", "points.ply", "run.json",
+                 "config.toml", "calibration.yaml", "run.rrd", "keyframes/cameras.json"):
         assert (run_dir / name).is_file(), name
     run = json.loads((run_dir / "run.json").read_text())
     assert run["status"] == "complete" and run["frames"] == N
@@ -54,6 +54,9 @@ def test_run_writes_every_output(run_dir: Path, recording: Path):
         assert run["stages"][stage]["mean_ms"] > 0
     assert run["units"]["length"] == "m" and run["peak_rss_mb"] > 0
     assert len(list((run_dir / "keyframes").glob("*.png"))) == run["keyframes"]
+    cams = json.loads((run_dir / "keyframes" / "cameras.json").read_text())
+    assert len(cams["keyframes"]) == run["keyframes"]
+    assert all((run_dir / "keyframes" / k["file"]).is_file() for k in cams["keyframes"])
 
 
 def test_run_trajectory_matches_ground_truth(run_dir: Path, recording: Path):
