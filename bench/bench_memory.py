@@ -1,6 +1,7 @@
 """Memory over a long run: the default recording played forwards and backwards (ping-pong, so the
 scope motion stays smooth) for 10 minutes of video (15000 frames at 25 fps) through the whole
-pipeline. Reports resident memory at 1 and 10 minutes of video. Writes bench/results/bench_memory.json.
+pipeline. Reports resident memory at 1 and 10 minutes of video. Writes
+bench/results/bench_memory.json.
 
 Run alone: python -m bench.bench_memory [minutes]
 """
@@ -15,7 +16,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
-import numpy as np
 import psutil
 
 from engine.config import Config
@@ -38,8 +38,10 @@ class PingPongSource:
         self.n = n_frames
         self.fps = fps
         enc = [cv2.IMWRITE_JPEG_QUALITY, 97]
-        self.cache = [(cv2.imencode(".jpg", f.image, enc)[1], cv2.imencode(".jpg", f.right, enc)[1])
-                      for f in inner]
+        self.cache = [
+            (cv2.imencode(".jpg", f.image, enc)[1], cv2.imencode(".jpg", f.right, enc)[1])
+            for f in inner
+        ]
 
     def __len__(self) -> int:
         return self.n
@@ -75,16 +77,29 @@ def main(out_dir: Path | None = None, minutes: float = 10.0) -> dict:
             if (frame.index + 1) % 1500 == 0:
                 marks[f"{(frame.index + 1) / 1500:.0f} min"] = {
                     "rss_mb": round(proc.memory_info().rss / 2**20, 1),
-                    "wall_s": round(time.perf_counter() - t0, 1)}
+                    "wall_s": round(time.perf_counter() - t0, 1),
+                }
 
     with tempfile.TemporaryDirectory() as tmp:
-        run = Runner(engine, src, Path(tmp), cfg, sink=Probe(), progress=sys.stderr.isatty(),
-                     save_keyframes=False).run()
+        run = Runner(
+            engine,
+            src,
+            Path(tmp),
+            cfg,
+            sink=Probe(),
+            progress=sys.stderr.isatty(),
+            save_keyframes=False,
+        ).run()
         res = {
-            "video_minutes": minutes, "frames": run.frames, "keyframes": run.keyframes,
-            "tracking_losses": run.tracking_losses, "wall_s": round(run.wall_s, 1),
-            "fps": round(run.frames / run.wall_s, 2), "rss_by_video_minute": marks,
-            "tsdf_blocks": engine.tsdf.n_blocks, "landmarks_held": len(engine.map.positions),
+            "video_minutes": minutes,
+            "frames": run.frames,
+            "keyframes": run.keyframes,
+            "tracking_losses": run.tracking_losses,
+            "wall_s": round(run.wall_s, 1),
+            "fps": round(run.frames / run.wall_s, 2),
+            "rss_by_video_minute": marks,
+            "tsdf_blocks": engine.tsdf.n_blocks,
+            "landmarks_held": len(engine.map.positions),
             "pose_graph_window": len(engine.graph.window),
             "peak_rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1),
         }
@@ -93,8 +108,10 @@ def main(out_dir: Path | None = None, minutes: float = 10.0) -> dict:
     res["growth_mb_1_to_end"] = None if first is None or last is None else round(last - first, 1)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "bench_memory.json").write_text(json.dumps(res, indent=2))
-    print(f"memory: {res['rss_by_video_minute']} ; {res['fps']} fps over {run.frames} frames, "
-          f"{run.tracking_losses} tracking losses")
+    print(
+        f"memory: {res['rss_by_video_minute']} ; {res['fps']} fps over {run.frames} frames, "
+        f"{run.tracking_losses} tracking losses"
+    )
     return res
 
 

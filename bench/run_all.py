@@ -27,7 +27,10 @@ def main(argv: list[str] | None = None) -> int:
             summary[name] = {"status": "ok", "seconds": round(time.perf_counter() - t0, 1)}
         except Exception as e:  # report and go on with the next benchmark
             failed.append(name)
-            summary[name] = {"status": f"failed: {e}", "seconds": round(time.perf_counter() - t0, 1)}
+            summary[name] = {
+                "status": f"failed: {e}",
+                "seconds": round(time.perf_counter() - t0, 1),
+            }
             print(f"!! {name} failed: {e}", flush=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return 1 if failed else 0

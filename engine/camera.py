@@ -146,7 +146,14 @@ def rectify_rig(rig: StereoRig, alpha: float = 0.0) -> Rectification:
     T = np.asarray(rig.T, dtype=np.float64).reshape(3, 1)
     if L.model == "fisheye":
         R1, R2, P1, P2, Q = cv2.fisheye.stereoRectify(
-            L.K, L.D[:4], Rc.K, Rc.D[:4], size, rig.R, T, flags=cv2.CALIB_ZERO_DISPARITY,
+            L.K,
+            L.D[:4],
+            Rc.K,
+            Rc.D[:4],
+            size,
+            rig.R,
+            T,
+            flags=cv2.CALIB_ZERO_DISPARITY,
             balance=alpha,
         )
         m1 = cv2.fisheye.initUndistortRectifyMap(L.K, L.D[:4], R1, P1, size, cv2.CV_32FC1)
@@ -158,12 +165,24 @@ def rectify_rig(rig: StereoRig, alpha: float = 0.0) -> Rectification:
         m1 = cv2.initUndistortRectifyMap(L.K, L.D, R1, P1, size, cv2.CV_32FC1)
         m2 = cv2.initUndistortRectifyMap(Rc.K, Rc.D, R2, P2, size, cv2.CV_32FC1)
     if abs(P2[1, 3]) > abs(P2[0, 3]):
-        raise CalibrationError("vertical stereo rigs are not supported (rectified baseline is along y)")
+        raise CalibrationError(
+            "vertical stereo rigs are not supported (rectified baseline is along y)"
+        )
     baseline = float(abs(P2[0, 3] / P2[0, 0]))
     K = P1[:3, :3].copy()
     return Rectification(
-        K=K, baseline=baseline, R1=R1, R2=R2, P1=P1, P2=P2, Q=Q,
-        map1x=m1[0], map1y=m1[1], map2x=m2[0], map2y=m2[1], size=size,
+        K=K,
+        baseline=baseline,
+        R1=R1,
+        R2=R2,
+        P1=P1,
+        P2=P2,
+        Q=Q,
+        map1x=m1[0],
+        map1y=m1[1],
+        map2x=m2[0],
+        map2y=m2[1],
+        size=size,
         fixed1=cv2.convertMaps(m1[0], m1[1], cv2.CV_16SC2),
         fixed2=cv2.convertMaps(m2[0], m2[1], cv2.CV_16SC2),
     )

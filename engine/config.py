@@ -98,9 +98,12 @@ class FusionConfig(_Stage):
     min_confidence: float = 0.2
     depth_stride: int = 1
     min_weight: float = 1.0
-    integrate_color: bool = Field(True, description="keep an RGB average per voxel (vertex colours)")
+    integrate_color: bool = Field(
+        True, description="keep an RGB average per voxel (vertex colours)"
+    )
     backend: Literal["numba", "tensor"] = Field(
-        "numba", description="weighted update: numba kernel over block buffers, or Open3D tensor ops"
+        "numba",
+        description="weighted update: numba kernel over block buffers, or Open3D tensor ops",
     )
 
 

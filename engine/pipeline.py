@@ -1,11 +1,12 @@
 """The streaming core: Engine.step(frame) -> StepResult.
 
-Per frame: prepare (rectify) -> track (KLT) -> pose (PnP against the local map) -> keyframe?
--> stereo landmarks -> pose graph (iSAM2 window) -> dense depth -> fuse keyframes whose pose has settled.
-The Runner in frontends/runner.py drives a source through it and writes the outputs.
+Per frame: prepare (rectify) -> track (KLT) -> pose (PnP against the local map) -> keyframe? ->
+stereo landmarks -> pose graph (iSAM2 window) -> dense depth -> fuse keyframes whose pose has
+settled. The Runner in frontends/runner.py drives a source through it and writes the outputs.
 
 Frames: tracking runs in the rectified left camera ("rect"); poses that leave the engine are of the
-unrectified left camera ("cam"), world = the first frame's camera: T_world_cam = T_world_rect @ T_rect_cam.
+unrectified left camera ("cam"), world = the first frame's camera: T_world_cam = T_world_rect @
+T_rect_cam.
 """
 
 from __future__ import annotations
@@ -112,8 +113,9 @@ class Engine:
         mask: optional uint8 valid-region mask (255 valid) in the raw left image.
     """
 
-    def __init__(self, cfg: Config, calibration: StereoRig | CameraModel,
-                 mask: np.ndarray | None = None):
+    def __init__(
+        self, cfg: Config, calibration: StereoRig | CameraModel, mask: np.ndarray | None = None
+    ):
         self.cfg = cfg
         self.mode = cfg.run.mode
         if self.mode == "mono":
@@ -141,11 +143,13 @@ class Engine:
         if self.rect is not None:
             # Rectification leaves black borders: keep features off them (computed once).
             w, h = self.size
-            valid = cv2.remap(np.full((h, w), 255, np.uint8), self.rect.map1x, self.rect.map1y,
-                              cv2.INTER_NEAREST)
+            valid = cv2.remap(
+                np.full((h, w), 255, np.uint8), self.rect.map1x, self.rect.map1y, cv2.INTER_NEAREST
+            )
             self.rect_valid = cv2.erode(valid, np.ones((9, 9), np.uint8))
-        self.graph = PoseGraph(cfg.pose_graph, self.K[0, 0], self.K[1, 1], self.K[0, 2],
-                               self.K[1, 2], self.baseline)
+        self.graph = PoseGraph(
+            cfg.pose_graph, self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2], self.baseline
+        )
         self.tsdf: TsdfVolume | None = None  # made at the first fusion (its scale from the depth)
         self.scene_depth = 0.05  # median feature depth at the last keyframe, metres
         self.map = trk.LocalMap.empty()
@@ -194,13 +198,19 @@ class Engine:
             uv, ok = trk.track_klt(self.prev_grey, grey, self.map.track_uv, self.cfg.tracking)
             self.map.keep_tracks(uv, ok)
             # 3. Pose by PnP against the tracked landmarks (constant-velocity guess).
-            T, inl = trk.solve_pnp(self.map.world_points(self.map.track_ids), self.map.track_uv,
-                                   self.K, guess, self.cfg.tracking)
+            T, inl = trk.solve_pnp(
+                self.map.world_points(self.map.track_ids),
+                self.map.track_uv,
+                self.K,
+                guess,
+                self.cfg.tracking,
+            )
             if T is None:
                 tracked = False
                 self.tracking_losses += 1
-                log.warning("tracking lost at frame %d (%d tracks)", frame.index,
-                            len(self.map.track_ids))
+                log.warning(
+                    "tracking lost at frame %d (%d tracks)", frame.index, len(self.map.track_ids)
+                )
                 T = guess
                 self.map.keep_tracks(self.map.track_uv, np.zeros(len(self.map.track_ids), bool))
             else:
@@ -214,24 +224,45 @@ class Engine:
         self.frames_since_kf += 1
         keyframe = None
         kf_poses = None
-        T_kf_curr = (relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)
-                     if self.last_kf is not None else np.eye(4))
-        if trk.need_keyframe(T_kf_curr, len(self.map.track_ids), self.n_at_kf,
-                             self.frames_since_kf, self.cfg.keyframes, self.scene_depth):
-            keyframe, kf_poses = self._make_keyframe(frame, left, right, grey,
-                                                            T_kf_curr, timings)
-        self.frame_refs.append((frame.timestamp, self.last_kf,
-                                relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)))
+        T_kf_curr = (
+            relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)
+            if self.last_kf is not None
+            else np.eye(4)
+        )
+        if trk.need_keyframe(
+            T_kf_curr,
+            len(self.map.track_ids),
+            self.n_at_kf,
+            self.frames_since_kf,
+            self.cfg.keyframes,
+            self.scene_depth,
+        ):
+            keyframe, kf_poses = self._make_keyframe(frame, left, right, grey, T_kf_curr, timings)
+        self.frame_refs.append(
+            (
+                frame.timestamp,
+                self.last_kf,
+                relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect),
+            )
+        )
         self.prev_grey = grey
         # 6. Report the oldest keyframe whose dense depth has finished (on the worker thread).
         depth_kf, depth = self._finished_depth()
         timings["total"] = 1e3 * (time.perf_counter() - t0)
         return StepResult(
-            frame_index=frame.index, timestamp=frame.timestamp,
-            T_world_cam=self.T_world_cam(self.T_world_rect), tracked=tracked, keyframe=keyframe,
-            depth=depth, depth_keyframe=depth_kf, features=self.map.track_uv.copy(),
-            track_ids=self.map.track_ids.copy(), timings_ms=timings, rectified=left,
-            n_inliers=n_inliers, keyframe_poses=kf_poses,
+            frame_index=frame.index,
+            timestamp=frame.timestamp,
+            T_world_cam=self.T_world_cam(self.T_world_rect),
+            tracked=tracked,
+            keyframe=keyframe,
+            depth=depth,
+            depth_keyframe=depth_kf,
+            features=self.map.track_uv.copy(),
+            track_ids=self.map.track_ids.copy(),
+            timings_ms=timings,
+            rectified=left,
+            n_inliers=n_inliers,
+            keyframe_poses=kf_poses,
         )
 
     def _finished_depth(self) -> tuple[Keyframe | None, DepthMap | None]:
@@ -246,7 +277,9 @@ class Engine:
         if frame.image.shape[1] != w or frame.image.shape[0] != h:
             raise FrameError(
                 f"image is {frame.image.shape[1]}x{frame.image.shape[0]}, the calibration expects "
-                f"{w}x{h}", frame=frame.index)
+                f"{w}x{h}",
+                frame=frame.index,
+            )
         if self.mode == "stereo":
             if frame.right is None:
                 raise FrameError("stereo mode needs a right image", frame=frame.index)
@@ -263,8 +296,14 @@ class Engine:
             m = cv2.bitwise_and(m, self.rect_valid)
         return m
 
-    def _feature_depths(self, frame: Frame, grey: np.ndarray, right: np.ndarray | None,
-                        uv: np.ndarray, disp_guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _feature_depths(
+        self,
+        frame: Frame,
+        grey: np.ndarray,
+        right: np.ndarray | None,
+        uv: np.ndarray,
+        disp_guess: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Disparity of features in the (virtual) rectified pair: stereo KLT, or sensor depth."""
         if self.mode == "stereo":
             return trk.stereo_match(grey, trk.to_grey(right), uv, disp_guess, self.cfg.tracking)
@@ -276,26 +315,38 @@ class Engine:
             disp = np.where(ok, self.K[0, 0] * self.baseline / z, 0).astype(np.float32)
         return disp, ok
 
-    def _make_keyframe(self, frame: Frame, left: np.ndarray, right: np.ndarray | None,
-                       grey: np.ndarray, T_kf_curr: np.ndarray,
-                       timings: dict[str, float]):
+    def _make_keyframe(
+        self,
+        frame: Frame,
+        left: np.ndarray,
+        right: np.ndarray | None,
+        grey: np.ndarray,
+        T_kf_curr: np.ndarray,
+        timings: dict[str, float],
+    ):
         t0 = time.perf_counter()
         cfg = self.cfg.tracking
         f = float(self.K[0, 0])
         # 5a. Stereo-match the tracked features (seeded by their landmarks) and new detections.
         ids = self.map.track_ids
-        pred = trk.predicted_disparity(self.map.world_points(ids), self.T_world_rect, f,
-                                       self.baseline)
-        new_uv = trk.detect_features(grey, self._feature_mask(left), self.map.track_uv,
-                                     cfg.max_features - len(ids), cfg)
+        pred = trk.predicted_disparity(
+            self.map.world_points(ids), self.T_world_rect, f, self.baseline
+        )
+        new_uv = trk.detect_features(
+            grey, self._feature_mask(left), self.map.track_uv, cfg.max_features - len(ids), cfg
+        )
         # New features are seeded by a coarse dense disparity (any scene scale), tracked ones by
         # their landmarks.
         seeds = np.zeros(len(new_uv), np.float32)
         if self.mode == "stereo" and len(new_uv):
-            seeds = trk.coarse_disparity_at(grey, trk.to_grey(right), new_uv,
-                                            self.cfg.depth.max_disparity)
-            fallback = float(np.nanmedian(seeds)) if np.isfinite(seeds).any() else (
-                float(np.median(pred)) if len(pred) else 0.0)
+            seeds = trk.coarse_disparity_at(
+                grey, trk.to_grey(right), new_uv, self.cfg.depth.max_disparity
+            )
+            fallback = (
+                float(np.nanmedian(seeds))
+                if np.isfinite(seeds).any()
+                else (float(np.median(pred)) if len(pred) else 0.0)
+            )
             seeds = np.where(np.isfinite(seeds), seeds, fallback).astype(np.float32)
         uv_all = np.vstack([self.map.track_uv, new_uv]).astype(np.float32)
         guess = np.concatenate([pred, seeds])
@@ -321,17 +372,21 @@ class Engine:
         kf_id = len(self.kf_times)
         T_prev_curr = T_kf_curr if self.last_kf is not None else None
         poses, points = self.graph.add_keyframe(
-            kf_id, self.T_world_rect,
+            kf_id,
+            self.T_world_rect,
             StereoObservation(obs_ids, obs_uv[:, 0], obs_uv[:, 0] - obs_d, obs_uv[:, 1]),
-            {int(j): p for j, p in zip(new_ids, P_world, strict=True)}, T_prev_curr)
+            {int(j): p for j, p in zip(new_ids, P_world, strict=True)},
+            T_prev_curr,
+        )
         for j, p in points.items():
             if j in self.map.positions:
                 self.map.positions[j] = p
         self.kf_rect_poses.update(poses)
         self.T_world_rect = poses[kf_id]
         self.map.prune(set(points))
-        keyframe = Keyframe(kf_id, frame.index, frame.timestamp,
-                            self.T_world_cam(self.T_world_rect), left)
+        keyframe = Keyframe(
+            kf_id, frame.index, frame.timestamp, self.T_world_cam(self.T_world_rect), left
+        )
         self.kf_times[kf_id] = frame.timestamp
         self.last_kf = kf_id
         self.n_at_kf = len(self.map.track_ids)
@@ -380,7 +435,8 @@ class Engine:
         self.backend.drain()
 
     def extract_mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """The fused mesh so far: (vertices Nx3 world metres, triangles Mx3, RGB colours or None)."""
+        """The fused mesh so far: (vertices Nx3 world metres, triangles Mx3, RGB colours or
+        None)."""
         if self.tsdf is None:
             return np.zeros((0, 3)), np.zeros((0, 3), np.int64), None
         return self.tsdf.extract_mesh()
@@ -399,11 +455,20 @@ class Engine:
         """
         w, h = self.size
         return {
-            "K": self.K.tolist(), "width": w, "height": h, "unit": "m",
+            "K": self.K.tolist(),
+            "width": w,
+            "height": h,
+            "unit": "m",
             "convention": "T_world_image: world-from-camera of the saved image, OpenCV axes",
-            "keyframes": [{"id": k, "timestamp": self.kf_times[k],
-                           "file": f"kf_{k:06d}.png", "T_world_image": self.kf_rect_poses[k].tolist()}
-                          for k in sorted(self.kf_times)],
+            "keyframes": [
+                {
+                    "id": k,
+                    "timestamp": self.kf_times[k],
+                    "file": f"kf_{k:06d}.png",
+                    "T_world_image": self.kf_rect_poses[k].tolist(),
+                }
+                for k in sorted(self.kf_times)
+            ],
         }
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
@@ -413,8 +478,9 @@ class Engine:
             (timestamps (N,) s, poses (N,4,4) T_world_cam, metres).
         """
         ts = np.array([t for t, _, _ in self.frame_refs], dtype=np.float64)
-        poses = np.array([self.T_world_cam(self.kf_rect_poses[k] @ T) for _, k, T in
-                          self.frame_refs]).reshape(-1, 4, 4)
+        poses = np.array(
+            [self.T_world_cam(self.kf_rect_poses[k] @ T) for _, k, T in self.frame_refs]
+        ).reshape(-1, 4, 4)
         return ts, poses
 
     def keyframe_trajectory(self) -> tuple[np.ndarray, np.ndarray]:

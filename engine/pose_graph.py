@@ -1,17 +1,17 @@
 """The keyframe pose graph: a GTSAM sliding-window stereo bundle adjustment.
 
-The only module that imports gtsam. Variables: X(k) keyframe poses (world-from-camera of the rectified
-left camera), L(j) landmarks (world points, metres). Factors: GenericStereoFactor3D with a Huber kernel per
-stereo observation, a weak between-factor from tracking between consecutive keyframes, and a prior that
-holds the oldest keyframe of the window at its current estimate (the gauge). Poses leave this module as
-4x4 float64 arrays.
+The only module that imports gtsam. Variables: X(k) keyframe poses (world-from-camera of the
+rectified left camera), L(j) landmarks (world points, metres). Factors: GenericStereoFactor3D with
+a Huber kernel per stereo observation, a weak between-factor from tracking between consecutive
+keyframes, and a prior that holds the oldest keyframe of the window at its current estimate (the
+gauge). Poses leave this module as 4x4 float64 arrays.
 
 Why not iSAM2: measured on this machine (2 cores) with ~950 landmarks seen by every keyframe, one
 ISAM2.update took ~1.1 s per keyframe (QR factorisation: 10-40 s), and gtsam's fixed-lag smoothers
-(Incremental and Batch) failed while marginalising landmarks (IndeterminantLinearSystem, "key has no
-clique in the Bayes tree"). A fresh factor graph over the newest `window_keyframes` keyframes solved by
-Levenberg-Marquardt from the current estimates takes ~100 ms for 12 keyframes and 10k factors, and keeps
-the problem bounded. Keyframes that leave the window keep their last estimate.
+(Incremental and Batch) failed while marginalising landmarks (IndeterminantLinearSystem, "key has
+no clique in the Bayes tree"). A fresh factor graph over the newest `window_keyframes` keyframes
+solved by Levenberg-Marquardt from the current estimates takes ~100 ms for 12 keyframes and 10k
+factors, and keeps the problem bounded. Keyframes that leave the window keep their last estimate.
 """
 
 from __future__ import annotations
@@ -40,8 +40,9 @@ class StereoObservation:
     v: np.ndarray  # (N,)
 
     def subset(self, keep: np.ndarray) -> StereoObservation:
-        return StereoObservation(self.landmark_ids[keep], self.u_left[keep], self.u_right[keep],
-                                 self.v[keep])
+        return StereoObservation(
+            self.landmark_ids[keep], self.u_left[keep], self.u_right[keep], self.v[keep]
+        )
 
 
 @dataclass
@@ -128,7 +129,7 @@ class PoseGraph:
         self.order.append(kf_id)
         for k in self.order[: -self.cfg.window_keyframes]:
             del self.records[k]
-        self.order = self.order[-self.cfg.window_keyframes:]
+        self.order = self.order[-self.cfg.window_keyframes :]
         seen = set()
         for k in self.order:
             seen.update(int(j) for j in self.records[k].obs.landmark_ids)
@@ -141,8 +142,11 @@ class PoseGraph:
             est = gtsam.LevenbergMarquardtOptimizer(graph, values, self.lm_params).optimize()
         except RuntimeError as e:
             self.failures += 1
-            log.warning("pose graph optimisation failed at keyframe %d: %s", kf_id,
-                        str(e).strip().splitlines()[0])
+            log.warning(
+                "pose graph optimisation failed at keyframe %d: %s",
+                kf_id,
+                str(e).strip().splitlines()[0],
+            )
             est = values
         # 5. Optimised poses and landmarks flow back.
         for k in self.order:
@@ -156,8 +160,9 @@ class PoseGraph:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         oldest = self.order[0]
-        graph.add(gtsam.PriorFactorPose3(X(oldest), gtsam.Pose3(self.poses[oldest]),
-                                         self.prior_noise))
+        graph.add(
+            gtsam.PriorFactorPose3(X(oldest), gtsam.Pose3(self.poses[oldest]), self.prior_noise)
+        )
         for k in self.order:
             values.insert(X(k), gtsam.Pose3(self.poses[k]))
         for j, p in self.landmarks.items():
@@ -165,13 +170,22 @@ class PoseGraph:
         for k in self.order:
             rec = self.records[k]
             if rec.prev is not None and rec.T_prev_curr is not None and rec.prev in self.records:
-                graph.add(gtsam.BetweenFactorPose3(X(rec.prev), X(k), gtsam.Pose3(rec.T_prev_curr),
-                                                   self.odom_noise))
+                graph.add(
+                    gtsam.BetweenFactorPose3(
+                        X(rec.prev), X(k), gtsam.Pose3(rec.T_prev_curr), self.odom_noise
+                    )
+                )
             o = rec.obs
             for j, ul, ur, v in zip(o.landmark_ids, o.u_left, o.u_right, o.v, strict=True):
-                graph.add(gtsam.GenericStereoFactor3D(
-                    gtsam.StereoPoint2(float(ul), float(ur), float(v)), self.stereo_noise,
-                    X(k), L(int(j)), self.K))
+                graph.add(
+                    gtsam.GenericStereoFactor3D(
+                        gtsam.StereoPoint2(float(ul), float(ur), float(v)),
+                        self.stereo_noise,
+                        X(k),
+                        L(int(j)),
+                        self.K,
+                    )
+                )
         return graph, values
 
     def marginal_covariance(self, kf_id: int) -> F64 | None:

@@ -1,8 +1,9 @@
-"""Feature tracking: detection, KLT, stereo matching, PnP and the keyframe decision (pure functions),
-plus the LocalMap that holds landmark positions and the current tracks.
+"""Feature tracking: detection, KLT, stereo matching, PnP, the keyframe decision (pure functions),
+and the LocalMap that holds landmark positions and the current tracks.
 
-All pixel coordinates here are in the tracking image (the rectified left image for stereo, the raw image
-for RGB-D); K is that image's undistorted pinhole matrix. World = the first frame's camera frame.
+All pixel coordinates here are in the tracking image (the rectified left image for stereo, the raw
+image for RGB-D); K is that image's undistorted pinhole matrix. World = the first frame's camera
+frame.
 """
 
 from __future__ import annotations
@@ -56,10 +57,14 @@ def detect_features(
 
 
 def track_klt(
-    prev: np.ndarray, curr: np.ndarray, pts: F32, cfg: TrackingConfig, guess: F32 | None = None,
+    prev: np.ndarray,
+    curr: np.ndarray,
+    pts: F32,
+    cfg: TrackingConfig,
+    guess: F32 | None = None,
     window: int | None = None,
 ) -> tuple[F32, npt.NDArray[np.bool_]]:
-    """Track points from the grey image prev to curr with pyramidal KLT and a forward-backward check.
+    """Track points from grey image prev to curr: pyramidal KLT, forward-backward check.
 
     Returns:
         (Nx2 tracked positions, N bool ok).
@@ -79,7 +84,13 @@ def track_klt(
         prev, curr, p0, p1, winSize=win, maxLevel=cfg.klt_levels, criteria=crit, flags=flags
     )
     pb, stb, _ = cv2.calcOpticalFlowPyrLK(
-        curr, prev, p1, p0.copy(), winSize=win, maxLevel=1, criteria=crit,
+        curr,
+        prev,
+        p1,
+        p0.copy(),
+        winSize=win,
+        maxLevel=1,
+        criteria=crit,
         flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
     )
     fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
@@ -121,8 +132,9 @@ def coarse_disparity_at(
     ls = cv2.resize(left, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
     rs = cv2.resize(right, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
     nd = max(16, int(np.ceil(max_disparity / scale / 16)) * 16)
-    sgbm = cv2.StereoSGBM_create(0, nd, 5, P1=8 * 25, P2=32 * 25, uniquenessRatio=5,
-                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    sgbm = cv2.StereoSGBM_create(
+        0, nd, 5, P1=8 * 25, P2=32 * 25, uniquenessRatio=5, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY
+    )
     d = sgbm.compute(ls, rs).astype(np.float32) / 16.0
     d[d <= 0] = np.nan
     ij = np.clip((pts / scale).astype(int), 0, [ls.shape[1] - 1, ls.shape[0] - 1])
@@ -132,7 +144,7 @@ def coarse_disparity_at(
 def solve_pnp(
     points_world: F64, uv: F32, K: F64, T_world_cam_guess: F64, cfg: TrackingConfig
 ) -> tuple[F64 | None, npt.NDArray[np.bool_]]:
-    """Camera pose from 3-D/2-D matches: RANSAC PnP seeded by a guess, then LM refinement on inliers.
+    """Camera pose from 3-D/2-D matches: RANSAC PnP seeded by a guess, LM refinement on inliers.
 
     Returns:
         (T_world_cam or None when fewer than pnp_min_inliers inliers, N bool inlier mask).
@@ -147,8 +159,17 @@ def solve_pnp(
     obj = points_world.reshape(-1, 1, 3).astype(np.float64)
     img = uv.reshape(-1, 1, 2).astype(np.float64)
     ok, rvec, tvec, idx = cv2.solvePnPRansac(
-        obj, img, K, None, rvec=rvec, tvec=tvec, useExtrinsicGuess=True, iterationsCount=100,
-        reprojectionError=cfg.pnp_reprojection_px, confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE,
+        obj,
+        img,
+        K,
+        None,
+        rvec=rvec,
+        tvec=tvec,
+        useExtrinsicGuess=True,
+        iterationsCount=100,
+        reprojectionError=cfg.pnp_reprojection_px,
+        confidence=0.999,
+        flags=cv2.SOLVEPNP_ITERATIVE,
     )
     if not ok or idx is None or len(idx) < cfg.pnp_min_inliers:
         return None, inl
@@ -173,7 +194,11 @@ def rotation_angle_deg(R: F64) -> float:
 
 
 def need_keyframe(
-    T_kf_cam: F64, n_tracked: int, n_at_keyframe: int, frames_since: int, cfg: KeyframeConfig,
+    T_kf_cam: F64,
+    n_tracked: int,
+    n_at_keyframe: int,
+    frames_since: int,
+    cfg: KeyframeConfig,
     scene_depth: float = 0.05,
 ) -> bool:
     """Keyframe decision by overlap (tracked landmark ratio), parallax (motion) and interval.
@@ -195,7 +220,7 @@ def need_keyframe(
 
 @dataclass
 class LocalMap:
-    """Landmarks (id -> world position, metres) and the features currently tracked in the last image."""
+    """Landmarks (id -> world position, metres) and the features tracked in the last image."""
 
     positions: dict[int, np.ndarray]
     track_uv: F32
@@ -231,9 +256,7 @@ class LocalMap:
             del self.positions[k]
 
 
-def predicted_disparity(
-    points_world: F64, T_world_cam: F64, focal: float, baseline: float
-) -> F32:
+def predicted_disparity(points_world: F64, T_world_cam: F64, focal: float, baseline: float) -> F32:
     """Disparity (px) each world point would have in the rectified pair at the given pose."""
     z = transform_points(pose_inverse(T_world_cam), points_world)[:, 2]
     with np.errstate(divide="ignore"):

@@ -13,8 +13,12 @@ import typer
 
 from engine.errors import EndofuseError, InputError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="endofuse: streaming SLAM and texture fusion for close-range video.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="endofuse: streaming SLAM and texture fusion for close-range video.",
+)
 eval_app = typer.Typer(no_args_is_help=True, help="Evaluate trajectories and disparities.")
 app.add_typer(eval_app, name="eval")
 log = logging.getLogger("endofuse")
@@ -27,22 +31,37 @@ def _fail(e: EndofuseError) -> None:
 
 @app.command()
 def run(
-    source: Annotated[str | None, typer.Argument(
-        help="video, image folder, dataset folder, recording folder, device index or stream URL; "
-             "default: the embedded recording")] = None,
+    source: Annotated[
+        str | None,
+        typer.Argument(
+            help="video, image folder, dataset folder, recording folder, device index or stream "
+            "URL; default: the embedded recording"
+        ),
+    ] = None,
     right: Annotated[Path | None, typer.Option(help="right video/folder for stereo")] = None,
-    layout: Annotated[str | None, typer.Option(
-        help="one video holding both views: side-by-side or top-bottom")] = None,
-    mode: Annotated[str | None, typer.Option(help="stereo, rgbd or mono (default: the source's)")] = None,
-    calib: Annotated[Path | None, typer.Option(help="calibration file (overrides the source's)")] = None,
+    layout: Annotated[
+        str | None, typer.Option(help="one video holding both views: side-by-side or top-bottom")
+    ] = None,
+    mode: Annotated[
+        str | None, typer.Option(help="stereo, rgbd or mono (default: the source's)")
+    ] = None,
+    calib: Annotated[
+        Path | None, typer.Option(help="calibration file (overrides the source's)")
+    ] = None,
     mask: Annotated[Path | None, typer.Option(help="valid-region mask PNG (255 = valid)")] = None,
-    fps: Annotated[float | None, typer.Option(help="frame rate for sources without timestamps")] = None,
+    fps: Annotated[
+        float | None, typer.Option(help="frame rate for sources without timestamps")
+    ] = None,
     out: Annotated[Path, typer.Option(help="run directory")] = Path("out/run"),
-    rerun: Annotated[Path | None, typer.Option("--rerun", help="save a Rerun recording (.rrd)")] = None,
+    rerun: Annotated[
+        Path | None, typer.Option("--rerun", help="save a Rerun recording (.rrd)")
+    ] = None,
     spawn: Annotated[bool, typer.Option(help="open a Rerun viewer")] = False,
     serve: Annotated[bool, typer.Option(help="serve the Rerun web viewer")] = False,
     max_frames: Annotated[int | None, typer.Option(help="stop after N frames")] = None,
-    config: Annotated[Path | None, typer.Option(help="TOML config (missing keys: defaults)")] = None,
+    config: Annotated[
+        Path | None, typer.Option(help="TOML config (missing keys: defaults)")
+    ] = None,
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
 ) -> None:
     """Track, build keyframes, compute dense depth and fuse a mesh; write the run directory."""
@@ -56,8 +75,9 @@ def run(
     try:
         if mode == "mono":
             raise InputError("--mode mono is not available yet: the monocular issue adds it")
-        src = open_source(source, right=right, layout=layout, mode=mode, calib=calib, fps=fps,
-                          mask=mask)
+        src = open_source(
+            source, right=right, layout=layout, mode=mode, calib=calib, fps=fps, mask=mask
+        )
         cfg = Config.load(config, mode or src.mode)
         if cfg.run.mode == "mono":
             raise InputError("this source is monocular; --mode mono is not available yet")
@@ -67,16 +87,28 @@ def run(
         out.mkdir(parents=True, exist_ok=True)
         save_calibration(src.calibration, out / "calibration.yaml")
         sink = open_sink(rerun, spawn=spawn, serve=serve)
-        runner = Runner(engine, src, out, cfg, sink=sink, max_frames=max_frames or cfg.run.max_frames,
-                        progress=progress, source_name=str(source or "default recording"))
+        runner = Runner(
+            engine,
+            src,
+            out,
+            cfg,
+            sink=sink,
+            max_frames=max_frames or cfg.run.max_frames,
+            progress=progress,
+            source_name=str(source or "default recording"),
+        )
         s = runner.run()
     except EndofuseError as e:
         _fail(e)
     fps_ = s.frames / s.wall_s if s.wall_s else 0
-    typer.echo(f"{s.status}: {s.frames} frames, {s.keyframes} keyframes, {s.tracking_losses} "
-               f"tracking losses, {s.dropped_frames} dropped, {fps_:.1f} fps -> {out}")
+    typer.echo(
+        f"{s.status}: {s.frames} frames, {s.keyframes} keyframes, {s.tracking_losses} "
+        f"tracking losses, {s.dropped_frames} dropped, {fps_:.1f} fps -> {out}"
+    )
     if serve and s.status == "complete":
-        typer.echo(f"serving the Rerun web viewer at {getattr(sink, 'web_url', '?')}; Ctrl-C to stop")
+        typer.echo(
+            f"serving the Rerun web viewer at {getattr(sink, 'web_url', '?')}; Ctrl-C to stop"
+        )
         try:
             threading.Event().wait()
         except KeyboardInterrupt:
@@ -90,7 +122,9 @@ def stereo(
     left: Annotated[Path, typer.Argument(help="left image")],
     right: Annotated[Path, typer.Argument(help="right image")],
     out: Annotated[Path, typer.Option(help="output folder")],
-    calib: Annotated[Path | None, typer.Option(help="stereo calibration; none: pair is rectified")] = None,
+    calib: Annotated[
+        Path | None, typer.Option(help="stereo calibration; none: pair is rectified")
+    ] = None,
     max_disparity: Annotated[int, typer.Option(help="disparity search range (px)")] = 128,
     config: Annotated[Path | None, typer.Option(help="TOML config")] = None,
 ) -> None:
@@ -98,8 +132,9 @@ def stereo(
     from frontends.stereo_cmd import run_stereo
 
     try:
-        written = run_stereo(left, right, out, calib=calib, max_disparity=max_disparity,
-                             config=config)
+        written = run_stereo(
+            left, right, out, calib=calib, max_disparity=max_disparity, config=config
+        )
     except EndofuseError as e:
         _fail(e)
     for p in written:
@@ -132,11 +167,15 @@ def eval_traj(
     write_text(dest, json.dumps(res, indent=2))
     a = res["ate"]
     rpe = res["rpe"] or {}
-    line = (f"ATE RMSE {a['rmse'] * 1e3:.3f} mm ({res['ate_percent'] or float('nan'):.3f} % of a "
-            f"{res['path_length_ref_m']:.3f} m path) over {res['n_matched']} poses, align {align}")
+    line = (
+        f"ATE RMSE {a['rmse'] * 1e3:.3f} mm ({res['ate_percent'] or float('nan'):.3f} % of a "
+        f"{res['path_length_ref_m']:.3f} m path) over {res['n_matched']} poses, align {align}"
+    )
     if rpe:
-        line += (f"; RPE trans RMSE {rpe['trans']['rmse'] * 1e3:.3f} mm, "
-                 f"rot RMSE {rpe['rot_deg']['rmse']:.3f} deg")
+        line += (
+            f"; RPE trans RMSE {rpe['trans']['rmse'] * 1e3:.3f} mm, "
+            f"rot RMSE {rpe['rot_deg']['rmse']:.3f} deg"
+        )
     typer.echo(f"{line} -> {dest}")
 
 
@@ -157,14 +196,21 @@ def eval_disparity(
         _fail(e)
     dest = out or est.with_suffix(".eval.json")
     write_text(dest, json.dumps(res, indent=2))
-    typer.echo(" ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
-                        for k, v in res.items() if not isinstance(v, dict | str)) + f" -> {dest}")
+    typer.echo(
+        " ".join(
+            f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+            for k, v in res.items()
+            if not isinstance(v, dict | str)
+        )
+        + f" -> {dest}"
+    )
 
 
 def main() -> None:
     """Console-script entry point."""
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s",
-                        stream=sys.stderr)
+    logging.basicConfig(
+        level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
+    )
     app()
 
 

@@ -6,14 +6,13 @@ whose sign gives the byte order (negative = little-endian). Rows are stored bott
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
 from engine.errors import InputError
+from frontends.atomic import atomic_open
 
 
 def _read_token(f) -> bytes:
@@ -78,11 +77,5 @@ def write_pfm(path: str | Path, array: npt.ArrayLike) -> None:
     h, w = a.shape[:2]
     header = magic + b"\n" + f"{w} {h}\n-1.0\n".encode()
     body = np.ascontiguousarray(np.flipud(a)).astype("<f4").tobytes()
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(header + body)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(p, "wb") as f:
+        f.write(header + body)

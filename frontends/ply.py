@@ -1,4 +1,4 @@
-"""PLY writing (binary little-endian) with the unit stated in a comment; reading via open3d/trimesh."""
+"""PLY writing (binary little-endian) with the unit in a comment; read back with open3d/trimesh."""
 
 from __future__ import annotations
 

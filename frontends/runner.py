@@ -1,6 +1,6 @@
 """The driver: iterates a source through Engine.step, times the stages, reports to sinks, writes
-checkpoints and the run directory. (DESIGN puts Runner in engine/pipeline.py; it lives here because it
-does file I/O, which engine/ never does.)
+checkpoints and the run directory. (DESIGN puts Runner in engine/pipeline.py; it lives here because
+it does file I/O, which engine/ never does.)
 
 Run directory (all lengths in metres, poses world-from-camera, world = the first frame's camera):
   trajectory.tum   every frame            keyframes.tum   keyframes (latest estimates)
@@ -61,19 +61,32 @@ class RunSummary:
         stages = {}
         for name, v in self.stage_ms.items():
             a = np.asarray(v, dtype=np.float64)
-            stages[name] = {"mean_ms": round(float(a.mean()), 3),
-                            "p95_ms": round(float(np.percentile(a, 95)), 3), "count": len(a)}
+            stages[name] = {
+                "mean_ms": round(float(a.mean()), 3),
+                "p95_ms": round(float(np.percentile(a, 95)), 3),
+                "count": len(a),
+            }
         return {
-            "source": source, "mode": mode, "status": self.status, "error": self.error,
-            "frames": self.frames, "keyframes": self.keyframes,
-            "dropped_frames": self.dropped_frames, "tracking_losses": self.tracking_losses,
+            "source": source,
+            "mode": mode,
+            "status": self.status,
+            "error": self.error,
+            "frames": self.frames,
+            "keyframes": self.keyframes,
+            "dropped_frames": self.dropped_frames,
+            "tracking_losses": self.tracking_losses,
             "wall_s": round(self.wall_s, 3),
             "fps": round(self.frames / self.wall_s, 2) if self.wall_s > 0 else 0.0,
-            "stages": stages, "peak_rss_mb": round(peak_rss_mb(), 1),
+            "stages": stages,
+            "peak_rss_mb": round(peak_rss_mb(), 1),
             "rss_mb_at_frame": self.rss_mb_at,
             "mesh": {"vertices": self.mesh_vertices, "triangles": self.mesh_triangles},
-            "units": {"length": "m", "time": "s", "poses": "T_world_cam (world = first camera)",
-                      "timings": "ms"},
+            "units": {
+                "length": "m",
+                "time": "s",
+                "poses": "T_world_cam (world = first camera)",
+                "timings": "ms",
+            },
         }
 
 
@@ -87,9 +100,18 @@ class Runner:
         save_keyframes: write keyframe images (for `endofuse texture`).
     """
 
-    def __init__(self, engine: Engine, source: FrameSource, out_dir: Path, cfg: Config,
-                 sink: Sink | None = None, max_frames: int | None = None, progress: bool = True,
-                 save_keyframes: bool = True, source_name: str = ""):
+    def __init__(
+        self,
+        engine: Engine,
+        source: FrameSource,
+        out_dir: Path,
+        cfg: Config,
+        sink: Sink | None = None,
+        max_frames: int | None = None,
+        progress: bool = True,
+        save_keyframes: bool = True,
+        source_name: str = "",
+    ):
         self.engine = engine
         self.source = source
         self.out = Path(out_dir)
@@ -125,8 +147,11 @@ class Runner:
                 self._one(frame)
                 bar.update(1)
                 if s.frames % 25 == 0:
-                    bar.set_postfix(kf=s.keyframes, lost=s.tracking_losses,
-                                    fps=f"{s.frames / (time.perf_counter() - t_start):.1f}")
+                    bar.set_postfix(
+                        kf=s.keyframes,
+                        lost=s.tracking_losses,
+                        fps=f"{s.frames / (time.perf_counter() - t_start):.1f}",
+                    )
             s.status = "complete"
         except KeyboardInterrupt:
             s.status = "interrupted"
@@ -157,15 +182,18 @@ class Runner:
         if r.keyframe is not None:
             s.keyframes += 1
             if self.save_keyframes:
-                cv2.imwrite(str(self.out / "keyframes" / f"kf_{r.keyframe.id:06d}.png"),
-                            r.keyframe.image)
+                cv2.imwrite(
+                    str(self.out / "keyframes" / f"kf_{r.keyframe.id:06d}.png"), r.keyframe.image
+                )
             self.sink.on_keyframe(r.keyframe, r.keyframe_poses or {})
             pts = self.engine.map.world_points(np.array(sorted(self.engine.map.positions)))
             self.sink.on_map(pts, None)
             if s.keyframes % self.cfg.run.checkpoint_every_keyframes == 0:
                 self._write_trajectories()
-                write_text(self.out / "run.json", json.dumps(
-                    s.to_json(self.engine.mode, self.source_name), indent=2))
+                write_text(
+                    self.out / "run.json",
+                    json.dumps(s.to_json(self.engine.mode, self.source_name), indent=2),
+                )
         if r.depth is not None and r.depth_keyframe is not None:
             self.sink.on_depth(r.depth_keyframe, r.depth)
         if s.frames % 1500 == 0:
@@ -183,8 +211,10 @@ class Runner:
         s = self.summary
         self._write_trajectories()
         if self.save_keyframes and self.engine.kf_times:
-            write_text(self.out / "keyframes" / "cameras.json",
-                       json.dumps(self.engine.keyframe_cameras(), indent=1))
+            write_text(
+                self.out / "keyframes" / "cameras.json",
+                json.dumps(self.engine.keyframe_cameras(), indent=1),
+            )
         try:
             self.engine.finish()
             for k, v in self.engine.backend.ms.items():
@@ -192,15 +222,26 @@ class Runner:
             V, F, C = self.engine.extract_mesh()
             s.mesh_vertices, s.mesh_triangles = len(V), len(F)
             if len(V):
-                write_ply(self.out / "mesh.ply", V, F, C,
-                          comments=("unit metres", "endofuse TSDF mesh, world = first camera"))
+                write_ply(
+                    self.out / "mesh.ply",
+                    V,
+                    F,
+                    C,
+                    comments=("unit metres", "endofuse TSDF mesh, world = first camera"),
+                )
                 self.sink.on_mesh(V, F, C)
             P, PC = self.engine.extract_points()
             if len(P):
-                write_ply(self.out / "points.ply", P, colors=PC,
-                          comments=("unit metres", "endofuse fused TSDF surface points, world"))
+                write_ply(
+                    self.out / "points.ply",
+                    P,
+                    colors=PC,
+                    comments=("unit metres", "endofuse fused TSDF surface points, world"),
+                )
         except Exception as e:  # a failed mesh must not lose the trajectories already written
             log.error("mesh extraction failed: %s", e)
             s.error = (s.error or "") + f" mesh extraction failed: {e}"
-        write_text(self.out / "run.json", json.dumps(
-            s.to_json(self.engine.mode, self.source_name), indent=2))
+        write_text(
+            self.out / "run.json",
+            json.dumps(s.to_json(self.engine.mode, self.source_name), indent=2),
+        )

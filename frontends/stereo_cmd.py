@@ -28,8 +28,14 @@ def read_image(path: Path) -> np.ndarray:
     return img
 
 
-def run_stereo(left: Path, right: Path, out: Path, calib: Path | None = None,
-               max_disparity: int = 128, config: Path | None = None) -> list[Path]:
+def run_stereo(
+    left: Path,
+    right: Path,
+    out: Path,
+    calib: Path | None = None,
+    max_disparity: int = 128,
+    config: Path | None = None,
+) -> list[Path]:
     """Dense stereo on one pair.
 
     Writes disparity.pfm (left view, px, rectified frame, NaN unknown); with a calibration also
@@ -44,8 +50,9 @@ def run_stereo(left: Path, right: Path, out: Path, calib: Path | None = None,
     cfg.depth.max_disparity = int(np.ceil(max_disparity / 16) * 16)
     L, R = read_image(left), read_image(right)
     if L.shape != R.shape:
-        raise InputError(f"left is {L.shape[1]}x{L.shape[0]} but right is {R.shape[1]}x{R.shape[0]}",
-                         path=right)
+        raise InputError(
+            f"left is {L.shape[1]}x{L.shape[0]} but right is {R.shape[1]}x{R.shape[0]}", path=right
+        )
     matcher = make_stereo_matcher(cfg.depth)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -74,8 +81,12 @@ def run_stereo(left: Path, right: Path, out: Path, calib: Path | None = None,
     y = (v[ok] - rect.K[1, 2]) / rect.K[1, 1] * z
     P = np.stack([x, y, z], 1) @ dm.R_cam_depth.T
     colors = cv2.cvtColor(Lr, cv2.COLOR_BGR2RGB)[ok]
-    write_ply(out / "points.ply", P, colors=colors,
-              comments=("unit metres", "frame: unrectified left camera (OpenCV x right, y down, z fwd)"))
+    write_ply(
+        out / "points.ply",
+        P,
+        colors=colors,
+        comments=("unit metres", "frame: unrectified left camera (OpenCV x right, y down, z fwd)"),
+    )
     written.append(out / "points.ply")
     return written
 
@@ -103,7 +114,7 @@ def evaluate_disparity_files(est: Path, gt: Path, scale: float = 1.0) -> dict:
     e = read_disparity(est)
     g = read_disparity(gt, scale)
     if e.shape != g.shape:
-        raise InputError(f"estimate is {e.shape[1]}x{e.shape[0]}, GT is {g.shape[1]}x{g.shape[0]}",
-                         path=est)
-    return {"estimate": str(est), "reference": str(gt), "scale": scale,
-            **disparity_metrics(e, g)}
+        raise InputError(
+            f"estimate is {e.shape[1]}x{e.shape[0]}, GT is {g.shape[1]}x{g.shape[0]}", path=est
+        )
+    return {"estimate": str(est), "reference": str(gt), "scale": scale, **disparity_metrics(e, g)}

@@ -15,7 +15,6 @@ from __future__ import annotations
 import logging
 import os
 import re
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from engine.errors import InputError
 from engine.types import F64
+from frontends.atomic import atomic_open
 
 logger = logging.getLogger(__name__)
 
@@ -211,15 +211,8 @@ def write_tum(
     for ti, xyz, qi in zip(t, P[:, :3, 3], q, strict=True):
         values = [ti, *xyz, *qi]
         lines.append(" ".join(repr(float(v)) for v in values) + "\n")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.writelines(lines)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "w") as f:
+        f.writelines(lines)
     return path
 
 

@@ -16,66 +16,9 @@ import numpy as np
 from engine.errors import FrameError, InputError
 from engine.types import CameraModel, Frame, StereoRig
 from frontends.sources.folder import list_images, natural_key, read_image
+from frontends.trajectory_io import poses_from_tq, read_tum
 
 log = logging.getLogger(__name__)
-
-
-def quat_to_matrix(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (Hamilton convention, normalised first).
-
-    Args:
-        qx, qy, qz, qw: quaternion components.
-
-    Returns:
-        3x3 float64 rotation.
-    """
-    q = np.array([qw, qx, qy, qz], dtype=np.float64)
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def poses_from_tq(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
-    """4x4 poses from translations and xyzw quaternions.
-
-    Args:
-        t: (N, 3) translations.
-        q_xyzw: (N, 4) quaternions, x y z w.
-
-    Returns:
-        (N, 4, 4) float64 poses.
-    """
-    T = np.tile(np.eye(4), (len(t), 1, 1))
-    for i, (ti, qi) in enumerate(zip(t, q_xyzw, strict=True)):
-        T[i, :3, :3] = quat_to_matrix(*qi)
-        T[i, :3, 3] = ti
-    return T
-
-
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a TUM trajectory file: "timestamp tx ty tz qx qy qz qw" per line, '#' comments.
-
-    Args:
-        path: the file.
-
-    Returns:
-        (timestamps (N,) s, poses (N, 4, 4)) as stored (TUM: world-from-camera).
-    """
-    path = Path(path)
-    try:
-        data = np.loadtxt(path, comments="#", dtype=np.float64, ndmin=2)
-    except ValueError as e:
-        raise InputError(f"malformed TUM trajectory: {e}", path=path) from e
-    if data.shape[1] != 8:
-        raise InputError(
-            f"expected 8 columns 'timestamp tx ty tz qx qy qz qw', got {data.shape[1]}", path=path
-        )
-    return data[:, 0], poses_from_tq(data[:, 1:4], data[:, 4:8])
 
 
 def _load_calibration(path: Path) -> StereoRig | CameraModel:

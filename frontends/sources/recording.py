@@ -18,9 +18,9 @@ import numpy as np
 
 from engine.errors import FrameError, InputError
 from engine.types import CameraModel, Frame, StereoRig
-from frontends.sources.datasets import read_tum
 from frontends.sources.folder import ImageFolderSource, StereoFolderSource
 from frontends.sources.video import MonoVideoSource, StereoVideoSource
+from frontends.trajectory_io import read_tum
 
 log = logging.getLogger(__name__)
 

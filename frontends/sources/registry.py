@@ -252,25 +252,11 @@ def open_source(
             check_image_size(src.calibration, size[0], size[1], path=calib_path)
     # Mask: one grey image of the frame size.
     if mask is not None:
-        src.mask = _load_mask(Path(mask), _first_frame_size(src))
+        from frontends.calib_io import load_mask
+
+        w, h = _first_frame_size(src)
+        src.mask = load_mask(mask, w, h)
     log.info(
         "opened %s as %s (%s, %d frames)", source or DEFAULT_RECORDING, name, src.mode, len(src)
     )
     return src
-
-
-def _load_mask(path: Path, size: tuple[int, int] | None) -> np.ndarray:
-    """A uint8 valid-region mask (nonzero = valid) that must match the frame size."""
-    import cv2
-
-    if not path.is_file():
-        raise InputError("mask image not found", path=path)
-    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if m is None:
-        raise InputError("cannot decode mask image", path=path)
-    if size is not None and (m.shape[1], m.shape[0]) != tuple(size):
-        raise InputError(
-            f"mask is {m.shape[1]}x{m.shape[0]}, expected the frame size {size[0]}x{size[1]}",
-            path=path,
-        )
-    return m

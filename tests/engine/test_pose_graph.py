@@ -1,4 +1,4 @@
-"""The sliding-window bundle adjustment on a synthetic stereo scene with known poses and landmarks."""
+"""The sliding-window bundle adjustment on a synthetic stereo scene with known poses/landmarks."""
 
 from __future__ import annotations
 
@@ -44,8 +44,11 @@ def test_window_recovers_poses_from_perturbed_guesses():
         guess = T.copy()
         if k:
             guess[:3, 3] += rng.normal(0, 0.001, 3)  # 1 mm perturbation of the tracking guess
-        new = {int(j): pts[j] + rng.normal(0, 0.0005, 3) for j in obs.landmark_ids
-               if int(j) not in pg.landmarks}
+        new = {
+            int(j): pts[j] + rng.normal(0, 0.0005, 3)
+            for j in obs.landmark_ids
+            if int(j) not in pg.landmarks
+        }
         poses, _ = pg.add_keyframe(k, guess, obs, new)
         sizes.append(len(pg.window))
         guess_err.append(np.linalg.norm(guess[:3, 3] - T[:3, 3]))
@@ -67,7 +70,8 @@ def test_landmarks_behind_the_camera_are_skipped():
     pg = PoseGraph(PoseGraphConfig(), FX, FY, CX, CY, B)
     obs = _observe(np.eye(4), pts, rng, 0.2)
     pg.add_keyframe(0, np.eye(4), obs, {int(j): pts[j] for j in obs.landmark_ids})
-    # A second keyframe turned around: the old landmarks are behind it and must not break the optimisation.
+    # A second keyframe turned around: the old landmarks are behind it and must not break the
+    # optimisation.
     T = np.eye(4)
     T[:3, :3] = np.diag([-1.0, 1.0, -1.0])
     bad = StereoObservation(obs.landmark_ids[:50], obs.u_left[:50], obs.u_right[:50], obs.v[:50])

@@ -5,9 +5,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from engine import tracking as trk
 from engine.camera import pose_inverse, project, transform_points
 from engine.config import KeyframeConfig, TrackingConfig
-from engine import tracking as trk
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 
@@ -21,8 +21,9 @@ def _texture(seed: int = 0, shape=(480, 640)) -> np.ndarray:
 
 def _shift(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
     M = np.float32([[1, 0, dx], [0, 1, dy]])
-    return cv2.warpAffine(img, M, (img.shape[1], img.shape[0]), flags=cv2.INTER_CUBIC,
-                          borderMode=cv2.BORDER_REFLECT)
+    return cv2.warpAffine(
+        img, M, (img.shape[1], img.shape[0]), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
+    )
 
 
 def test_klt_recovers_a_known_shift():
@@ -88,8 +89,9 @@ def test_pnp_refuses_too_few_points():
 
 
 def test_keyframe_decision():
-    cfg = KeyframeConfig(min_tracked_ratio=0.6, max_translation_m=0.004, max_rotation_deg=5,
-                         max_interval_frames=15)
+    cfg = KeyframeConfig(
+        min_tracked_ratio=0.6, max_translation_m=0.004, max_rotation_deg=5, max_interval_frames=15
+    )
     still = np.eye(4)
     assert trk.need_keyframe(still, 0, 0, 1, cfg)  # no keyframe yet
     assert not trk.need_keyframe(still, 90, 100, 3, cfg)

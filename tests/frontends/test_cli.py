@@ -22,8 +22,13 @@ N = 40
 
 
 def _cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    p = subprocess.run([sys.executable, "-m", "frontends.cli", *args], cwd=ROOT,
-                       capture_output=True, text=True, timeout=600)
+    p = subprocess.run(
+        [sys.executable, "-m", "frontends.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     if check and p.returncode != 0:
         raise AssertionError(f"endofuse {' '.join(args)} failed:\n{p.stdout}\n{p.stderr}")
     return p
@@ -32,8 +37,9 @@ def _cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:
     # A short cut of the default scene (other seed), rendered with its ground truth.
-    return render_recording(tmp_path_factory.mktemp("rec") / "rec", seed=3, n_frames=N,
-                            depth_every=20)
+    return render_recording(
+        tmp_path_factory.mktemp("rec") / "rec", seed=3, n_frames=N, depth_every=20
+    )
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +50,17 @@ def run_dir(recording: Path, tmp_path_factory) -> Path:
 
 
 def test_run_writes_every_output(run_dir: Path, recording: Path):
-    for name in ("trajectory.tum", "keyframes.tum", "mesh.ply", "points.ply", "run.json",
-                 "config.toml", "calibration.yaml", "run.rrd", "keyframes/cameras.json"):
+    for name in (
+        "trajectory.tum",
+        "keyframes.tum",
+        "mesh.ply",
+        "points.ply",
+        "run.json",
+        "config.toml",
+        "calibration.yaml",
+        "run.rrd",
+        "keyframes/cameras.json",
+    ):
         assert (run_dir / name).is_file(), name
     run = json.loads((run_dir / "run.json").read_text())
     assert run["status"] == "complete" and run["frames"] == N
@@ -104,8 +119,13 @@ def test_rrd_loads_back_with_the_rerun_sdk(run_dir: Path):
         table = chunk.to_record_batch().to_pydict()
         if chunk.entity_path == "/world/camera" and "frame" in table:
             frames.update(table["frame"])
-    for e in ("/world/camera", "/world/camera/image", "/world/map", "/world/mesh",
-              "/world/keyframes"):
+    for e in (
+        "/world/camera",
+        "/world/camera/image",
+        "/world/map",
+        "/world/mesh",
+        "/world/keyframes",
+    ):
         assert e in entities, (e, sorted(entities))
     assert len(frames) == N
 
@@ -153,8 +173,15 @@ def test_stereo_command_and_disparity_eval(tmp_path: Path, recording: Path):
     cv2.imwrite(str(tmp_path / "l.png"), left)
     cv2.imwrite(str(tmp_path / "r.png"), right)
     out = tmp_path / "st"
-    _cli("stereo", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--calib",
-         str(recording / "calib.yaml"), "--out", str(out))
+    _cli(
+        "stereo",
+        str(tmp_path / "l.png"),
+        str(tmp_path / "r.png"),
+        "--calib",
+        str(recording / "calib.yaml"),
+        "--out",
+        str(out),
+    )
     depth = np.load(out / "depth.npy")
     assert depth.shape == (480, 640) and np.isfinite(depth).mean() > 0.5
     pcd = o3d.io.read_point_cloud(str(out / "points.ply"))
@@ -180,9 +207,13 @@ def test_ctrl_c_keeps_the_outputs_so_far(tmp_path: Path):
     import time
 
     out = tmp_path / "int"
-    p = subprocess.Popen([sys.executable, "-m", "frontends.cli", "run", "--out", str(out),
-                          "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "frontends.cli", "run", "--out", str(out), "--no-progress"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     # Wait until the run has written its first checkpoint-independent files, then press Ctrl-C.
     deadline = time.monotonic() + 120
     while not (out / "config.toml").exists() and time.monotonic() < deadline:
