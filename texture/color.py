@@ -1,0 +1,464 @@
+"""Global colour correction across keyframe images and seam levelling along region borders.
+
+correct_colors: the light moves with the scope (1/r^2 fall-off, vignetting, incidence angle), so
+the same surface point has a different brightness in every image. Per surface sample, the
+colours of its nearby samples (k nearest on the surface) are averaged in every image that sees
+it; the reference colour of the sample is the geometric mean over those images; the gain of an
+image at the sample is reference / image colour. The sparse gains of an image are spread over the
+whole image by normalized Gaussian convolution in log space, holes are filled from the nearest
+known value (cv2.distanceTransformWithLabels) and the field is smoothed again. Two parametrisations:
+"rgb" (one gain per BGR channel) and "hsv" (a gain on value and one on saturation, hue kept).
+
+level_seams: after the gains, adjacent regions nearly agree; the remaining jumps are levelled the
+way of Waechter et al. 2014 (global part): one additive BGR offset per (vertex, label) pair,
+least squares so that at every seam vertex the offset colours of all labels meeting there agree,
+while offsets vary smoothly along each region's edges. The baker interpolates them over faces.
+
+Conventions: see texture/README.md (BGR float colours 0..255, pixel centres at integers).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Protocol
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
+
+from engine.errors import InputError
+
+log = logging.getLogger(__name__)
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+MODES = ("rgb", "hsv")
+
+
+class _Views(Protocol):
+    images: list[np.ndarray]
+    K: np.ndarray
+    T_world_image: list[np.ndarray]
+    width: int
+    height: int
+
+
+class _Samples(Protocol):
+    points: np.ndarray
+    uv: np.ndarray
+    visible: np.ndarray
+    score: np.ndarray
+
+
+# ----------------------------------------------------------------------------------------------
+# Helpers
+# ----------------------------------------------------------------------------------------------
+
+
+def _bilinear(img: F32, xy: npt.ArrayLike) -> F32:
+    """Bilinear lookup of an HxWxC float32 image at pixel coordinates (n, 2) -> (n, C)."""
+    xy = np.asarray(xy, np.float32).reshape(-1, 1, 2)
+    if len(xy) == 0:
+        return np.zeros((0, img.shape[2]), np.float32)
+    out = cv2.remap(img, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, None, cv2.BORDER_REPLICATE)
+    return out.reshape(len(xy), img.shape[2])
+
+
+def _check_views(views: _Views) -> None:
+    if len(views.images) == 0:
+        raise InputError("colour correction needs at least one view image")
+    for v, img in enumerate(views.images):
+        if img.shape != (views.height, views.width, 3) or img.dtype != np.uint8:
+            raise InputError(
+                f"view {v}: expected a {views.height}x{views.width}x3 uint8 BGR image, "
+                f"got {img.shape} {img.dtype}"
+            )
+
+
+def border_weight(uv: npt.ArrayLike, width: int, height: int, border_frac: float = 0.1) -> F32:
+    """Weight of a projection by its distance to the image border: 0 at the border, 1 from
+    border_frac * min(width, height) pixels inwards (linear in between).
+
+    Args:
+        uv: (..., 2) pixel coordinates (x, y). width, height: image size. border_frac: fade width.
+
+    Returns:
+        (...) float32 weights in [0, 1].
+    """
+    uv = np.asarray(uv, np.float32)
+    d = np.minimum.reduce([uv[..., 0], uv[..., 1], width - 1 - uv[..., 0], height - 1 - uv[..., 1]])
+    return np.clip(d / max(border_frac * min(width, height), 1e-6), 0.0, 1.0).astype(np.float32)
+
+
+def _to_vs(bgr: F32) -> F32:
+    """(n, 3) BGR -> (n, 2) value (max channel) and saturation (1 - min / max)."""
+    mx = bgr.max(axis=1)
+    mn = bgr.min(axis=1)
+    return np.stack([mx, 1.0 - mn / np.maximum(mx, 1e-3)], axis=1).astype(np.float32)
+
+
+def _hsv_gain_image(img: F32, g_v: F32, g_s: F32) -> F32:
+    """Per-channel gains that scale an image's HSV value by g_v and saturation by g_s (hue kept).
+
+    Args:
+        img: HxWx3 float32 BGR. g_v, g_s: HxW gain fields.
+
+    Returns:
+        HxWx3 float32 gains, corrected = img * gains.
+    """
+    mx = img.max(axis=2)
+    mn = img.min(axis=2)
+    s = 1.0 - mn / np.maximum(mx, 1e-3)
+    v_new = g_v * mx
+    mn_new = v_new * (1.0 - np.clip(s * g_s, 0.0, 1.0))
+    # Each channel keeps its relative position between the min and the max channel.
+    rel = (img - mn[..., None]) / np.maximum(mx - mn, 1e-3)[..., None]
+    new = mn_new[..., None] + rel * (v_new - mn_new)[..., None]
+    return (new / np.maximum(img, 0.5)).astype(np.float32)
+
+
+def dense_field(
+    xy: npt.ArrayLike,
+    values: npt.ArrayLike,
+    width: int,
+    height: int,
+    sigma_px: float,
+    scale: int = 4,
+    min_weight: float = 0.05,
+) -> F32:
+    """Spread sparse values over a whole image: first-order normalized Gaussian convolution, nearest
+    fill (cv2.distanceTransformWithLabels) where no value is near, light blur.
+
+    Args:
+        xy: (n, 2) pixel coordinates (x, y) of the values. values: (n, C) values (here log gains).
+        width, height: image size. sigma_px: smoothing scale (full-resolution pixels).
+        scale: work on a grid `scale` times coarser (the field is smooth).
+        min_weight: normalized-convolution weight below which a cell counts as unknown and is
+            filled from the nearest known cell.
+
+    Returns:
+        (height, width, C) float32 field; zeros when there are no values.
+    """
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    values = np.asarray(values, np.float32).reshape(len(xy), -1)
+    C = values.shape[1]
+    if len(xy) == 0:
+        return np.zeros((height, width, C), np.float32)
+    h, w = -(-height // scale), -(-width // scale)
+    # Accumulate the values and their counts on the coarse grid (cell-centre coordinates).
+    gx = (xy[:, 0] + 0.5) / scale - 0.5
+    gy = (xy[:, 1] + 0.5) / scale - 0.5
+    cx = np.clip(np.round(gx), 0, w - 1).astype(np.int64)
+    cy = np.clip(np.round(gy), 0, h - 1).astype(np.int64)
+    cell = cy * w + cx
+    dx, dy = gx - cx, gy - cy  # offsets of the values inside their cells
+
+    def acc(weights: F64) -> F64:
+        return np.bincount(cell, weights, minlength=h * w).reshape(h, w)
+
+    ones = np.ones(len(xy))
+    mom = [acc(ones), acc(dx), acc(dy), acc(dx * dx), acc(dx * dy), acc(dy * dy)]
+    fv = [[acc(values[:, c]), acc(values[:, c] * dx), acc(values[:, c] * dy)] for c in range(C)]
+    # First-order normalized convolution: a weighted local linear fit around every cell, so the
+    # field has no bias where the samples end on one side (footprint edges, image borders).
+    sig = max(sigma_px / scale, 0.5)
+    X, Y = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+
+    def blur(a: F64) -> F64:
+        return cv2.GaussianBlur(a, (0, 0), sig, borderType=cv2.BORDER_CONSTANT)
+
+    # Moments about each cell centre (x - c), from blurs of moments about the sample's cell.
+    def central(m0: F64, mx: F64, my: F64) -> tuple[F64, F64, F64]:
+        b0, bx, by = blur(m0), blur(mx + X * m0), blur(my + Y * m0)
+        return b0, bx - X * b0, by - Y * b0
+
+    S0, Sx, Sy = central(*mom[:3])
+    Sxx = blur(mom[3] + 2 * X * mom[1] + X * X * mom[0]) - 2 * X * (Sx + X * S0) + X * X * S0
+    Syy = blur(mom[5] + 2 * Y * mom[2] + Y * Y * mom[0]) - 2 * Y * (Sy + Y * S0) + Y * Y * S0
+    Sxy = (
+        blur(mom[4] + X * mom[2] + Y * mom[1] + X * Y * mom[0])
+        - X * (Sy + Y * S0) - Y * (Sx + X * S0) - X * Y * S0
+    )  # fmt: skip
+    ridge = 0.05 * sig * sig * S0  # keeps the slope small where the samples are nearly collinear
+    M = np.stack(
+        [np.stack([S0, Sx, Sy], -1), np.stack([Sx, Sxx + ridge, Sxy], -1),
+         np.stack([Sy, Sxy, Syy + ridge], -1)], -2,
+    )  # fmt: skip
+    known = S0 > min_weight * S0.max()
+    field = np.zeros((h, w, C), np.float32)
+    Mi = np.linalg.inv(M[known])
+    for c in range(C):
+        b = np.stack(central(*fv[c]), -1)[known]
+        field[known, c] = np.einsum("nj,nj->n", Mi[:, 0, :], b)
+    # Cells far from every sample take the value of the nearest known cell.
+    if not known.all():
+        unknown = (~known).astype(np.uint8)
+        _, lab = cv2.distanceTransformWithLabels(
+            unknown, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+        )
+        ky, kx = np.nonzero(known)
+        # Labels of zero pixels are numbered in row-major scan order starting at 1.
+        lut = np.zeros((len(ky) + 1, C), np.float32)
+        lut[1:] = field[ky, kx]
+        field = lut[lab]
+    # Smooth the filled field, then bring it to full resolution.
+    field = cv2.GaussianBlur(field, (0, 0), 0.5 * sig, borderType=cv2.BORDER_REPLICATE)
+    field = field.reshape(h, w, C)
+    full = cv2.resize(field, (w * scale, h * scale), interpolation=cv2.INTER_LINEAR)
+    return full.reshape(h * scale, w * scale, C)[:height, :width]
+
+
+# ----------------------------------------------------------------------------------------------
+# Global colour correction
+# ----------------------------------------------------------------------------------------------
+
+
+def sample_gains(
+    samples: _Samples,
+    views: _Views,
+    mode: str = "rgb",
+    knn: int = 8,
+    blur_px: float = 1.0,
+    min_views: int = 2,
+    max_gain: float = 4.0,
+    border_frac: float = 0.1,
+) -> tuple[F32, npt.NDArray[np.bool_]]:
+    """Per-sample, per-view log gains that bring every view to the samples' reference colour.
+
+    Args:
+        samples: the surface samples (points, uv, visible) of texture/views.py.
+        views: the views (images, width, height).
+        mode: "rgb" (3 channel gains, BGR order) or "hsv" (value gain, saturation gain).
+        knn: the colour of a sample in a view is the mean over its knn nearest samples (those
+            visible in the view), so small misregistrations and texture detail average out.
+        blur_px: Gaussian blur of the images before sampling (sensor noise).
+        min_views: a sample seen by fewer views gets no gain.
+        max_gain: gains are clipped to [1 / max_gain, max_gain].
+        border_frac: width of the border fade of the reference weights (see border_weight).
+
+    Returns:
+        (log_gain (V, N, C) float32, valid (V, N) bool); C = 3 for rgb, 2 for hsv.
+    """
+    if mode not in MODES:
+        raise InputError(f"unknown colour correction mode {mode!r}; expected one of {MODES}")
+    _check_views(views)
+    P = np.asarray(samples.points, np.float64)
+    V, N = len(views.images), len(P)
+    if samples.visible.shape != (V, N) or samples.uv.shape != (V, N, 2):
+        raise InputError(
+            f"samples do not match the views: visible {samples.visible.shape}, uv "
+            f"{samples.uv.shape}, expected ({V}, {N}) and ({V}, {N}, 2)"
+        )
+    C = 3 if mode == "rgb" else 2
+    k = int(min(max(knn, 1), N))
+    _, nbr = cKDTree(P).query(P, k=k)
+    nbr = nbr.reshape(N, k)
+    logc = np.full((V, N, C), np.nan, np.float32)
+    for v in range(V):
+        vis = samples.visible[v]
+        if not vis.any():
+            continue
+        img = np.asarray(views.images[v], np.float32)
+        if blur_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), blur_px)
+        col = np.zeros((N, 3), np.float32)
+        col[vis] = _bilinear(img, samples.uv[v, vis])
+        # Mean colour over the visible nearest neighbours of each visible sample.
+        w = vis[nbr].astype(np.float32)
+        cnt = w.sum(axis=1)
+        mean = np.einsum("nk,nkc->nc", w, col[nbr]) / np.maximum(cnt, 1.0)[:, None]
+        ok = vis & (cnt >= 0.5 * k)
+        val = mean[ok] if mode == "rgb" else _to_vs(mean[ok])
+        logc[v, ok] = np.log(np.maximum(val, 1e-2))
+    # Reference colour: geometric mean over the views that see the sample, weighted by the
+    # distance to the image border (fading to 0 within `border_frac` of the image size), so the
+    # reference does not jump where a view's footprint ends.
+    seen = np.isfinite(logc[..., 0])
+    n_seen = seen.sum(axis=0)
+    w = border_weight(samples.uv, views.width, views.height, border_frac) * seen
+    ref = np.einsum("vn,vnc->nc", w, np.where(seen[..., None], logc, 0.0))
+    ref /= np.maximum(w.sum(axis=0), 1e-9)[:, None]
+    valid = seen & (n_seen >= min_views)[None, :]
+    lim = np.log(max_gain)
+    log_gain = np.where(valid[..., None], np.clip(ref[None] - logc, -lim, lim), 0.0)
+    return log_gain.astype(np.float32), valid
+
+
+def correct_colors(
+    samples: _Samples,
+    labels: npt.ArrayLike,
+    views: _Views,
+    mode: str = "rgb",
+    knn: int = 8,
+    sigma_frac: float = 0.015,
+    max_gain: float = 4.0,
+) -> list[F32]:
+    """Per-view multiplicative gain images that make all views agree on the surface colours.
+
+    Args:
+        samples: the surface samples of texture/views.py (points, uv, visible).
+        labels: (F,) chosen view per face (only checked here: every visible sample of every view
+            takes part, so that the gains are defined wherever a region of the view may lie).
+        views: the views (images uint8 BGR).
+        mode: "rgb" (per BGR channel gains) or "hsv" (value and saturation gains, hue kept).
+        knn: samples averaged around each sample (see sample_gains).
+        sigma_frac: smoothing scale of the gain field as a fraction of the image diagonal.
+        max_gain: gains are clipped to [1 / max_gain, max_gain].
+
+    Returns:
+        V gain images (H, W, 3) float32, BGR channel gains (1 = no change); the corrected image is
+        clip(image * gain).
+    """
+    labels = np.asarray(labels)
+    if labels.ndim != 1:
+        raise InputError(f"labels must be a 1-D array of view indices, got shape {labels.shape}")
+    if labels.size and labels.max() >= len(views.images):
+        raise InputError(f"label {labels.max()} out of range for {len(views.images)} views")
+    log_gain, valid = sample_gains(samples, views, mode, knn, max_gain=max_gain)
+    W, H = views.width, views.height
+    sigma = sigma_frac * float(np.hypot(W, H))
+    gains = []
+    for v in range(len(views.images)):
+        ok = valid[v]
+        # Spread the sparse log gains over the image and exponentiate.
+        field = np.exp(dense_field(samples.uv[v, ok], log_gain[v, ok], W, H, sigma))
+        if mode == "rgb":
+            gains.append(field.astype(np.float32))
+        else:
+            img = np.asarray(views.images[v], np.float32)
+            gains.append(_hsv_gain_image(img, field[..., 0], field[..., 1]))
+        log.debug("view %d: %d gain samples, median gain %.3f", v, ok.sum(), np.median(field))
+    return gains
+
+
+def gain_fields(gains: list[F32], max_gain: float = 2.0) -> list[np.ndarray]:
+    """Gain images as viewable uint8 BGR pictures (for logging): mean channel gain on a log scale,
+    1 / max_gain -> blue, 1 -> green, max_gain -> red (cv2.COLORMAP_JET).
+
+    Args:
+        gains: V gain images (H, W, 3) float32 from correct_colors.
+        max_gain: gain shown at the ends of the colour map.
+
+    Returns:
+        V uint8 BGR images (H, W, 3).
+    """
+    out = []
+    lim = np.log(max_gain)
+    for g in gains:
+        lg = np.log(np.maximum(np.asarray(g, np.float32).mean(axis=2), 1e-6))
+        u8 = np.round(255.0 * np.clip(0.5 + 0.5 * lg / lim, 0.0, 1.0)).astype(np.uint8)
+        out.append(cv2.applyColorMap(u8, cv2.COLORMAP_JET))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Seam levelling
+# ----------------------------------------------------------------------------------------------
+
+
+def _vertex_colors(
+    vertices: F64, vids: npt.NDArray[np.int64], view: int, views: _Views, blur: F32
+) -> tuple[F32, npt.NDArray[np.bool_]]:
+    """Colours (n, 3) of vertices in one (blurred) view and whether they project into it."""
+    T_cam_world = np.linalg.inv(np.asarray(views.T_world_image[view], np.float64))
+    pc = vertices[vids] @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    z = pc[:, 2]
+    uv = (pc @ np.asarray(views.K, np.float64).T)[:, :2] / np.where(z > 0, z, 1.0)[:, None]
+    ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0)
+    ok &= (uv[:, 0] <= views.width - 1) & (uv[:, 1] <= views.height - 1)
+    return _bilinear(blur, uv), ok
+
+
+def level_seams(
+    vertices: npt.ArrayLike,
+    faces: npt.ArrayLike,
+    labels: npt.ArrayLike,
+    views: _Views,
+    smooth: float = 10.0,
+    blur_px: float = 1.5,
+    anchor: float = 1e-3,
+) -> F32:
+    """Seam levelling (Waechter et al. 2014, global part) on the colour-corrected views.
+
+    Unknowns: one additive BGR offset g[v, l] per vertex v and label l of a face around v.
+    Energy: sum over seam vertices and label pairs (f[v,l1] + g[v,l1] - f[v,l2] - g[v,l2])^2
+    (f = colour of vertex v in image l) + smooth * sum over edges (a, b) of a face of label l of
+    (g[a,l] - g[b,l])^2 + anchor * sum g^2 (fixes the common shift). Solved per channel.
+
+    Args:
+        vertices: (M, 3) surface vertices (m). faces: (F, 3) vertex indices.
+        labels: (F,) view index per face, -1 = no view (offset 0).
+        views: the corrected views (images, K, T_world_image).
+        smooth: weight of the smoothness term (Waechter's 1 / lambda, lambda = 0.1).
+        blur_px: Gaussian blur of the images before sampling the vertex colours.
+        anchor: weight pulling every offset to 0.
+
+    Returns:
+        (F, 3, 3) float32 additive BGR offsets (0..255 units) per face corner.
+    """
+    _check_views(views)
+    vertices = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    labels = np.asarray(labels, np.int64)
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+        raise InputError(f"level_seams needs a (F, 3) face array with F > 0, got {faces.shape}")
+    if labels.shape != (len(faces),):
+        raise InputError(f"labels shape {labels.shape} does not match {len(faces)} faces")
+    if labels.max() >= len(views.images) or labels.min() < -1:
+        raise InputError(f"labels must be -1 or 0..{len(views.images) - 1}")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise InputError(f"face indices out of range for {len(vertices)} vertices")
+    offsets = np.zeros((len(faces), 3, 3), np.float32)
+    lf = np.nonzero(labels >= 0)[0]
+    if len(lf) == 0:
+        return offsets
+    # One unknown per (vertex, label) pair that occurs in a labelled face.
+    corner_v = faces[lf].ravel()
+    corner_l = np.repeat(labels[lf], 3)
+    key = corner_l * len(vertices) + corner_v
+    ukey, corner_u = np.unique(key, return_inverse=True)
+    uv_vert, uv_lab = ukey % len(vertices), ukey // len(vertices)
+    n = len(ukey)
+    # Colour of each (vertex, label) pair in the label's image.
+    f = np.zeros((n, 3), np.float32)
+    fok = np.zeros(n, bool)
+    for lab in np.unique(uv_lab):
+        sel = np.nonzero(uv_lab == lab)[0]
+        img = np.asarray(views.images[lab], np.float32)
+        blur = cv2.GaussianBlur(img, (0, 0), blur_px) if blur_px > 0 else img
+        f[sel], fok[sel] = _vertex_colors(vertices, uv_vert[sel], int(lab), views, blur)
+    # Seam terms: consecutive pairs of the labels meeting at a vertex (sorted by vertex).
+    order = np.argsort(uv_vert, kind="stable")
+    same = uv_vert[order[1:]] == uv_vert[order[:-1]]
+    a, b = order[:-1][same], order[1:][same]
+    keep = fok[a] & fok[b]
+    a, b = a[keep], b[keep]
+    # Smoothness terms: edges of labelled faces, between the pairs of the face's label.
+    cu = corner_u.reshape(-1, 3)
+    e = np.concatenate([cu[:, [0, 1]], cu[:, [1, 2]], cu[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    # Normal equations of the least squares problem (sparse, symmetric positive definite).
+    rows = np.concatenate([a, b, a, b])
+    cols = np.concatenate([a, b, b, a])
+    vals = np.concatenate([np.ones(len(a)), np.ones(len(a)), -np.ones(len(a)), -np.ones(len(a))])
+    ea, eb = e[:, 0], e[:, 1]
+    rows = np.concatenate([rows, ea, eb, ea, eb, np.arange(n)])
+    cols = np.concatenate([cols, ea, eb, eb, ea, np.arange(n)])
+    s = np.full(len(e), smooth)
+    vals = np.concatenate([vals, s, s, -s, -s, np.full(n, anchor)])
+    A = sp.csc_matrix((vals, (rows, cols)), shape=(n, n))
+    # Right-hand side: residual d = f[a] - f[b] pulls g[b] - g[a] towards it.
+    d = (f[a] - f[b]).astype(np.float64)
+    rhs = np.zeros((n, 3))
+    np.add.at(rhs, a, -d)
+    np.add.at(rhs, b, d)
+    solve = spla.factorized(A)
+    g = np.stack([solve(rhs[:, c]) for c in range(3)], axis=1).astype(np.float32)
+    offsets[lf] = g[cu]
+    jump0 = np.abs(d).mean() if len(d) else 0.0
+    jump1 = np.abs(d + g[a] - g[b]).mean() if len(d) else 0.0
+    log.info("level_seams: %d seam pairs, mean |jump| %.2f -> %.2f", len(a), jump0, jump1)
+    return offsets
