@@ -220,3 +220,33 @@ def test_unreachable_url_and_missing_device() -> None:
     with pytest.raises(StreamError, match="cannot open live device") as e:
         LiveSource("97")
     assert e.value.path == "97"
+
+
+def test_endofuse_run_ingests_a_live_stereo_stream(serve, tmp_path: Path) -> None:
+    """`endofuse run URL` end to end: the default recording packed side by side, served as MJPEG."""
+    import json
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    rec = root / "recordings" / "default"
+    n = 60
+    packed = tmp_path / "sbs.avi"
+    cmd = [
+        FFMPEG, "-y", "-loglevel", "error", "-i", str(rec / "left.mp4"), "-i", str(rec / "right.mp4"),
+        "-filter_complex", "hstack", "-frames:v", str(n), "-c:v", "mjpeg", "-q:v", "2", str(packed),
+    ]  # fmt: skip
+    subprocess.run(cmd, check=True, timeout=60)
+    url, _ = serve(packed, loop=False)
+    out = tmp_path / "live_run"
+    p = subprocess.run(
+        [sys.executable, "-m", "frontends.cli", "run", url, "--layout", "side-by-side", "--calib",
+         str(rec / "calib.yaml"), "--out", str(out), "--no-progress"],
+        cwd=root, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "complete" and run["tracking_losses"] == 0
+    # Every frame the server sent was either processed or counted as dropped.
+    assert n - 3 <= run["frames"] + run["dropped_frames"] <= n
+    assert run["frames"] >= n // 2 and run["keyframes"] >= 2
+    assert (out / "mesh.ply").is_file() and (out / "trajectory.tum").is_file()
