@@ -562,8 +562,25 @@ class StereoRenderer:
             rimg, _ = self._view(T_world_left @ self.T_left_right, 1, light, index)
         return left, rimg, depth
 
-    def _view(self, T_world_cam: F64, cam_i: int, light: F64, index: int) -> tuple[U8, F32]:
-        """Render one camera: raycast, interpolate attributes, shade, post-process."""
+    def render_albedo(self, T_world_left: F64) -> tuple[F32, F32]:
+        """The left camera's unlit view: the surface albedo at every pixel (no light, vignetting,
+        blur, noise or gamma), e.g. the truth for texture benchmarks.
+
+        Args:
+            T_world_left: 4x4 pose of the left camera.
+
+        Returns:
+            (linear BGR albedo HxWx3 float32 in 0..1, zeros where no surface; z-depth HxW float32
+            metres, NaN no hit).
+        """
+        light = T_world_left[:3, :3] @ self.light_left + T_world_left[:3, 3]
+        albedo, _, _, t = self._surface(T_world_left, 0, light)
+        H, W = self.rig.left.height, self.rig.left.width
+        albedo[~np.isfinite(t).reshape(H, W)] = 0.0
+        return albedo, np.where(np.isfinite(t), t, np.nan).astype(np.float32).reshape(H, W)
+
+    def _surface(self, T_world_cam: F64, cam_i: int, light: F64) -> tuple[F32, F32, F32, F32]:
+        """Raycast one camera: albedo (HxWx3), diffuse and specular factors (HxW), ray t (H*W)."""
         sc = self.scene
         cam = self.rig.left if cam_i == 0 else self.rig.right
         H, W = cam.height, cam.width
@@ -585,6 +602,13 @@ class StereoRenderer:
         albedo = self._lookup(ta_r, ta_c, lod)
         if np.any(tw > 0):
             albedo += tw[..., None] * (self._lookup(tb_r, tb_c, lod) - albedo)
+        return albedo, diff, spec, t
+
+    def _view(self, T_world_cam: F64, cam_i: int, light: F64, index: int) -> tuple[U8, F32]:
+        """Render one camera: raycast, interpolate attributes, shade, post-process."""
+        cam = self.rig.left if cam_i == 0 else self.rig.right
+        H, W = cam.height, cam.width
+        albedo, diff, spec, t = self._surface(T_world_cam, cam_i, light)
         img = (albedo * diff[..., None] + spec[..., None]) * self._vignette[cam_i]
         # Optics blur, gamma, sensor noise, 8-bit quantisation.
         img = cv2.GaussianBlur(img, (0, 0), 0.6)
