@@ -10,7 +10,7 @@ distances, translations). Board frame: x along the board's columns, y along its 
 - `calibrate_camera(detections, size)`: pinhole (k1 k2 p1 p2 k3), rational (k1..k4 radial via
   OpenCV's rational model with k5 = k6 = 0, plus p1 p2) or fisheye (k1..k4, cv2.fisheye).
   Per-view and total RMS reprojection error; views whose RMS exceeds
-  max(median + k * 1.4826 * MAD, 1.5 * median) (or an absolute threshold) are rejected and named,
+  max(median + k * 1.4826 * MAD, 2 * median) (or an absolute threshold) are rejected and named,
   and the camera is recalibrated without them.
 - `calibrate_camera(..., stage_z=Z)`: one board moved along a translation stage; the stage frame
   is the world frame (board at z = Z_i, x/y from the board grid) and all views form one rigid
@@ -308,7 +308,7 @@ def outlier_mask(view_rms: npt.ArrayLike, k: float = 3.0, max_rms: float | None 
 
     Args:
         view_rms: per-view RMS (px).
-        k: a view is an outlier above max(median + k * 1.4826 * MAD, 1.5 * median).
+        k: a view is an outlier above max(median + k * 1.4826 * MAD, 2 * median).
         max_rms: also an outlier above this absolute RMS (px), if given.
 
     Returns:
@@ -317,7 +317,7 @@ def outlier_mask(view_rms: npt.ArrayLike, k: float = 3.0, max_rms: float | None 
     r = np.asarray(view_rms, np.float64)
     med = float(np.median(r))
     mad = _MAD_SCALE * float(np.median(np.abs(r - med)))
-    bad = r > max(med + k * mad, 1.5 * med)
+    bad = r > max(med + k * mad, 2.0 * med)
     if max_rms is not None:
         bad |= r > max_rms
     return bad
@@ -540,9 +540,13 @@ def _stage_solve(
     stage-frame object points and image points (reordered to the stage's board frame)."""
     planar = [d.object_points(board) for d in dets]
     img = [d.image_points for d in dets]
-    # Initial intrinsics: principal point at the centre, one focal length from the homographies.
+    # Rough intrinsics for orienting the views: principal point at the centre, one focal length
+    # from the homographies (about 53 degrees of view when those are degenerate: parallel planes).
     K0 = cv2.initCameraMatrix2D([p.astype(np.float32) for p in planar],
                                 [p.astype(np.float32) for p in img], size, aspectRatio=1.0)
+    if not 0.2 * max(size) < K0[0, 0] < 20 * max(size):
+        K0 = np.array([[max(size), 0, (size[0] - 1) / 2], [0, max(size), (size[1] - 1) / 2],
+                       [0, 0, 1.0]])
     cam0 = CameraModel(K=K0, D=np.zeros(5), width=size[0], height=size[1])
     poses = [_solve_pose(cam0, o, p) for o, p in zip(planar, img)]
     # The stage's motion direction in the camera frame, from the board centres against Z.
@@ -560,11 +564,12 @@ def _stage_solve(
         o2, p2, x_ref = _orient_view(det, board, T, d, x_ref)
         obj.append(np.column_stack([o2[:, :2], np.full(len(o2), z)]))
         img2.append(p2)
-    # Joint solve of the stacked non-coplanar target (one view), from the initial guess.
-    o = [np.concatenate(obj).astype(np.float32).reshape(-1, 1, 3)]
-    p = [np.concatenate(img2).astype(np.float32).reshape(-1, 1, 2)]
+    # Joint solve of the stacked non-coplanar target (one view), from the DLT's intrinsics.
+    X, x = np.concatenate(obj), np.concatenate(img2)
+    o = [X.astype(np.float32).reshape(-1, 1, 3)]
+    p = [x.astype(np.float32).reshape(-1, 1, 2)]
     f = _MODEL_FLAGS[model] | flags | cv2.CALIB_USE_INTRINSIC_GUESS
-    K, D = K0.copy(), np.zeros(8 if model == "rational" else 5)
+    K, D = _dlt_intrinsics(X, x), np.zeros(8 if model == "rational" else 5)
     try:
         # First with k1 only (robust start), then with the full model.
         stage1 = f | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_FIX_K4 | (
@@ -576,6 +581,31 @@ def _stage_solve(
         raise CalibrationError(f"stage calibration failed: {exc.err or exc}") from exc
     cam = _camera_model(K, D, size, model)
     return cam, _pose(rvecs[0], tvecs[0]), obj, img2
+
+
+def _dlt_intrinsics(X: F64, x: F64) -> F64:
+    """Intrinsics (zero skew) of the normalised DLT projection matrix of non-coplanar points."""
+    # Hartley normalisation of both point sets.
+    def norm(p: F64) -> F64:
+        c = p.mean(axis=0)
+        s = np.sqrt(p.shape[1]) / np.mean(np.linalg.norm(p - c, axis=1))
+        N = np.eye(p.shape[1] + 1)
+        N[:-1, :-1] *= s
+        N[:-1, -1] = -s * c
+        return N
+
+    N3, N2 = norm(X), norm(x)
+    Xh = (N3 @ np.column_stack([X, np.ones(len(X))]).T).T
+    xh = (N2 @ np.column_stack([x, np.ones(len(x))]).T).T
+    A = np.zeros((2 * len(X), 12))
+    A[0::2, 0:4], A[0::2, 8:12] = Xh, -xh[:, :1] * Xh
+    A[1::2, 4:8], A[1::2, 8:12] = Xh, -xh[:, 1:2] * Xh
+    P = np.linalg.inv(N2) @ np.linalg.svd(A)[2][-1].reshape(3, 4) @ N3
+    K = cv2.decomposeProjectionMatrix(P)[0]
+    K = K / K[2, 2]
+    # RQ leaves the signs of the focal lengths free: make them positive, drop the skew.
+    K = np.array([[abs(K[0, 0]), 0.0, K[0, 2]], [0.0, abs(K[1, 1]), K[1, 2]], [0.0, 0.0, 1.0]])
+    return K
 
 
 def _orient_view(
@@ -752,3 +782,92 @@ def _stereo_refine(
         e2 = _project(right, obj[i], T_r) - pr[i]
         rms.append(np.sqrt(np.mean(np.concatenate([np.sum(e1**2, 1), np.sum(e2**2, 1)]))))
     return rig, np.array(rms)
+
+
+# ---------------------------------------------------------------------------------------------
+# Synthetic board images (tests, simulators)
+
+
+def board_texture(board: Board, px_per_square: int = 48) -> tuple[np.ndarray, float, float]:
+    """A grey image of the board's printed pattern, one square of white margin around it.
+
+    Args:
+        board: the target.
+        px_per_square: texels per square (or grid spacing).
+
+    Returns:
+        (texture uint8 HxW, x0, y0): the board-frame position (metres) of the texture's
+        top-left texel corner; texel size is board.square / px_per_square.
+    """
+    s, n = board.square, px_per_square
+    if board.kind == "charuco":
+        w, h = (board.cols + 2) * n, (board.rows + 2) * n
+        tex = board.charuco().generateImage((w, h), marginSize=n, borderBits=1)
+        return tex, -s, -s
+    pts = board.object_points()[:, :2]
+    lo, hi = pts.min(axis=0) - 2 * s, pts.max(axis=0) + 2 * s
+    w, h = np.round((hi - lo) / s * n).astype(int)
+    # Texel centres in board coordinates.
+    u, v = np.meshgrid((np.arange(w) + 0.5) * s / n + lo[0], (np.arange(h) + 0.5) * s / n + lo[1])
+    if board.kind == "chessboard":
+        inside = (u > -s) & (u < board.cols * s) & (v > -s) & (v < board.rows * s)
+        black = (np.floor(u / s) + np.floor(v / s)) % 2 == 0
+        tex = np.where(inside & black, 0, 255).astype(np.uint8)
+    else:
+        tex = np.full((h, w), 255, np.uint8)
+        radius = (0.25 if board.kind == "circles" else 0.3) * s * n / s
+        for x, y in pts:
+            c = ((x - lo[0]) / s * n - 0.5, (y - lo[1]) / s * n - 0.5)
+            cv2.circle(tex, (round(c[0] * 16), round(c[1] * 16)), round(radius * 16), 0, -1,
+                       cv2.LINE_AA, shift=4)
+    return tex, float(lo[0]), float(lo[1])
+
+
+def render_board(
+    board: Board,
+    camera: CameraModel,
+    T_cam_board: F64,
+    *,
+    supersample: int = 3,
+    background: int = 110,
+    px_per_square: int = 48,
+) -> np.ndarray:
+    """Render a board seen by a distorted camera (pinhole or fisheye), antialiased.
+
+    Args:
+        board: the target.
+        camera: the camera (its distortion is applied exactly: every pixel's ray is traced).
+        T_cam_board: 4x4 camera-from-board pose (metres).
+        supersample: rays per pixel along each axis (area-averaged).
+        background: grey level where the ray misses the board.
+        px_per_square: texture resolution.
+
+    Returns:
+        uint8 grey image, camera.height x camera.width.
+    """
+    tex, x0, y0 = board_texture(board, px_per_square)
+    s = supersample
+    w, h = camera.width, camera.height
+    # Sample positions: s x s per pixel, in full-resolution pixel coordinates.
+    us = (np.arange(w * s) + 0.5) / s - 0.5
+    vs = (np.arange(h * s) + 0.5) / s - 0.5
+    uu, vv = np.meshgrid(us, vs)
+    from engine.camera import undistort_points
+
+    xy = undistort_points(camera, np.stack([uu.ravel(), vv.ravel()], axis=1))
+    rays = np.column_stack([xy, np.ones(len(xy))])
+    # Intersect each ray with the board plane (z = 0 in the board frame).
+    R, t = T_cam_board[:3, :3], T_cam_board[:3, 3]
+    n = R[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = (n @ t) / (rays @ n)
+    P = rays * lam[:, None] - t
+    b = P @ R  # board-frame coordinates (R^T (P - t))
+    texel = board.square / px_per_square
+    mx = ((b[:, 0] - x0) / texel - 0.5).astype(np.float32)
+    my = ((b[:, 1] - y0) / texel - 0.5).astype(np.float32)
+    bad = ~(lam > 0)
+    mx[bad], my[bad] = -1e6, -1e6
+    img = cv2.remap(tex, mx.reshape(h * s, w * s), my.reshape(h * s, w * s), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=background)
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
