@@ -1,0 +1,310 @@
+"""UV charts, packing and baking of the texture atlas.
+
+Charts: each connected region of one chosen view is projected into that view's image and scaled
+to the requested texel density (so a chart is the image patch the region was seen in, as in
+mvs-texturing); faces no view sees get one flattened chart each. xatlas packs the charts
+(`method="projection"`, the default), or computes charts and packs them itself
+(`method="xatlas"`, 12.6 s for a 35k-face mesh here, so for small meshes only).
+Bake: every texel inside a face is lifted to its 3D point (barycentric), projected into the
+face's view and sampled bilinearly; seam offsets are interpolated over the face and added.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numba as nb
+import numpy as np
+import xatlas
+
+from engine.errors import InputError
+from texture.views import Views, bilinear_sample, face_adjacency, label_regions, project
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Atlas:
+    """Packed UV charts. A wedge is a (vertex, chart) corner with its own texture coordinate.
+
+    vmap: (W,) int64 mesh vertex of each wedge.
+    wedge_faces: (F, 3) int64 wedge indices of each face (same corner order as the faces).
+    wedge_uv: (W, 2) float64 normalised [0, 1], OBJ convention (u right, v up).
+    atlas_index: (F,) int64 which atlas image each face lies in.
+    width, height: size of each atlas image (texels).
+    n_atlases, n_charts: counts. texels_per_m: the texel density the charts were scaled to.
+    """
+
+    vmap: np.ndarray
+    wedge_faces: np.ndarray
+    wedge_uv: np.ndarray
+    atlas_index: np.ndarray
+    width: int
+    height: int
+    n_atlases: int
+    n_charts: int
+    texels_per_m: float
+
+    @property
+    def uv(self) -> np.ndarray:
+        """(F, 3, 2) normalised uv of every face corner."""
+        return self.wedge_uv[self.wedge_faces]
+
+
+def pixels_per_metre(
+    vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, views: Views
+) -> np.ndarray:
+    """Image resolution on the surface: sqrt(projected area / 3D area) per labelled face.
+
+    Args:
+        vertices: (M, 3). faces: (F, 3). labels: (F,) view per face. views: the cameras.
+
+    Returns:
+        (F,) float64 pixels per metre in the face's view (NaN for unlabelled faces).
+    """
+    out = np.full(len(faces), np.nan)
+    tri = vertices[faces]
+    area3 = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    for i in np.unique(labels[labels >= 0]):
+        sel = np.nonzero(labels == i)[0]
+        px = project(views, int(i), tri[sel].reshape(-1, 3)).reshape(-1, 3, 2)
+        area2 = 0.5 * np.abs(np.cross(px[:, 1] - px[:, 0], px[:, 2] - px[:, 0]))
+        out[sel] = np.sqrt(area2 / np.maximum(area3[sel], 1e-30))
+    return out
+
+
+def _flat_triangles(tri: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) triangles laid flat in 2D with their edge lengths: (N, 3, 2)."""
+    ab = tri[:, 1] - tri[:, 0]
+    ac = tri[:, 2] - tri[:, 0]
+    lab = np.linalg.norm(ab, axis=1)
+    ex = ab / np.maximum(lab, 1e-30)[:, None]
+    cx = np.einsum("ij,ij->i", ac, ex)
+    cy = np.linalg.norm(ac - cx[:, None] * ex, axis=1)
+    out = np.zeros((len(tri), 3, 2))
+    out[:, 1, 0] = lab
+    out[:, 2, 0], out[:, 2, 1] = cx, cy
+    return out
+
+
+def _projection_uv_mesh(vertices, faces, labels, views, texels_per_m):
+    """Chart UVs in texel units: (F, 3, 2) corners and (F, 3) uv-vertex indices."""
+    n_faces = len(faces)
+    corner_uv = np.zeros((n_faces, 3, 2))
+    pairs, _ = face_adjacency(faces)
+    comp, _ = label_regions(labels, pairs)
+    tri = vertices[faces]
+    ppm = pixels_per_metre(vertices, faces, labels, views)
+    # Labelled regions: the image projection, scaled to the texel density.
+    lab_faces = np.nonzero(labels >= 0)[0]
+    for i in np.unique(labels[lab_faces]):
+        sel = lab_faces[labels[lab_faces] == i]
+        px = project(views, int(i), tri[sel].reshape(-1, 3)).reshape(-1, 3, 2)
+        # One scale per region (connected component of the label).
+        c = comp[sel]
+        uniq, inv = np.unique(c, return_inverse=True)
+        med = np.array([np.median(ppm[sel][inv == k]) for k in range(len(uniq))])
+        corner_uv[sel] = px * (texels_per_m / np.maximum(med[inv], 1e-30))[:, None, None]
+    # Unlabelled faces: each one flattened on its own.
+    free = np.nonzero(labels < 0)[0]
+    corner_uv[free] = _flat_triangles(tri[free]) * texels_per_m
+    # UV vertices: one per (mesh vertex, region); free faces get their own three.
+    region = np.where(labels >= 0, comp, comp.max() + 1 + np.arange(n_faces))
+    keys = np.repeat(region, 3) * (int(faces.max()) + 1) + faces.ravel()
+    _, uv_index = np.unique(keys, return_inverse=True)
+    return corner_uv, uv_index.reshape(n_faces, 3)
+
+
+def make_atlas(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    labels: np.ndarray,
+    views: Views,
+    texels_per_m: float,
+    max_size: int = 8192,
+    padding: int = 3,
+    method: str = "projection",
+) -> Atlas:
+    """Chart and pack the surface into one or more atlases at a texel density.
+
+    Args:
+        vertices: (M, 3) metres. faces: (F, 3). labels: (F,) view per face (-1: none).
+        views: the cameras (for projection charts).
+        texels_per_m: texel density (texels per metre on the surface).
+        max_size: largest atlas side; more atlases are made when the charts do not fit.
+        padding: texels between charts.
+        method: "projection" (region charts from the chosen images) or "xatlas".
+
+    Returns:
+        The Atlas.
+    """
+    if texels_per_m <= 0 or not np.isfinite(texels_per_m):
+        raise InputError(f"texel density must be positive, got {texels_per_m} per metre")
+    if len(faces) == 0:
+        raise InputError("cannot make an atlas of a mesh with no faces")
+    a = xatlas.Atlas()
+    po = xatlas.PackOptions()
+    # xatlas' bilinear option is slow (4.3 s against 0.3 s for 35k faces): the gap between
+    # charts (padding) and the baker's own padding keep bilinear lookups inside a chart.
+    po.padding, po.bilinear = int(padding), False
+    if method == "projection":
+        corner_uv, uv_index = _projection_uv_mesh(vertices, faces, labels, views, texels_per_m)
+        uvs = np.zeros((int(uv_index.max()) + 1, 2))
+        uvs[uv_index.ravel()] = corner_uv.reshape(-1, 2)
+        uvs -= uvs.min(axis=0)
+        a.add_uv_mesh(uvs.astype(np.float32), uv_index.astype(np.uint32))
+        area = (
+            0.5
+            * np.abs(
+                np.cross(corner_uv[:, 1] - corner_uv[:, 0], corner_uv[:, 2] - corner_uv[:, 0])
+            ).sum()
+        )
+        po.texels_per_unit = 1.0
+    elif method == "xatlas":
+        a.add_mesh(vertices.astype(np.float32), faces.astype(np.uint32))
+        tri = vertices[faces]
+        area = (
+            0.5
+            * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+            * texels_per_m**2
+        )
+        po.texels_per_unit = float(texels_per_m)
+    else:
+        raise InputError(f"unknown chart method {method!r}; expected projection or xatlas")
+    # One atlas sized to fit, unless the charts need more than about half of the largest one.
+    if area > 0.5 * max_size**2:
+        po.resolution = int(max_size)
+    a.generate(xatlas.ChartOptions(), po)
+    vmap, idx, uv = a[0]
+    if len(idx) != len(faces):
+        raise InputError(f"xatlas returned {len(idx)} faces for {len(faces)}")
+    atlas_of_vertex, _ = a.get_mesh_vertex_assignment(0)
+    idx = idx.astype(np.int64)
+    wedge_uv = uv.astype(np.float64)
+    wedge_uv[:, 1] = 1.0 - wedge_uv[:, 1]
+    if method == "projection":
+        # xatlas maps uv-mesh vertices; turn them back into mesh vertices.
+        uv_to_vertex = np.zeros(len(uvs), np.int64)
+        uv_to_vertex[uv_index.ravel()] = faces.ravel()
+        vmap = uv_to_vertex[vmap.astype(np.int64)]
+    return Atlas(
+        vmap=vmap.astype(np.int64),
+        wedge_faces=idx,
+        wedge_uv=wedge_uv,
+        atlas_index=atlas_of_vertex[idx[:, 0]].astype(np.int64),
+        width=int(a.width),
+        height=int(a.height),
+        n_atlases=int(a.atlas_count),
+        n_charts=int(a.chart_count),
+        texels_per_m=float(texels_per_m),
+    )
+
+
+@nb.njit(cache=True)
+def _rasterise(tex, atlas_index, face_map, bary):  # pragma: no cover - numba
+    n_faces = tex.shape[0]
+    h, w = face_map.shape[1], face_map.shape[2]
+    for f in range(n_faces):
+        a = atlas_index[f]
+        x0, y0 = tex[f, 0, 0], tex[f, 0, 1]
+        x1, y1 = tex[f, 1, 0], tex[f, 1, 1]
+        x2, y2 = tex[f, 2, 0], tex[f, 2, 1]
+        den = (y1 - y2) * (x0 - x2) + (x2 - x1) * (y0 - y2)
+        if abs(den) < 1e-12:
+            continue
+        xmin = max(int(np.floor(min(x0, x1, x2))), 0)
+        xmax = min(int(np.ceil(max(x0, x1, x2))), w - 1)
+        ymin = max(int(np.floor(min(y0, y1, y2))), 0)
+        ymax = min(int(np.ceil(max(y0, y1, y2))), h - 1)
+        # Texel centres inside the triangle get the face and its barycentric weights.
+        for y in range(ymin, ymax + 1):
+            for x in range(xmin, xmax + 1):
+                b0 = ((y1 - y2) * (x - x2) + (x2 - x1) * (y - y2)) / den
+                b1 = ((y2 - y0) * (x - x2) + (x0 - x2) * (y - y2)) / den
+                b2 = 1.0 - b0 - b1
+                if b0 >= -1e-6 and b1 >= -1e-6 and b2 >= -1e-6:
+                    face_map[a, y, x] = f
+                    bary[a, y, x, 0] = b0
+                    bary[a, y, x, 1] = b1
+    return face_map, bary
+
+
+def _pad(img: np.ndarray, filled: np.ndarray, rounds: int) -> np.ndarray:
+    """Grow the filled texels outwards by `rounds` texels (mean of filled neighbours)."""
+    img = img.astype(np.float32)
+    m = filled.astype(np.float32)
+    for _ in range(rounds):
+        s = cv2.boxFilter(img * m[..., None], -1, (3, 3), normalize=False)
+        c = cv2.boxFilter(m, -1, (3, 3), normalize=False)
+        grow = (m == 0) & (c > 0)
+        img[grow] = s[grow] / c[grow][:, None]
+        m[grow] = 1.0
+    return img
+
+
+def texel_coords(atlas: Atlas) -> np.ndarray:
+    """(F, 3, 2) texel coordinates (x right, y down, texel centres at integers) of the corners."""
+    x = atlas.uv[..., 0] * atlas.width - 0.5
+    y = (1.0 - atlas.uv[..., 1]) * atlas.height - 0.5
+    return np.stack([x, y], axis=-1)
+
+
+def bake(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    labels: np.ndarray,
+    atlas: Atlas,
+    views: Views,
+    offsets: np.ndarray | None = None,
+    vertex_colors: np.ndarray | None = None,
+    pad_px: int = 3,
+) -> list[np.ndarray]:
+    """Bake the chosen (corrected) images into the atlas.
+
+    Args:
+        vertices: (M, 3). faces: (F, 3). labels: (F,) view per face (-1: vertex colours).
+        atlas: from make_atlas. views: the (corrected) images.
+        offsets: (F, 3, 3) additive BGR seam offsets per face corner, or None.
+        vertex_colors: (M, 3) uint8 RGB for unlabelled faces (grey when None).
+        pad_px: texels grown around every chart (against bilinear/mipmap bleeding).
+
+    Returns:
+        atlas.n_atlases images, each (height, width, 3) uint8 BGR.
+    """
+    n_at, h, w = atlas.n_atlases, atlas.height, atlas.width
+    face_map = np.full((n_at, h, w), -1, np.int32)
+    bary = np.zeros((n_at, h, w, 2), np.float32)
+    _rasterise(texel_coords(atlas), atlas.atlas_index, face_map, bary)
+    out = []
+    for k in range(n_at):
+        ys, xs = np.nonzero(face_map[k] >= 0)
+        f = face_map[k, ys, xs].astype(np.int64)
+        b = np.empty((len(f), 3), np.float64)
+        b[:, :2] = bary[k, ys, xs]
+        b[:, 2] = 1.0 - b[:, 0] - b[:, 1]
+        # 3D point of every texel.
+        pts = np.einsum("nk,nkc->nc", b, vertices[faces[f]])
+        col = np.zeros((len(f), 3), np.float32)
+        lab = labels[f]
+        for i in np.unique(lab[lab >= 0]):
+            sel = lab == i
+            col[sel] = bilinear_sample(views.images[int(i)], project(views, int(i), pts[sel]))
+        # Seam offsets, interpolated over each face.
+        if offsets is not None:
+            col += np.einsum("nk,nkc->nc", b, offsets[f]).astype(np.float32)
+        # Faces no view sees: vertex colours (RGB -> BGR).
+        free = lab < 0
+        if free.any():
+            vc = (
+                np.full((len(vertices), 3), 128.0)
+                if vertex_colors is None
+                else vertex_colors[:, ::-1].astype(np.float64)
+            )
+            col[free] = np.einsum("nk,nkc->nc", b[free], vc[faces[f[free]]])
+        img = np.zeros((h, w, 3), np.float32)
+        img[ys, xs] = col
+        img = _pad(img, face_map[k] >= 0, pad_px)
+        out.append(np.clip(img + 0.5, 0, 255).astype(np.uint8))
+    return out

@@ -1,0 +1,253 @@
+"""`endofuse texture RUN_DIR`: texture the surface of a saved run and write RUN_DIR/textured/.
+
+Stages: load -> surface (TSDF mesh or Poisson of the fused points) -> view scoring and selection
+-> colour correction and seam levelling (texture/color.py) -> charts and atlas bake -> export.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from engine.errors import InputError
+from frontends.atomic import write_text
+from texture import atlas as atlas_mod
+from texture import export, surface
+from texture import views as views_mod
+
+log = logging.getLogger(__name__)
+
+SURFACES = ("tsdf", "poisson")
+
+
+def load_views(run_dir: Path) -> views_mod.Views:
+    """Read RUN_DIR/keyframes/cameras.json and the keyframe images.
+
+    Args:
+        run_dir: a run directory written by `endofuse run`.
+
+    Returns:
+        The Views.
+    """
+    cams = Path(run_dir) / "keyframes" / "cameras.json"
+    if not cams.is_file():
+        raise InputError(
+            "no keyframes/cameras.json: expected a run directory written by `endofuse run` "
+            "with keyframe images",
+            path=cams,
+        )
+    try:
+        meta = json.loads(cams.read_text())
+        K = np.asarray(meta["K"], dtype=np.float64)
+        entries = meta["keyframes"]
+        scale = {"m": 1.0, "mm": 1e-3}[meta.get("unit", "m")]
+    except (ValueError, KeyError, TypeError) as e:
+        raise InputError(
+            f"malformed cameras file ({e!r}); expected K, unit, keyframes", path=cams
+        ) from e
+    if not entries:
+        raise InputError("the run has no keyframes to texture from", path=cams)
+    images, poses, ids = [], [], []
+    for kf in entries:
+        f = cams.parent / kf["file"]
+        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        if img is None:
+            raise InputError("keyframe image missing or unreadable", path=f, frame=kf.get("id"))
+        T = np.asarray(kf["T_world_image"], dtype=np.float64).reshape(4, 4).copy()
+        T[:3, 3] *= scale
+        images.append(img)
+        poses.append(T)
+        ids.append(int(kf["id"]))
+    w, h = int(meta.get("width", images[0].shape[1])), int(meta.get("height", images[0].shape[0]))
+    if images[0].shape[:2] != (h, w):
+        raise InputError(
+            f"keyframe images are {images[0].shape[1]}x{images[0].shape[0]}, "
+            f"cameras.json says {w}x{h}",
+            path=cams,
+        )
+    return views_mod.make_views(images, K, poses, ids)
+
+
+def load_surface(
+    run_dir: Path, kind: str, centers: np.ndarray, poisson_depth: int = 9
+) -> surface.Surface:
+    """The surface to texture: RUN_DIR/mesh.ply, or a Poisson surface of RUN_DIR/points.ply.
+
+    Args:
+        run_dir: the run directory. kind: "tsdf" or "poisson".
+        centers: (V, 3) keyframe camera centres (normals are oriented towards them).
+        poisson_depth: octree depth of the Poisson solve.
+
+    Returns:
+        The checked, cleaned surface.
+    """
+    run_dir = Path(run_dir)
+    if kind == "tsdf":
+        path = run_dir / "mesh.ply"
+        if not path.is_file():
+            raise InputError("no TSDF mesh: expected mesh.ply from `endofuse run`", path=path)
+        m = o3d.io.read_triangle_mesh(str(path))
+        s = surface.from_open3d(m)
+        return surface.clean(surface.check_surface(s, path=path))
+    if kind == "poisson":
+        path = run_dir / "points.ply"
+        if not path.is_file():
+            raise InputError("no fused points: expected points.ply from `endofuse run`", path=path)
+        pcd = o3d.io.read_point_cloud(str(path))
+        pts = np.asarray(pcd.points)
+        if len(pts) < 10:
+            raise InputError(f"{len(pts)} fused points; Poisson needs at least 10", path=path)
+        cols = (np.asarray(pcd.colors) * 255).astype(np.uint8) if pcd.has_colors() else None
+        normals = surface.orient_normals(pts, centers)
+        s = surface.poisson_surface(pts, normals, cols, depth=poisson_depth)
+        return surface.check_surface(s, path=path)
+    raise InputError(f"unknown surface {kind!r}; expected one of {', '.join(SURFACES)}")
+
+
+def _region_colors(labels: np.ndarray) -> np.ndarray:
+    """(F, 3) uint8 RGB: a distinct colour per chosen view (grey where none)."""
+    hues = (labels * 47 % 180).astype(np.uint8)
+    hsv = np.stack([hues, np.full_like(hues, 200), np.full_like(hues, 230)], axis=1)
+    rgb = cv2.cvtColor(hsv[None], cv2.COLOR_HSV2RGB)[0]
+    rgb[labels < 0] = 128
+    return rgb
+
+
+def main(
+    run_dir: str | Path,
+    surface_kind: str = "tsdf",
+    faces: int | None = None,
+    texel_mm: float | None = None,
+    color_correction: bool = True,
+    sink: object | None = None,
+    poisson_depth: int = 9,
+    chart_method: str = "projection",
+    max_atlas: int = 8192,
+) -> Path:
+    """Texture the surface of a run and write RUN_DIR/textured/.
+
+    Args:
+        run_dir: a run directory of `endofuse run` (keyframes/, mesh.ply, points.ply).
+        surface_kind: "tsdf" (the run's mesh) or "poisson" (Poisson of the fused points).
+        faces: decimate to at most this many faces (None: keep).
+        texel_mm: texels per millimetre of surface (None: the median resolution of the chosen
+            images on the surface).
+        color_correction: run the colour correction and seam levelling of texture/color.py.
+        sink: optional observer with on_texture(**kw) (e.g. the Rerun sink).
+        poisson_depth: octree depth for surface_kind="poisson".
+        chart_method: "projection" or "xatlas" (see texture/atlas.py).
+        max_atlas: largest atlas side in texels.
+
+    Returns:
+        The textured/ folder.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise InputError("run directory not found", path=run_dir)
+    out = run_dir / "textured"
+    secs: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal t0
+        t1 = time.perf_counter()
+        secs[name] = round(t1 - t0, 3)
+        t0 = t1
+
+    # Load the keyframes and the surface.
+    views = load_views(run_dir)
+    lap("load_views")
+    s = load_surface(run_dir, surface_kind, views.centers, poisson_depth)
+    if faces is not None:
+        s = surface.decimate(s, faces)
+    v, f = s.vertices, views_mod.orient_faces(s.vertices, s.faces, views.centers)
+    lap("surface")
+    # Score the views and choose one per face.
+    samples = views_mod.score_views(v, f, views)
+    pairs, edges = views_mod.face_adjacency(f)
+    labels = views_mod.select_views(samples, len(f), pairs)
+    lap("view_selection")
+    # Colour correction and seam levelling.
+    jump_before = views_mod.border_color_jump(v, f, labels, views, pairs_edges=(pairs, edges))
+    offsets, gains, jump_after = None, None, None
+    bake_views = views
+    if color_correction:
+        from texture import color
+
+        gains = color.correct_colors(samples, labels, views)
+        bake_views = views_mod.apply_gains(views, gains)
+        offsets = color.level_seams(v, f, labels, bake_views)
+        jump_after = views_mod.border_color_jump(
+            v, f, labels, bake_views, offsets, pairs_edges=(pairs, edges)
+        )
+    lap("color_correction")
+    # Charts and bake.
+    ppm = atlas_mod.pixels_per_metre(v, f, labels, views)
+    texels_per_m = (
+        texel_mm * 1000.0
+        if texel_mm is not None
+        else float(np.nanmedian(ppm))
+        if np.isfinite(ppm).any()
+        else 10000.0
+    )
+    at = atlas_mod.make_atlas(
+        v, f, labels, views, texels_per_m, max_size=max_atlas, method=chart_method
+    )
+    lap("atlas")
+    images = atlas_mod.bake(v, f, labels, at, bake_views, offsets, s.vertex_colors)
+    lap("bake")
+    # Export.
+    written = export.write_obj(out, v, f, at, images)
+    glb = export.write_glb(out / "model.glb", v, f, at, images)
+    rgb = export.vertex_colors_from_atlas(len(v), f, at, images)
+    export.write_vertex_ply(out / "model_vertex_colors.ply", v, f, rgb)
+    reg = _region_colors(labels)
+    fv = np.repeat(np.arange(len(f)), 3)
+    export.write_vertex_ply(
+        out / "regions.ply", v[f.ravel()], np.arange(3 * len(f)).reshape(-1, 3), reg[fv]
+    )
+    lap("export")
+    n_views = len(views.images)
+    share = np.bincount(labels[labels >= 0], minlength=n_views) / max(len(f), 1)
+    figures = {
+        "unit": "m",
+        "surface": surface_kind,
+        "faces": int(len(f)),
+        "vertices": int(len(v)),
+        "keyframes": n_views,
+        "charts": at.n_charts,
+        "atlases": at.n_atlases,
+        "atlas_size": [at.width, at.height],
+        "texels_per_mm": round(at.texels_per_m / 1000.0, 4),
+        "image_px_per_mm_median": (
+            round(float(np.nanmedian(ppm)) / 1000.0, 4) if np.isfinite(ppm).any() else None
+        ),
+        "faces_without_view": int((labels < 0).sum()),
+        "regions": int(len(np.unique(views_mod.label_regions(labels, pairs)[0]))),
+        "share_of_faces_per_view": {
+            str(views.ids[i]): round(float(share[i]), 5) for i in range(n_views)
+        },
+        "color_correction": bool(color_correction),
+        "border_color_jump_before": round(jump_before, 3),
+        "border_color_jump_after": None if jump_after is None else round(jump_after, 3),
+        "seconds": secs,
+        "seconds_total": round(sum(secs.values()), 3),
+        "files": [p.name for p in written] + [glb.name, "model_vertex_colors.ply", "regions.ply"],
+    }
+    write_text(out / "texture.json", json.dumps(figures, indent=1) + "\n")
+    log.info(
+        "textured %d faces from %d views in %.1f s -> %s",
+        len(f),
+        n_views,
+        figures["seconds_total"],
+        out,
+    )
+    if sink is not None:
+        sink.on_texture(path=glb)
+    return out

@@ -1,0 +1,499 @@
+"""View scoring and selection: which keyframe image textures which face.
+
+Samples on the surface are scored against every keyframe image (distance, viewing angle, local
+sharpness, distance to the image border), with visibility by ray casting and specular highlights
+kept out of the data term; each face takes its best image, then a Potts MRF (ICM sweeps on the
+face adjacency graph) and isolated-region removal make regions large enough for the atlas.
+Conventions: see texture/README.md (metres, world frame, BGR uint8, pixel centres at integers).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numba as nb
+import numpy as np
+import numpy.typing as npt
+import open3d as o3d
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from engine.errors import InputError
+from engine.masks import specular_mask, valid_region_mask
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Views:
+    """The keyframe images (V of them) and their cameras. See texture/README.md."""
+
+    images: list[np.ndarray]  # V x (H, W, 3) uint8 BGR
+    K: np.ndarray  # (3, 3) float64
+    T_world_image: list[np.ndarray]  # V x (4, 4) float64 world-from-camera
+    width: int
+    height: int
+    ids: list[int]
+    specular: list[np.ndarray]  # V x (H, W) bool, True = highlight
+    valid: np.ndarray  # (H, W) bool, the lit region of the scope (all True without a border)
+
+    @property
+    def centers(self) -> np.ndarray:
+        """(V, 3) camera centres, world."""
+        return np.array([T[:3, 3] for T in self.T_world_image]).reshape(-1, 3)
+
+
+@dataclass(frozen=True)
+class Samples:
+    """N surface samples scored against V views. See texture/README.md."""
+
+    points: np.ndarray  # (N, 3) float64 world
+    normals: np.ndarray  # (N, 3) float64 unit
+    face: np.ndarray  # (N,) int64
+    uv: np.ndarray  # (V, N, 2) float32 pixel coords (x, y)
+    depth: np.ndarray  # (V, N) float32 camera z, metres
+    seen: np.ndarray  # (V, N) bool geometric visibility (in image, facing, not occluded)
+    visible: np.ndarray  # (V, N) bool seen and not on a specular highlight
+    score: np.ndarray  # (V, N) float32; 0 where not seen, x specular_penalty on highlights
+
+
+@dataclass(frozen=True)
+class ScoreParams:
+    """Weights of the view-selection data term.
+
+    angle_power: exponent on cos(angle between view direction and normal), on top of the
+        projected-area term (distance^-2 * cos).
+    max_angle_deg: views more oblique than this do not see the sample.
+    border_px: the border weight ramps from 0 at the valid region's edge to 1 at this distance.
+    margin_px: samples closer than this to the edge are not seen (bilinear bake needs room).
+    sharpness_floor: the sharpness weight is (E + e0) / (E_max + e0), e0 = floor * median E.
+    specular_penalty: factor on the score of a view whose projection is on a highlight.
+    occlusion_tol: a ray hit closer than (1 - tol) * distance to the sample occludes it.
+    """
+
+    angle_power: float = 1.0
+    max_angle_deg: float = 80.0
+    border_px: float = 24.0
+    margin_px: float = 2.0
+    sharpness_floor: float = 0.1
+    specular_penalty: float = 1e-3
+    occlusion_tol: float = 2e-3
+
+
+def make_views(
+    images: Sequence[np.ndarray],
+    K: npt.ArrayLike,
+    T_world_image: Sequence[npt.ArrayLike],
+    ids: Sequence[int] | None = None,
+    specular_dilate_px: int = 3,
+) -> Views:
+    """Bundle keyframe images and cameras, with their specular masks and the lit region.
+
+    Args:
+        images: V uint8 BGR images of one size. K: 3x3 intrinsics.
+        T_world_image: V 4x4 world-from-camera poses.
+        ids: keyframe ids (default 0..V-1).
+        specular_dilate_px: growth of the highlight masks (engine.masks.specular_mask).
+
+    Returns:
+        The Views.
+    """
+    if len(images) == 0:
+        raise InputError("no keyframe images to texture from")
+    if len(images) != len(T_world_image):
+        raise InputError(f"{len(images)} images but {len(T_world_image)} poses")
+    h, w = images[0].shape[:2]
+    for i, im in enumerate(images):
+        if im.shape[:2] != (h, w) or im.dtype != np.uint8 or im.ndim != 3:
+            raise InputError(
+                f"image {i}: expected {w}x{h}x3 uint8, got {im.shape} {im.dtype}", frame=i
+            )
+    spec = [specular_mask(im, dilate_px=specular_dilate_px) > 0 for im in images]
+    valid = valid_region_mask(list(images)) > 0
+    return Views(
+        images=list(images),
+        K=np.asarray(K, dtype=np.float64).reshape(3, 3),
+        T_world_image=[np.asarray(T, dtype=np.float64).reshape(4, 4) for T in T_world_image],
+        width=w,
+        height=h,
+        ids=list(range(len(images))) if ids is None else [int(i) for i in ids],
+        specular=spec,
+        valid=valid,
+    )
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F, 3) unit face normals (right-hand rule over the face's vertex order).
+
+    Args:
+        vertices: (M, 3). faces: (F, 3).
+
+    Returns:
+        (F, 3) float64 unit normals (zero for degenerate faces).
+    """
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    n = np.cross(b - a, c - a)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.maximum(length, 1e-30)
+
+
+def orient_faces(vertices: np.ndarray, faces: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """Flip the winding of the whole mesh when most faces point away from the cameras.
+
+    Args:
+        vertices: (M, 3). faces: (F, 3). centers: (V, 3) camera centres.
+
+    Returns:
+        (F, 3) faces, wound so that normals face the cameras.
+    """
+    n = face_normals(vertices, faces)
+    cent = vertices[faces].mean(axis=1)
+    c = centers.mean(axis=0) if len(centers) else cent.mean(axis=0)
+    if np.einsum("ij,ij->i", n, c - cent).mean() < 0:
+        return faces[:, ::-1].copy()
+    return faces
+
+
+def _sharpness(view_img: np.ndarray, spec: np.ndarray) -> np.ndarray:
+    """Local Laplacian energy (highlights zeroed before smoothing), float32 HxW."""
+    g = cv2.cvtColor(view_img, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    g = cv2.GaussianBlur(g, (0, 0), 1.0)
+    lap = cv2.Laplacian(g, cv2.CV_32F, ksize=3)
+    e = lap * lap
+    e[spec] = 0.0
+    return cv2.GaussianBlur(e, (0, 0), 3.0)
+
+
+def bilinear_sample(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear samples of an image at (N, 2) pixel coords: (N, C) float32 (edges replicated)."""
+    n = len(uv)
+    if n == 0:
+        return np.zeros((0, img.shape[2] if img.ndim == 3 else 1), np.float32)
+    # cv2.remap needs maps narrower than 32767: lay the points out in rows of 4096.
+    cols = min(n, 4096)
+    rows = -(-n // cols)
+    maps = np.zeros((2, rows * cols), np.float32)
+    maps[:, :n] = np.asarray(uv, np.float32).T
+    mx, my = (m.reshape(rows, cols) for m in maps)
+    out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(rows * cols, -1)[:n].astype(np.float32)
+
+
+def score_views(
+    vertices: npt.ArrayLike,
+    faces: npt.ArrayLike,
+    views: Views,
+    params: ScoreParams | None = None,
+) -> Samples:
+    """Score every face centroid against every view.
+
+    Args:
+        vertices: (M, 3) metres, world. faces: (F, 3), normals facing the cameras
+            (see orient_faces).
+        views: the keyframe images and cameras.
+        params: data-term weights (defaults: ScoreParams()).
+
+    Returns:
+        Samples with one sample per face (samples.face = arange(F)).
+    """
+    p = params or ScoreParams()
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    pts = v[f].mean(axis=1)
+    nrm = face_normals(v, f)
+    n_views, n = len(views.images), len(pts)
+    K = views.K
+    # Distance to the edge of the lit region (or the image border), shared by all views.
+    inside = np.pad(views.valid.astype(np.uint8), 1)
+    border = cv2.distanceTransform(inside, cv2.DIST_L2, 3)[1:-1, 1:-1]
+    # Ray-casting scene of the surface itself.
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(v.astype(np.float32), f.astype(np.uint32))
+    uv_all = np.full((n_views, n, 2), -1.0, np.float32)
+    depth = np.zeros((n_views, n), np.float32)
+    seen = np.zeros((n_views, n), bool)
+    visible = np.zeros((n_views, n), bool)
+    score = np.zeros((n_views, n), np.float32)
+    sharp = np.zeros((n_views, n), np.float32)
+    cos_min = np.cos(np.deg2rad(p.max_angle_deg))
+    h, w = views.height, views.width
+    for i, T in enumerate(views.T_world_image):
+        # Project the samples into view i.
+        R, t = T[:3, :3], T[:3, 3]
+        pc = (pts - t) @ R
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = K[0, 0] * pc[:, 0] / z + K[0, 2]
+            y = K[1, 1] * pc[:, 1] / z + K[1, 2]
+        ray = pts - t
+        dist = np.linalg.norm(ray, axis=1)
+        cos = -np.einsum("ij,ij->i", nrm, ray) / np.maximum(dist, 1e-30)
+        m = p.margin_px
+        cand = (z > 1e-9) & (cos > cos_min) & (x >= m) & (y >= m) & (x <= w - 1 - m)
+        cand &= y <= h - 1 - m
+        idx = np.nonzero(cand)[0]
+        xi, yi = np.rint(x[idx]).astype(np.int64), np.rint(y[idx]).astype(np.int64)
+        keep = border[yi, xi] >= m
+        idx, xi, yi = idx[keep], xi[keep], yi[keep]
+        # Occlusion: the first hit along the camera ray must be the sample itself.
+        if len(idx):
+            d = (ray[idx] / dist[idx, None]).astype(np.float32)
+            rays = np.concatenate([np.broadcast_to(t.astype(np.float32), d.shape), d], axis=1)
+            t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+            ok = t_hit >= dist[idx] * (1.0 - p.occlusion_tol)
+            idx, xi, yi = idx[ok], xi[ok], yi[ok]
+        uv_all[i, :, 0], uv_all[i, :, 1] = x, y
+        depth[i] = z
+        seen[i, idx] = True
+        spec = views.specular[i][yi, xi]
+        visible[i, idx] = ~spec
+        # Geometric score: projected area (distance^-2 cos), extra obliqueness, border ramp.
+        geo = cos[idx] ** (1.0 + p.angle_power) / dist[idx] ** 2
+        geo *= np.clip(border[yi, xi] / p.border_px, 0.0, 1.0)
+        geo[spec] *= p.specular_penalty
+        score[i, idx] = geo
+        sharp[i, idx] = _sharpness(views.images[i], views.specular[i])[yi, xi]
+    # Sharpness relative to the sharpest view of each sample.
+    e0 = p.sharpness_floor * float(np.median(sharp[seen])) if seen.any() else 0.0
+    w_sharp = (sharp + e0) / (sharp.max(axis=0, keepdims=True) + e0 + 1e-30)
+    score *= np.where(seen, w_sharp, 0.0).astype(np.float32)
+    # Normalise to a typical value of 1 (the ranking is unchanged).
+    if seen.any():
+        score /= max(float(np.median(score[visible | seen])), 1e-30)
+    uv_all[~seen] = -1.0
+    return Samples(pts, nrm, np.arange(n, dtype=np.int64), uv_all, depth, seen, visible, score)
+
+
+def face_adjacency(faces: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of faces sharing an edge.
+
+    Args:
+        faces: (F, 3) vertex indices.
+
+    Returns:
+        pairs (E, 2) int64 face indices, edges (E, 2) int64 the shared vertices of each pair.
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e.sort(axis=1)
+    owner = np.tile(np.arange(len(f), dtype=np.int64), 3)
+    key = e[:, 0] * (int(f.max()) + 1 if len(f) else 1) + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    ks, es, os_ = key[order], e[order], owner[order]
+    same = np.nonzero(ks[1:] == ks[:-1])[0]
+    return np.stack([os_[same], os_[same + 1]], axis=1), es[same]
+
+
+def _csr(pairs: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric neighbour lists (indptr, indices) of an undirected pair list."""
+    a = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    b = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    order = np.argsort(a, kind="stable")
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(a, minlength=n), out=indptr[1:])
+    return indptr, b[order]
+
+
+@nb.njit(cache=True)
+def _icm(cost, labels, indptr, indices, smooth, sweeps):  # pragma: no cover - numba
+    n_faces, n_views = cost.shape
+    for _ in range(sweeps):
+        changed = 0
+        for f in range(n_faces):
+            if labels[f] < 0:
+                continue
+            best, best_e = labels[f], np.inf
+            deg = indptr[f + 1] - indptr[f]
+            # Energy of each admissible label: data cost + Potts disagreement with neighbours.
+            for lab in range(n_views):
+                c = cost[f, lab]
+                if not np.isfinite(c):
+                    continue
+                agree = 0
+                for k in range(indptr[f], indptr[f + 1]):
+                    if labels[indices[k]] == lab:
+                        agree += 1
+                e = c + smooth * (deg - agree)
+                if e < best_e:
+                    best_e, best = e, lab
+            if best != labels[f]:
+                labels[f] = best
+                changed += 1
+        if changed == 0:
+            break
+    return labels
+
+
+@nb.njit(cache=True)
+def _absorb(labels, small, cost, indptr, indices):  # pragma: no cover - numba
+    n_views = cost.shape[1]
+    counts = np.zeros(n_views, np.int64)
+    for f in range(len(labels)):
+        if not small[f]:
+            continue
+        # Take the most frequent admissible label among neighbours of another label.
+        counts[:] = 0
+        for k in range(indptr[f], indptr[f + 1]):
+            lab = labels[indices[k]]
+            if lab >= 0 and lab != labels[f] and np.isfinite(cost[f, lab]):
+                counts[lab] += 1
+        best = np.argmax(counts)
+        if counts[best] > 0:
+            labels[f] = best
+    return labels
+
+
+def label_regions(labels: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Connected regions of equal label: (component id per face, component sizes)."""
+    n = len(labels)
+    same = pairs[labels[pairs[:, 0]] == labels[pairs[:, 1]]]
+    g = coo_matrix((np.ones(len(same), np.int8), (same[:, 0], same[:, 1])), shape=(n, n))
+    _, comp = connected_components(g, directed=False)
+    return comp, np.bincount(comp)
+
+
+def select_views(
+    samples: Samples,
+    n_faces: int,
+    pairs: np.ndarray,
+    smoothness: float = 0.5,
+    sweeps: int = 5,
+    min_region_faces: int = 20,
+    absorb_rounds: int = 8,
+) -> np.ndarray:
+    """Choose a view per face: best score, then Potts ICM sweeps and isolated-region removal.
+
+    Args:
+        samples: scored samples. n_faces: F.
+        pairs: (E, 2) adjacent faces (face_adjacency).
+        smoothness: Potts weight per disagreeing neighbour, against a data cost of
+            1 - score / best score of the face (in [0, 1]).
+        sweeps: ICM sweeps.
+        min_region_faces: regions with fewer faces are merged into a neighbouring region whose
+            view sees them.
+        absorb_rounds: merge rounds (each eats one ring of faces of every small region).
+
+    Returns:
+        (F,) int64 labels (view index, -1 where no view sees the face).
+    """
+    # Per-face score (mean over the face's samples) and data cost.
+    n_views = samples.score.shape[0]
+    s = np.zeros((n_faces, n_views), np.float64)
+    np.add.at(s, samples.face, samples.score.T)
+    cnt = np.bincount(samples.face, minlength=n_faces).astype(np.float64)
+    s /= np.maximum(cnt, 1)[:, None]
+    best = s.max(axis=1) if n_views else np.zeros(n_faces)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cost = np.where(s > 0, 1.0 - s / best[:, None], np.inf)
+    labels = np.where(best > 0, s.argmax(axis=1) if n_views else -1, -1).astype(np.int64)
+    if n_views == 0 or len(pairs) == 0:
+        return labels
+    indptr, indices = _csr(pairs, n_faces)
+    # MRF smoothing by ICM.
+    labels = _icm(cost, labels, indptr, indices, float(smoothness), int(sweeps))
+    # Isolated-region removal.
+    for _ in range(absorb_rounds):
+        comp, size = label_regions(labels, pairs)
+        small = (size[comp] < min_region_faces) & (labels >= 0)
+        if not small.any():
+            break
+        labels = _absorb(labels, small, cost, indptr, indices)
+    return labels
+
+
+def sample_colors(views: Views, samples: Samples) -> np.ndarray:
+    """Bilinear BGR colour of every sample in every view.
+
+    Args:
+        views: the images. samples: scored samples.
+
+    Returns:
+        (V, N, 3) float32 BGR 0..255, NaN where the sample is not visible.
+    """
+    out = np.full((len(views.images), len(samples.points), 3), np.nan, np.float32)
+    for i, img in enumerate(views.images):
+        idx = np.nonzero(samples.visible[i])[0]
+        out[i, idx] = bilinear_sample(img, samples.uv[i, idx])
+    return out
+
+
+def apply_gains(views: Views, gains: Sequence[np.ndarray]) -> Views:
+    """Multiply each image by its gain image (BGR channel gains), rounded and clipped.
+
+    Args:
+        views: the images. gains: V x (H, W, 3) float32 gains.
+
+    Returns:
+        Views with the corrected images (masks and cameras unchanged).
+    """
+    if len(gains) != len(views.images):
+        raise InputError(f"{len(gains)} gain images for {len(views.images)} views")
+    imgs = [
+        np.clip(im.astype(np.float32) * g + 0.5, 0, 255).astype(np.uint8)
+        for im, g in zip(views.images, gains, strict=True)
+    ]
+    return dataclasses.replace(views, images=imgs)
+
+
+def project(views: Views, i: int, points: np.ndarray) -> np.ndarray:
+    """(N, 2) pixel coords of world points in view i."""
+    T = views.T_world_image[i]
+    pc = (points - T[:3, 3]) @ T[:3, :3]
+    z = np.where(np.abs(pc[:, 2]) > 1e-12, pc[:, 2], 1e-12)
+    K = views.K
+    return np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]], axis=1)
+
+
+def border_color_jump(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    labels: np.ndarray,
+    views: Views,
+    offsets: np.ndarray | None = None,
+    pairs_edges: tuple[np.ndarray, np.ndarray] | None = None,
+) -> float:
+    """Mean colour jump across region borders (the figure T2's seam work is judged by).
+
+    At points 1/4, 1/2, 3/4 along every edge between two faces of different (valid) labels,
+    the colour of each side is sampled from that side's image (plus its seam offset,
+    interpolated from the face's corners); the jump is the L2 BGR distance (0..255).
+
+    Args:
+        vertices: (M, 3). faces: (F, 3). labels: (F,) view per face.
+        views: the images (corrected or not). offsets: (F, 3, 3) seam offsets or None.
+        pairs_edges: face_adjacency(faces), if already computed.
+
+    Returns:
+        The mean jump over all border points (0.0 when there is no border).
+    """
+    pairs, edges = pairs_edges if pairs_edges is not None else face_adjacency(faces)
+    la, lb = labels[pairs[:, 0]], labels[pairs[:, 1]]
+    border = (la != lb) & (la >= 0) & (lb >= 0)
+    pairs, edges = pairs[border], edges[border]
+    if len(pairs) == 0:
+        return 0.0
+    ts = np.array([0.25, 0.5, 0.75])
+    jumps = []
+    for t in ts:
+        pts = (1 - t) * vertices[edges[:, 0]] + t * vertices[edges[:, 1]]
+        sides = []
+        for side in range(2):
+            fa = pairs[:, side]
+            lab = labels[fa]
+            col = np.zeros((len(fa), 3), np.float32)
+            for i in np.unique(lab):
+                sel = lab == i
+                col[sel] = bilinear_sample(views.images[i], project(views, i, pts[sel]))
+            if offsets is not None:
+                # Barycentric weights of the edge point at the face's corners.
+                fv = faces[fa]
+                w0 = (fv == edges[:, :1]).astype(np.float32) * (1 - t)
+                w1 = (fv == edges[:, 1:]).astype(np.float32) * t
+                col += np.einsum("nk,nkc->nc", w0 + w1, offsets[fa])
+            sides.append(col)
+        jumps.append(np.linalg.norm(sides[0] - sides[1], axis=1))
+    return float(np.mean(np.concatenate(jumps)))
