@@ -87,6 +87,37 @@ class StereoDepthConfig(_Stage):
     )
 
 
+class MonoDepthConfig(_Stage):
+    """Monocular dense depth per keyframe: dense flow to neighbours, triangulation, consistency."""
+
+    flow: Literal["dis_medium", "dis_fast", "deepflow"] = Field(
+        "dis_medium", description="dense optical flow: OpenCV DIS preset, or DeepFlow (slow)"
+    )
+    flow_scale: float = Field(
+        1.0, gt=0.0, le=1.0, description="images are scaled by this for the flow (upsampled after)"
+    )
+    normalise: bool = Field(
+        True, description="flow on locally normalised grey images (the light moves with the scope)"
+    )
+    normalise_sigma_px: float = Field(12.0, description="Gaussian window of the normalisation")
+    max_neighbours: int = Field(6, ge=1, description="neighbour views used (nearest first)")
+    fb_max_px: float = Field(0.75, description="forward-backward flow disagreement allowed (px)")
+    flow_sigma_px: float = Field(0.4, description="assumed flow noise (px) for the depth variance")
+    min_parallax_deg: float = Field(
+        0.5, description="triangulation angle below which a view is unused"
+    )
+    max_rel_sigma: float = Field(
+        0.1, description="a view's relative depth std (flow_sigma / sensitivity) must be below"
+    )
+    consistency_rel: float = Field(
+        0.03, description="views agree when their depths differ by less (relative)"
+    )
+    min_consistent: int = Field(
+        2, ge=1, description="agreeing views a pixel needs (capped by the views available)"
+    )
+    min_confidence: float = Field(0.3, description="depth is NaN below this confidence")
+
+
 class FusionConfig(_Stage):
     """TSDF fusion (Open3D VoxelBlockGrid on CPU)."""
 
@@ -123,6 +154,7 @@ class Config(_Stage):
     keyframes: KeyframeConfig = KeyframeConfig()
     pose_graph: PoseGraphConfig = PoseGraphConfig()
     depth: StereoDepthConfig = StereoDepthConfig()
+    mono_depth: MonoDepthConfig = MonoDepthConfig()
     fusion: FusionConfig = FusionConfig()
     run: RunConfig = RunConfig()
 

@@ -1,0 +1,297 @@
+"""Monocular dense depth of a keyframe from dense optical flow to neighbouring views.
+
+For every neighbour view the keyframe's dense optical flow (OpenCV DIS or DeepFlow) is computed
+both ways; a forward-backward check keeps the pixels whose flow is consistent. Each kept pixel is
+triangulated on the keyframe's own ray: with the ray X = z r (r = K^-1 [u v 1], so z is the
+z-depth) fixed, the depth z solves the two projection equations in the neighbour in least squares
+(a per-pixel 1-D DLT, closed form). The depth's sensitivity, the pixels the neighbour projection
+moves per unit of relative depth change, gives each view's relative depth std
+flow_sigma / sensitivity; views with too little parallax (angle or sensitivity) are dropped.
+Across views, each pixel keeps the depth the largest inverse-variance weight agrees with
+(relative difference below consistency_rel), averages the agreeing views in log depth and gets
+a confidence from the agreeing share of the weight and the fused std.
+
+Images must be undistorted pinhole images with intrinsics K (`Undistorter` makes them); poses
+are T_world_cam (4x4, metres or any consistent unit: the depth is in the poses' unit).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from engine.camera import pose_inverse
+from engine.config import MonoDepthConfig
+from engine.errors import FrameError, InputError
+from engine.types import F32, F64, U8, CameraModel, DepthMap
+
+log = logging.getLogger(__name__)
+
+# ln z is computed only where the triangulation's denominator is above this (pixels^2)
+_MIN_DENOMINATOR = 1e-12
+# a view whose triangulated point is nearer than this share of the baseline is rejected
+_MIN_DEPTH_BASELINES = 0.05
+# a view whose centre is this close to the keyframe's (relative to its distance from the world
+# origin) has no baseline at all
+_MIN_BASELINE_REL = 1e-9
+
+
+class Undistorter:
+    """Remaps images of a distorted camera onto the pinhole camera with the same K.
+
+    Args:
+        cam: the camera model (OpenCV pinhole distortion or fisheye).
+    """
+
+    def __init__(self, cam: CameraModel):
+        self.K = np.asarray(cam.K, dtype=np.float64)
+        size = (cam.width, cam.height)
+        if cam.model == "fisheye":
+            m1, m2 = cv2.fisheye.initUndistortRectifyMap(
+                self.K, cam.D[:4], np.eye(3), self.K, size, cv2.CV_32FC1
+            )
+        else:
+            m1, m2 = cv2.initUndistortRectifyMap(
+                self.K, cam.D, np.eye(3), self.K, size, cv2.CV_32FC1
+            )
+        self._maps = (m1, m2)
+
+    def __call__(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
+        """The undistorted image (bilinear; nearest for depth or masks, which keeps NaN)."""
+        interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+        return cv2.remap(image, *self._maps, interp, borderMode=cv2.BORDER_CONSTANT)
+
+
+def _grey(image: np.ndarray) -> U8:
+    if image.ndim == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    return image
+
+
+def _flow_input(image: np.ndarray, cfg: MonoDepthConfig) -> U8:
+    """Grey (optionally locally contrast-normalised) uint8 image at the flow scale."""
+    g = _grey(image)
+    if cfg.flow_scale != 1.0:
+        g = cv2.resize(g, None, fx=cfg.flow_scale, fy=cfg.flow_scale, interpolation=cv2.INTER_AREA)
+    if not cfg.normalise:
+        return g
+    # Local mean/std normalisation removes the smooth shading of a light that moves with the scope.
+    f = g.astype(np.float32)
+    s = cfg.normalise_sigma_px * cfg.flow_scale
+    mean = cv2.GaussianBlur(f, (0, 0), s)
+    var = cv2.GaussianBlur(f * f, (0, 0), s) - mean * mean
+    n = (f - mean) / np.sqrt(np.maximum(var, 4.0))
+    return np.clip(n * 40.0 + 128.0, 0, 255).astype(np.uint8)
+
+
+def make_flow(cfg: MonoDepthConfig):
+    """The dense optical flow object of the config (has calc(prev, next, None) -> HxWx2)."""
+    if cfg.flow == "deepflow":
+        return cv2.optflow.createOptFlow_DeepFlow()
+    preset = {
+        "dis_medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+        "dis_fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    }[cfg.flow]
+    dis = cv2.DISOpticalFlow_create(preset)
+    return dis
+
+
+def _dense_flow(flow, a: U8, b: U8, shape: tuple[int, int], scale: float) -> F32:
+    """Flow a -> b at full resolution (HxWx2 pixels)."""
+    f = flow.calc(a, b, None)
+    if scale != 1.0:
+        f = cv2.resize(f, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR) / scale
+    return f
+
+
+def _forward_backward(fwd: F32, bwd: F32, u: F32, v: F32) -> F32:
+    """|fwd(x) + bwd(x + fwd(x))| per pixel (inf where x + fwd(x) leaves the image)."""
+    mx, my = u + fwd[..., 0], v + fwd[..., 1]
+    back = cv2.remap(
+        bwd, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan
+    )
+    err = np.hypot(fwd[..., 0] + back[..., 0], fwd[..., 1] + back[..., 1])
+    h, w = u.shape
+    inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+    return np.where(inside & np.isfinite(err), err, np.inf).astype(np.float32)
+
+
+def triangulate_on_rays(rays: F64, uv_nbr: F64, K: F64, T_nbr_ref: F64) -> tuple[F64, F64, F64]:
+    """Depth along the reference rays that best reprojects onto the neighbour pixels.
+
+    Args:
+        rays: ...x3 reference rays r = K^-1 [u v 1] (z component 1).
+        uv_nbr: ...x2 matching pixels in the neighbour image.
+        K: 3x3 pinhole intrinsics (both views).
+        T_nbr_ref: 4x4 neighbour-from-reference transform.
+
+    Returns:
+        (z ...: reference z-depth (NaN where undetermined), sensitivity ...: neighbour pixels
+        moved per unit of relative depth change, parallax ...: triangulation angle in radians).
+    """
+    R, t = T_nbr_ref[:3, :3], T_nbr_ref[:3, 3]
+    fx, fy = K[0, 0], K[1, 1]
+    Rr = rays @ R.T
+    xn = (uv_nbr[..., 0] - K[0, 2]) / fx
+    yn = (uv_nbr[..., 1] - K[1, 2]) / fy
+    # z (Rr_x - xn Rr_z) = xn t_z - t_x, same in y; weighted by the focal so residuals are pixels.
+    ax = fx * (Rr[..., 0] - xn * Rr[..., 2])
+    ay = fy * (Rr[..., 1] - yn * Rr[..., 2])
+    bx = fx * (xn * t[2] - t[0])
+    by = fy * (yn * t[2] - t[1])
+    den = ax * ax + ay * ay
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(den > _MIN_DENOMINATOR, (ax * bx + ay * by) / den, np.nan)
+        # d(pixel)/d(ln z) of the neighbour projection f (A z + t_xy) / (C z + t_z).
+        w = Rr[..., 2] * z + t[2]
+        gx = fx * z * (Rr[..., 0] * t[2] - Rr[..., 2] * t[0]) / (w * w)
+        gy = fy * z * (Rr[..., 1] * t[2] - Rr[..., 2] * t[1]) / (w * w)
+        sens = np.hypot(gx, gy)
+        # Angle between the reference ray and the ray from the neighbour centre to the point.
+        c_ref = -R.T @ t  # neighbour centre in the reference frame
+        X = rays * z[..., None]
+        d2 = X - c_ref
+        cosang = np.sum(X * d2, axis=-1) / (
+            np.linalg.norm(X, axis=-1) * np.linalg.norm(d2, axis=-1)
+        )
+        parallax = np.arccos(np.clip(cosang, -1.0, 1.0))
+    z = np.where(np.isfinite(z) & (w > 0), z, np.nan)
+    return z, sens, parallax
+
+
+def _check_inputs(
+    ref_image: np.ndarray, ref_T: F64, neighbours: Sequence[tuple[np.ndarray, F64]], K: F64
+) -> None:
+    if len(neighbours) == 0:
+        raise InputError("monocular depth needs at least one neighbour view")
+    K = np.asarray(K)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"K must be a finite 3x3 pinhole matrix, got shape {K.shape}")
+    for i, (img, T) in enumerate([(ref_image, ref_T), *neighbours]):
+        if img.shape[:2] != ref_image.shape[:2]:
+            raise FrameError(
+                f"view {i} is {img.shape[1]}x{img.shape[0]}, the keyframe is "
+                f"{ref_image.shape[1]}x{ref_image.shape[0]}"
+            )
+        T = np.asarray(T)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise InputError(f"pose of view {i} must be a finite 4x4 T_world_cam")
+
+
+def depth_from_views(
+    ref_image: np.ndarray,
+    ref_T_world_cam: F64,
+    neighbours: Sequence[tuple[np.ndarray, F64]],
+    K: F64,
+    cfg: MonoDepthConfig | None = None,
+    mask: U8 | None = None,
+) -> DepthMap:
+    """Dense depth of a keyframe from dense flow to neighbour views with known poses.
+
+    Args:
+        ref_image: the keyframe's undistorted image, uint8 BGR or grey, HxW.
+        ref_T_world_cam: 4x4 pose of the keyframe (world-from-camera).
+        neighbours: (undistorted image, T_world_cam) of other views of the same camera, best
+            first (the first cfg.max_neighbours are used).
+        K: 3x3 pinhole intrinsics of every image.
+        cfg: the stage config (defaults if None).
+        mask: optional HxW uint8 valid region of the keyframe (0 = invalid: border, highlights).
+
+    Returns:
+        DepthMap with z-depth in the poses' unit (NaN unknown), confidence in [0, 1], K, and
+        R_cam_depth = identity.
+    """
+    cfg = cfg or MonoDepthConfig()
+    K = np.asarray(K, dtype=np.float64)
+    ref_T = np.asarray(ref_T_world_cam, dtype=np.float64)
+    _check_inputs(ref_image, ref_T, neighbours, K)
+    views = list(neighbours)[: cfg.max_neighbours]
+    h, w = ref_image.shape[:2]
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    rays = np.stack(
+        [(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1
+    ).astype(np.float64)
+    flow = make_flow(cfg)
+    ref_in = _flow_input(ref_image, cfg)
+    T_ref_world = pose_inverse(ref_T)
+    logz = np.full((len(views), h, w), np.nan)
+    weight = np.zeros((len(views), h, w))
+    for j, (img, T_world_nbr) in enumerate(views):
+        # 1. Warp the neighbour by its rotation (the homography of the plane at infinity) so the
+        #    flow left to find is the parallax of the translation alone.
+        T_nbr_ref = pose_inverse(T_ref_world @ np.asarray(T_world_nbr, dtype=np.float64))
+        baseline = float(np.linalg.norm(T_nbr_ref[:3, 3]))
+        if baseline <= _MIN_BASELINE_REL * max(np.linalg.norm(ref_T[:3, 3]), 1e-300):
+            log.debug("view %d: no baseline, skipped", j)
+            continue
+        H = K @ T_nbr_ref[:3, :3].T @ np.linalg.inv(K)  # neighbour pixel -> derotated pixel
+        derot = cv2.warpPerspective(_grey(img), H, (w, h), flags=cv2.INTER_LINEAR)
+        # 2. Dense flow both ways and the forward-backward check.
+        nbr_in = _flow_input(derot, cfg)
+        fwd = _dense_flow(flow, ref_in, nbr_in, (h, w), cfg.flow_scale)
+        bwd = _dense_flow(flow, nbr_in, ref_in, (h, w), cfg.flow_scale)
+        fb = _forward_backward(fwd, bwd, u, v)
+        # 3. Triangulate on the keyframe rays: flow ends mapped back into the neighbour image.
+        ends = np.stack([u + fwd[..., 0], v + fwd[..., 1]], axis=-1).reshape(-1, 1, 2)
+        uv = cv2.perspectiveTransform(ends.astype(np.float64), np.linalg.inv(H)).reshape(h, w, 2)
+        z, sens, parallax = triangulate_on_rays(rays, uv, K, T_nbr_ref)
+        # 4. Keep the pixels with consistent flow, enough parallax and a small depth std.
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rel_sigma = cfg.flow_sigma_px / sens
+            ok = (
+                (fb <= cfg.fb_max_px)
+                & (z > _MIN_DEPTH_BASELINES * baseline)
+                & (parallax >= np.deg2rad(cfg.min_parallax_deg))
+                & (rel_sigma <= cfg.max_rel_sigma)
+            )
+        logz[j][ok] = np.log(z[ok])
+        weight[j][ok] = 1.0 / rel_sigma[ok] ** 2
+        log.debug("view %d: baseline %.4g, %.1f %% usable", j, baseline, 100.0 * ok.mean())
+    depth, conf = _fuse_views(logz, weight, cfg)
+    if mask is not None:
+        if mask.shape[:2] != (h, w):
+            raise FrameError(f"mask is {mask.shape[1]}x{mask.shape[0]}, the keyframe {w}x{h}")
+        conf[mask == 0] = 0.0
+    keep = conf >= cfg.min_confidence
+    depth = np.where(keep, depth, np.nan).astype(np.float32)
+    conf = np.where(keep, conf, 0.0).astype(np.float32)
+    log.debug("mono depth: %.1f %% dense from %d views", 100.0 * keep.mean(), len(views))
+    return DepthMap(depth=depth, confidence=conf, K=K.copy(), R_cam_depth=np.eye(3))
+
+
+def _fuse_views(logz: F64, weight: F64, cfg: MonoDepthConfig) -> tuple[F64, F64]:
+    """Per-pixel consensus over views: (depth HxW, NaN where too few agree; confidence HxW)."""
+    n = logz.shape[0]
+    tol = np.log1p(cfg.consistency_rel)
+    valid = weight > 0
+    total = weight.sum(axis=0)
+    # 1. Support of each view's depth: the weight (and count) of the views agreeing with it.
+    best_support = np.zeros(logz.shape[1:])
+    best = np.full(logz.shape[1:], -1, dtype=np.int64)
+    for j in range(n):
+        with np.errstate(invalid="ignore"):
+            agree = valid & valid[j] & (np.abs(logz - logz[j]) <= tol)
+        support = np.where(agree, weight, 0.0).sum(axis=0)
+        better = support > best_support
+        best_support[better] = support[better]
+        best[better] = j
+    # 2. Average the views that agree with the best-supported one (inverse-variance, log depth).
+    ref = np.take_along_axis(logz, np.maximum(best, 0)[None], axis=0)[0]
+    with np.errstate(invalid="ignore"):
+        agree = valid & (np.abs(logz - ref) <= tol) & (best >= 0)
+    w_agree = np.where(agree, weight, 0.0)
+    s_w = w_agree.sum(axis=0)
+    count = agree.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(agree, logz * w_agree, 0.0).sum(axis=0) / s_w
+        fused_sigma = 1.0 / np.sqrt(s_w)
+        share = s_w / total
+    # 3. Confidence: agreeing share of the weight times precision; too few views -> 0.
+    need = min(cfg.min_consistent, n)
+    precision = 1.0 / (1.0 + (fused_sigma / cfg.consistency_rel) ** 2)
+    conf = np.where((count >= need) & (s_w > 0), share * precision, 0.0)
+    depth = np.where(conf > 0, np.exp(mean), np.nan)
+    return depth, conf
