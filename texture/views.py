@@ -70,7 +70,15 @@ class ScoreParams:
     max_angle_deg: views more oblique than this do not see the sample.
     border_px: the border weight ramps from 0 at the valid region's edge to 1 at this distance.
     margin_px: samples closer than this to the edge are not seen (bilinear bake needs room).
-    sharpness_floor: the sharpness weight is (E + e0) / (E_max + e0), e0 = floor * median E.
+    sharpness_floor: the sharpness weight is ((E + e0) / (E_max + e0)) ** sharpness_power,
+        e0 = floor * median E;
+        E is the contrast-normalised local Laplacian energy of a view at the pyramid level
+        where its resolution on the surface matches the coarsest view of the sample (so a
+        near view is not penalised for resolving more, and a far one not favoured for
+        showing the texture compressed); E_max is the sharpest view's.
+    sharpness_levels: pyramid levels (factor 2 each) for that scale matching.
+    sharpness_power: < 1 as the matching is isotropic while an oblique view compresses the
+        texture in one direction only (which raises its E).
     specular_penalty: factor on the score of a view whose projection is on a highlight.
     occlusion_tol: a ray hit closer than (1 - tol) * distance to the sample occludes it.
     """
@@ -80,6 +88,8 @@ class ScoreParams:
     border_px: float = 24.0
     margin_px: float = 2.0
     sharpness_floor: float = 0.1
+    sharpness_levels: int = 4
+    sharpness_power: float = 0.5
     specular_penalty: float = 1e-3
     occlusion_tol: float = 2e-3
 
@@ -158,14 +168,19 @@ def orient_faces(vertices: np.ndarray, faces: np.ndarray, centers: np.ndarray) -
     return faces
 
 
-def _sharpness(view_img: np.ndarray, spec: np.ndarray) -> np.ndarray:
-    """Local Laplacian energy (highlights zeroed before smoothing), float32 HxW."""
+def _sharpness_pyramid(view_img: np.ndarray, spec: np.ndarray, levels: int) -> list[np.ndarray]:
+    """Contrast-normalised local Laplacian energy (highlights zeroed) at `levels` octaves."""
     g = cv2.cvtColor(view_img, cv2.COLOR_BGR2GRAY).astype(np.float32)
-    g = cv2.GaussianBlur(g, (0, 0), 1.0)
-    lap = cv2.Laplacian(g, cv2.CV_32F, ksize=3)
-    e = lap * lap
-    e[spec] = 0.0
-    return cv2.GaussianBlur(e, (0, 0), 3.0)
+    m = (~spec).astype(np.float32)
+    out = []
+    for _ in range(levels):
+        lap = cv2.Laplacian(cv2.GaussianBlur(g, (0, 0), 0.8), cv2.CV_32F, ksize=3)
+        mean = cv2.GaussianBlur(g, (0, 0), 3.0)
+        e = lap * lap * m / (mean * mean + 25.0)
+        out.append(cv2.GaussianBlur(e, (0, 0), 3.0))
+        g, m = cv2.pyrDown(g), cv2.resize(m, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+        m = (m > 0.99).astype(np.float32)
+    return out
 
 
 def bilinear_sample(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -218,7 +233,8 @@ def score_views(
     seen = np.zeros((n_views, n), bool)
     visible = np.zeros((n_views, n), bool)
     score = np.zeros((n_views, n), np.float32)
-    sharp = np.zeros((n_views, n), np.float32)
+    ppm = np.zeros((n_views, n), np.float32)
+    per_view = []
     cos_min = np.cos(np.deg2rad(p.max_angle_deg))
     h, w = views.height, views.width
     for i, T in enumerate(views.T_world_image):
@@ -256,10 +272,35 @@ def score_views(
         geo *= np.clip(border[yi, xi] / p.border_px, 0.0, 1.0)
         geo[spec] *= p.specular_penalty
         score[i, idx] = geo
-        sharp[i, idx] = _sharpness(views.images[i], views.specular[i])[yi, xi]
-    # Sharpness relative to the sharpest view of each sample.
+        # Resolution on the surface (pixels per metre) and the sharpness pyramid samples.
+        ppm[i, idx] = K[0, 0] * np.sqrt(cos[idx]) / dist[idx]
+        pyr = _sharpness_pyramid(views.images[i], views.specular[i], p.sharpness_levels)
+        per_view.append(
+            (
+                idx,
+                np.stack(
+                    [
+                        bilinear_sample(
+                            e[..., None],
+                            np.stack([x[idx], y[idx]], 1) / 2**lv - (0.5 - 0.5 / 2**lv),
+                        )[:, 0]
+                        for lv, e in enumerate(pyr)
+                    ]
+                ),
+            )
+        )
+    # Sharpness at a common scale (the coarsest view of each sample), relative to the sharpest.
+    coarsest = np.where(seen, ppm, np.inf).min(axis=0)
+    sharp = np.zeros((n_views, n), np.float32)
+    for i, (idx, e) in enumerate(per_view):
+        lv = np.clip(np.log2(ppm[i, idx] / coarsest[idx]), 0, p.sharpness_levels - 1)
+        lo = np.floor(lv).astype(np.int64)
+        hi = np.minimum(lo + 1, p.sharpness_levels - 1)
+        t = lv - lo
+        cols = np.arange(len(idx))
+        sharp[i, idx] = (1 - t) * e[lo, cols] + t * e[hi, cols]
     e0 = p.sharpness_floor * float(np.median(sharp[seen])) if seen.any() else 0.0
-    w_sharp = (sharp + e0) / (sharp.max(axis=0, keepdims=True) + e0 + 1e-30)
+    w_sharp = ((sharp + e0) / (sharp.max(axis=0, keepdims=True) + e0 + 1e-30)) ** p.sharpness_power
     score *= np.where(seen, w_sharp, 0.0).astype(np.float32)
     # Normalise to a typical value of 1 (the ranking is unchanged).
     if seen.any():

@@ -1,0 +1,82 @@
+"""`endofuse texture RUN_DIR`: texture the surface of a saved run.
+
+The command is the typer app's callback, so `app.add_typer(cli_texture.app, name="texture")` in
+cli.py gives `endofuse texture RUN_DIR [options]` (and `python -m frontends.cli_texture RUN_DIR`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from engine.errors import EndofuseError, InputError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Texture a run's surface from its keyframe images.",
+)
+log = logging.getLogger("endofuse")
+
+
+# Options may follow RUN_DIR (a group callback stops at the first positional by default).
+@app.callback(invoke_without_command=True, context_settings={"allow_interspersed_args": True})
+def texture(
+    run_dir: Annotated[Path, typer.Argument(help="run directory written by `endofuse run`")],
+    surface: Annotated[
+        str,
+        typer.Option(help="tsdf (the run's mesh) or poisson (Poisson surface of the fused points)"),
+    ] = "tsdf",
+    faces: Annotated[int | None, typer.Option(help="decimate to at most N faces")] = None,
+    texel_mm: Annotated[
+        float | None,
+        typer.Option(help="texels per millimetre (default: the images' resolution on the surface)"),
+    ] = None,
+    color_correction: Annotated[
+        bool,
+        typer.Option(
+            "--color-correction/--no-color-correction",
+            help="global colour correction and seam levelling",
+        ),
+    ] = True,
+) -> None:
+    """Choose a source image per region, correct colours, bake an atlas; write RUN_DIR/textured/."""
+    from texture.run import SURFACES, main
+
+    try:
+        if surface not in SURFACES:
+            raise InputError(f"--surface must be one of {', '.join(SURFACES)}, got {surface!r}")
+        if faces is not None and faces <= 0:
+            raise InputError(f"--faces must be positive, got {faces}")
+        if texel_mm is not None and texel_mm <= 0:
+            raise InputError(f"--texel-mm must be positive, got {texel_mm}")
+        out = main(
+            run_dir,
+            surface_kind=surface,
+            faces=faces,
+            texel_mm=texel_mm,
+            color_correction=color_correction,
+        )
+    except EndofuseError as e:
+        typer.echo(f"endofuse: error: {e}", err=True)
+        raise typer.Exit(2) from None
+    fig = json.loads((out / "texture.json").read_text())
+    jump = fig["border_color_jump_before"]
+    after = fig["border_color_jump_after"]
+    typer.echo(
+        f"textured {fig['faces']} faces from {fig['keyframes']} keyframes: "
+        f"{fig['charts']} charts, {fig['atlases']} atlas(es) "
+        f"{fig['atlas_size'][0]}x{fig['atlas_size'][1]} at {fig['texels_per_mm']} texels/mm, "
+        f"border jump {jump}"
+        + ("" if after is None else f" -> {after}")
+        + f", {fig['seconds_total']} s -> {out}"
+    )
+
+
+if __name__ == "__main__":
+    app()
