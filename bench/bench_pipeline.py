@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import cProfile
 import json
+import os
 import pstats
 import tempfile
 import time
@@ -182,9 +183,15 @@ def main(out_dir: Path | None = None) -> dict:
     out_dir = Path(out_dir or ROOT / "bench" / "results")
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    res_load = round(os.getloadavg()[0], 2)
     with tempfile.TemporaryDirectory() as tmp:
-        res = {"default_recording": bench_default(Path(tmp)), "rgbd_7scenes": bench_rgbd(Path(tmp))}
+        res = {
+            "default_recording": bench_default(Path(tmp)),
+            "rgbd_7scenes": bench_rgbd(Path(tmp)),
+            "load_average_1min_start": res_load,
+        }
     res["seconds"] = round(time.perf_counter() - t0, 1)
+    res["load_average_1min_end"] = round(os.getloadavg()[0], 2)
     (out_dir / "bench_pipeline.json").write_text(json.dumps(res, indent=2))
     d = res["default_recording"]
     print(

@@ -1,0 +1,107 @@
+"""Engine.step on the embedded recording (real decoder, known truth): landmarks, poses, depth."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from engine.camera import pose_inverse, project_distorted, transform_points
+from engine.config import Config
+from engine.errors import FrameError, InputError
+from engine.eval.trajectory import evaluate
+from engine.pipeline import Engine
+from engine.types import Frame
+from frontends.sources.recording import RecordingSource
+from frontends.sources.registry import DEFAULT_RECORDING
+
+N = 60
+
+
+@pytest.fixture(scope="module")
+def run():
+    src = RecordingSource(DEFAULT_RECORDING)
+    cfg = Config.load(None, "stereo")
+    cfg.run.async_backend = False  # deterministic: depth and fusion in the caller
+    eng = Engine(cfg, src.calibration)
+    results = [eng.step(f) for f in itertools.islice(src, N)]
+    eng.finish()
+    return src, eng, results
+
+
+def test_landmarks_lie_on_the_true_surface(run):
+    src, eng, _ = run
+    gt = src.gt_depth()[0]
+    cam = src.calibration.left
+    ids = np.array(sorted(eng.map.positions))
+    P = eng.map.world_points(ids)
+    # World = camera 0, so project with the true left camera and compare depths.
+    uv = np.round(project_distorted(cam, P)).astype(int)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+    inside &= P[:, 2] > 0
+    z_gt = gt[uv[inside, 1], uv[inside, 0]]
+    ok = np.isfinite(z_gt)
+    assert ok.sum() > 100
+    rel = np.abs(P[inside][ok, 2] - z_gt[ok]) / z_gt[ok]
+    assert np.median(rel) < 0.005 and np.percentile(rel, 90) < 0.03
+
+
+def test_poses_follow_the_ground_truth(run):
+    src, eng, results = run
+    t, P = eng.trajectory()
+    tg, Pg = src.ground_truth()
+    ev = evaluate(t, P, tg[:N], Pg[:N], align="se3")
+    assert ev["n_matched"] == N
+    assert ev["ate_percent"] < 0.5
+    assert all(r.tracked for r in results)
+    assert sum(r.keyframe is not None for r in results) >= 3
+    # Without alignment too: world = the first camera (GT expressed relative to its frame 0).
+    T0 = pose_inverse(Pg[0])
+    err = [np.linalg.norm(P[i][:3, 3] - (T0 @ Pg[i])[:3, 3]) for i in range(N)]
+    assert max(err) < 0.0005
+
+
+def test_keyframe_depth_matches_gt_depth(run):
+    src, eng, results = run
+    gt = src.gt_depth()
+    kf = next(r for r in results if r.keyframe is not None and r.keyframe.frame_index in gt)
+    dm = next(
+        r.depth for r in results if r.depth is not None and r.depth_keyframe.id == kf.keyframe.id
+    )
+    h, w = dm.depth.shape
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    ok = np.isfinite(dm.depth)
+    z = dm.depth[ok].astype(np.float64)
+    Pd = np.stack(
+        [(u[ok] - dm.K[0, 2]) / dm.K[0, 0] * z, (v[ok] - dm.K[1, 2]) / dm.K[1, 1] * z, z], 1
+    )
+    Pc = transform_points(np.eye(4), Pd @ dm.R_cam_depth.T)
+    uv = np.round(project_distorted(src.calibration.left, Pc)).astype(int)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    g = gt[kf.keyframe.frame_index][uv[inside, 1], uv[inside, 0]]
+    good = np.isfinite(g)
+    rel = np.abs(Pc[inside][good, 2] - g[good]) / g[good]
+    assert ok.mean() > 0.8  # dense
+    assert rel.mean() < 0.01  # the issue's target: MAE at most 1 % of depth
+
+
+def test_fused_mesh_exists_and_memory_is_bounded(run):
+    _, eng, _ = run
+    V, F, _ = eng.extract_mesh()
+    assert len(V) > 1000 and len(F) > 1000
+    assert len(eng.graph.window) <= eng.cfg.pose_graph.window_keyframes
+    assert not eng.pending  # finish() fused every keyframe
+
+
+def test_bad_frames_are_named():
+    src = RecordingSource(DEFAULT_RECORDING)
+    eng = Engine(Config.load(None, "stereo"), src.calibration)
+    img = np.zeros((240, 320, 3), np.uint8)
+    with pytest.raises(FrameError, match="frame 7.*320x240.*640x480"):
+        eng.step(Frame(index=7, timestamp=0.0, image=img, right=img))
+    good = np.zeros((480, 640, 3), np.uint8)
+    with pytest.raises(FrameError, match="right image"):
+        eng.step(Frame(index=8, timestamp=0.0, image=good))
+    with pytest.raises(InputError, match="stereo calibration"):
+        Engine(Config.load(None, "stereo"), src.calibration.left)
