@@ -19,7 +19,9 @@ Conventions: see texture/README.md (BGR float colours 0..255, pixel centres at i
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+from dataclasses import dataclass
 from typing import Protocol
 
 import cv2
@@ -36,6 +38,7 @@ log = logging.getLogger(__name__)
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 MODES = ("rgb", "hsv")
+LIGHTS = ("tip", None)
 
 
 class _Views(Protocol):
@@ -216,6 +219,152 @@ def dense_field(
 # ----------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class LightModel:
+    """Shading of a light at the scope tip (the camera centre), in log grey levels:
+    log s = beta * log(cos_i / r^2) + a1 * rho^2 + a2 * rho^4 - offset, with r the distance (m)
+    and cos_i the incidence angle between the surface normal and the direction to the camera,
+    rho the image radius relative to the half diagonal (vignetting). beta absorbs the camera's
+    gamma (1 / 2.2 for an sRGB-like response); offset makes the median shading of the data 0, so
+    the corrected images keep their exposure.
+    """
+
+    beta: float = 0.0
+    a1: float = 0.0
+    a2: float = 0.0
+    offset: float = 0.0
+
+    def log_shading(self, cos: np.ndarray, r: np.ndarray, rho2: np.ndarray) -> np.ndarray:
+        """Log shading at incidence cosines, distances (m) and squared relative radii."""
+        geo = np.log(np.maximum(cos, _MIN_COS)) - 2.0 * np.log(np.maximum(r, 1e-9))
+        return self.beta * geo + self.a1 * rho2 + self.a2 * rho2 * rho2 - self.offset
+
+
+_MIN_COS = 0.1
+
+
+def _rho2(x: np.ndarray, y: np.ndarray, views: _Views) -> np.ndarray:
+    """Squared image radius about the principal point, relative to the half diagonal."""
+    K = np.asarray(views.K, np.float64)
+    return ((x - K[0, 2]) ** 2 + (y - K[1, 2]) ** 2) / (0.25 * (views.width**2 + views.height**2))
+
+
+def smooth_normals(points: np.ndarray, normals: np.ndarray, k: int = 24) -> F64:
+    """Normals averaged over the k nearest samples (the incidence angle of the light model must
+    not follow the facets of a marching-cubes mesh).
+
+    Args:
+        points: (N, 3). normals: (N, 3) unit normals, consistently oriented. k: neighbours.
+
+    Returns:
+        (N, 3) float64 unit normals.
+    """
+    P = np.asarray(points, np.float64)
+    n = np.asarray(normals, np.float64)
+    k = int(min(max(k, 1), len(P)))
+    _, nbr = cKDTree(P).query(P, k=k)
+    m = n[nbr.reshape(len(P), k)].sum(axis=1)
+    return m / np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12)
+
+
+def _sample_geometry(samples: _Samples, views: _Views, normals: np.ndarray) -> tuple[F64, F64, F64]:
+    """Incidence cosine, distance to the camera (m) and rho^2 of every sample in every view."""
+    P = np.asarray(samples.points, np.float64)
+    Nrm = normals
+    V = len(views.images)
+    cos, r = np.zeros((V, len(P))), np.ones((V, len(P)))
+    for v, T in enumerate(views.T_world_image):
+        d = np.asarray(T, np.float64)[:3, 3] - P
+        r[v] = np.linalg.norm(d, axis=1)
+        cos[v] = np.abs(np.einsum("nj,nj->n", Nrm, d)) / np.maximum(r[v], 1e-12)
+    uv = np.asarray(samples.uv, np.float64)
+    return cos, r, _rho2(uv[..., 0], uv[..., 1], views)
+
+
+def fit_light(
+    log_grey: np.ndarray, cos: np.ndarray, r: np.ndarray, rho2: np.ndarray, w: np.ndarray
+) -> LightModel:
+    """Fit the tip-light model to the log grey levels of samples seen in several views.
+
+    The albedo of each sample is a free per-sample term (fixed effects): every quantity is
+    centred on its weighted mean over the views that see the sample, and beta, a1, a2 follow by
+    weighted least squares on the centred values.
+
+    Args:
+        log_grey: (V, N) log grey level of each sample in each view. cos, r, rho2: (V, N)
+            incidence cosine, distance (m), squared relative radius. w: (V, N) weights, 0 = unseen.
+
+    Returns:
+        The LightModel (offset: median model shading over the weighted observations).
+    """
+    geo = np.log(np.maximum(cos, _MIN_COS)) - 2.0 * np.log(np.maximum(r, 1e-9))
+    X = np.stack([geo, rho2, rho2 * rho2], axis=-1)
+    y = np.where(w > 0, log_grey, 0.0)
+    ws = w.sum(axis=0)
+    multi = (w > 0).sum(axis=0) >= 2
+    ws = np.where(multi, ws, 0.0)
+    # Centre per sample (removes the unknown albedo), then solve the 3x3 normal equations.
+    wm = w * multi[None]
+    xm = np.einsum("vn,vnk->nk", wm, X) / np.maximum(ws, 1e-12)[:, None]
+    ym = (wm * y).sum(axis=0) / np.maximum(ws, 1e-12)
+    Xc = X - xm[None]
+    yc = y - ym[None]
+    A = np.einsum("vn,vnk,vnl->kl", wm, Xc, Xc)
+    b = np.einsum("vn,vnk,vn->k", wm, Xc, yc)
+    if not multi.any() or np.linalg.cond(A + 1e-12 * np.eye(3)) > 1e12:
+        return LightModel()
+    beta, a1, a2 = np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(3), b)
+    m = LightModel(float(beta), float(a1), float(a2))
+    sel = wm > 0
+    off = float(np.median(m.log_shading(cos[sel], r[sel], rho2[sel])))
+    return dataclasses.replace(m, offset=off)
+
+
+def _pixel_shading(
+    samples: _Samples,
+    views: _Views,
+    v: int,
+    light: LightModel,
+    ok: np.ndarray,
+    normals: np.ndarray,
+) -> F32:
+    """Model log shading at every pixel of view v: each pixel's ray meets the tangent plane of
+    its nearest visible sample (cv2.distanceTransformWithLabels), which gives its distance and
+    incidence angle; the vignetting term uses the pixel's own radius."""
+    H, W = views.height, views.width
+    idx = np.nonzero(ok)[0]
+    x, y = samples.uv[v, idx, 0], samples.uv[v, idx, 1]
+    xi = np.clip(np.round(x), 0, W - 1).astype(np.int64)
+    yi = np.clip(np.round(y), 0, H - 1).astype(np.int64)
+    mask = np.ones((H, W), np.uint8)
+    mask[yi, xi] = 0
+    _, lab = cv2.distanceTransformWithLabels(mask, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    # Labels are numbered in scan order of the zero pixels; map them back to samples.
+    zy, zx = np.nonzero(mask == 0)
+    owner = np.full((H, W), -1, np.int64)
+    owner[yi, xi] = idx
+    lut = np.concatenate([[idx[0]], owner[zy, zx]])
+    near = lut[lab]
+    T = np.asarray(views.T_world_image[v], np.float64)
+    Kinv = np.linalg.inv(np.asarray(views.K, np.float64))
+    u, w = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    d = np.stack([u, w, np.ones_like(u)], -1) @ Kinv.T @ T[:3, :3].T
+    c = T[:3, 3]
+    P = np.asarray(samples.points, np.float64)[near]
+    n = normals[near]
+    # Ray-plane intersection; fall back to the sample itself at grazing rays.
+    den = np.einsum("hwk,hwk->hw", n, d)
+    t = np.einsum("hwk,hwk->hw", n, P - c) / np.where(np.abs(den) > 1e-9, den, 1e-9)
+    X = c + t[..., None] * d
+    r_s = np.linalg.norm(P - c, axis=-1)
+    r = np.linalg.norm(X - c, axis=-1)
+    bad = ~np.isfinite(r) | (t <= 0) | (r > 2.0 * r_s) | (r < 0.5 * r_s)
+    r = np.where(bad, r_s, r)
+    dirn = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    cos = np.abs(np.einsum("hwk,hwk->hw", n, dirn))
+    return light.log_shading(cos, r, _rho2(u, w, views)).astype(np.float32)
+
+
 def sample_gains(
     samples: _Samples,
     views: _Views,
@@ -225,12 +374,14 @@ def sample_gains(
     min_views: int = 2,
     max_gain: float = 4.0,
     border_frac: float = 0.1,
-) -> tuple[F32, npt.NDArray[np.bool_]]:
+    light: str | None = "tip",
+    normals: np.ndarray | None = None,
+) -> tuple[F32, npt.NDArray[np.bool_], F32, LightModel]:
     """Per-sample, per-view log gains that bring every view to the samples' reference colour.
 
     Args:
-        samples: the surface samples (points, uv, visible) of texture/views.py.
-        views: the views (images, width, height).
+        samples: the surface samples (points, normals, uv, visible) of texture/views.py.
+        views: the views (images, K, T_world_image, width, height).
         mode: "rgb" (3 channel gains, BGR order) or "hsv" (value gain, saturation gain).
         knn: the colour of a sample in a view is the mean over its knn nearest samples (those
             visible in the view), so small misregistrations and texture detail average out.
@@ -238,12 +389,19 @@ def sample_gains(
         min_views: a sample seen by fewer views gets no gain.
         max_gain: gains are clipped to [1 / max_gain, max_gain].
         border_frac: width of the border fade of the reference weights (see border_weight).
+        light: "tip" fits the LightModel (a light at the camera centre) and takes the unlit
+            colour times the median shading as the reference, so the gains also flatten the
+            light; None takes the plain (weighted geometric) mean over the views.
+        normals: (N, 3) normals for the light model (default: smooth_normals of the samples).
 
     Returns:
-        (log_gain (V, N, C) float32, valid (V, N) bool); C = 3 for rgb, 2 for hsv.
+        (log_gain (V, N, C) float32, valid (V, N) bool, model (V, N) float32 the light model's
+        part of the log gain (0 with light=None), the LightModel); C = 3 for rgb, 2 for hsv.
     """
     if mode not in MODES:
         raise InputError(f"unknown colour correction mode {mode!r}; expected one of {MODES}")
+    if light not in LIGHTS:
+        raise InputError(f"unknown light model {light!r}; expected one of {LIGHTS}")
     _check_views(views)
     P = np.asarray(samples.points, np.float64)
     V, N = len(views.images), len(P)
@@ -273,18 +431,32 @@ def sample_gains(
         ok = vis & (cnt >= 0.5 * k)
         val = mean[ok] if mode == "rgb" else _to_vs(mean[ok])
         logc[v, ok] = np.log(np.maximum(val, 1e-2))
-    # Reference colour: geometric mean over the views that see the sample, weighted by the
-    # distance to the image border (fading to 0 within `border_frac` of the image size), so the
-    # reference does not jump where a view's footprint ends.
+    # Weights: distance to the image border (fading to 0 within `border_frac` of the image
+    # size), so the reference does not jump where a view's footprint ends.
     seen = np.isfinite(logc[..., 0])
     n_seen = seen.sum(axis=0)
     w = border_weight(samples.uv, views.width, views.height, border_frac) * seen
-    ref = np.einsum("vn,vnc->nc", w, np.where(seen[..., None], logc, 0.0))
+    # The light model's log shading of every observation (zero without a model).
+    model = np.zeros((V, N), np.float32)
+    lm = LightModel()
+    if light == "tip":
+        if normals is None:
+            normals = smooth_normals(P, samples.normals)
+        cos, r, rho2 = _sample_geometry(samples, views, normals)
+        grey = logc.mean(axis=2) if mode == "rgb" else logc[..., 0]
+        lm = fit_light(np.where(seen, grey, 0.0), cos, r, rho2, w)
+        model = np.where(seen, lm.log_shading(cos, r, rho2), 0.0).astype(np.float32)
+        log.info("light model: beta %.3f, vignetting %.3f %.3f", lm.beta, lm.a1, lm.a2)
+    # Reference: weighted geometric mean over the views of the unlit colour (the brightness
+    # channels only in hsv mode: the light does not change saturation).
+    lit = np.zeros((V, N, C), np.float32)
+    lit[..., : 1 if mode == "hsv" else C] = model[..., None]
+    ref = np.einsum("vn,vnc->nc", w, np.where(seen[..., None], logc - lit, 0.0))
     ref /= np.maximum(w.sum(axis=0), 1e-9)[:, None]
     valid = seen & (n_seen >= min_views)[None, :]
     lim = np.log(max_gain)
     log_gain = np.where(valid[..., None], np.clip(ref[None] - logc, -lim, lim), 0.0)
-    return log_gain.astype(np.float32), valid
+    return log_gain.astype(np.float32), valid, -model, lm
 
 
 def correct_colors(
@@ -295,11 +467,12 @@ def correct_colors(
     knn: int = 8,
     sigma_frac: float = 0.015,
     max_gain: float = 4.0,
+    light: str | None = "tip",
 ) -> list[F32]:
     """Per-view multiplicative gain images that make all views agree on the surface colours.
 
     Args:
-        samples: the surface samples of texture/views.py (points, uv, visible).
+        samples: the surface samples of texture/views.py (points, normals, uv, visible).
         labels: (F,) chosen view per face (only checked here: every visible sample of every view
             takes part, so that the gains are defined wherever a region of the view may lie).
         views: the views (images uint8 BGR).
@@ -307,6 +480,7 @@ def correct_colors(
         knn: samples averaged around each sample (see sample_gains).
         sigma_frac: smoothing scale of the gain field as a fraction of the image diagonal.
         max_gain: gains are clipped to [1 / max_gain, max_gain].
+        light: "tip" (flatten a light at the scope tip, see sample_gains) or None.
 
     Returns:
         V gain images (H, W, 3) float32, BGR channel gains (1 = no change); the corrected image is
@@ -317,14 +491,25 @@ def correct_colors(
         raise InputError(f"labels must be a 1-D array of view indices, got shape {labels.shape}")
     if labels.size and labels.max() >= len(views.images):
         raise InputError(f"label {labels.max()} out of range for {len(views.images)} views")
-    log_gain, valid = sample_gains(samples, views, mode, knn, max_gain=max_gain)
+    normals = smooth_normals(samples.points, samples.normals) if light is not None else None
+    log_gain, valid, model, lm = sample_gains(
+        samples, views, mode, knn, max_gain=max_gain, light=light, normals=normals
+    )
     W, H = views.width, views.height
     sigma = sigma_frac * float(np.hypot(W, H))
+    lim = np.log(max_gain)
+    nb = 1 if mode == "hsv" else log_gain.shape[2]  # channels the light acts on
     gains = []
     for v in range(len(views.images)):
         ok = valid[v]
-        # Spread the sparse log gains over the image and exponentiate.
-        field = np.exp(dense_field(samples.uv[v, ok], log_gain[v, ok], W, H, sigma))
+        # The light model's part at every pixel (sharp at occlusion edges) plus the smooth
+        # spread of what it leaves at the samples (normalized convolution over the image).
+        resid = log_gain[v, ok].copy()
+        resid[:, :nb] -= model[v, ok, None]
+        field = dense_field(samples.uv[v, ok], resid, W, H, sigma)
+        if light is not None and ok.any():
+            field[..., :nb] -= _pixel_shading(samples, views, v, lm, ok, normals)[..., None]
+        field = np.exp(np.clip(field, -lim, lim))
         if mode == "rgb":
             gains.append(field.astype(np.float32))
         else:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from engine.errors import InputError
-from texture.color import correct_colors, dense_field, gain_fields, level_seams
+from texture.color import correct_colors, dense_field, gain_fields, level_seams, sample_gains
 
 W, H = 320, 240
 K = np.array([[280.0, 0, 159.5], [0, 280.0, 119.5], [0, 0, 1]])
@@ -111,7 +111,7 @@ def _lookup(img, xy):
 def test_recovers_known_gain_fields(mode):
     views, fields = _scene()
     s = _samples(views)
-    gains = correct_colors(s, np.zeros(0, np.int64), views, mode=mode)
+    gains = correct_colors(s, np.zeros(0, np.int64), views, mode=mode, light=None)
     assert len(gains) == 4 and gains[0].shape == (H, W, 3)
     # Expected gain at each sample: geometric mean of the true fields over the views that see it
     # (weighted, see below) divided by the view's own field.
@@ -143,6 +143,39 @@ def test_recovers_known_gain_fields(mode):
 
     corrected = [np.clip(views.images[v] * gains[v], 0, 255) for v in range(4)]
     assert spread(corrected) < 0.2 * spread(views.images)
+
+
+def test_tip_light_is_flattened():
+    """Views lit by a light at the camera centre (Lambert, 1/r^2, vignetting, gamma 1/2.2): the
+    corrected views are the albedo up to one exposure, and the fitted exponent is the gamma's."""
+    views, _ = _scene()
+    u, w = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rho2 = ((u - K[0, 2]) ** 2 + (w - K[1, 2]) ** 2) / (0.25 * (W**2 + H**2))
+    truth = []
+    for v, T in enumerate(views.T_world_image):
+        X, Y = _ray_plane(T)
+        d = np.stack([X - T[0, 3], Y - T[1, 3], -np.full_like(X, T[2, 3])], -1)
+        r = np.linalg.norm(d, axis=-1)
+        shade = 2.5e-3 * (-d[..., 2] / r) / r**2 * (1.0 - 0.4 * rho2)
+        A = 255.0 * _albedo(X, Y) ** (1 / 2.2)
+        views.images[v] = np.clip(np.round(A * (shade ** (1 / 2.2))[..., None]), 0, 255).astype(
+            np.uint8
+        )
+        truth.append(A)
+    s = _samples(views)
+    _, _, _, lm = sample_gains(s, views)
+    np.testing.assert_allclose(lm.beta, 1 / 2.2, atol=0.05)
+    gains = correct_colors(s, np.zeros(0, np.int64), views)
+
+    def rel_spread(imgs):
+        ratios = [_lookup(imgs[v] / truth[v], s.uv[v, s.visible[v]]) for v in range(4)]
+        q = np.concatenate(ratios).ravel()
+        return q.std() / q.mean()
+
+    raw = rel_spread([im.astype(np.float64) for im in views.images])
+    corr = rel_spread([views.images[v] * gains[v].astype(np.float64) for v in range(4)])
+    assert raw > 0.05
+    assert corr < 0.02  # one exposure explains the corrected views within 2 % (raw: > 5 %)
 
 
 def test_level_seams_removes_offset_between_regions():
