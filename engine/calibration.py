@@ -21,6 +21,7 @@ distances, translations). Board frame: x along the board's columns, y along its 
 
 from __future__ import annotations
 
+import functools
 import logging
 import re
 from collections.abc import Sequence
@@ -201,15 +202,20 @@ def detect_board(
     gray = to_gray(image)
     h, w = gray.shape
     scale = min(1.0, max_side / max(h, w))
-    small = gray if scale == 1.0 else cv2.resize(gray, None, fx=scale, fy=scale,
-                                                 interpolation=cv2.INTER_AREA)
+    small = (
+        gray
+        if scale == 1.0
+        else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    )
     if board.kind == "charuco":
         return _detect_charuco(gray, board)
     if board.kind == "chessboard":
         pts = _find_chessboard(small, board.pattern_size, method)
     else:
-        flags = cv2.CALIB_CB_SYMMETRIC_GRID if board.kind == "circles" else (
-            cv2.CALIB_CB_ASYMMETRIC_GRID
+        flags = (
+            cv2.CALIB_CB_SYMMETRIC_GRID
+            if board.kind == "circles"
+            else (cv2.CALIB_CB_ASYMMETRIC_GRID)
         )
         ok, pts = cv2.findCirclesGrid(small, board.pattern_size, flags=flags)
         pts = pts.reshape(-1, 2).astype(np.float64) if ok else None
@@ -303,7 +309,9 @@ def _pose(rvec: np.ndarray, tvec: np.ndarray) -> F64:
     return T
 
 
-def outlier_mask(view_rms: npt.ArrayLike, k: float = 3.0, max_rms: float | None = None) -> np.ndarray:
+def outlier_mask(
+    view_rms: npt.ArrayLike, k: float = 3.0, max_rms: float | None = None
+) -> np.ndarray:
     """Which views are outliers by their RMS.
 
     Args:
@@ -370,12 +378,14 @@ def calibrate_camera(
     kept_names = [names[i] for i in keep]
     if stage_z is not None:
         zs = np.asarray(stage_z, np.float64)[keep]
-        return _calibrate_stage(dets, board, kept_names, zs, size, model, reject_k, max_view_rms,
-                                flags)
+        return _calibrate_stage(
+            dets, board, kept_names, zs, size, model, reject_k, max_view_rms, flags
+        )
     obj = [d.object_points(board) for d in dets]
     img = [d.image_points for d in dets]
-    return _calibrate_with_rejection(obj, img, kept_names, size, model, reject_k, max_view_rms,
-                                     min_views, flags)
+    return _calibrate_with_rejection(
+        obj, img, kept_names, size, model, reject_k, max_view_rms, min_views, flags
+    )
 
 
 def _names(names: Sequence[str] | None, n: int) -> list[str]:
@@ -389,7 +399,9 @@ def _names(names: Sequence[str] | None, n: int) -> list[str]:
 def _check_found(keep: list[int], names: list[str], min_views: int) -> None:
     if not keep:
         shown = ", ".join(names[:10]) + (", ..." if len(names) > 10 else "")
-        raise CalibrationError(f"no board found in any image ({shown}): check --board and --board-type")
+        raise CalibrationError(
+            f"no board found in any image ({shown}): check --board and --board-type"
+        )
     if len(keep) < min_views:
         found = ", ".join(names[i] for i in keep)
         raise CalibrationError(
@@ -400,43 +412,68 @@ def _check_found(keep: list[int], names: list[str], min_views: int) -> None:
 
 def _common_size(dets: Sequence[Detection], names: Sequence[str]) -> tuple[int, int]:
     size = dets[0].size
-    for d, n in zip(dets, names):
+    for d, n in zip(dets, names, strict=True):
         if d.size != size:
             raise CalibrationError(
-                f"image size {d.size[0]}x{d.size[1]} differs from {size[0]}x{size[1]}"
-                f" ({names[0]})", path=n,
+                f"image size {d.size[0]}x{d.size[1]} differs from {size[0]}x{size[1]} ({names[0]})",
+                path=n,
             )
     return size
 
 
 def _calibrate_with_rejection(
-    obj: list[F64], img: list[F64], names: list[str], size: tuple[int, int], model: str,
-    reject_k: float, max_view_rms: float | None, min_views: int, flags: int,
+    obj: list[F64],
+    img: list[F64],
+    names: list[str],
+    size: tuple[int, int],
+    model: str,
+    reject_k: float,
+    max_view_rms: float | None,
+    min_views: int,
+    flags: int,
 ) -> CameraCalibration:
     """Calibrate, reject outlier views, recalibrate until none is left (at most 3 rounds)."""
     kept = np.ones(len(obj), bool)
     for rnd in range(4):
         idx = np.flatnonzero(kept)
-        cam, poses = _calibrate_views([obj[i] for i in idx], [img[i] for i in idx], size, model,
-                                      flags)
-        rms = np.array([reprojection_rms(cam, obj[i], img[i], T) for i, T in zip(idx, poses)])
+        cam, poses = _calibrate_views(
+            [obj[i] for i in idx], [img[i] for i in idx], size, model, flags
+        )
+        rms = np.array(
+            [reprojection_rms(cam, obj[i], img[i], T) for i, T in zip(idx, poses, strict=True)]
+        )
         bad = outlier_mask(rms, reject_k, max_view_rms)
         if rnd == 3 or not bad.any():
             break
         if len(idx) - bad.sum() < min_views:
-            log.warning("outlier views %s kept: rejecting them would leave fewer than %d views",
-                        [names[i] for i in idx[bad]], min_views)
+            log.warning(
+                "outlier views %s kept: rejecting them would leave fewer than %d views",
+                [names[i] for i in idx[bad]],
+                min_views,
+            )
             break
         kept[idx[bad]] = False
-        log.info("rejected outlier views %s (RMS %s px)", [names[i] for i in idx[bad]],
-                 np.round(rms[bad], 3).tolist())
+        log.info(
+            "rejected outlier views %s (RMS %s px)",
+            [names[i] for i in idx[bad]],
+            np.round(rms[bad], 3).tolist(),
+        )
     rejected = np.flatnonzero(~kept)
     rej_rms = np.array([_view_rms_free(cam, obj[i], img[i]) for i in rejected])
-    total = float(np.sqrt(np.sum([r**2 * len(obj[i]) for r, i in zip(rms, idx)])
-                          / sum(len(obj[i]) for i in idx)))
+    total = float(
+        np.sqrt(
+            np.sum([r**2 * len(obj[i]) for r, i in zip(rms, idx, strict=True)])
+            / sum(len(obj[i]) for i in idx)
+        )
+    )
     return CameraCalibration(
-        camera=cam, rms=total, names=tuple(names[i] for i in idx), view_rms=rms,
-        rejected=tuple(names[i] for i in rejected), rejected_rms=rej_rms, T_cam_board=tuple(poses),
+        camera=cam,
+        rms=total,
+        names=tuple(names[i] for i in idx),
+        view_rms=rms,
+        rejected=tuple(names[i] for i in rejected),
+        rejected_rms=rej_rms,
+        T_cam_board=tuple(poses),
     )
 
 
@@ -449,18 +486,20 @@ def _calibrate_views(
     try:
         if model == "fisheye":
             f = (cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW) | flags
-            _, K, D, rvecs, tvecs = cv2.fisheye.calibrate(o, i, size, np.eye(3), np.zeros(4),
-                                                          flags=f, criteria=_CRITERIA)
+            _, K, D, rvecs, tvecs = cv2.fisheye.calibrate(
+                o, i, size, np.eye(3), np.zeros(4), flags=f, criteria=_CRITERIA
+            )
         else:
             f = _MODEL_FLAGS[model] | flags
             o32 = [p.astype(np.float32) for p in o]
             i32 = [p.astype(np.float32) for p in i]
-            _, K, D, rvecs, tvecs = cv2.calibrateCamera(o32, i32, size, None, None, flags=f,
-                                                        criteria=_CRITERIA)
+            _, K, D, rvecs, tvecs = cv2.calibrateCamera(
+                o32, i32, size, None, None, flags=f, criteria=_CRITERIA
+            )
     except cv2.error as exc:
         raise CalibrationError(f"calibration failed ({model}): {exc.err or exc}") from exc
     cam = _camera_model(K, D, size, model)
-    return cam, [_pose(r, t) for r, t in zip(rvecs, tvecs)]
+    return cam, [_pose(r, t) for r, t in zip(rvecs, tvecs, strict=True)]
 
 
 def _camera_model(K: np.ndarray, D: np.ndarray, size: tuple[int, int], model: str) -> CameraModel:
@@ -469,8 +508,13 @@ def _camera_model(K: np.ndarray, D: np.ndarray, size: tuple[int, int], model: st
         D = D[:8]
     elif model == "pinhole":
         D = D[:5]
-    return CameraModel(K=np.asarray(K, np.float64), D=D, width=size[0], height=size[1],
-                       model="fisheye" if model == "fisheye" else "pinhole")
+    return CameraModel(
+        K=np.asarray(K, np.float64),
+        D=D,
+        width=size[0],
+        height=size[1],
+        model="fisheye" if model == "fisheye" else "pinhole",
+    )
 
 
 def _view_rms_free(cam: CameraModel, obj: F64, img: F64) -> float:
@@ -496,8 +540,15 @@ def _solve_pose(cam: CameraModel, obj: F64, img: F64) -> F64:
 
 
 def _calibrate_stage(
-    dets: list[Detection], board: Board, names: list[str], zs: F64, size: tuple[int, int],
-    model: str, reject_k: float, max_view_rms: float | None, flags: int,
+    dets: list[Detection],
+    board: Board,
+    names: list[str],
+    zs: F64,
+    size: tuple[int, int],
+    model: str,
+    reject_k: float,
+    max_view_rms: float | None,
+    flags: int,
 ) -> CameraCalibration:
     """Board at z = Z_i of the stage frame in every image; one fixed camera pose."""
     if model == "fisheye":
@@ -510,15 +561,21 @@ def _calibrate_stage(
                 "stage calibration needs views at two or more distinct distances; have "
                 + ", ".join(f"{names[i]} (z={zs[i]:g})" for i in idx)
             )
-        cam, T_cam_stage, obj, img = _stage_solve([dets[i] for i in idx], board, zs[idx], size,
-                                                  model, flags)
-        rms = np.array([reprojection_rms(cam, o, p, T_cam_stage) for o, p in zip(obj, img)])
+        cam, T_cam_stage, obj, img = _stage_solve(
+            [dets[i] for i in idx], board, zs[idx], size, model, flags
+        )
+        rms = np.array(
+            [reprojection_rms(cam, o, p, T_cam_stage) for o, p in zip(obj, img, strict=True)]
+        )
         bad = outlier_mask(rms, reject_k, max_view_rms)
         if rnd == 3 or not bad.any() or len(np.unique(zs[idx[~bad]])) < 2:
             break
         kept[idx[bad]] = False
-        log.info("stage: rejected outlier views %s (RMS %s px)", [names[i] for i in idx[bad]],
-                 np.round(rms[bad], 3).tolist())
+        log.info(
+            "stage: rejected outlier views %s (RMS %s px)",
+            [names[i] for i in idx[bad]],
+            np.round(rms[bad], 3).tolist(),
+        )
     rejected = np.flatnonzero(~kept)
     rej_rms = []
     for i in rejected:
@@ -527,9 +584,14 @@ def _calibrate_stage(
     n = np.array([len(o) for o in obj])
     total = float(np.sqrt(np.sum(rms**2 * n) / n.sum()))
     return CameraCalibration(
-        camera=cam, rms=total, names=tuple(names[i] for i in idx), view_rms=rms,
-        rejected=tuple(names[i] for i in rejected), rejected_rms=np.array(rej_rms),
-        T_cam_board=tuple(T_cam_stage for _ in idx), T_stage_camera=pose_inverse(T_cam_stage),
+        camera=cam,
+        rms=total,
+        names=tuple(names[i] for i in idx),
+        view_rms=rms,
+        rejected=tuple(names[i] for i in rejected),
+        rejected_rms=np.array(rej_rms),
+        T_cam_board=tuple(T_cam_stage for _ in idx),
+        T_stage_camera=pose_inverse(T_cam_stage),
     )
 
 
@@ -542,13 +604,18 @@ def _stage_solve(
     img = [d.image_points for d in dets]
     # Rough intrinsics for orienting the views: principal point at the centre, one focal length
     # from the homographies (about 53 degrees of view when those are degenerate: parallel planes).
-    K0 = cv2.initCameraMatrix2D([p.astype(np.float32) for p in planar],
-                                [p.astype(np.float32) for p in img], size, aspectRatio=1.0)
+    K0 = cv2.initCameraMatrix2D(
+        [p.astype(np.float32) for p in planar],
+        [p.astype(np.float32) for p in img],
+        size,
+        aspectRatio=1.0,
+    )
     if not 0.2 * max(size) < K0[0, 0] < 20 * max(size):
-        K0 = np.array([[max(size), 0, (size[0] - 1) / 2], [0, max(size), (size[1] - 1) / 2],
-                       [0, 0, 1.0]])
+        K0 = np.array(
+            [[max(size), 0, (size[0] - 1) / 2], [0, max(size), (size[1] - 1) / 2], [0, 0, 1.0]]
+        )
     cam0 = CameraModel(K=K0, D=np.zeros(5), width=size[0], height=size[1])
-    poses = [_solve_pose(cam0, o, p) for o, p in zip(planar, img)]
+    poses = [_solve_pose(cam0, o, p) for o, p in zip(planar, img, strict=True)]
     # The stage's motion direction in the camera frame, from the board centres against Z.
     centre = planar[0].mean(axis=0)
     c = np.array([T[:3, :3] @ centre + T[:3, 3] for T in poses])
@@ -560,7 +627,7 @@ def _stage_solve(
     # Orient every view's board frame so that z follows the motion and x agrees with view 0.
     obj, img2 = [], []
     x_ref = None
-    for det, T, z in zip(dets, poses, zs):
+    for det, T, z in zip(dets, poses, zs, strict=True):
         o2, p2, x_ref = _orient_view(det, board, T, d, x_ref)
         obj.append(np.column_stack([o2[:, :2], np.full(len(o2), z)]))
         img2.append(p2)
@@ -572,8 +639,12 @@ def _stage_solve(
     K, D = _dlt_intrinsics(X, x), np.zeros(8 if model == "rational" else 5)
     try:
         # First with k1 only (robust start), then with the full model.
-        stage1 = f | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_FIX_K4 | (
-            cv2.CALIB_ZERO_TANGENT_DIST
+        stage1 = (
+            f
+            | cv2.CALIB_FIX_K2
+            | cv2.CALIB_FIX_K3
+            | cv2.CALIB_FIX_K4
+            | (cv2.CALIB_ZERO_TANGENT_DIST)
         )
         _, K, D, _, _ = cv2.calibrateCamera(o, p, size, K, D, flags=stage1, criteria=_CRITERIA)
         _, K, D, rvecs, tvecs = cv2.calibrateCamera(o, p, size, K, D, flags=f, criteria=_CRITERIA)
@@ -585,6 +656,7 @@ def _stage_solve(
 
 def _dlt_intrinsics(X: F64, x: F64) -> F64:
     """Intrinsics (zero skew) of the normalised DLT projection matrix of non-coplanar points."""
+
     # Hartley normalisation of both point sets.
     def norm(p: F64) -> F64:
         c = p.mean(axis=0)
@@ -665,6 +737,7 @@ def calibrate_stereo(
     max_view_rms: float | None = None,
     min_views: int = 3,
     flags: int = 0,
+    fix_intrinsics: bool = False,
 ) -> StereoCalibration:
     """Calibrate a stereo rig from board detections in image pairs.
 
@@ -675,6 +748,8 @@ def calibrate_stereo(
         model: "pinhole", "rational" or "fisheye" (both cameras).
         reject_k, max_view_rms, min_views, flags: as for `calibrate_camera` (a pair is an
             outlier when its RMS over both images is).
+        fix_intrinsics: keep each camera's mono calibration and fit only R, T (the default
+            refines intrinsics and extrinsics jointly, the maximum-likelihood rig).
 
     Returns:
         The StereoCalibration (R, T right-from-left, metres; rectification).
@@ -687,7 +762,7 @@ def calibrate_stereo(
     names = _names(names, len(left))
     # Pairs where both sides see the board, with the points both sides share.
     pairs = []
-    for i, (dl, dr) in enumerate(zip(left, right)):
+    for i, (dl, dr) in enumerate(zip(left, right, strict=True)):
         if dl is None or dr is None:
             if (dl is None) != (dr is None):
                 log.info("%s: board found on one side only: pair skipped", names[i])
@@ -697,8 +772,9 @@ def calibrate_stereo(
             pairs.append((i, dl, dr))
     _check_found([i for i, _, _ in pairs], names, min_views)
     idx_all = [i for i, _, _ in pairs]
-    size = _common_size([p[1] for p in pairs] + [p[2] for p in pairs],
-                        [names[i] for i in idx_all] * 2)
+    size = _common_size(
+        [p[1] for p in pairs] + [p[2] for p in pairs], [names[i] for i in idx_all] * 2
+    )
     obj = [dl.object_points(board) for _, dl, _ in pairs]
     pl = [dl.image_points for _, dl, _ in pairs]
     pr = [dr.image_points for _, _, dr in pairs]
@@ -707,22 +783,49 @@ def calibrate_stereo(
     for rnd in range(4):
         idx = np.flatnonzero(kept)
         sub = [obj[i] for i in idx], [pl[i] for i in idx], [pr[i] for i in idx]
-        cl = _calibrate_with_rejection(sub[0], sub[1], [pair_names[i] for i in idx], size, model,
-                                       np.inf, None, min_views, flags)
-        cr = _calibrate_with_rejection(sub[0], sub[2], [pair_names[i] for i in idx], size, model,
-                                       np.inf, None, min_views, flags)
-        rig, rms = _stereo_refine(cl.camera, cr.camera, *sub, size, model, flags)
+        cl = _calibrate_with_rejection(
+            sub[0],
+            sub[1],
+            [pair_names[i] for i in idx],
+            size,
+            model,
+            np.inf,
+            None,
+            min_views,
+            flags,
+        )
+        cr = _calibrate_with_rejection(
+            sub[0],
+            sub[2],
+            [pair_names[i] for i in idx],
+            size,
+            model,
+            np.inf,
+            None,
+            min_views,
+            flags,
+        )
+        stereo_flags = flags | (cv2.CALIB_FIX_INTRINSIC if fix_intrinsics else 0)
+        rig, rms = _stereo_refine(cl.camera, cr.camera, *sub, size, model, stereo_flags)
         bad = outlier_mask(rms, reject_k, max_view_rms)
         if rnd == 3 or not bad.any() or len(idx) - bad.sum() < min_views:
             break
         kept[idx[bad]] = False
-        log.info("stereo: rejected outlier pairs %s (RMS %s px)",
-                 [pair_names[i] for i in idx[bad]], np.round(rms[bad], 3).tolist())
+        log.info(
+            "stereo: rejected outlier pairs %s (RMS %s px)",
+            [pair_names[i] for i in idx[bad]],
+            np.round(rms[bad], 3).tolist(),
+        )
     n = np.array([2 * len(obj[i]) for i in idx])
     total = float(np.sqrt(np.sum(rms**2 * n) / n.sum()))
     return StereoCalibration(
-        rig=rig, rms=total, names=tuple(pair_names[i] for i in idx), pair_rms=rms,
-        rejected=tuple(pair_names[i] for i in np.flatnonzero(~kept)), left=cl, right=cr,
+        rig=rig,
+        rms=total,
+        names=tuple(pair_names[i] for i in idx),
+        pair_rms=rms,
+        rejected=tuple(pair_names[i] for i in np.flatnonzero(~kept)),
+        left=cl,
+        right=cr,
         rectification=rectify_rig(rig),
     )
 
@@ -748,8 +851,14 @@ def _common_points(dl: Detection, dr: Detection, board: Board) -> tuple[Detectio
 
 
 def _stereo_refine(
-    cl: CameraModel, cr: CameraModel, obj: list[F64], pl: list[F64], pr: list[F64],
-    size: tuple[int, int], model: str, flags: int,
+    cl: CameraModel,
+    cr: CameraModel,
+    obj: list[F64],
+    pl: list[F64],
+    pr: list[F64],
+    size: tuple[int, int],
+    model: str,
+    flags: int,
 ) -> tuple[StereoRig, F64]:
     """Joint stereo refinement from the mono calibrations: the rig and per-pair RMS (px)."""
     o = [np.asarray(p, np.float64).reshape(-1, 1, 3) for p in obj]
@@ -757,23 +866,40 @@ def _stereo_refine(
     b = [np.asarray(p, np.float64).reshape(-1, 1, 2) for p in pr]
     try:
         if model == "fisheye":
-            f = (cv2.fisheye.CALIB_USE_INTRINSIC_GUESS | cv2.fisheye.CALIB_FIX_SKEW
-                 | cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | flags)
+            f = cv2.fisheye.CALIB_FIX_SKEW | cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC
+            if flags & cv2.CALIB_FIX_INTRINSIC:
+                f |= cv2.fisheye.CALIB_FIX_INTRINSIC
+            else:
+                f |= cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
             _, K1, D1, K2, D2, R, T, rvecs, tvecs = cv2.fisheye.stereoCalibrate(
-                o, a, b, cl.K, cl.D[:4], cr.K, cr.D[:4], size, flags=f, criteria=_CRITERIA)
+                o, a, b, cl.K, cl.D[:4], cr.K, cr.D[:4], size, flags=f, criteria=_CRITERIA
+            )
         else:
-            f = _MODEL_FLAGS[model] | flags | cv2.CALIB_USE_INTRINSIC_GUESS
+            f = _MODEL_FLAGS[model] | flags
+            if not f & cv2.CALIB_FIX_INTRINSIC:
+                f |= cv2.CALIB_USE_INTRINSIC_GUESS
             o32 = [p.astype(np.float32) for p in o]
             _, K1, D1, K2, D2, R, T, _, _, rvecs, tvecs, _ = cv2.stereoCalibrateExtended(
-                o32, [p.astype(np.float32) for p in a], [p.astype(np.float32) for p in b],
-                cl.K.copy(), cl.D.copy(), cr.K.copy(), cr.D.copy(), size, None, None,
-                flags=f, criteria=_CRITERIA)
+                o32,
+                [p.astype(np.float32) for p in a],
+                [p.astype(np.float32) for p in b],
+                cl.K.copy(),
+                cl.D.copy(),
+                cr.K.copy(),
+                cr.D.copy(),
+                size,
+                None,
+                None,
+                flags=f,
+                criteria=_CRITERIA,
+            )
     except cv2.error as exc:
         raise CalibrationError(f"stereo calibration failed ({model}): {exc.err or exc}") from exc
     left = _camera_model(K1, D1, size, model)
     right = _camera_model(K2, D2, size, model)
-    rig = StereoRig(left=left, right=right, R=np.asarray(R, np.float64),
-                    T=np.asarray(T, np.float64).ravel())
+    rig = StereoRig(
+        left=left, right=right, R=np.asarray(R, np.float64), T=np.asarray(T, np.float64).ravel()
+    )
     rms = []
     for i in range(len(o)):
         T_l = _pose(rvecs[i], tvecs[i])
@@ -818,8 +944,15 @@ def board_texture(board: Board, px_per_square: int = 48) -> tuple[np.ndarray, fl
         radius = (0.25 if board.kind == "circles" else 0.3) * s * n / s
         for x, y in pts:
             c = ((x - lo[0]) / s * n - 0.5, (y - lo[1]) / s * n - 0.5)
-            cv2.circle(tex, (round(c[0] * 16), round(c[1] * 16)), round(radius * 16), 0, -1,
-                       cv2.LINE_AA, shift=4)
+            cv2.circle(
+                tex,
+                (round(c[0] * 16), round(c[1] * 16)),
+                round(radius * 16),
+                0,
+                -1,
+                cv2.LINE_AA,
+                shift=4,
+            )
     return tex, float(lo[0]), float(lo[1])
 
 
@@ -848,26 +981,51 @@ def render_board(
     tex, x0, y0 = board_texture(board, px_per_square)
     s = supersample
     w, h = camera.width, camera.height
-    # Sample positions: s x s per pixel, in full-resolution pixel coordinates.
-    us = (np.arange(w * s) + 0.5) / s - 0.5
-    vs = (np.arange(h * s) + 0.5) / s - 0.5
-    uu, vv = np.meshgrid(us, vs)
-    from engine.camera import undistort_points
-
-    xy = undistort_points(camera, np.stack([uu.ravel(), vv.ravel()], axis=1))
-    rays = np.column_stack([xy, np.ones(len(xy))])
+    rays = _camera_rays(camera.K.tobytes(), camera.D.tobytes(), w, h, camera.model, s)
     # Intersect each ray with the board plane (z = 0 in the board frame).
     R, t = T_cam_board[:3, :3], T_cam_board[:3, 3]
     n = R[:, 2]
+    x, y = rays[:, 0], rays[:, 1]
     with np.errstate(divide="ignore", invalid="ignore"):
-        lam = (n @ t) / (rays @ n)
-    P = rays * lam[:, None] - t
-    b = P @ R  # board-frame coordinates (R^T (P - t))
+        lam = (n @ t) / (x * n[0] + y * n[1] + n[2])
+    # Board-frame coordinates R^T (lam * ray - t), column by column (faster than a matmul).
+    px, py, pz = x * lam - t[0], y * lam - t[1], lam - t[2]
     texel = board.square / px_per_square
-    mx = ((b[:, 0] - x0) / texel - 0.5).astype(np.float32)
-    my = ((b[:, 1] - y0) / texel - 0.5).astype(np.float32)
+    bx = px * R[0, 0] + py * R[1, 0] + pz * R[2, 0]
+    by = px * R[0, 1] + py * R[1, 1] + pz * R[2, 1]
+    mx = ((bx - x0) / texel - 0.5).astype(np.float32)
+    my = ((by - y0) / texel - 0.5).astype(np.float32)
     bad = ~(lam > 0)
     mx[bad], my[bad] = -1e6, -1e6
-    img = cv2.remap(tex, mx.reshape(h * s, w * s), my.reshape(h * s, w * s), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_CONSTANT, borderValue=background)
+    img = cv2.remap(
+        tex,
+        mx.reshape(h * s, w * s),
+        my.reshape(h * s, w * s),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=background,
+    )
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+
+
+@functools.lru_cache(maxsize=4)
+def _camera_rays(K: bytes, D: bytes, w: int, h: int, model: str, s: int) -> F64:
+    """Rays (x/z, y/z, 1) of s x s samples per pixel of a camera (cached: poses change, the
+    camera does not)."""
+    cam = CameraModel(
+        K=np.frombuffer(K).reshape(3, 3), D=np.frombuffer(D), width=w, height=h, model=model
+    )
+    # Sample positions in full-resolution pixel coordinates (pixel centres at integers).
+    us = (np.arange(w * s) + 0.5) / s - 0.5
+    vs = (np.arange(h * s) + 0.5) / s - 0.5
+    uu, vv = np.meshgrid(us, vs)
+    uv = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-9)
+    if model == "fisheye":
+        xy = cv2.fisheye.undistortPoints(uv, cam.K, cam.D[:4], criteria=crit)
+    else:
+        xy = cv2.undistortPoints(uv, cam.K, cam.D, criteria=crit)
+    xy = xy.reshape(-1, 2)
+    rays = np.column_stack([xy, np.ones(len(xy))])
+    rays.flags.writeable = False
+    return rays

@@ -128,13 +128,21 @@ def load_camera(
     return calib
 
 
-def save_calibration(calib: Calibration, path: str | Path, unit: str = "mm") -> Path:
+def save_calibration(
+    calib: Calibration,
+    path: str | Path,
+    unit: str = "mm",
+    extra: Mapping[str, Any] | None = None,
+) -> Path:
     """Write a calibration as OpenCV FileStorage YAML (the format of record), atomically.
 
     Args:
         calib: a StereoRig (T in metres) or a CameraModel.
         path: output file (.yaml/.yml; .xml writes XML).
         unit: "mm" or "m", the unit T is written in (stated in the file's `unit` key).
+        extra: more keys written after the calibration (numbers, strings, lists of strings,
+            numpy matrices), e.g. rectification matrices or calibration residuals. A mono file
+            with extra keys also states `unit` (the unit of any lengths among them).
 
     Returns:
         The written path.
@@ -162,12 +170,61 @@ def save_calibration(calib: Calibration, path: str | Path, unit: str = "mm") -> 
             T = np.asarray(calib.T, dtype=np.float64).reshape(3, 1) / _UNIT_TO_M[unit]
             fs.write("T", T)
             fs.write("unit", unit)
+        elif extra:
+            fs.write("unit", unit)
+        for key, value in (extra or {}).items():
+            _write_node(fs, key, value)
         fs.release()
         os.replace(tmp, p)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
     return p
+
+
+def load_stage_pose(path: str | Path) -> F64 | None:
+    """The camera's pose in a translation stage's frame, from a stage-calibrated CAM.yaml.
+
+    Args:
+        path: an OpenCV YAML/XML file written by `endofuse calibrate camera --stage-z`
+            (keys R_stage_camera, t_stage_camera in the file's `unit`).
+
+    Returns:
+        T_stage_camera (4x4, metres; maps camera coordinates to stage coordinates), or None when
+        the file has no stage pose.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise CalibrationError("calibration file not found", path=p)
+    data = _read_yaml_or_xml(p)
+    if "R_stage_camera" not in data and "t_stage_camera" not in data:
+        return None
+    unit = data.get("unit")
+    if unit not in _UNIT_TO_M:
+        raise CalibrationError(
+            f"missing or bad key unit ({unit!r}): expected 'mm' or 'm', the unit of t_stage_camera",
+            path=p,
+        )
+    for key in ("R_stage_camera", "t_stage_camera"):
+        if key not in data:
+            raise CalibrationError(f"missing key {key} (stage calibration)", path=p)
+    T = np.eye(4)
+    T[:3, :3] = _matrix(data["R_stage_camera"], (3, 3), "R_stage_camera", p)
+    T[:3, 3] = _matrix(data["t_stage_camera"], (3,), "t_stage_camera", p) * _UNIT_TO_M[unit]
+    return T
+
+
+def _write_node(fs: cv2.FileStorage, key: str, value: Any) -> None:
+    """Write one value to a FileStorage: number, string, list of strings/numbers or matrix."""
+    if isinstance(value, (str, int, float, np.integer, np.floating)):
+        fs.write(key, value.item() if isinstance(value, np.generic) else value)
+    elif isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value):
+        fs.startWriteStruct(key, cv2.FileNode_SEQ)
+        for v in value:
+            fs.write("", v)
+        fs.endWriteStruct()
+    else:
+        fs.write(key, np.asarray(value, dtype=np.float64))
 
 
 def check_image_size(calib: Calibration, width: int, height: int, path: object = None) -> None:

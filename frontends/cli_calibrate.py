@@ -1,0 +1,452 @@
+"""`endofuse calibrate camera|stereo`: calibrate from board images, write OpenCV YAML with unit.
+
+CAM.yaml (camera): K1/D1 (the calibration of record) and the aliases camera_K, camera_D,
+camera_width, camera_height; unit; with --stage-z also R_stage_camera, t_stage_camera (the
+camera's pose in the stage frame: x_stage = R_stage_camera x_cam + t_stage_camera, in unit);
+calibration residuals (rms, views, view_rms, rejected, rejected_rms).
+STEREO.yaml (stereo): K1 D1 K2 D2 R T image_width image_height unit, the rectification R1 R2 P1
+P2 Q (P2 and Q in unit), baseline (in unit) and the residuals.
+"""
+
+from __future__ import annotations
+
+import glob
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Annotated, Any
+
+import cv2
+import numpy as np
+import typer
+
+from engine.calibration import (
+    BOARD_TYPES,
+    MODELS,
+    Board,
+    CameraCalibration,
+    Detection,
+    StereoCalibration,
+    calibrate_camera,
+    calibrate_stereo,
+    detect_board,
+    parse_board,
+)
+from engine.errors import EndofuseError, InputError
+from frontends.calib_io import save_calibration
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Calibrate cameras and stereo rigs from chessboard, circle-grid or ChArUco images.",
+)
+log = logging.getLogger("endofuse")
+
+_UNIT_TO_M = {"mm": 1e-3, "m": 1.0}
+_IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
+
+BoardOpt = Annotated[
+    str,
+    typer.Option(
+        help="COLSxROWS: inner corners (chessboard), circles (grids) or squares (ChArUco)"
+    ),
+]
+SquareOpt = Annotated[float, typer.Option(help="square side (grids: circle spacing), in --unit")]
+UnitOpt = Annotated[str, typer.Option(help="unit of --square, --stage-z and the output: mm or m")]
+ModelOpt = Annotated[
+    str,
+    typer.Option(
+        help="pinhole (k1 k2 p1 p2 k3), rational (k1..k4 radial + p1 p2) or fisheye (k1..k4)"
+    ),
+]
+TypeOpt = Annotated[str, typer.Option(help="chessboard, circles, acircles or charuco")]
+MarkerOpt = Annotated[
+    float | None, typer.Option(help="ChArUco marker side in --unit (default 0.75 x square)")
+]
+DictOpt = Annotated[str, typer.Option(help="ChArUco dictionary, e.g. DICT_5X5_100")]
+RejectOpt = Annotated[
+    float, typer.Option(help="reject views whose RMS exceeds max(median + K x MAD, 2 x median)")
+]
+MaxRmsOpt = Annotated[float | None, typer.Option(help="also reject views above this RMS (px)")]
+MaxSideOpt = Annotated[
+    int,
+    typer.Option(
+        help="search boards on a copy downscaled to this longer side (refined at full size)"
+    ),
+]
+ProgressOpt = Annotated[bool, typer.Option(help="show a progress bar")]
+
+
+def _fail(e: EndofuseError) -> None:
+    typer.echo(f"endofuse: error: {e}", err=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def camera(
+    images: Annotated[list[str], typer.Argument(help="board images (files, folders or globs)")],
+    board: BoardOpt,
+    square: SquareOpt,
+    out: Annotated[Path, typer.Option(help="output CAM.yaml")],
+    unit: UnitOpt = "mm",
+    model: ModelOpt = "pinhole",
+    board_type: TypeOpt = "chessboard",
+    stage_z: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="stage distance of each image, in --unit, in image order: --stage-z Z1 Z2 ... "
+            "(also Z1,Z2 or repeated); the board is moved along a translation stage and the "
+            "stage frame becomes the world frame"
+        ),
+    ] = None,
+    marker: MarkerOpt = None,
+    dictionary: DictOpt = "DICT_5X5_100",
+    reject_k: RejectOpt = 3.0,
+    max_view_rms: MaxRmsOpt = None,
+    max_side: MaxSideOpt = 1280,
+    progress: ProgressOpt = True,
+) -> None:
+    """Calibrate one camera; write CAM.yaml (OpenCV YAML with unit)."""
+    try:
+        paths, zs = split_stage_z(images, stage_z)
+        files = expand_images(paths)
+        b = _board(board, square, unit, board_type, marker, dictionary)
+        dets = detect_files(files, b, max_side=max_side, progress=progress)
+        z_m = None if zs is None else [z * _UNIT_TO_M[unit] for z in zs]
+        res = calibrate_camera(
+            dets,
+            b,
+            [f.name for f in files],
+            model=model,
+            stage_z=z_m,
+            reject_k=reject_k,
+            max_view_rms=max_view_rms,
+        )
+        write_camera_yaml(res, out, unit, model, b)
+    except EndofuseError as e:
+        _fail(e)
+    _report_missing(files, dets)
+    _report_views(res.names, res.view_rms, res.rejected, res.rejected_rms)
+    c = res.camera
+    typer.echo(
+        f"{model}: fx {c.fx:.3f} fy {c.fy:.3f} cx {c.cx:.3f} cy {c.cy:.3f} "
+        f"D {np.array2string(c.D, precision=5, separator=' ')}"
+    )
+    if res.T_stage_camera is not None:
+        t = res.T_stage_camera[:3, 3] / _UNIT_TO_M[unit]
+        typer.echo(f"camera in the stage frame: t_stage_camera {np.round(t, 4).tolist()} {unit}")
+    typer.echo(f"RMS {res.rms:.4f} px over {len(res.names)} views -> {out}")
+
+
+@app.command()
+def stereo(
+    left: Annotated[list[str], typer.Argument(help="left board images (files, folders or globs)")],
+    right: Annotated[
+        list[str],
+        typer.Option(
+            help="right images, in the same order: --right R1 R2 ... (after the left images), a "
+            "folder or a glob"
+        ),
+    ],
+    board: BoardOpt,
+    square: SquareOpt,
+    out: Annotated[Path, typer.Option(help="output STEREO.yaml")],
+    unit: UnitOpt = "mm",
+    model: ModelOpt = "pinhole",
+    board_type: TypeOpt = "chessboard",
+    marker: MarkerOpt = None,
+    dictionary: DictOpt = "DICT_5X5_100",
+    reject_k: RejectOpt = 3.0,
+    max_view_rms: MaxRmsOpt = None,
+    max_side: MaxSideOpt = 1280,
+    progress: ProgressOpt = True,
+) -> None:
+    """Calibrate a stereo rig; write STEREO.yaml (K1 D1 K2 D2 R T, rectification, baseline)."""
+    try:
+        lpaths, rpaths = split_right(left, right)
+        lfiles, rfiles = expand_images(lpaths), expand_images(rpaths)
+        if len(lfiles) != len(rfiles):
+            raise InputError(f"{len(lfiles)} left images but {len(rfiles)} right images")
+        b = _board(board, square, unit, board_type, marker, dictionary)
+        dl = detect_files(lfiles, b, max_side=max_side, progress=progress, desc="left")
+        dr = detect_files(rfiles, b, max_side=max_side, progress=progress, desc="right")
+        res = calibrate_stereo(
+            dl,
+            dr,
+            b,
+            [f.name for f in lfiles],
+            model=model,
+            reject_k=reject_k,
+            max_view_rms=max_view_rms,
+        )
+        write_stereo_yaml(res, out, unit, model, b)
+    except EndofuseError as e:
+        _fail(e)
+    _report_missing(lfiles + rfiles, dl + dr)
+    _report_views(res.names, res.pair_rms, res.rejected, None)
+    for side, c in (("left", res.rig.left), ("right", res.rig.right)):
+        typer.echo(f"{side}: fx {c.fx:.3f} fy {c.fy:.3f} cx {c.cx:.3f} cy {c.cy:.3f}")
+    base = res.rig.baseline / _UNIT_TO_M[unit]
+    typer.echo(
+        f"baseline {base:.4f} {unit}; RMS {res.rms:.4f} px over {len(res.names)} pairs -> {out}"
+    )
+
+
+def split_stage_z(
+    images: Sequence[str], stage_z: Sequence[str] | None
+) -> tuple[list[str], list[float] | None]:
+    """Separate `--stage-z Z1 Z2 ...` values from the image list.
+
+    The command line parser gives --stage-z its first value only; the others land among the
+    images. Every image argument that is a number and not an existing file is taken as a stage
+    distance, in order. Each --stage-z value may also hold several numbers (comma/space).
+
+    Args:
+        images: the positional arguments.
+        stage_z: the --stage-z values (or None).
+
+    Returns:
+        (image arguments, stage distances or None).
+    """
+    if not stage_z:
+        return list(images), None
+    zs = [float(v) for s in stage_z for v in s.replace(",", " ").split()]
+    paths = []
+    for a in images:
+        if not Path(a).exists() and _is_number(a):
+            zs.append(float(a))
+        else:
+            paths.append(a)
+    return paths, zs
+
+
+def split_right(left: Sequence[str], right: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Separate `LEFT... --right R1 R2 ...`: the parser gives --right its first value only and
+    the other right images end the positional list. With fewer right than left arguments and an
+    even total, the last (total / 2 - len(right)) positional arguments are right images. A
+    --right that is a folder or a glob is left as it is.
+
+    Args:
+        left: the positional arguments.
+        right: the --right values.
+
+    Returns:
+        (left arguments, right arguments).
+    """
+    left, right = list(left), list(right)
+    n_right_files = sum(1 for r in right if Path(r).is_file())
+    if n_right_files == len(right) and len(right) < len(left) and (len(left) + len(right)) % 2 == 0:
+        n = (len(left) + len(right)) // 2
+        return left[:n], right + left[n:]
+    return left, right
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
+
+
+def expand_images(args: Sequence[str]) -> list[Path]:
+    """Image files from arguments that are files, folders (their images, sorted) or globs.
+
+    Args:
+        args: the arguments.
+
+    Returns:
+        The image files, in argument order.
+
+    Raises:
+        InputError: an argument matching no image.
+    """
+    files: list[Path] = []
+    for a in args:
+        p = Path(a)
+        if p.is_dir():
+            found = sorted(f for f in p.iterdir() if f.suffix.lower() in _IMAGE_EXTS)
+        elif p.is_file():
+            found = [p]
+        else:
+            found = [Path(f) for f in sorted(glob.glob(a)) if Path(f).suffix.lower() in _IMAGE_EXTS]
+        if not found:
+            raise InputError("no image found (expected an image file, a folder or a glob)", path=a)
+        files.extend(found)
+    return files
+
+
+def detect_files(
+    files: Sequence[Path],
+    board: Board,
+    *,
+    max_side: int = 1280,
+    progress: bool = True,
+    desc: str = "detect",
+) -> list[Detection | None]:
+    """Read each image and find the board (a tqdm progress bar over the images).
+
+    Args:
+        files: image files.
+        board: the target.
+        max_side: see `engine.calibration.detect_board`.
+        progress: show the progress bar.
+        desc: the bar's label.
+
+    Returns:
+        One Detection (or None) per file.
+
+    Raises:
+        InputError: an unreadable image (named).
+    """
+    from tqdm import tqdm
+
+    dets = []
+    for f in tqdm(files, desc=desc, unit="img", disable=not progress, leave=False):
+        img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise InputError("not a readable image", path=f)
+        dets.append(detect_board(img, board, max_side=max_side))
+    return dets
+
+
+def _board(
+    spec: str, square: float, unit: str, kind: str, marker: float | None, dictionary: str
+) -> Board:
+    if unit not in _UNIT_TO_M:
+        raise InputError(f"--unit {unit!r}: expected mm or m")
+    if kind not in BOARD_TYPES:
+        raise InputError(f"--board-type {kind!r}: expected one of {', '.join(BOARD_TYPES)}")
+    cols, rows = parse_board(spec)
+    s = _UNIT_TO_M[unit]
+    return Board(
+        cols,
+        rows,
+        square * s,
+        kind=kind,
+        marker=None if marker is None else marker * s,
+        dictionary=dictionary,
+    )
+
+
+def _common_keys(model: str, board: Board, unit: str) -> dict[str, Any]:
+    s = 1.0 / _UNIT_TO_M[unit]
+    return {
+        "calibration_model": model,
+        "board_type": board.kind,
+        "board_cols": board.cols,
+        "board_rows": board.rows,
+        "square_size": board.square * s,
+    }
+
+
+def write_camera_yaml(
+    res: CameraCalibration, out: Path, unit: str, model: str, board: Board
+) -> Path:
+    """Write CAM.yaml: the mono calibration of record, its camera_* aliases, the stage pose
+    (if any) and the residuals.
+
+    Args:
+        res: the calibration.
+        out: the output path (.yaml).
+        unit: unit of lengths in the file ("mm" or "m").
+        model: the calibration model name.
+        board: the target.
+
+    Returns:
+        The written path.
+    """
+    if model not in MODELS:
+        raise InputError(f"--model {model!r}: expected one of {', '.join(MODELS)}")
+    c = res.camera
+    extra: dict[str, Any] = {
+        "camera_K": c.K,
+        "camera_D": c.D.reshape(1, -1),
+        "camera_width": c.width,
+        "camera_height": c.height,
+        **_common_keys(model, board, unit),
+    }
+    if res.T_stage_camera is not None:
+        extra["R_stage_camera"] = res.T_stage_camera[:3, :3]
+        extra["t_stage_camera"] = res.T_stage_camera[:3, 3].reshape(3, 1) / _UNIT_TO_M[unit]
+    extra.update(_residual_keys(res.rms, res.names, res.view_rms, res.rejected, res.rejected_rms))
+    return save_calibration(c, out, unit=unit, extra=extra)
+
+
+def write_stereo_yaml(
+    res: StereoCalibration, out: Path, unit: str, model: str, board: Board
+) -> Path:
+    """Write STEREO.yaml: K1 D1 K2 D2 R T (unit), rectification R1 R2 P1 P2 Q, baseline.
+
+    Args:
+        res: the StereoCalibration.
+        out: the output path (.yaml).
+        unit: unit of T, P2, Q and the baseline ("mm" or "m").
+        model: the calibration model name.
+        board: the target.
+
+    Returns:
+        The written path.
+    """
+    s = 1.0 / _UNIT_TO_M[unit]
+    r = res.rectification
+    P2 = r.P2.copy()
+    P2[:, 3] *= s
+    Q = r.Q.copy()
+    Q[3, :] /= s  # Q maps (u, v, d, 1) to homogeneous points in unit: its last row scales by 1/s
+    extra: dict[str, Any] = {
+        "R1": r.R1,
+        "R2": r.R2,
+        "P1": r.P1,
+        "P2": P2,
+        "Q": Q,
+        "baseline": res.rig.baseline * s,
+        "baseline_unit": unit,
+        **_common_keys(model, board, unit),
+    }
+    extra.update(_residual_keys(res.rms, res.names, res.pair_rms, res.rejected, None))
+    return save_calibration(res.rig, out, unit=unit, extra=extra)
+
+
+def _residual_keys(
+    rms: float,
+    names: Sequence[str],
+    view_rms: np.ndarray,
+    rejected: Sequence[str],
+    rejected_rms: np.ndarray | None,
+) -> dict[str, Any]:
+    keys: dict[str, Any] = {
+        "rms": float(rms),
+        "views": list(names),
+        "view_rms": np.asarray(view_rms, np.float64).reshape(-1, 1),
+        "rejected": list(rejected),
+    }
+    if rejected_rms is not None and len(rejected_rms):
+        keys["rejected_rms"] = np.asarray(rejected_rms, np.float64).reshape(-1, 1)
+    return keys
+
+
+def _report_missing(files: Sequence[Path], dets: Sequence[Detection | None]) -> None:
+    missing = [f.name for f, d in zip(files, dets, strict=True) if d is None]
+    if missing:
+        typer.echo(f"no board found in {len(missing)} image(s): {', '.join(missing)}")
+
+
+def _report_views(
+    names: Sequence[str], rms: np.ndarray, rejected: Sequence[str], rejected_rms: np.ndarray | None
+) -> None:
+    for n, r in zip(names, rms, strict=True):
+        typer.echo(f"  {n}: RMS {r:.4f} px")
+    if rejected:
+        if rejected_rms is not None and len(rejected_rms) == len(rejected):
+            shown = ", ".join(
+                f"{n} ({r:.3f} px)" for n, r in zip(rejected, rejected_rms, strict=True)
+            )
+        else:
+            shown = ", ".join(rejected)
+        typer.echo(f"rejected outlier views: {shown}")
+
+
+if __name__ == "__main__":
+    app()
