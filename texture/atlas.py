@@ -70,9 +70,14 @@ def pixels_per_metre(
     for i in np.unique(labels[labels >= 0]):
         sel = np.nonzero(labels == i)[0]
         px = project(views, int(i), tri[sel].reshape(-1, 3)).reshape(-1, 3, 2)
-        area2 = 0.5 * np.abs(np.cross(px[:, 1] - px[:, 0], px[:, 2] - px[:, 0]))
+        area2 = 0.5 * np.abs(_cross2(px[:, 1] - px[:, 0], px[:, 2] - px[:, 0]))
         out[sel] = np.sqrt(area2 / np.maximum(area3[sel], 1e-30))
     return out
+
+
+def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """z of the cross product of 2D vectors."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
 def _flat_triangles(tri: np.ndarray) -> np.ndarray:
@@ -158,7 +163,7 @@ def make_atlas(
         area = (
             0.5
             * np.abs(
-                np.cross(corner_uv[:, 1] - corner_uv[:, 0], corner_uv[:, 2] - corner_uv[:, 0])
+                _cross2(corner_uv[:, 1] - corner_uv[:, 0], corner_uv[:, 2] - corner_uv[:, 0])
             ).sum()
         )
         po.texels_per_unit = 1.0

@@ -1,0 +1,111 @@
+"""texture.run.main and `endofuse texture` on a synthetic run directory; bad run dirs."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+from typer.testing import CliRunner
+
+from engine.errors import InputError
+from frontends.cli_texture import app
+from frontends.ply import write_ply
+from tests.texture.test_views import FOCAL, H, K, W, albedo, grid_plane, look_at, render
+from texture import run
+
+
+def make_run_dir(root, n_views: int = 3):
+    """A run dir like `endofuse run` writes: keyframes + cameras.json, mesh.ply, points.ply."""
+    v, f = grid_plane(30, 0.02, 0.05)
+    kf = root / "keyframes"
+    kf.mkdir(parents=True)
+    entries = []
+    for i in range(n_views):
+        x = -0.005 + 0.005 * i
+        T = look_at((x, 0.0, 0.015), (x, 0.0, 0.05))
+        cv2.imwrite(str(kf / f"kf_{i:06d}.png"), render(v, f, T))
+        entries.append(
+            {"id": i, "timestamp": float(i), "file": f"kf_{i:06d}.png", "T_world_image": T.tolist()}
+        )
+    cams = {"K": K.tolist(), "width": W, "height": H, "unit": "m", "keyframes": entries}
+    (kf / "cameras.json").write_text(json.dumps(cams))
+    rgb = np.clip(albedo(v)[:, ::-1], 0, 255).astype(np.uint8)
+    write_ply(root / "mesh.ply", v, f, colors=rgb)
+    rng = np.random.default_rng(0)
+    p = np.concatenate([rng.uniform(-0.01, 0.01, (6000, 2)), np.full((6000, 1), 0.05)], axis=1)
+    write_ply(root / "points.ply", p, colors=np.clip(albedo(p)[:, ::-1], 0, 255).astype(np.uint8))
+    return v, f
+
+
+def test_main_writes_the_textured_model(tmp_path):
+    v, f = make_run_dir(tmp_path)
+    out = run.main(tmp_path)
+    fig = json.loads((out / "texture.json").read_text())
+    for name in (
+        "model.obj",
+        "model.mtl",
+        "model.glb",
+        "model_vertex_colors.ply",
+        "model_atlas_0.png",
+    ):
+        assert (out / name).is_file(), name
+    assert fig["faces"] == len(f)
+    share = sum(fig["share_of_faces_per_view"].values())
+    np.testing.assert_allclose(share, 1 - fig["faces_without_view"] / len(f), atol=1e-3)
+    # Default density: the images' resolution on the surface (FOCAL px over 3.5 cm).
+    np.testing.assert_allclose(fig["texels_per_mm"], FOCAL / 35.0, rtol=0.1)
+    atlas = cv2.imread(str(out / "model_atlas_0.png"))
+    assert list(atlas.shape[1::-1]) == fig["atlas_size"]
+    m = trimesh.load(out / "model.obj", process=False, force="mesh")
+    assert len(m.faces) == len(f)
+    assert set(fig["seconds"]) >= {"surface", "view_selection", "atlas", "bake", "export"}
+    assert fig["border_color_jump_after"] is not None
+
+
+def test_poisson_surface_no_correction_and_face_budget(tmp_path):
+    make_run_dir(tmp_path)
+    out = run.main(
+        tmp_path, surface_kind="poisson", faces=800, color_correction=False, texel_mm=3.0
+    )
+    fig = json.loads((out / "texture.json").read_text())
+    assert 0 < fig["faces"] <= 800
+    assert fig["texels_per_mm"] == 3.0
+    assert fig["border_color_jump_after"] is None
+    m = trimesh.load(out / "model.obj", process=False, force="mesh")
+    # The trimmed Poisson surface stays on the plane of the points and inside their extent.
+    np.testing.assert_allclose(m.vertices[:, 2], 0.05, atol=5e-4)
+    assert np.abs(m.vertices[:, :2]).max() < 0.0105
+
+
+def test_run_dir_without_keyframes(tmp_path):
+    make_run_dir(tmp_path)
+    (tmp_path / "keyframes" / "cameras.json").unlink()
+    with pytest.raises(InputError, match="cameras.json"):
+        run.main(tmp_path)
+    r = CliRunner().invoke(app, [str(tmp_path)])
+    assert r.exit_code == 2
+    assert "endofuse: error:" in r.output and "cameras.json" in r.output
+
+
+def test_run_dir_with_missing_image_or_empty_mesh(tmp_path):
+    make_run_dir(tmp_path)
+    (tmp_path / "keyframes" / "kf_000001.png").unlink()
+    with pytest.raises(InputError, match="kf_000001.png.*frame 1"):
+        run.main(tmp_path)
+    make_run_dir(tmp_path / "b")
+    write_ply(tmp_path / "b" / "mesh.ply", np.zeros((3, 3)), np.zeros((0, 3), np.int64))
+    with pytest.raises(InputError, match="mesh.ply.*0 faces"):
+        run.main(tmp_path / "b")
+
+
+def test_cli_options(tmp_path):
+    make_run_dir(tmp_path)
+    r = CliRunner().invoke(app, [str(tmp_path), "--surface", "cube"])
+    assert r.exit_code == 2 and "--surface must be one of" in r.output
+    r = CliRunner().invoke(app, [str(tmp_path), "--no-color-correction", "--texel-mm", "2"])
+    assert r.exit_code == 0, r.output
+    fig = json.loads((tmp_path / "textured" / "texture.json").read_text())
+    assert fig["texels_per_mm"] == 2.0 and not fig["color_correction"]
