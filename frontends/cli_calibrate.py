@@ -76,6 +76,7 @@ MaxSideOpt = Annotated[
     ),
 ]
 ProgressOpt = Annotated[bool, typer.Option(help="show a progress bar")]
+FixK3Opt = Annotated[bool, typer.Option(help="pinhole with k1 k2 p1 p2 only (k3 = 0)")]
 
 
 def _fail(e: EndofuseError) -> None:
@@ -105,6 +106,7 @@ def camera(
     reject_k: RejectOpt = 3.0,
     max_view_rms: MaxRmsOpt = None,
     max_side: MaxSideOpt = 1280,
+    fix_k3: FixK3Opt = False,
     progress: ProgressOpt = True,
 ) -> None:
     """Calibrate one camera; write CAM.yaml (OpenCV YAML with unit)."""
@@ -122,6 +124,7 @@ def camera(
             stage_z=z_m,
             reject_k=reject_k,
             max_view_rms=max_view_rms,
+            flags=cv2.CALIB_FIX_K3 if fix_k3 else 0,
         )
         write_camera_yaml(res, out, unit, model, b)
     except EndofuseError as e:
@@ -160,6 +163,14 @@ def stereo(
     reject_k: RejectOpt = 3.0,
     max_view_rms: MaxRmsOpt = None,
     max_side: MaxSideOpt = 1280,
+    fix_k3: FixK3Opt = False,
+    fix_intrinsics: Annotated[
+        bool,
+        typer.Option(
+            help="keep each camera's mono calibration and fit only R, T (default: refine all "
+            "jointly)"
+        ),
+    ] = False,
     progress: ProgressOpt = True,
 ) -> None:
     """Calibrate a stereo rig; write STEREO.yaml (K1 D1 K2 D2 R T, rectification, baseline)."""
@@ -179,6 +190,8 @@ def stereo(
             model=model,
             reject_k=reject_k,
             max_view_rms=max_view_rms,
+            flags=cv2.CALIB_FIX_K3 if fix_k3 else 0,
+            fix_intrinsics=fix_intrinsics,
         )
         write_stereo_yaml(res, out, unit, model, b)
     except EndofuseError as e:
