@@ -124,8 +124,9 @@ def default_rig(seed: int = 0) -> DotRig:
     jj, ii = np.mgrid[0:DOT_ROWS, 0:DOT_COLS]
     g = np.stack([ii - (DOT_COLS - 1) / 2, jj - (DOT_ROWS - 1) / 2], -1).reshape(-1, 2) * pitch
     dots = g @ _rot("z", GRID_ANGLE_DEG)[:2, :2].T + np.array([pw / 2 - 0.5, ph / 2 - 0.5])
-    # Projector 2 mm to the right of the camera, toed in by 1.5 deg, slightly rolled and tilted.
-    R = _rot("z", 0.4) @ _rot("x", 0.3) @ _rot("y", -1.5)
+    # Projector 2 mm to the right of the camera, toed in to meet its axis at ~30 mm, slightly
+    # rolled and tilted.
+    R = _rot("z", 0.4) @ _rot("x", 0.3) @ _rot("y", 3.8)
     c_p = np.array([BASELINE, 0.02 * MM, 0.05 * MM])
     T = -R @ c_p
     # Camera on the stage: looking along +z, tilted by a few degrees, centred on the board.
@@ -334,7 +335,9 @@ def _pixel_rays(K_bytes: bytes, D_bytes: bytes, w: int, h: int, ss: int) -> F64:
 
 def camera_rays(cam: CameraModel, ss: int = 2) -> F64:
     """Cached unit rays of the camera's pixel subsamples (row-major pixels, then subsamples)."""
-    return _pixel_rays(cam.K.tobytes(), np.asarray(cam.D, float).tobytes(), cam.width, cam.height, ss)
+    return _pixel_rays(
+        cam.K.tobytes(), np.asarray(cam.D, float).tobytes(), cam.width, cam.height, ss
+    )
 
 
 def distort(cam: CameraModel, xy: npt.ArrayLike) -> F64:
@@ -381,7 +384,7 @@ class DotShot:
     image: HxW uint8 grey. dot_xyz: (rows*cols)x3 true lit point of each dot in the camera frame
     (NaN when the dot hits nothing). dot_visible: the lit point is seen by the camera inside the
     image. dot_uv: the lit point's camera pixel. dot_prim: primitive index of each dot's hit.
-    glints_uv: the glints' pixel centres.
+    dot_signal: the dot's expected peak level before blur (DN). glints_uv: the glints' centres.
     """
 
     image: npt.NDArray[np.uint8]
@@ -389,6 +392,7 @@ class DotShot:
     dot_visible: npt.NDArray[np.bool_]
     dot_uv: F64
     dot_prim: npt.NDArray[np.int64]
+    dot_signal: F64
     glints_uv: F64
 
 
@@ -428,8 +432,11 @@ def dot_truth(rig: DotRig, target: Target) -> tuple[F64, npt.NDArray[np.bool_], 
     if hit.any():
         uv[hit] = distort(rig.camera, X[hit, :2] / X[hit, 2:])
         inside = (
-            (uv[hit, 0] > 2) & (uv[hit, 0] < rig.camera.width - 3)
-            & (uv[hit, 1] > 2) & (uv[hit, 1] < rig.camera.height - 3) & (X[hit, 2] > 0)
+            (uv[hit, 0] > 2)
+            & (uv[hit, 0] < rig.camera.width - 3)
+            & (uv[hit, 1] > 2)
+            & (uv[hit, 1] < rig.camera.height - 3)
+            & (X[hit, 2] > 0)
         )
         visible[hit] = inside & _seen(rig, target, X[hit])
     return X, visible, uv, prim
@@ -478,20 +485,48 @@ def render_dots(
     sub[sel] = val
     img = sub.reshape(h, w, ss * ss).mean(axis=2)
     # Stray glints: small bright elliptical blobs anywhere on the image.
-    glints = np.stack([rng.uniform(20, w - 20, noise.glints), rng.uniform(20, h - 20, noise.glints)], 1)
+    glints = np.stack(
+        [rng.uniform(20, w - 20, noise.glints), rng.uniform(20, h - 20, noise.glints)], 1
+    )
     vv, uu = np.mgrid[0:h, 0:w]
     for gu, gv in glints:
         sx, sy = rng.uniform(1.0, 3.5, 2)
-        img += rng.uniform(120, 400) * np.exp(-((uu - gu) ** 2 / (2 * sx**2) + (vv - gv) ** 2 / (2 * sy**2)))
+        img += rng.uniform(120, 400) * np.exp(
+            -((uu - gu) ** 2 / (2 * sx**2) + (vv - gv) ** 2 / (2 * sy**2))
+        )
     # Optics blur, dark field, shot and read noise.
     img = cv2.GaussianBlur(img, (0, 0), noise.blur_px) + noise.dark
     img += rng.normal(0, 1, img.shape) * np.sqrt(noise.read_noise**2 + noise.shot**2 * img)
     image = np.clip(np.rint(img), 0, 255).astype(np.uint8)
     xyz, visible, uv, prim = dot_truth(rig, target)
-    return DotShot(image, xyz, visible, uv, prim, glints)
+    signal = np.zeros(len(xyz))
+    hit = prim >= 0
+    if hit.any():
+        to_p = rig.projector_centre - xyz[hit]
+        dist = np.linalg.norm(to_p, axis=1)
+        _, _, n_hit = intersect(target.primitives, rig.projector_centre, -to_p / dist[:, None])
+        cos_i = np.abs(np.einsum("ij,ij->i", n_hit, to_p)) / dist
+        signal[hit] = noise.peak * rig.dot_gain[hit] * cos_i * (25.0 * MM / dist) ** 2
+    return DotShot(image, xyz, visible, uv, prim, signal, glints)
 
 
-def board_points(board: tuple[int, int] = BOARD, square: float = SQUARE, stage_z: float = 0.0) -> F64:
+def surface_distance(target: Target, points: npt.ArrayLike) -> F64:
+    """Distance (metres) of each point to the nearest target surface (unbounded primitives)."""
+    P = np.asarray(points, float).reshape(-1, 3)
+    best = np.full(len(P), np.inf)
+    for p in target.primitives:
+        if isinstance(p, Rect):
+            d = np.abs((P - p.centre) @ p.normal)
+        else:
+            w = P - p.centre
+            d = np.abs(np.linalg.norm(w - np.outer(w @ p.axis, p.axis), axis=1) - p.radius)
+        best = np.minimum(best, d)
+    return best
+
+
+def board_points(
+    board: tuple[int, int] = BOARD, square: float = SQUARE, stage_z: float = 0.0
+) -> F64:
     """Inner-corner positions of the checkerboard in the stage frame, row-major, (cols*rows)x3."""
     jj, ii = np.mgrid[0 : board[1], 0 : board[0]]
     return np.stack([ii.ravel() * square, jj.ravel() * square, np.full(ii.size, stage_z)], 1)
@@ -516,7 +551,7 @@ def render_checkerboard(
     noise = noise or DotNoise()
     rng = np.random.default_rng(seed)
     cam = rig.camera
-    ss = 3
+    ss = 2
     rays = camera_rays(cam, ss)
     R_sc, t_sc = rig.T_stage_cam[:3, :3], rig.T_stage_cam[:3, 3]
     d = rays @ R_sc.T
@@ -536,7 +571,9 @@ def render_checkerboard(
     return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
 
 
-def render_screen(rig: DotRig, stage_z: float, seed: int = 0, noise: DotNoise | None = None) -> DotShot:
+def render_screen(
+    rig: DotRig, stage_z: float, seed: int = 0, noise: DotNoise | None = None
+) -> DotShot:
     """Render the dots on a plain screen at stage distance stage_z (no glints)."""
     n = noise or DotNoise()
     n = DotNoise(**{**n.__dict__, "glints": 0})

@@ -1,0 +1,1 @@
+"""Active structured light: the projected dot matrix (dots, rays, projector calibration)."""

@@ -1,0 +1,471 @@
+"""Projected dot matrix: dot extraction, epipolar correspondence and triangulation.
+
+Extraction: the dark-field image is binarised against a local background and a local peak
+(far dots are weak, near ones saturate), blobs are labelled and each gets its intensity-weighted
+sub-pixel centre of gravity.
+
+Correspondence: each camera dot's ray, between the working depths z_min..z_max, projects into the
+projector's (undistorted) image plane as a segment of its epipolar line; the projector dots near
+that segment are its candidates, nearest first. A candidate is accepted only if the dot's 4
+nearest camera neighbours are matched consistently with it: each neighbour's projector dot must
+sit at the grid offset predicted from the camera displacement (the neighbour assumed at the same
+depth); otherwise the next-nearest candidate is tried, and this repeats until no assignment
+changes. Dots without a consistent candidate, and all but the most consistent claimant of a
+projector dot, are rejected (a mismatch is worse than a missing dot). Triangulation: the closest
+point between the camera ray and the projector ray, keeping the gap as a quality figure.
+
+Metres; OpenCV camera frame; x_p = R x_c + T.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+from engine.active.rays import ActiveRig, normalised_to_rays, projector_rays, triangulate
+from engine.camera import undistort_points
+from engine.errors import FrameError
+from engine.types import F64
+
+log = logging.getLogger(__name__)
+
+MATCHED, NO_CANDIDATE, INCONSISTENT, DUPLICATE = 0, 1, 2, 3
+STATUS_NAMES = {
+    MATCHED: "matched",
+    NO_CANDIDATE: "no candidate",
+    INCONSISTENT: "inconsistent",
+    DUPLICATE: "duplicate",
+}
+_MAD_SCALE = 1.4826
+
+
+@dataclass(frozen=True)
+class DotDetections:
+    """Blobs found in a dot image.
+
+    uv: Nx2 sub-pixel centres of gravity (pixels). area: N pixel counts. peak: N peak levels
+    above the background (DN). noise: the estimated background noise sigma (DN).
+    """
+
+    uv: F64
+    area: npt.NDArray[np.int64]
+    peak: F64
+    noise: float
+
+
+@dataclass(frozen=True)
+class ExtractConfig:
+    """Dot extraction parameters.
+
+    rel_threshold: binarise at this fraction of the local peak above background. snr: and at
+    least this many noise sigmas. window: size (px) of the local-peak window (below the dot
+    spacing). min_area/max_area: accepted blob sizes (px); blobs touching the image border are
+    dropped. background_px: size of the grey opening that estimates the background (above
+    the dot size). window_sigma: Gaussian window (px) of the centre refinement (0: plain CoG).
+    """
+
+    rel_threshold: float = 0.3
+    snr: float = 6.0
+    window: int = 9
+    min_area: int = 3
+    max_area: int = 400
+    background_px: int = 17
+    window_sigma: float = 2.0
+
+
+def _windowed_centroid(
+    res: np.ndarray, labels: np.ndarray, ids: np.ndarray, uv: F64, sigma: float, iterations: int = 5
+) -> F64:
+    """Refine centres by Gaussian-windowed centroids over each blob and the background around it.
+
+    The window (sigma px, radius 3 sigma) follows the estimate; pixels of other blobs are masked
+    out, so close neighbours do not pull the centre. A centre that moves more than the radius is
+    kept at its plain centre of gravity.
+    """
+    h, w = res.shape
+    r = int(np.ceil(3 * sigma))
+    off = np.arange(-r, r + 1)
+    c = uv.copy()
+    for _ in range(iterations):
+        ci = np.rint(c).astype(int)
+        U = ci[:, 0, None, None] + off[None, None, :]
+        V = ci[:, 1, None, None] + off[None, :, None]
+        U, V = np.broadcast_arrays(U, V)
+        ok = (U >= 0) & (U < w) & (V >= 0) & (V < h)
+        Uc, Vc = np.clip(U, 0, w - 1), np.clip(V, 0, h - 1)
+        lab = labels[Vc, Uc]
+        own = ok & ((lab == ids[:, None, None]) | (lab == 0))
+        g = np.exp(
+            -((U - c[:, 0, None, None]) ** 2 + (V - c[:, 1, None, None]) ** 2) / (2 * sigma**2)
+        )
+        wt = g * res[Vc, Uc] * own
+        sw = wt.sum(axis=(1, 2))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c_new = np.column_stack(
+                [(wt * U).sum(axis=(1, 2)) / sw, (wt * V).sum(axis=(1, 2)) / sw]
+            )
+        good = (sw > 0) & np.all(np.isfinite(c_new), axis=1) & (np.abs(c_new - uv).max(axis=1) < r)
+        c = np.where(good[:, None], c_new, uv)
+    return c
+
+
+def irregular_blobs(
+    det: DotDetections, ratio: float = 2.2, clearance_px: float = 12.0, k: int = 6
+) -> npt.NDArray[np.bool_]:
+    """Flag blobs unlike their neighbours (glints, merged dots) and the dots right beside them.
+
+    Args:
+        det: the detections. ratio: a blob whose area or peak exceeds this multiple of its k
+            nearest neighbours' median is irregular. clearance_px: blobs this close to an
+            irregular one are flagged too (its halo biases their centres).
+
+    Returns:
+        N mask of blobs to leave out of matching.
+    """
+    n = len(det.uv)
+    if n <= k:
+        return np.zeros(n, bool)
+    tree = cKDTree(det.uv)
+    _, nb = tree.query(det.uv, k=k + 1)
+    nb = nb[:, 1:]
+    big = det.area > ratio * np.median(det.area[nb], axis=1)
+    bright = det.peak > ratio * np.median(det.peak[nb], axis=1)
+    bad = big | bright
+    out = bad.copy()
+    for i in np.flatnonzero(bad):
+        out[tree.query_ball_point(det.uv[i], clearance_px)] = True
+    return out
+
+
+def extract_dots(image: npt.ArrayLike, cfg: ExtractConfig | None = None) -> DotDetections:
+    """Find the dots of a dark-field image with sub-pixel centres of gravity.
+
+    Args:
+        image: HxW grey or HxWx3 BGR uint8 image.
+        cfg: extraction parameters.
+
+    Returns:
+        The DotDetections (possibly empty).
+    """
+    cfg = cfg or ExtractConfig()
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if img.ndim != 2 or img.size == 0:
+        raise FrameError(f"expected a grey or BGR image, got shape {np.shape(image)}")
+    grey = img.astype(np.float32)
+    # Background (dark field plus stray light) and its noise.
+    kern = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.background_px, cfg.background_px))
+    bg = cv2.blur(cv2.morphologyEx(grey, cv2.MORPH_OPEN, kern), (cfg.background_px,) * 2)
+    res = grey - bg
+    res -= np.median(res)  # the opening sits at the noise minima: re-centre on the dark field
+    noise = float(_MAD_SCALE * np.median(np.abs(res - np.median(res)))) or 1.0
+    # Binarise against the local peak (weak far dots and saturated near ones alike).
+    smooth = cv2.GaussianBlur(res, (0, 0), 1.0)
+    peak = cv2.dilate(smooth, np.ones((cfg.window, cfg.window), np.uint8))
+    thr = np.maximum(cfg.snr * noise, cfg.rel_threshold * peak)
+    binary = (smooth > thr).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    # Intensity-weighted centre of gravity of each blob.
+    w = np.where(labels > 0, np.maximum(res, 0), 0).astype(np.float64).ravel()
+    lab = labels.ravel()
+    v, u = np.divmod(np.arange(lab.size), img.shape[1])
+    sw = np.bincount(lab, w, n)
+    su = np.bincount(lab, w * u, n)
+    sv = np.bincount(lab, w * v, n)
+    pk = np.zeros(n)
+    np.maximum.at(pk, lab, np.where(lab > 0, res.ravel(), 0))
+    area = stats[:, cv2.CC_STAT_AREA]
+    x0, y0 = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_TOP]
+    x1, y1 = x0 + stats[:, cv2.CC_STAT_WIDTH], y0 + stats[:, cv2.CC_STAT_HEIGHT]
+    inside = (x0 > 0) & (y0 > 0) & (x1 < img.shape[1]) & (y1 < img.shape[0])
+    keep = (np.arange(n) > 0) & (area >= cfg.min_area) & (area <= cfg.max_area) & (sw > 0)
+    keep &= inside  # a blob cut by the image border has a biased centre
+    uv = np.column_stack([su[keep] / sw[keep], sv[keep] / sw[keep]])
+    if cfg.window_sigma > 0 and len(uv):
+        uv = _windowed_centroid(res, labels, np.flatnonzero(keep), uv, cfg.window_sigma)
+    log.debug("extract_dots: %d blobs, %d kept, noise %.2f DN", n - 1, keep.sum(), noise)
+    return DotDetections(uv=uv, area=area[keep].astype(np.int64), peak=pk[keep], noise=noise)
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """Correspondence parameters.
+
+    z_min/z_max: working depths (metres along the camera z axis) bounding the epipolar segment.
+    epipolar_tol_px: largest distance (projector pixels) of a candidate from the segment.
+    max_candidates: candidates kept per camera dot. min_consistent: consistent neighbours needed
+    (and at least as many as inconsistent ones). neighbours: nearest camera dots checked.
+    neighbour_reach: neighbours farther than this times the dot's nearest-neighbour distance are
+    ignored. grid_tol: largest deviation (grid steps) of a neighbour from its predicted offset.
+    iterations: most relabelling rounds.
+    """
+
+    z_min: float = 0.012
+    z_max: float = 0.060
+    epipolar_tol_px: float = 1.0
+    max_candidates: int = 6
+    min_consistent: int = 2
+    neighbours: int = 4
+    neighbour_reach: float = 2.5
+    grid_tol: float = 0.5
+    iterations: int = 20
+
+
+@dataclass(frozen=True)
+class DotMatches:
+    """Correspondences and 3-D points of every camera dot (index i over the detections).
+
+    cam_uv: Nx2 camera dots. proj_index: N matched projector dot (-1 if none). status: N codes
+    (MATCHED, NO_CANDIDATE, INCONSISTENT, DUPLICATE). points: Nx3 triangulated points in the
+    camera frame (NaN unless matched). gap: N ray gaps (metres, NaN unless matched).
+    epipolar_px: N distance of the chosen projector dot from the epipolar segment (pixels).
+    n_consistent: N consistent neighbours of the final assignment. candidates: NxK candidate
+    projector dots (-1 padded). cam_rays: Nx3 unit camera rays. epipolar_uv: NxSx2 the epipolar
+    segment z_min..z_max sampled in projector pixels (distorted), for display.
+    """
+
+    cam_uv: F64
+    proj_index: npt.NDArray[np.int64]
+    status: npt.NDArray[np.int64]
+    points: F64
+    gap: F64
+    epipolar_px: F64
+    n_consistent: npt.NDArray[np.int64]
+    candidates: npt.NDArray[np.int64]
+    cam_rays: F64
+    epipolar_uv: F64
+
+    @property
+    def matched(self) -> npt.NDArray[np.bool_]:
+        """Mask of the matched camera dots."""
+        return self.status == MATCHED
+
+    def summary(self) -> dict:
+        """Counts per status and ray-gap statistics (metres) of the matched dots."""
+        g = self.gap[self.matched]
+        out = {STATUS_NAMES[k]: int(np.sum(self.status == k)) for k in STATUS_NAMES}
+        out["found"] = int(len(self.status))
+        out["rejected"] = out["found"] - out["matched"]
+        stats = {
+            "mean": np.mean,
+            "median": np.median,
+            "p95": lambda a: np.percentile(a, 95),
+            "max": np.max,
+        }
+        out["gap_m"] = {k: float(f(g)) if len(g) else None for k, f in stats.items()}
+        return out
+
+
+def _segment_distance(p: F64, a: F64, b: F64) -> F64:
+    """Distances of points p (Mx2) from segments a->b (Nx2 each): NxM."""
+    ab = b - a
+    L2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-30)
+    ap = p[None, :, :] - a[:, None, :]
+    s = np.clip(np.einsum("nmk,nk->nm", ap, ab) / L2[:, None], 0.0, 1.0)
+    q = a[:, None, :] + s[..., None] * ab[:, None, :]
+    return np.linalg.norm(p[None, :, :] - q, axis=2)
+
+
+def _project_normalised(rig: ActiveRig, rays_c: F64, z: npt.ArrayLike) -> F64:
+    """Projector normalised coordinates of camera rays [x, y, 1] scaled to depths z."""
+    X = rays_c * np.asarray(z, float).reshape(-1, 1)
+    xp = X @ rig.R.T + np.ravel(rig.T)
+    return xp[:, :2] / xp[:, 2:]
+
+
+def _grid_basis(rig: ActiveRig) -> F64:
+    """Inverse local grid bases (Nx2x2): normalised projector offset -> (col, row) steps."""
+    g = rig.dot_normalised.reshape(rig.dot_rows, rig.dot_cols, 2)
+    dc = np.gradient(g, axis=1)
+    dr = np.gradient(g, axis=0)
+    B = np.stack([dc, dr], axis=-1).reshape(-1, 2, 2)  # columns: one col step, one row step
+    return np.linalg.inv(B)
+
+
+def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = None) -> DotMatches:
+    """Match camera dots to projector dots and triangulate them.
+
+    Args:
+        rig: the calibrated active rig. cam_uv: Nx2 camera dot centres (pixels).
+        cfg: correspondence parameters.
+
+    Returns:
+        The DotMatches, one entry per camera dot.
+    """
+    cfg = cfg or MatchConfig()
+    uv = np.asarray(cam_uv, float).reshape(-1, 2)
+    n, m = len(uv), len(rig.dots)
+    cols = rig.dot_cols
+    grid = np.column_stack([np.arange(m) % cols, np.arange(m) // cols])
+    xc = undistort_points(rig.camera, uv) if n else np.zeros((0, 2))
+    rc = np.column_stack([xc, np.ones(n)])  # camera rays [x, y, 1]
+    # Epipolar segments between the working depths, and the projector dots near them.
+    a = _project_normalised(rig, rc, np.full(n, cfg.z_min))
+    b = _project_normalised(rig, rc, np.full(n, cfg.z_max))
+    fp = rig.projector.fx
+    K = cfg.max_candidates
+    cand = np.full((n, K), -1, np.int64)
+    cdist = np.full((n, K), np.inf)
+    if n:
+        dist = _segment_distance(rig.dot_normalised, a, b) * fp
+        order = np.argsort(dist, axis=1)[:, :K]
+        dd = np.take_along_axis(dist, order, axis=1)
+        ok = dd <= cfg.epipolar_tol_px
+        cand[ok] = order[ok]
+        cdist[ok] = dd[ok]
+    # Triangulate every (dot, candidate) pair: its depth predicts the neighbours' offsets.
+    o_p, d_all = projector_rays(rig)
+    d_c = normalised_to_rays(xc)
+    valid = cand >= 0
+    ia, ik = np.nonzero(valid)
+    zc = np.full((n, K), np.nan)
+    if len(ia):
+        X, _, _, _ = triangulate(np.zeros(3), d_c[ia], o_p, d_all[cand[ia, ik]])
+        zc[ia, ik] = X[:, 2]
+    # Camera neighbours: the nearest dots within reach of each dot.
+    nb = np.full((n, cfg.neighbours), -1, np.int64)
+    if n > 1:
+        kq = min(cfg.neighbours + 1, n)
+        dnb, inb = cKDTree(uv).query(uv, k=kq)
+        reach = cfg.neighbour_reach * dnb[:, 1:2]
+        inb = np.where(dnb <= reach, inb, -1)[:, 1:]
+        nb[:, : inb.shape[1]] = inb
+    # Predicted grid offset of each neighbour for each candidate of each dot: NxKxNBx2.
+    Binv = _grid_basis(rig)
+    pred = np.full((n, K, cfg.neighbours, 2), np.nan)
+    for j in range(cfg.neighbours):
+        nj = nb[:, j]
+        sel = valid & (nj >= 0)[:, None]
+        ia, ik = np.nonzero(sel)
+        if not len(ia):
+            continue
+        qb = _project_normalised(rig, rc[nj[ia]], zc[ia, ik])
+        c = cand[ia, ik]
+        off = qb - rig.dot_normalised[c]
+        pred[ia, ik, j] = np.einsum("nij,nj->ni", Binv[c], off)
+    choice = np.where(valid[:, 0], 0, -1)
+
+    def consistency(ch: npt.NDArray[np.int64]) -> tuple[np.ndarray, np.ndarray]:
+        """Consistent and inconsistent neighbour counts of every candidate, given choices ch."""
+        assigned = np.where(ch >= 0, cand[np.arange(n), np.maximum(ch, 0)], -1)
+        g_nb = np.where((nb >= 0)[..., None], grid[np.maximum(assigned[np.maximum(nb, 0)], 0)], 0)
+        has = (nb >= 0) & (assigned[np.maximum(nb, 0)] >= 0)
+        dg = g_nb[:, None, :, :] - grid[np.maximum(cand, 0)][:, :, None, :]
+        err = np.max(np.abs(pred - dg), axis=3)
+        nonzero = np.any(dg != 0, axis=3)
+        good = has[:, None, :] & nonzero & (err <= cfg.grid_tol)
+        bad = has[:, None, :] & ~good
+        return good.sum(axis=2) * valid, bad.sum(axis=2) * valid
+
+    def accepted(good: np.ndarray, bad: np.ndarray) -> np.ndarray:
+        return valid & (good >= cfg.min_consistent) & (good >= bad)
+
+    # Relabel: dots whose current candidate is not accepted take their first accepted one.
+    rows = np.arange(n)
+    rounds = 0
+    for rounds in range(1, cfg.iterations + 1):  # noqa: B007 (logged below)
+        good, bad = consistency(choice)
+        acc = accepted(good, bad)
+        cur_ok = (choice >= 0) & acc[rows, np.maximum(choice, 0)]
+        first = np.where(acc.any(axis=1), np.argmax(acc, axis=1), -1)
+        change = ~cur_ok & (first >= 0) & (first != choice)
+        if not change.any():
+            break
+        choice = np.where(change, first, choice)
+    log.debug("match_dots: relabelling stopped after %d rounds", rounds)
+    good, bad = consistency(choice)
+    acc = accepted(good, bad)
+    ch = np.maximum(choice, 0)
+    status = np.full(n, INCONSISTENT, np.int64)
+    status[~valid[:, 0]] = NO_CANDIDATE
+    ok = (choice >= 0) & acc[rows, ch]
+    status[ok] = MATCHED
+    proj = np.where(ok, cand[rows, ch], -1)
+    n_good = good[rows, ch]
+    # One camera dot per projector dot: keep the most consistent, then the nearest to its line.
+    for p in np.unique(proj[proj >= 0]):
+        claim = np.flatnonzero(proj == p)
+        if len(claim) > 1:
+            best = claim[np.lexsort((cdist[claim, ch[claim]], -n_good[claim]))[0]]
+            lose = claim[claim != best]
+            status[lose] = DUPLICATE
+            proj[lose] = -1
+    # Triangulate the matches: closest point between camera and projector rays.
+    pts = np.full((n, 3), np.nan)
+    gap = np.full(n, np.nan)
+    mk = proj >= 0
+    if mk.any():
+        X, g, _, _ = triangulate(np.zeros(3), d_c[mk], o_p, d_all[proj[mk]])
+        pts[mk], gap[mk] = X, g
+    epi = np.where(mk, cdist[rows, ch], np.nan)
+    zs = np.geomspace(cfg.z_min, cfg.z_max, 8)
+    seg = np.stack([_project_normalised(rig, rc, np.full(n, z)) for z in zs], axis=1)
+    epi_uv = _distort(rig, seg.reshape(-1, 2)).reshape(n, len(zs), 2)
+    return DotMatches(
+        cam_uv=uv,
+        proj_index=proj,
+        status=status,
+        points=pts,
+        gap=gap,
+        epipolar_px=epi,
+        n_consistent=np.where(mk, n_good, 0),
+        candidates=cand,
+        cam_rays=d_c,
+        epipolar_uv=epi_uv,
+    )
+
+
+def _distort(rig: ActiveRig, xy: F64) -> F64:
+    """Projector pixels of normalised projector coordinates (its distortion model)."""
+    X = np.column_stack([xy, np.ones(len(xy))])
+    uv, _ = cv2.projectPoints(
+        X.reshape(-1, 1, 3),
+        np.zeros(3),
+        np.zeros(3),
+        rig.projector.K,
+        np.asarray(rig.projector.D, float),
+    )
+    return uv.reshape(-1, 2)
+
+
+def scan(
+    image: npt.ArrayLike,
+    rig: ActiveRig,
+    extract: ExtractConfig | None = None,
+    match: MatchConfig | None = None,
+    min_dots: int = 8,
+) -> tuple[DotDetections, DotMatches, npt.NDArray[np.bool_]]:
+    """Extract, match and triangulate the dots of one image.
+
+    Args:
+        image: the camera image (grey or BGR uint8) of the projected dots.
+        rig: the calibrated active rig (its camera size must match the image).
+        extract/match: stage parameters. min_dots: fewest dots to attempt matching.
+
+    Returns:
+        (detections, matches of the regular blobs, irregular mask over the detections): the
+        matches index the detections where the mask is False.
+
+    Raises:
+        FrameError: wrong image size, or fewer than min_dots dots found.
+    """
+    img = np.asarray(image)
+    if img.shape[:2] != (rig.camera.height, rig.camera.width):
+        raise FrameError(
+            f"image is {img.shape[1]}x{img.shape[0]}; the rig's camera is "
+            f"{rig.camera.width}x{rig.camera.height}"
+        )
+    det = extract_dots(img, extract)
+    if len(det.uv) < min_dots:
+        raise FrameError(
+            f"only {len(det.uv)} dots found; need at least {min_dots} "
+            "(is the projector on and the target in view?)"
+        )
+    irregular = irregular_blobs(det)
+    return det, match_dots(rig, det.uv[~irregular], match), irregular

@@ -1,0 +1,220 @@
+"""Geometric fits for users and for evaluation: planes, plane pairs, cylinders, point distances.
+
+Least squares on Nx3 points (metres); RANSAC where the points may hold several surfaces.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import least_squares
+
+from engine.errors import InputError
+from engine.types import F64
+
+
+@dataclass(frozen=True)
+class PlaneFit:
+    """A plane normal . x = d (unit normal oriented away from the origin, d >= 0).
+
+    rms/max_abs: residual distances (metres) of the inliers. inliers: mask over the input points.
+    """
+
+    normal: F64
+    d: float
+    rms: float
+    max_abs: float
+    inliers: npt.NDArray[np.bool_]
+
+    def distance(self, points: npt.ArrayLike) -> F64:
+        """Signed distances of points to the plane (metres)."""
+        return np.asarray(points, float).reshape(-1, 3) @ self.normal - self.d
+
+
+@dataclass(frozen=True)
+class CylinderFit:
+    """A cylinder: a point on the axis, unit axis direction, radius (metres), residuals."""
+
+    centre: F64
+    axis: F64
+    radius: float
+    rms: float
+    max_abs: float
+    inliers: npt.NDArray[np.bool_]
+
+    @property
+    def diameter(self) -> float:
+        return 2.0 * self.radius
+
+    def distance(self, points: npt.ArrayLike) -> F64:
+        """Signed radial distances of points to the surface (metres)."""
+        w = np.asarray(points, float).reshape(-1, 3) - self.centre
+        return np.linalg.norm(w - np.outer(w @ self.axis, self.axis), axis=1) - self.radius
+
+
+def _check(points: npt.ArrayLike, need: int, what: str) -> F64:
+    P = np.asarray(points, float).reshape(-1, 3)
+    P = P[np.all(np.isfinite(P), axis=1)]
+    if len(P) < need:
+        raise InputError(f"{what} needs at least {need} points, got {len(P)}")
+    return P
+
+
+def fit_plane(points: npt.ArrayLike) -> PlaneFit:
+    """Total-least-squares plane through all points.
+
+    Args:
+        points: Nx3 points (non-finite rows are ignored).
+
+    Returns:
+        The PlaneFit (all points inliers).
+    """
+    P = _check(points, 3, "a plane")
+    c = P.mean(axis=0)
+    n = np.linalg.svd(P - c, full_matrices=False)[2][-1]
+    d = float(n @ c)
+    if d < 0:
+        n, d = -n, -d
+    r = P @ n - d
+    return PlaneFit(
+        n, d, float(np.sqrt(np.mean(r**2))), float(np.max(np.abs(r))), np.ones(len(P), bool)
+    )
+
+
+def ransac_plane(
+    points: npt.ArrayLike, threshold: float, iterations: int = 500, seed: int = 0
+) -> PlaneFit:
+    """RANSAC plane, refined by least squares on its inliers.
+
+    Args:
+        points: Nx3 points. threshold: inlier distance (metres). iterations: samples.
+        seed: random seed.
+
+    Returns:
+        The PlaneFit with its inlier mask over the finite input points.
+    """
+    P = _check(points, 3, "a plane")
+    rng = np.random.default_rng(seed)
+    best = None
+    for _ in range(iterations):
+        s = P[rng.choice(len(P), 3, replace=False)]
+        n = np.cross(s[1] - s[0], s[2] - s[0])
+        if np.linalg.norm(n) < 1e-15:
+            continue
+        n /= np.linalg.norm(n)
+        inl = np.abs((P - s[0]) @ n) < threshold
+        if best is None or inl.sum() > best.sum():
+            best = inl
+    if best is None or best.sum() < 3:
+        raise InputError("no plane found (degenerate points)")
+    for _ in range(3):
+        f = fit_plane(P[best])
+        best = np.abs(P @ f.normal - f.d) < threshold
+    f = fit_plane(P[best])
+    return PlaneFit(f.normal, f.d, f.rms, f.max_abs, best)
+
+
+def fit_planes(
+    points: npt.ArrayLike, count: int, threshold: float, min_points: int = 20, seed: int = 0
+) -> list[PlaneFit]:
+    """Several planes by sequential RANSAC (largest first).
+
+    Args:
+        points: Nx3 points. count: planes to find. threshold: inlier distance (metres).
+        min_points: smallest plane kept.
+
+    Returns:
+        Up to `count` PlaneFits, inlier masks over the finite input points.
+    """
+    P = _check(points, 3 * count, f"{count} planes")
+    left = np.ones(len(P), bool)
+    out = []
+    for k in range(count):
+        if left.sum() < min_points:
+            break
+        f = ransac_plane(P[left], threshold, seed=seed + k)
+        if f.inliers.sum() < min_points:
+            break
+        mask = np.zeros(len(P), bool)
+        mask[np.flatnonzero(left)[f.inliers]] = True
+        out.append(PlaneFit(f.normal, f.d, f.rms, f.max_abs, mask))
+        left &= ~mask
+    return out
+
+
+def plane_angle(a: PlaneFit, b: PlaneFit) -> float:
+    """Angle between two planes' normals in degrees (0..180, as oriented)."""
+    return float(np.degrees(np.arccos(np.clip(a.normal @ b.normal, -1.0, 1.0))))
+
+
+def plane_separation(a: PlaneFit, b: PlaneFit, points_b: npt.ArrayLike | None = None) -> float:
+    """Distance between two (near-)parallel planes (metres).
+
+    Args:
+        a, b: the planes. points_b: b's points; when given, the mean distance of those points to
+            plane a, else |d_a - d_b| along a's normal (b's normal flipped to agree).
+
+    Returns:
+        The separation in metres.
+    """
+    if points_b is not None:
+        return float(np.mean(np.abs(a.distance(points_b))))
+    s = 1.0 if a.normal @ b.normal >= 0 else -1.0
+    return float(abs(a.d - s * b.d))
+
+
+def fit_cylinder(
+    points: npt.ArrayLike, axis_guess: npt.ArrayLike | None = None, threshold: float | None = None
+) -> CylinderFit:
+    """Least-squares cylinder (axis and radius), optionally with outlier trimming.
+
+    Args:
+        points: Nx3 points of one cylinder patch. axis_guess: an approximate axis direction
+            (default: the patch's direction of least curvature from its principal axes).
+        threshold: if given, refit on points within this distance (metres) of the first fit.
+
+    Returns:
+        The CylinderFit.
+    """
+    P = _check(points, 6, "a cylinder")
+    c0 = P.mean(axis=0)
+    _, _, Vt = np.linalg.svd(P - c0, full_matrices=False)
+    a0 = np.asarray(axis_guess, float) if axis_guess is not None else Vt[0]
+    a0 = a0 / np.linalg.norm(a0)
+    # Start: circle fit in the plane across the axis.
+    e1 = np.cross(a0, [1.0, 0, 0] if abs(a0[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a0, e1)
+    q = np.column_stack([(P - c0) @ e1, (P - c0) @ e2])
+    A = np.column_stack([2 * q, np.ones(len(q))])
+    sol = np.linalg.lstsq(A, np.sum(q**2, axis=1), rcond=None)[0]
+    r0 = float(np.sqrt(max(sol[2] + sol[0] ** 2 + sol[1] ** 2, 1e-12)))
+    centre0 = c0 + sol[0] * e1 + sol[1] * e2
+
+    def unpack(x: F64) -> tuple[F64, F64, float]:
+        ax = a0 + x[3] * e1 + x[4] * e2
+        return centre0 + x[0] * e1 + x[1] * e2 + x[2] * a0, ax / np.linalg.norm(ax), x[5]
+
+    def resid(x: F64, pts: F64) -> F64:
+        c, ax, r = unpack(x)
+        w = pts - c
+        return np.linalg.norm(w - np.outer(w @ ax, ax), axis=1) - r
+
+    keep = np.ones(len(P), bool)
+    x = np.array([0, 0, 0, 0, 0, r0])
+    for _ in range(2 if threshold is not None else 1):
+        x = least_squares(resid, x, args=(P[keep],), method="lm").x
+        if threshold is not None:
+            keep = np.abs(resid(x, P)) < threshold
+    c, ax, r = unpack(x)
+    res = resid(x, P[keep])
+    return CylinderFit(
+        c, ax, float(abs(r)), float(np.sqrt(np.mean(res**2))), float(np.max(np.abs(res))), keep
+    )
+
+
+def point_distance(p: npt.ArrayLike, q: npt.ArrayLike) -> float:
+    """Distance between two picked points (metres)."""
+    return float(np.linalg.norm(np.asarray(p, float).ravel() - np.asarray(q, float).ravel()))

@@ -1,0 +1,160 @@
+"""`endofuse scan dots` (points from one dot image) and `endofuse fit plane|planes|cylinder`.
+
+scan dots writes DIR/points.ply (metres, camera frame) and DIR/report.json (dots found, matched,
+rejected by reason, ray-gap statistics in metres).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import cv2
+import numpy as np
+import typer
+
+from engine import fitting
+from engine.active.dots import scan as scan_image
+from engine.errors import EndofuseError, InputError
+from frontends.atomic import write_text
+from frontends.ply import write_ply
+from frontends.rig_io import load_rig
+
+app = typer.Typer(help="Active-stereo scans.", no_args_is_help=True)
+fit_app = typer.Typer(help="Fit shapes to a point cloud (PLY, metres).", no_args_is_help=True)
+
+
+def _fail(e: EndofuseError) -> None:
+    typer.echo(f"endofuse: error: {e}", err=True)
+    raise typer.Exit(2)
+
+
+@app.callback()
+def _scan() -> None:
+    """Active-stereo scans."""
+
+
+@fit_app.callback()
+def _fit() -> None:
+    """Fit shapes to a point cloud."""
+
+
+@app.command()
+def dots(
+    image: Annotated[Path, typer.Argument(help="camera image of the projected dots")],
+    rig: Annotated[Path, typer.Option(help="RIG.yaml from `calibrate projector`")],
+    out: Annotated[Path, typer.Option(help="output folder")],
+) -> None:
+    """Reconstruct the dots of one image: DIR/points.ply and DIR/report.json."""
+    try:
+        r = load_rig(rig)
+        img = cv2.imread(str(image), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise InputError("cannot read image", path=image)
+        try:
+            det, m, irregular = scan_image(img, r)
+        except EndofuseError as e:
+            raise type(e)(e.message, path=image) from e
+        out.mkdir(parents=True, exist_ok=True)
+        ok = m.matched
+        write_ply(out / "points.ply", m.points[ok], comments=("unit metres", "frame camera"))
+        summary = m.summary()
+        report = {
+            "image": str(image),
+            "rig": str(rig),
+            "unit": "m",
+            "dots_found": len(det.uv),
+            "irregular_blobs": int(irregular.sum()),
+            "matched": summary["matched"],
+            "rejected": summary["rejected"] + int(irregular.sum()),
+            "rejected_by_reason": {
+                k: summary[k] for k in ("no candidate", "inconsistent", "duplicate")
+            },
+            "ray_gap_m": summary["gap_m"],
+        }
+        write_text(out / "report.json", json.dumps(report, indent=2))
+    except EndofuseError as e:
+        _fail(e)
+    typer.echo(
+        f"{len(det.uv)} dots, {summary['matched']} matched, {report['rejected']} rejected"
+        f" -> {out / 'points.ply'}"
+    )
+
+
+def _read_points(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise InputError("point cloud not found", path=path)
+    import open3d as o3d  # heavy import, only for reading
+
+    pts = np.asarray(o3d.io.read_point_cloud(str(path)).points)
+    if len(pts) == 0:
+        raise InputError("no points in the file (expected a PLY point cloud)", path=path)
+    return pts
+
+
+ThreshOpt = Annotated[float, typer.Option(help="inlier distance, mm")]
+
+
+@fit_app.command()
+def plane(
+    points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")], threshold: ThreshOpt = 0.3
+) -> None:
+    """Fit one plane (RANSAC, then least squares)."""
+    try:
+        f = fitting.ransac_plane(_read_points(points), threshold * 1e-3)
+    except EndofuseError as e:
+        _fail(e)
+    typer.echo(
+        f"plane: normal {np.round(f.normal, 5).tolist()} distance {f.d * 1e3:.4f} mm "
+        f"rms {f.rms * 1e3:.4f} mm inliers {int(f.inliers.sum())}/{len(f.inliers)}"
+    )
+
+
+@fit_app.command()
+def planes(
+    points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")],
+    count: Annotated[int, typer.Option(help="planes to find")] = 3,
+    threshold: ThreshOpt = 0.3,
+) -> None:
+    """Fit several planes; print their angles and the separation of parallel ones."""
+    try:
+        P = _read_points(points)
+        fits = fitting.fit_planes(P, count, threshold * 1e-3)
+        if len(fits) < 2:
+            raise InputError(f"found {len(fits)} plane(s); need 2 or more", path=points)
+    except EndofuseError as e:
+        _fail(e)
+    for i, f in enumerate(fits):
+        typer.echo(
+            f"plane {i}: normal {np.round(f.normal, 5).tolist()} distance "
+            f"{f.d * 1e3:.4f} mm rms {f.rms * 1e3:.4f} mm points {int(f.inliers.sum())}"
+        )
+    for i in range(len(fits)):
+        for j in range(i + 1, len(fits)):
+            a = fitting.plane_angle(fits[i], fits[j])
+            line = f"planes {i}-{j}: angle {a:.3f} deg"
+            if min(a, 180 - a) < 10:
+                sep = fitting.plane_separation(fits[i], fits[j], P[fits[j].inliers])
+                line += f", separation {sep * 1e3:.4f} mm"
+            typer.echo(line)
+
+
+@fit_app.command()
+def cylinder(
+    points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")], threshold: ThreshOpt = 0.3
+) -> None:
+    """Fit one cylinder (diameter and axis)."""
+    try:
+        f = fitting.fit_cylinder(_read_points(points), threshold=threshold * 1e-3)
+    except EndofuseError as e:
+        _fail(e)
+    typer.echo(
+        f"cylinder: diameter {f.diameter * 1e3:.4f} mm axis "
+        f"{np.round(f.axis, 5).tolist()} through {np.round(f.centre * 1e3, 4).tolist()} mm "
+        f"rms {f.rms * 1e3:.4f} mm"
+    )
+
+
+if __name__ == "__main__":
+    app()
