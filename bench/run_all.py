@@ -8,7 +8,13 @@ import sys
 import time
 from pathlib import Path
 
-BENCHES = ["bench_stereo", "bench_fusion", "bench_pipeline", "bench_memory"]
+BENCHES = [
+    "bench_stereo",
+    "bench_fusion",
+    "bench_pipeline",
+    "bench_memory",
+    "bench_calibration",
+]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,6 +21,18 @@ app = typer.Typer(
 )
 eval_app = typer.Typer(no_args_is_help=True, help="Evaluate trajectories and disparities.")
 app.add_typer(eval_app, name="eval")
+
+
+def _mount() -> None:
+    """The command groups that live in their own modules."""
+    from frontends.cli_calibrate import app as calibrate_app
+    from frontends.cli_texture import app as texture_app
+
+    app.add_typer(calibrate_app, name="calibrate")
+    app.add_typer(texture_app, name="texture")
+
+
+_mount()
 log = logging.getLogger("endofuse")
 
 
