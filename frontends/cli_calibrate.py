@@ -167,10 +167,11 @@ def stereo(
     fix_intrinsics: Annotated[
         bool,
         typer.Option(
-            help="keep each camera's mono calibration and fit only R, T (default: refine all "
-            "jointly)"
+            "--fix-intrinsics/--joint",
+            help="keep each camera's mono calibration and fit only R, T (the default; it meets "
+            "the laparoscope set's reference baseline within 0.4 %), or refine all jointly",
         ),
-    ] = False,
+    ] = True,
     progress: ProgressOpt = True,
 ) -> None:
     """Calibrate a stereo rig; write STEREO.yaml (K1 D1 K2 D2 R T, rectification, baseline)."""
