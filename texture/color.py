@@ -562,7 +562,7 @@ def level_seams(
     faces: npt.ArrayLike,
     labels: npt.ArrayLike,
     views: _Views,
-    smooth: float = 10.0,
+    smooth: float = 1.0,
     blur_px: float = 1.5,
     anchor: float = 1e-3,
 ) -> F32:
@@ -577,7 +577,8 @@ def level_seams(
         vertices: (M, 3) surface vertices (m). faces: (F, 3) vertex indices.
         labels: (F,) view index per face, -1 = no view (offset 0).
         views: the corrected views (images, K, T_world_image).
-        smooth: weight of the smoothness term (Waechter's 1 / lambda, lambda = 0.1).
+        smooth: weight of the smoothness term (Waechter et al. use 10; 1 levels the seams of a
+            marching-cubes mesh better here: bench_texture, jump 0.31 -> 0.26 of (b)).
         blur_px: Gaussian blur of the images before sampling the vertex colours.
         anchor: weight pulling every offset to 0.
 
