@@ -14,6 +14,7 @@ BENCHES = [
     "bench_pipeline",
     "bench_memory",
     "bench_calibration",
+    "bench_texture",
 ]
 
 
