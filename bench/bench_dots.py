@@ -1,0 +1,329 @@
+"""Active dot-matrix stereo against the published miniaturised 3-D endoscope figures.
+
+Everything runs on a rig calibrated FROM IMAGES, as `endofuse calibrate camera --stage-z` and
+`endofuse calibrate projector` do (engine.calibration.calibrate_camera on checkerboards at 19.75
+and 24.75 mm; engine.active.projector.calibrate_projector on plain screens at 16-46 mm), never on
+the simulator's true parameters. Targets: a plane at 15-45 mm (5 mm steps), the step target
+(9.2 mm) turned by 0/20/40/60 deg about an axis 43 mm away, two touching cylinders (12.34 and
+28.77 mm). Peers timed in the same run: OpenCV SimpleBlobDetector (dot centres) and Open3D
+segment_plane (plane fit).
+
+Run: python -m bench.bench_dots [out_dir]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from engine import fitting
+from engine.active.dots import extract_dots, scan
+from engine.active.projector import calibrate_projector, error_3d, stage_plane
+from engine.active.rays import camera_rays, intersect_plane
+from engine.calibration import Board, calibrate_camera, detect_board
+from frontends.sources import dotsim as ds
+
+MM = 1e-3
+PUBLISHED = {
+    "plane_depth_error_pct_mean_per_point_max": "< 2",
+    "step_angle_deg_range": "90.38-91.22",
+    "step_separation_mm_range": "9.01-9.38",
+    "cylinder_small_mm": "12.67 +- 0.23 (true 12.34)",
+    "cylinder_large_mm": "28.62 +- 0.36 (true 28.77)",
+    "cylinder_point_to_surface_pct": "2.7",
+    "calib_3d_error_camera_pct": "2.1",
+    "calib_3d_error_projector_pct": "2.4",
+}
+
+
+def calibrate(rig: ds.DotRig, noise: ds.DotNoise) -> tuple[object, object, float]:
+    """Camera (stage checkerboards) then projector (screens), from rendered images.
+
+    Returns:
+        (camera calibration, projector calibration, camera 3-D error as a fraction).
+    """
+    board = Board(ds.BOARD[0], ds.BOARD[1], ds.SQUARE)
+    imgs = [
+        ds.render_checkerboard(rig, z, seed=i, noise=noise) for i, z in enumerate(ds.STAGE_Z_CAMERA)
+    ]
+    dets = [detect_board(im, board) for im in imgs]
+    cam = calibrate_camera(
+        dets, board, ["board_19.75mm", "board_24.75mm"], stage_z=list(ds.STAGE_Z_CAMERA)
+    )
+    # Camera 3-D error: corner rays meet the board planes; compare with the board grid.
+    est, ref = [], []
+    T_cs = np.linalg.inv(cam.T_stage_camera)
+    for det, z in zip(dets, ds.STAGE_Z_CAMERA, strict=True):
+        n, d = stage_plane(cam.T_stage_camera, z)
+        X = intersect_plane(np.zeros(3), camera_rays(cam.camera, det.image_points), n, d)
+        Xs = X @ cam.T_stage_camera[:3, :3].T + cam.T_stage_camera[:3, 3]
+        grid = ds.board_points(ds.BOARD, ds.SQUARE, z)
+        _, i = cKDTree(grid[:, :2]).query(Xs[:, :2])
+        est.append(X)
+        ref.append(grid[i] @ T_cs[:3, :3].T + T_cs[:3, 3])
+    cam_e3 = error_3d(np.concatenate(est), np.concatenate(ref))
+    screens = [
+        ds.render_screen(rig, z, seed=10 + i, noise=noise).image
+        for i, z in enumerate(ds.STAGE_Z_SCREENS)
+    ]
+    proj = calibrate_projector(
+        cam.camera, cam.T_stage_camera, screens, ds.STAGE_Z_SCREENS, ds.DOT_ROWS, ds.DOT_COLS
+    )
+    return cam, proj, cam_e3
+
+
+def dot_stats(rig_true: ds.DotRig, target: ds.Target, shot: ds.DotShot, m, irregular) -> dict:
+    """Reconstruction coverage and off-surface errors of one scan against the truth."""
+    ok = m.matched
+    pts = m.points[ok]
+    rec = np.zeros(len(shot.dot_xyz), bool)
+    rec[m.proj_index[ok]] = True
+    vis = shot.dot_visible
+    strong = vis & (shot.dot_signal >= 15.0)
+    off = ds.surface_distance(target, pts)
+    # Depth error along each camera ray against the true surface.
+    t_true, _, _ = ds.intersect(target.primitives, np.zeros(3), m.cam_rays[ok])
+    t_est = np.linalg.norm(pts, axis=1)
+    rel = np.abs(t_est - t_true) / t_true
+    rel = rel[np.isfinite(rel)]
+    return {
+        "visible_dots": int(vis.sum()),
+        "found": int(len(irregular)),
+        "matched": int(ok.sum()),
+        "reconstructed_visible_pct": round(100 * float((rec & vis).sum()) / max(vis.sum(), 1), 2),
+        "reconstructed_bright_pct": round(
+            100 * float((rec & strong).sum()) / max(strong.sum(), 1), 2
+        ),
+        "max_off_surface_mm": round(float(off.max()) * 1e3, 4) if len(off) else None,
+        "over_0.5mm": int(np.sum(off > 0.5 * MM)),
+        "mean_depth_error_pct": round(100 * float(np.mean(rel)), 4) if len(rel) else None,
+    }
+
+
+def plane_case(rig_true, rig, z, noise, seed) -> dict:
+    target = ds.plane_target(z)
+    shot = ds.render_dots(rig_true, target, noise, seed=seed)
+    _, m, irr = scan(shot.image, rig)
+    f = fitting.fit_plane(m.points[m.matched])
+    n_true, d_true = target.truth["normal"], target.truth["d"]
+    ang = np.degrees(np.arccos(np.clip(abs(f.normal @ n_true), -1, 1)))
+    out = {
+        "z_mm": round(z / MM, 2),
+        "distance_mm": round(f.d / MM, 4),
+        "true_distance_mm": round(d_true / MM, 4),
+        "distance_error_pct": round(100 * abs(f.d - d_true) / d_true, 4),
+        "normal_error_deg": round(float(ang), 4),
+        "rms_mm": round(f.rms / MM, 4),
+    }
+    out.update(dot_stats(rig_true, target, shot, m, irr))
+    return out
+
+
+def step_case(rig_true, rig, rot, noise, seed) -> dict:
+    target = ds.step_target(rot)
+    shot = ds.render_dots(rig_true, target, noise, seed=seed)
+    _, m, irr = scan(shot.image, rig)
+    P = m.points[m.matched]
+    fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15)
+    out = {"rotation_deg": rot, "planes_found": len(fits)}
+    # Identify the two parallel planes and the riser among the fits.
+    best = None
+    for i in range(len(fits)):
+        for j in range(i + 1, len(fits)):
+            a = fitting.plane_angle(fits[i], fits[j])
+            par = min(a, 180 - a)
+            if best is None or par < best[0]:
+                best = (par, i, j)
+    if best is not None and len(fits) == 3:
+        _, i, j = best
+        k = 3 - i - j
+        A, B, C = fits[i], fits[j], fits[k]
+        angles = [fitting.plane_angle(C, A), fitting.plane_angle(C, B)]
+        angles = [a if a >= 90 else 180 - a for a in angles]  # the obtuse reading, as published
+        sep = 0.5 * (
+            fitting.plane_separation(A, B, P[B.inliers])
+            + fitting.plane_separation(B, A, P[A.inliers])
+        )
+        out.update(
+            {
+                "angles_deg": [round(a, 4) for a in angles],
+                "max_angle_error_deg": round(max(abs(a - 90) for a in angles), 4),
+                "separation_mm": round(sep / MM, 4),
+                "separation_error_mm": round(abs(sep - 9.2 * MM) / MM, 4),
+                "riser_points": int(C.inliers.sum()),
+            }
+        )
+    out.update(dot_stats(rig_true, target, shot, m, irr))
+    return out
+
+
+def cylinder_case(rig_true, rig, noise, seed) -> dict:
+    target = ds.cylinders_target()
+    shot = ds.render_dots(rig_true, target, noise, seed=seed)
+    _, m, irr = scan(shot.image, rig)
+    P = m.points[m.matched]
+    # Split the points by the nearer true cylinder (the user's selection of each patch).
+    dist = np.stack([ds.surface_distance(ds.Target("c", (p,)), P) for p in target.primitives])
+    lab = np.argmin(dist, axis=0)
+    out = {}
+    for k, name, true_d in ((0, "small", 12.34), (1, "large", 28.77)):
+        Q = P[lab == k]
+        f = fitting.fit_cylinder(Q, threshold=0.3 * MM)
+        r = np.abs(f.distance(Q))
+        out[name] = {
+            "diameter_mm": round(f.diameter / MM, 4),
+            "true_mm": true_d,
+            "error_mm": round(abs(f.diameter / MM - true_d), 4),
+            "points": int(len(Q)),
+            "point_to_surface_mean_mm": round(float(np.mean(r)) / MM, 4),
+            "point_to_surface_pct": round(100 * float(np.mean(r / np.linalg.norm(Q, axis=1))), 4),
+            "axis_error_deg": round(
+                float(np.degrees(np.arccos(min(1.0, abs(f.axis @ np.array([0, 1.0, 0])))))), 4
+            ),
+        }
+    out.update(dot_stats(rig_true, target, shot, m, irr))
+    return out
+
+
+def peers(rig_true, rig, noise) -> dict:
+    """Ours against OpenCV SimpleBlobDetector (centres) and Open3D segment_plane (plane)."""
+    import open3d as o3d
+
+    shot = ds.render_dots(rig_true, ds.plane_target(30 * MM), noise, seed=99)
+    vis = shot.dot_uv[shot.dot_visible]
+    t0 = time.perf_counter()
+    det = extract_dots(shot.image)
+    t_ours = time.perf_counter() - t0
+    prm = cv2.SimpleBlobDetector_Params()
+    prm.filterByColor, prm.blobColor = True, 255
+    prm.minThreshold, prm.thresholdStep = 8, 4
+    prm.filterByArea, prm.minArea = True, 3
+    prm.filterByCircularity = prm.filterByConvexity = prm.filterByInertia = False
+    t0 = time.perf_counter()
+    kps = cv2.SimpleBlobDetector_create(prm).detect(shot.image)
+    t_cv = time.perf_counter() - t0
+    uv_cv = np.array([k.pt for k in kps]).reshape(-1, 2)
+
+    def err(uv):
+        d, _ = cKDTree(vis).query(uv)
+        d = d[d < 3]
+        return {
+            "found": int(len(d)),
+            "median_px": round(float(np.median(d)), 4),
+            "p99_px": round(float(np.percentile(d, 99)), 4),
+        }
+
+    _, m, _ = scan(shot.image, rig)
+    P = m.points[m.matched]
+    t0 = time.perf_counter()
+    f = fitting.ransac_plane(P, 0.3 * MM)
+    t_fit = time.perf_counter() - t0
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    t0 = time.perf_counter()
+    model, _ = pc.segment_plane(0.3 * MM, 3, 500)
+    t_o3d = time.perf_counter() - t0
+    n_true, d_true = ds.plane_target(30 * MM).truth["normal"], ds.plane_target(30 * MM).truth["d"]
+    n_o3d = np.array(model[:3]) / np.linalg.norm(model[:3])
+    d_o3d = -model[3] / np.linalg.norm(model[:3])
+    if d_o3d < 0:
+        n_o3d, d_o3d = -n_o3d, -d_o3d
+    return {
+        "centres_ours": {**err(det.uv), "ms": round(1e3 * t_ours, 2)},
+        "centres_opencv_simpleblob": {**err(uv_cv), "ms": round(1e3 * t_cv, 2)},
+        "plane_ours": {
+            "distance_error_pct": round(100 * abs(f.d - d_true) / d_true, 4),
+            "normal_error_deg": round(
+                float(np.degrees(np.arccos(min(1, abs(f.normal @ n_true))))), 4
+            ),
+            "ms": round(1e3 * t_fit, 2),
+        },
+        "plane_open3d_segment_plane": {
+            "distance_error_pct": round(100 * abs(d_o3d - d_true) / d_true, 4),
+            "normal_error_deg": round(float(np.degrees(np.arccos(min(1, abs(n_o3d @ n_true))))), 4),
+            "ms": round(1e3 * t_o3d, 2),
+        },
+    }
+
+
+def main(out_dir: Path | None = None) -> dict:
+    """Run the benchmark; write bench/results/bench_dots.json and print the table."""
+    out_dir = Path(out_dir) if out_dir else Path(__file__).resolve().parent / "results"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    noise = ds.DotNoise()
+    rig_true = ds.default_rig()
+    cam, proj, cam_e3 = calibrate(rig_true, noise)
+    rig = proj.rig
+    planes = [
+        plane_case(rig_true, rig, z * MM, noise, 100 + i) for i, z in enumerate(range(15, 50, 5))
+    ]
+    steps = [step_case(rig_true, rig, r, noise, 200 + i) for i, r in enumerate((0, 20, 40, 60))]
+    cyl = cylinder_case(rig_true, rig, noise, 300)
+    scans = planes + steps + [cyl]
+    ours = {
+        "plane_distance_error_pct_max": max(p["distance_error_pct"] for p in planes),
+        "plane_normal_error_deg_max": max(p["normal_error_deg"] for p in planes),
+        "plane_depth_error_pct_mean_per_point_max": max(p["mean_depth_error_pct"] for p in planes),
+        "step_angle_deg_range": [
+            min(min(s.get("angles_deg", [np.nan])) for s in steps),
+            max(max(s.get("angles_deg", [np.nan])) for s in steps),
+        ],
+        "step_separation_mm_range": [
+            min(s.get("separation_mm", np.nan) for s in steps),
+            max(s.get("separation_mm", np.nan) for s in steps),
+        ],
+        "cylinder_small_mm": cyl["small"]["diameter_mm"],
+        "cylinder_large_mm": cyl["large"]["diameter_mm"],
+        "cylinder_point_to_surface_pct": round(
+            0.5 * (cyl["small"]["point_to_surface_pct"] + cyl["large"]["point_to_surface_pct"]), 4
+        ),
+        "calib_3d_error_camera_pct": round(100 * cam_e3, 4),
+        "calib_3d_error_projector_pct": round(100 * proj.error_3d, 4),
+        "reconstructed_visible_pct_min": min(s["reconstructed_visible_pct"] for s in scans),
+        "reconstructed_bright_pct_min": min(s["reconstructed_bright_pct"] for s in scans),
+        "max_off_surface_mm": max(s["max_off_surface_mm"] for s in scans),
+        "points_over_0.5mm": sum(s["over_0.5mm"] for s in scans),
+    }
+    result = {
+        "simulation": {
+            "noise": asdict(noise),
+            "camera": "768x576, 50 deg, k1 -0.32 k2 0.12",
+            "projector": "32x32 dots over 35 deg, 512x512 virtual image, k1 -0.28 "
+            "k2 0.10, grid at 11 deg",
+            "baseline_mm": 2.0,
+            "dot_gain": "uniform 0.55-1.0",
+            "supersampling": 2,
+        },
+        "calibration": {
+            "camera_rms_px": round(cam.rms, 4),
+            "camera_fx": round(cam.camera.fx, 3),
+            "true_fx": round(rig_true.camera.fx, 3),
+            "projector_rms_px": round(proj.rms_px, 4),
+            "projector_centre_mm": np.round(rig.projector_centre / MM, 4).tolist(),
+            "true_projector_centre_mm": np.round(rig_true.projector_centre / MM, 4).tolist(),
+            "grid_angle_deg": round(proj.grid_angle_deg, 4),
+        },
+        "published": PUBLISHED,
+        "ours": ours,
+        "planes": planes,
+        "steps": steps,
+        "cylinders": cyl,
+        "peers": peers(rig_true, rig, noise),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    (out_dir / "bench_dots.json").write_text(json.dumps(result, indent=2, default=float))
+    print(f"{'figure':40s} {'published':>28s}  ours")
+    for k, v in ours.items():
+        print(f"{k:40s} {PUBLISHED.get(k, ''):>28s}  {v}")
+    return result
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]) if len(sys.argv) > 1 else None)

@@ -1,0 +1,112 @@
+"""Dot extraction, correspondence and triangulation on the simulated rig (true parameters)."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from engine.active.dots import DUPLICATE, MATCHED, extract_dots, match_dots, scan
+from engine.active.rays import ActiveRig, projector_rays, triangulate
+from engine.camera import project_distorted
+from engine.errors import CalibrationError, FrameError
+from frontends.sources import dotsim as ds
+
+MM = 1e-3
+
+
+@pytest.fixture(scope="module")
+def sim():
+    rig = ds.default_rig()
+    ar = ActiveRig(rig.camera, rig.projector, rig.R, rig.T, rig.dots, rig.dot_rows, rig.dot_cols)
+    return rig, ar
+
+
+def test_extraction_on_blurred_noisy_dots():
+    rng = np.random.default_rng(0)
+    h, w = 120, 160
+    true = np.array([[30.3, 40.7], [80.55, 60.2], [121.9, 31.15], [60.0, 95.45]])
+    v, u = np.mgrid[0:h, 0:w]
+    img = np.full((h, w), 4.0)
+    for (x, y), a in zip(true, (40, 200, 90, 25), strict=True):
+        img += a * np.exp(-((u - x) ** 2 + (v - y) ** 2) / (2 * 2.2**2))
+    img += rng.normal(0, 2.0, img.shape)
+    det = extract_dots(np.clip(img, 0, 255).astype(np.uint8))
+    assert len(det.uv) == 4
+    d, _ = cKDTree(true).query(det.uv)
+    np.testing.assert_allclose(d, 0, atol=0.15)  # sub-pixel centres of gravity
+
+
+def test_triangulation_accuracy():
+    o1, o2 = np.zeros(3), np.array([0.002, 0, 0])
+    X = np.array([[0.001, -0.003, 0.03], [-0.004, 0.002, 0.045]])
+    d1 = X / np.linalg.norm(X, axis=1, keepdims=True)
+    d2 = (X - o2) / np.linalg.norm(X - o2, axis=1, keepdims=True)
+    P, gap, _, _ = triangulate(o1, d1, o2, d2)
+    np.testing.assert_allclose(P, X, atol=1e-12)
+    np.testing.assert_allclose(gap, 0, atol=1e-12)
+    shift = np.array([0, 1e-5, 0])  # skew rays: the gap is the offset
+    _, gap, _, _ = triangulate(o1, d1, o2 + shift, d2)
+    np.testing.assert_allclose(gap, 1e-5, rtol=0.05)
+
+
+def _true_uv(rig, ar, target):
+    X, vis, uv, _ = ds.dot_truth(rig, target)
+    return X, vis, uv
+
+
+def test_correspondence_missing_and_spurious(sim):
+    rig, ar = sim
+    X, vis, uv = _true_uv(rig, ar, ds.plane_target(30 * MM))
+    rng = np.random.default_rng(3)
+    idx = np.flatnonzero(vis)
+    keep = idx[rng.random(len(idx)) > 0.1]  # 10 % of the dots missing
+    spurious = rng.uniform([50, 50], [700, 520], (25, 2))  # glint-like extra blobs
+    cam = np.vstack([uv[keep] + rng.normal(0, 0.05, (len(keep), 2)), spurious])
+    m = match_dots(ar, cam)
+    truth = np.concatenate([keep, np.full(len(spurious), -1)])
+    ok = m.status == MATCHED
+    wrong = ok & (m.proj_index != truth)
+    assert wrong.sum() == 0  # no silent mismatch
+    assert ok[: len(keep)].mean() > 0.9
+    np.testing.assert_allclose(m.points[ok], X[m.proj_index[ok]], atol=0.15 * MM)
+    # A second camera dot on top of a real one: only one of them may keep the projector dot.
+    dup = np.vstack([uv[keep], uv[keep[100]] + [0.6, 0.0]])
+    m2 = match_dots(ar, dup)
+    claims = m2.proj_index[m2.proj_index == keep[100]]
+    assert len(claims) <= 1
+    assert (m2.status == DUPLICATE).sum() + (m2.proj_index == -1).sum() >= 1
+
+
+@pytest.mark.parametrize(
+    "target",
+    [ds.plane_target(20 * MM), ds.step_target(20.0), ds.cylinders_target()],
+    ids=["plane", "step", "cylinders"],
+)
+def test_targets_end_to_end(sim, target):
+    rig, ar = sim
+    shot = ds.render_dots(rig, target, seed=5)
+    det, m, irr = scan(shot.image, ar)
+    ok = m.matched
+    off = ds.surface_distance(target, m.points[ok])
+    assert off.max() < 0.5 * MM  # no mismatch: every point on the surface
+    rec = np.zeros(len(shot.dot_xyz), bool)
+    rec[m.proj_index[ok]] = True
+    bright = shot.dot_visible & (shot.dot_signal >= 15)
+    assert (rec & bright).sum() / bright.sum() > 0.93
+
+
+def test_bad_input(sim):
+    rig, ar = sim
+    with pytest.raises(FrameError, match="only 0 dots"):
+        scan(np.zeros((rig.camera.height, rig.camera.width), np.uint8), ar)
+    with pytest.raises(FrameError, match="768x576"):
+        scan(np.zeros((100, 100), np.uint8), ar)
+    with pytest.raises(CalibrationError, match="1024x2"):
+        ActiveRig(rig.camera, rig.projector, rig.R, rig.T, rig.dots[:10], 32, 32)
+
+
+def test_projector_rays_hit_dots(sim):
+    rig, ar = sim
+    o, d = projector_rays(ar, [0, 500, 1023])
+    X = o + 0.03 * d
+    uv = project_distorted(rig.projector, X @ rig.R.T + rig.T)
+    np.testing.assert_allclose(uv, rig.dots[[0, 500, 1023]], atol=1e-3)

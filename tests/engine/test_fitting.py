@@ -1,0 +1,68 @@
+"""Fits against synthetic point sets with known geometry."""
+
+import numpy as np
+import pytest
+
+from engine import fitting
+from engine.errors import InputError
+
+
+def _plane_points(n, d, rng, count=400, noise=1e-5):
+    n = np.asarray(n, float) / np.linalg.norm(n)
+    u = np.cross(n, [1.0, 0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    a, b = rng.uniform(-0.01, 0.01, (2, count))
+    return n * d + np.outer(a, u) + np.outer(b, v) + rng.normal(0, noise, (count, 1)) * n
+
+
+def test_plane_and_pair():
+    rng = np.random.default_rng(0)
+    n1 = np.array([0.1, -0.05, 1.0])
+    n1 /= np.linalg.norm(n1)
+    P = _plane_points(n1, 0.03, rng)
+    f = fitting.fit_plane(P)
+    np.testing.assert_allclose(f.normal, n1, atol=1e-3)
+    np.testing.assert_allclose(f.d, 0.03, atol=5e-6)
+    Q = _plane_points(n1, 0.0392, rng)
+    u = np.cross(n1, [0, 1.0, 0])
+    R = _plane_points(u / np.linalg.norm(u), 0.001, rng, count=200)
+    out = rng.uniform(-0.02, 0.05, (30, 3))  # outliers
+    fits = fitting.fit_planes(np.vstack([P, Q, R, out]), 3, 1e-4)
+    assert len(fits) == 3
+    par = [
+        (i, j)
+        for i in range(3)
+        for j in range(i + 1, 3)
+        if min(fitting.plane_angle(fits[i], fits[j]), 180 - fitting.plane_angle(fits[i], fits[j]))
+        < 1
+    ]
+    assert len(par) == 1
+    i, j = par[0]
+    k = 3 - i - j
+    np.testing.assert_allclose(fitting.plane_separation(fits[i], fits[j]), 0.0092, atol=1e-5)
+    a = fitting.plane_angle(fits[k], fits[i])
+    np.testing.assert_allclose(min(a, 180 - a), 90.0, atol=0.1)
+
+
+def test_cylinder():
+    rng = np.random.default_rng(1)
+    r, c, axis = 0.006170, np.array([-0.004, 0.001, 0.037]), np.array([0.05, 1.0, 0.02])
+    axis /= np.linalg.norm(axis)
+    e1 = np.cross(axis, [1.0, 0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    th = rng.uniform(-1.2, 1.2, 600) + np.pi / 2  # the half facing a viewer
+    h = rng.uniform(-0.01, 0.01, 600)
+    P = c + np.outer(h, axis) + r * (np.outer(np.cos(th), e1) + np.outer(np.sin(th), e2))
+    P += rng.normal(0, 1e-5, P.shape)
+    f = fitting.fit_cylinder(P, threshold=1e-4)
+    np.testing.assert_allclose(f.diameter, 2 * r, atol=2e-5)
+    np.testing.assert_allclose(abs(f.axis @ axis), 1.0, atol=1e-4)
+    assert np.max(np.abs(f.distance(P))) < 1e-4
+
+
+def test_point_distance_and_bad_input():
+    np.testing.assert_allclose(fitting.point_distance([0, 0, 0], [0.003, 0.004, 0]), 0.005)
+    with pytest.raises(InputError, match="at least 3 points"):
+        fitting.fit_plane(np.zeros((2, 3)))
