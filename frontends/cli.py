@@ -26,10 +26,17 @@ app.add_typer(eval_app, name="eval")
 def _mount() -> None:
     """The command groups that live in their own modules."""
     from frontends.cli_calibrate import app as calibrate_app
+    from frontends.cli_projector import app as projector_app
+    from frontends.cli_scan import app as scan_app
+    from frontends.cli_scan import fit_app
     from frontends.cli_texture import app as texture_app
 
+    # `endofuse calibrate projector` sits beside `calibrate camera` and `calibrate stereo`.
+    calibrate_app.registered_commands.extend(projector_app.registered_commands)
     app.add_typer(calibrate_app, name="calibrate")
     app.add_typer(texture_app, name="texture")
+    app.add_typer(scan_app, name="scan")
+    app.add_typer(fit_app, name="fit")
 
 
 _mount()
