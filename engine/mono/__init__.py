@@ -1,0 +1,1 @@
+"""Monocular SLAM: two-view initialisation, windowed BA, place recognition and loop closure."""

@@ -1,0 +1,713 @@
+"""MonoEngine: monocular SLAM with the surface of engine.pipeline.Engine (the Runner drives it).
+
+Per frame: prepare (undistort + resize to the working image, normalise the light) -> KLT tracks ->
+(until initialised: two-view initialisation against a reference frame) -> PnP against the map ->
+relocalisation when lost -> keyframe? -> triangulate candidate tracks -> windowed BA (gtsam) ->
+place recognition, Sim(3) loop closure -> dense depth of the previous keyframe and TSDF fusion on
+the Engine's back-end worker.
+
+Frames: tracking runs in the working image (undistorted pinhole K = self.K, size self.size);
+undistortion does not rotate, so T_rect_cam = identity and poses are of the camera itself.
+World = the first keyframe's camera; lengths are in the first baseline's unit (|t| = 1) unless a
+known scale (the first baseline in metres) is given.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from engine import tracking as trk
+from engine.camera import pose_inverse
+from engine.config import Config
+from engine.errors import CalibrationError, FrameError, InputError, TrackingError
+from engine.masks import specular_mask, valid_region_mask
+from engine.mono import place
+from engine.mono.ba import optimise_sim3_graph, windowed_ba
+from engine.mono.init import initialise_two_view, triangulate
+from engine.pipeline import Engine, _Backend, _Pending
+from engine.pose_graph import relative_pose
+from engine.types import CameraModel, DepthMap, Frame, Keyframe, StepResult, StereoRig
+
+log = logging.getLogger(__name__)
+
+
+class MonoConfig(BaseModel):
+    """Monocular SLAM settings (Config.mono when the lead adds it; these defaults otherwise)."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    max_width: int = Field(960, description="working image: longest side at most this (px)")
+    normalise: bool = Field(True, description="track on a locally normalised (DC-free) image")
+    normalise_sigma_px: float = 10.0
+    max_features: int = Field(500, description="landmark tracks + candidates per frame")
+    min_distance_px: int = 12
+    init_min_flow_px: float = Field(6.0, description="median flow before trying to initialise")
+    init_min_parallax_deg: float = 1.0
+    init_min_inliers: int = 60
+    max_black_frames: int = Field(25, description="frames without features before refusing")
+    tri_min_parallax_deg: float = Field(1.0, description="candidate becomes a landmark above")
+    window_keyframes: int = 10
+    fixed_keyframes: int = Field(2, description="oldest keyframes of the window held (gauge)")
+    ba_iterations: int = 8
+    pixel_sigma: float = 1.0
+    huber_k: float = 1.345
+    loop_closure: bool = True
+    loop_min_score: float = Field(0.12, description="bag-of-words L1 score of a loop candidate")
+    loop_min_inliers: int = Field(25, description="Sim(3) inliers to accept a loop")
+    loop_min_gap_keyframes: int = Field(15, description="a loop joins keyframes this far apart")
+    loop_cooldown_keyframes: int = Field(6, description="keyframes between two loop closures")
+    reloc_min_inliers: int = 20
+    vocabulary_words: int = 256
+    depth_neighbours: int = Field(3, description="keyframes a keyframe's dense depth uses")
+
+
+@dataclass
+class _KfData:
+    """What place recognition and relocalisation keep of a keyframe."""
+
+    uv: np.ndarray  # (N,2) landmark pixels with a descriptor
+    ids: np.ndarray  # (N,) landmark ids
+    desc: np.ndarray  # (N,32) uint8
+
+
+class MonoEngine(Engine):
+    """Monocular SLAM engine (see the module docstring).
+
+    Args:
+        cfg: the whole config (uses tracking, keyframes, mono_depth, fusion, run).
+        calibration: the camera (a StereoRig's left camera is used).
+        mask: optional uint8 valid-region mask of the raw image (255 valid).
+        mono: monocular settings (default: cfg.mono if present, else MonoConfig()).
+        known_scale: length of the first baseline in metres (None: the baseline is the unit).
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        calibration: CameraModel | StereoRig,
+        mask: np.ndarray | None = None,
+        mono: MonoConfig | None = None,
+        known_scale: float | None = None,
+    ):
+        cam = calibration.left if isinstance(calibration, StereoRig) else calibration
+        if not isinstance(cam, CameraModel):
+            raise InputError("mono mode needs a camera calibration (K, D, image size)")
+        self.cfg = cfg
+        self.mode = "mono"
+        self.mcfg = mono or getattr(cfg, "mono", None) or MonoConfig()
+        self.cam = cam
+        self.known_scale = known_scale
+        # Working image: undistorted pinhole, longest side <= max_width.
+        s = min(1.0, self.mcfg.max_width / max(cam.width, cam.height))
+        w, h = int(round(cam.width * s)), int(round(cam.height * s))
+        self.K = cam.K.copy()
+        self.K[:2] *= s
+        self.K[0, 1] = 0.0
+        self.size = (w, h)
+        self.work_scale = s
+        if cam.model == "fisheye":
+            self._maps = cv2.fisheye.initUndistortRectifyMap(
+                cam.K, cam.D, np.eye(3), self.K, self.size, cv2.CV_16SC2
+            )
+        else:
+            self._maps = cv2.initUndistortRectifyMap(
+                cam.K, cam.D, None, self.K, self.size, cv2.CV_16SC2
+            )
+        self.rect = None
+        self.rect_valid = None
+        self.T_rect_cam = np.eye(4)
+        self.baseline = 0.0
+        self.matcher = None
+        self.mask = None if mask is None else self._warp(mask, nearest=True)
+        # State shared with Engine's back-end, fusion and trajectory methods.
+        self.tsdf = None
+        self.scene_depth = 1.0
+        self.map = trk.LocalMap.empty()
+        self.prev_grey: np.ndarray | None = None
+        self.T_world_rect = np.eye(4)
+        self.velocity = np.eye(4)
+        self.kf_times: dict[int, float] = {}
+        self.kf_rect_poses: dict[int, np.ndarray] = {}
+        self.frame_refs: list[tuple[float, int, np.ndarray]] = []
+        self.pending: list[_Pending] = []
+        self.backend = _Backend(threaded=cfg.run.async_backend)
+        self._fused_unreported: list[_Pending] = []
+        self.last_kf: int | None = None
+        self.n_at_kf = 0
+        self.frames_since_kf = 0
+        self.tracking_losses = 0
+        self.fused_keyframes = 0
+        # Monocular state.
+        self.initialised = False
+        self._black = 0
+        self._init: dict | None = None  # reference frame of the initialisation
+        self._pre_init: list[tuple[float, np.ndarray, np.ndarray]] = []
+        self._emit: Keyframe | None = None  # a keyframe to report at the next step
+        self.cand_uv = np.zeros((0, 2), np.float32)  # candidate tracks (no 3-D yet)
+        self.cand_kf = np.zeros(0, np.int64)
+        self.cand_uv0 = np.zeros((0, 2), np.float32)
+        self.obs: dict[int, dict[int, tuple[float, float]]] = {}  # landmark -> kf -> (u, v)
+        self.kf_obs: dict[int, set[int]] = {}  # kf -> landmarks it observes
+        self.kf_data: dict[int, _KfData] = {}
+        self.kf_images: deque[tuple[int, np.ndarray]] = deque(maxlen=self.mcfg.depth_neighbours + 2)
+        self.kf_frames: dict[int, Frame] = {}
+        self.orb = cv2.ORB_create(nfeatures=1)
+        self.places = place.PlaceIndex(place.Vocabulary(self.mcfg.vocabulary_words))
+        self.loops: list[dict] = []
+        self.relocalisations = 0
+        self.lost = False
+        self._last_loop_kf = -(10**9)
+
+    # ------------------------------------------------------------------ preparation
+
+    def _warp(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
+        interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+        return cv2.remap(image, self._maps[0], self._maps[1], interp)
+
+    def _track_image(self, grey: np.ndarray) -> np.ndarray:
+        """The image KLT runs on: grey, or with its local mean removed (a light moving with the
+        scope changes the local brightness, not the texture)."""
+        if not self.mcfg.normalise:
+            return grey
+        blur = cv2.GaussianBlur(grey, (0, 0), self.mcfg.normalise_sigma_px)
+        return cv2.addWeighted(grey, 2.0, blur, -2.0, 128.0)
+
+    def _feature_mask(self, image: np.ndarray) -> np.ndarray:
+        m = 255 - specular_mask(image, threshold=self.cfg.tracking.specular_threshold)
+        if self.mask is not None:
+            m = cv2.bitwise_and(m, self.mask)
+        return m
+
+    def _detect(self, grey: np.ndarray, image: np.ndarray, existing: np.ndarray, n: int):
+        tc = self.cfg.tracking.model_copy(update={"min_distance_px": self.mcfg.min_distance_px})
+        return trk.detect_features(grey, self._feature_mask(image), existing, n, tc)
+
+    # ------------------------------------------------------------------ the step
+
+    def step(self, frame: Frame) -> StepResult:
+        """Process one frame. Returns the pose and what this step produced."""
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        # 1. Prepare: check the size, undistort and resize, grey and normalised images.
+        if frame.image.shape[1] != self.cam.width or frame.image.shape[0] != self.cam.height:
+            raise FrameError(
+                f"image is {frame.image.shape[1]}x{frame.image.shape[0]}, the calibration "
+                f"expects {self.cam.width}x{self.cam.height}",
+                frame=frame.index,
+            )
+        image = self._warp(frame.image)
+        if self.mask is None and self.cfg.tracking.auto_mask:
+            self.mask = valid_region_mask(image)
+        grey = self._track_image(trk.to_grey(image))
+        t1 = time.perf_counter()
+        timings["prepare"] = 1e3 * (t1 - t0)
+        keyframe = kf_poses = None
+        tracked = False
+        n_inl = 0
+        if not self.initialised:
+            # 2a. Initialisation: track from a reference frame until two views triangulate.
+            keyframe, kf_poses = self._initialise(frame, image, grey)
+            tracked = self.initialised
+        else:
+            # 2b. Track landmarks and candidates (KLT), pose by PnP, relocalise when lost.
+            tracked, n_inl = self._track(frame, image, grey)
+            if self._emit is not None:
+                keyframe, self._emit = self._emit, None
+                kf_poses = {k: self.kf_rect_poses[k] for k in self.kf_times}
+            elif tracked:
+                # 3. Keyframe decision by overlap, parallax and interval.
+                self.frames_since_kf += 1
+                T_kf_curr = relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)
+                if trk.need_keyframe(
+                    T_kf_curr,
+                    len(self.map.track_ids),
+                    self.n_at_kf,
+                    self.frames_since_kf,
+                    self.cfg.keyframes,
+                    self.scene_depth,
+                ):
+                    keyframe, kf_poses = self._make_keyframe(frame, image, grey, timings)
+        t2 = time.perf_counter()
+        timings["track"] = 1e3 * (t2 - t1) - sum(
+            timings.get(k, 0.0) for k in ("ba", "loop", "backend_submit")
+        )
+        if self.initialised:
+            self.frame_refs.append(
+                (
+                    frame.timestamp,
+                    self.last_kf,
+                    relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect),
+                )
+            )
+        self.prev_grey = grey
+        # 4. Report the oldest keyframe whose dense depth has finished (on the worker thread).
+        depth_kf, depth = self._finished_depth()
+        timings["total"] = 1e3 * (time.perf_counter() - t0)
+        return StepResult(
+            frame_index=frame.index,
+            timestamp=frame.timestamp,
+            T_world_cam=self.T_world_rect.copy(),
+            tracked=tracked,
+            keyframe=keyframe,
+            depth=depth,
+            depth_keyframe=depth_kf,
+            features=self.map.track_uv.copy(),
+            track_ids=self.map.track_ids.copy(),
+            timings_ms=timings,
+            rectified=image,
+            n_inliers=n_inl,
+            keyframe_poses=kf_poses,
+        )
+
+    # ------------------------------------------------------------------ initialisation
+
+    def _initialise(self, frame: Frame, image: np.ndarray, grey: np.ndarray):
+        mc = self.mcfg
+        st = self._init
+        if st is not None:
+            uv, ok = trk.track_klt(self.prev_grey, grey, st["uv"], self.cfg.tracking)
+            st["uv"], st["uv0"] = uv[ok], st["uv0"][ok]
+            st["frames"] = [(t, u[ok]) for t, u in st["frames"]]
+            st["frames"].append((frame.timestamp, st["uv"].copy()))
+        if st is None or len(st["uv"]) < 1.5 * mc.init_min_inliers:
+            # A new reference frame (the first, or the old one lost too many tracks).
+            uv0 = self._detect(grey, image, np.zeros((0, 2), np.float32), mc.max_features)
+            if len(uv0) < 8:
+                self._black += 1
+                if self._black >= mc.max_black_frames:
+                    raise TrackingError(
+                        f"no trackable features in {self._black} frames (black, blank or "
+                        "textureless images; check the source and the mask)",
+                        frame=frame.index,
+                    )
+                self._init = None
+                return None, None
+            self._black = 0
+            self._init = {
+                "frame": frame,
+                "image": image,
+                "uv0": uv0,
+                "uv": uv0.copy(),
+                "frames": [(frame.timestamp, uv0.copy())],
+            }
+            return None, None
+        flow = float(np.median(np.linalg.norm(st["uv"] - st["uv0"], axis=1)))
+        if flow < mc.init_min_flow_px:
+            return None, None
+        try:
+            tv = initialise_two_view(
+                st["uv0"],
+                st["uv"],
+                self.K,
+                mc.init_min_parallax_deg,
+                mc.init_min_inliers,
+                scale=self.known_scale or 1.0,
+            )
+        except TrackingError as e:
+            log.debug("frame %d: %s", frame.index, e)
+            return None, None
+        return self._start_map(frame, image, grey, tv)
+
+    def _start_map(self, frame: Frame, image: np.ndarray, grey: np.ndarray, tv):
+        st = self._init
+        # 1. Two keyframes (the reference with the identity pose) and the triangulated landmarks.
+        T0, T1 = np.eye(4), pose_inverse(tv.T_1_0)
+        ids = self.map.add(tv.points0, st["uv"][tv.inliers])
+        for k, T, f, uvk in ((0, T0, st["frame"], st["uv0"]), (1, T1, frame, st["uv"])):
+            self.kf_rect_poses[k] = T
+            self.kf_times[k] = f.timestamp
+            self.kf_obs[k] = set()
+            for j, (u, v) in zip(ids, uvk[tv.inliers], strict=True):
+                self._observe(k, int(j), float(u), float(v))
+        # 2. Bundle-adjust the points (both poses held: they fix the gauge and the scale).
+        self._ba(1)
+        self.T_world_rect = self.kf_rect_poses[1].copy()
+        # 3. Poses of the frames between the two keyframes by PnP on the new landmarks.
+        self.frame_refs.append((st["frame"].timestamp, 0, np.eye(4)))
+        P = self.map.world_points(ids)
+        for t, uv in st["frames"][1:-1]:
+            T, _ = trk.solve_pnp(P, uv[tv.inliers], self.K, self.T_world_rect, self.cfg.tracking)
+            self.frame_refs.append((t, 0, T0 if T is None else T))
+        self.initialised = True
+        self.last_kf = 1
+        self._init = None
+        # 4. Keyframe records: images, descriptors, dense depth; report KF 0 now and KF 1 next.
+        ref_grey = self._track_image(trk.to_grey(st["image"]))
+        self._keyframe_record(0, ref_grey, st["image"], st["frame"])
+        self._keyframe_record(1, grey, image, frame)
+        self.n_at_kf = len(self.map.track_ids)
+        self.frames_since_kf = 0
+        self._add_candidates(grey, image, 1)
+        self._emit = Keyframe(1, frame.index, frame.timestamp, self.kf_rect_poses[1], image)
+        kf0 = Keyframe(
+            0, st["frame"].index, st["frame"].timestamp, self.kf_rect_poses[0], st["image"]
+        )
+        log.info("map initialised at frame %d with %d landmarks", frame.index, len(ids))
+        return kf0, {0: self.kf_rect_poses[0], 1: self.kf_rect_poses[1]}
+
+    # ------------------------------------------------------------------ tracking
+
+    def _track(self, frame: Frame, image: np.ndarray, grey: np.ndarray) -> tuple[bool, int]:
+        tc = self.cfg.tracking
+        guess = self.T_world_rect @ self.velocity
+        n_lm = len(self.map.track_ids)
+        uv_all = np.vstack([self.map.track_uv, self.cand_uv]).astype(np.float32)
+        uv, ok = trk.track_klt(self.prev_grey, grey, uv_all, tc)
+        self.map.keep_tracks(uv[:n_lm], ok[:n_lm])
+        keep_c = ok[n_lm:]
+        self.cand_uv, self.cand_kf = uv[n_lm:][keep_c], self.cand_kf[keep_c]
+        self.cand_uv0 = self.cand_uv0[keep_c]
+        T = None
+        inl = np.zeros(0, bool)
+        if not self.lost:
+            T, inl = trk.solve_pnp(
+                self.map.world_points(self.map.track_ids), self.map.track_uv, self.K, guess, tc
+            )
+        if T is None:
+            # Lost: relocalise against the keyframe database.
+            if not self.lost:
+                self.tracking_losses += 1
+                log.warning("tracking lost at frame %d", frame.index)
+            self.lost = True
+            T = self._relocalise(frame, grey)
+            if T is None:
+                self.map.keep_tracks(self.map.track_uv, np.zeros(len(self.map.track_ids), bool))
+                self.cand_uv = np.zeros((0, 2), np.float32)
+                self.cand_kf = np.zeros(0, np.int64)
+                self.cand_uv0 = np.zeros((0, 2), np.float32)
+                self.velocity = np.eye(4)
+                return False, 0
+            self.lost = False
+            self.velocity = np.eye(4)
+            self.T_world_rect = T
+            return True, len(self.map.track_ids)
+        self.map.keep_tracks(self.map.track_uv, inl)
+        self.velocity = pose_inverse(self.T_world_rect) @ T
+        self.T_world_rect = T
+        z = (self.map.world_points(self.map.track_ids) - T[:3, 3]) @ T[:3, :3]
+        if len(z):
+            self.scene_depth = float(np.median(z[:, 2]))
+        return True, int(inl.sum())
+
+    def _relocalise(self, frame: Frame, grey: np.ndarray) -> np.ndarray | None:
+        """Pose from the best-matching keyframes' landmarks (bag of words, then PnP)."""
+        mc = self.mcfg
+        uv = self._detect(grey, grey, np.zeros((0, 2), np.float32), 800)
+        desc, got = place.orb_at(grey, uv, self.orb)
+        uv = uv[got]
+        if len(desc) < mc.reloc_min_inliers:
+            return None
+        cands = self.places.query(desc)[:3]
+        if not cands:
+            cands = [(k, 0.0) for k in sorted(self.kf_data)[-3:]]
+        for k, _ in cands:
+            d = self.kf_data[k]
+            m = place.match_descriptors(desc, d.desc)
+            live = np.array([int(d.ids[j]) in self.map.positions for j in m[:, 1]], bool)
+            m = m[live] if len(m) else m
+            if len(m) < mc.reloc_min_inliers:
+                continue
+            P = self.map.world_points(d.ids[m[:, 1]])
+            T, inl = trk.solve_pnp(P, uv[m[:, 0]], self.K, self.kf_rect_poses[k], self.cfg.tracking)
+            if T is None or inl.sum() < mc.reloc_min_inliers:
+                continue
+            # Re-seed the tracks with the inlier matches.
+            self.map.track_uv = uv[m[inl, 0]].astype(np.float32)
+            self.map.track_ids = d.ids[m[inl, 1]].astype(np.int64)
+            self.relocalisations += 1
+            log.info("relocalised at frame %d against keyframe %d", frame.index, k)
+            return T
+        return None
+
+    # ------------------------------------------------------------------ keyframes
+
+    def _observe(self, kf: int, lm: int, u: float, v: float) -> None:
+        self.obs.setdefault(lm, {})[kf] = (u, v)
+        self.kf_obs.setdefault(kf, set()).add(lm)
+
+    def _add_candidates(self, grey: np.ndarray, image: np.ndarray, kf: int) -> None:
+        existing = np.vstack([self.map.track_uv, self.cand_uv]).astype(np.float32)
+        n = self.mcfg.max_features - len(existing)
+        new = self._detect(grey, image, existing, n)
+        self.cand_uv = np.vstack([self.cand_uv, new]).astype(np.float32)
+        self.cand_uv0 = np.vstack([self.cand_uv0, new]).astype(np.float32)
+        self.cand_kf = np.concatenate([self.cand_kf, np.full(len(new), kf, np.int64)])
+
+    def _keyframe_record(self, kf: int, grey: np.ndarray, image: np.ndarray, frame: Frame):
+        """Descriptors for place recognition, the image for dense depth; index the keyframe."""
+        uv, ids = self.map.track_uv, self.map.track_ids
+        desc, got = place.orb_at(grey, uv, self.orb)
+        self.kf_data[kf] = _KfData(uv[got].copy(), ids[got].copy(), desc)
+        self.kf_images.append((kf, image))
+        self.kf_frames[kf] = frame
+
+    def _make_keyframe(
+        self, frame: Frame, image: np.ndarray, grey: np.ndarray, timings: dict[str, float]
+    ):
+        mc = self.mcfg
+        t0 = time.perf_counter()
+        kf = len(self.kf_times)
+        self.kf_rect_poses[kf] = self.T_world_rect.copy()
+        self.kf_times[kf] = frame.timestamp
+        # 1. Observations of the tracked landmarks.
+        for j, (u, v) in zip(self.map.track_ids, self.map.track_uv, strict=True):
+            self._observe(kf, int(j), float(u), float(v))
+        # 2. Candidates with enough parallax become landmarks.
+        self._triangulate_candidates(kf)
+        # 3. Windowed bundle adjustment; the current pose follows its keyframe.
+        t1 = time.perf_counter()
+        self._ba(kf)
+        self.T_world_rect = self.kf_rect_poses[kf].copy()
+        timings["ba"] = 1e3 * (time.perf_counter() - t1)
+        # 4. New candidates, descriptors, the place index; loop closure.
+        self._add_candidates(grey, image, kf)
+        self._keyframe_record(kf, grey, image, frame)
+        t2 = time.perf_counter()
+        if mc.loop_closure:
+            self._close_loop(kf)
+        self.places.add(kf, self.kf_data[kf].desc)
+        timings["loop"] = 1e3 * (time.perf_counter() - t2)
+        self.last_kf = kf
+        self.n_at_kf = len(self.map.track_ids)
+        self.frames_since_kf = 0
+        # 5. Dense depth of the previous keyframe (its neighbours on both sides now exist).
+        t3 = time.perf_counter()
+        self._submit_depth(kf - 1)
+        window = set(sorted(self.kf_times)[-mc.window_keyframes :])
+        self._fuse_settled(window)
+        timings["backend_submit"] = 1e3 * (time.perf_counter() - t3)
+        log.debug("keyframe %d: %.1f ms", kf, 1e3 * (time.perf_counter() - t0))
+        keyframe = Keyframe(kf, frame.index, frame.timestamp, self.T_world_rect.copy(), image)
+        return keyframe, {k: self.kf_rect_poses[k] for k in sorted(window)}
+
+    def _triangulate_candidates(self, kf: int) -> None:
+        mc = self.mcfg
+        if not len(self.cand_uv):
+            return
+        T_ck = pose_inverse(self.kf_rect_poses[kf])
+        accept = np.zeros(len(self.cand_uv), bool)
+        pts = np.zeros((len(self.cand_uv), 3))
+        for k0 in np.unique(self.cand_kf):
+            sel = np.flatnonzero(self.cand_kf == k0)
+            T_c0 = pose_inverse(self.kf_rect_poses[int(k0)])
+            X, par, ok = triangulate(T_c0, T_ck, self.cand_uv0[sel], self.cand_uv[sel], self.K)
+            good = ok & (par >= mc.tri_min_parallax_deg)
+            accept[sel] = good
+            pts[sel] = X
+        idx = np.flatnonzero(accept)
+        ids = self.map.add(pts[idx], self.cand_uv[idx])
+        for j, i in zip(ids, idx, strict=True):
+            self._observe(int(self.cand_kf[i]), int(j), *map(float, self.cand_uv0[i]))
+            self._observe(kf, int(j), *map(float, self.cand_uv[i]))
+        # Candidates too old to triangulate are dropped; the rest keep waiting.
+        stay = ~accept & (self.cand_kf > kf - 4)
+        self.cand_uv, self.cand_uv0 = self.cand_uv[stay], self.cand_uv0[stay]
+        self.cand_kf = self.cand_kf[stay]
+
+    def _ba(self, kf: int) -> None:
+        """Windowed BA over the newest keyframes; older observers and the oldest of the window
+        are held. Outlier observations are removed, landmarks left with one view forgotten."""
+        mc = self.mcfg
+        window = sorted(self.kf_times)[-mc.window_keyframes :]
+        lms = set().union(*(self.kf_obs.get(k, set()) for k in window))
+        lms &= set(self.map.positions)
+        obs = [(k, j, u, v) for j in lms for k, (u, v) in self.obs[j].items()]
+        kfs = {k for k, _, _, _ in obs} | set(window)
+        fixed = (kfs - set(window)) | set(window[: mc.fixed_keyframes])
+        poses = {k: self.kf_rect_poses[k] for k in kfs}
+        points = {j: self.map.positions[j] for j in lms}
+        poses, points, inl = windowed_ba(
+            poses, points, obs, self.K, fixed, mc.ba_iterations, mc.pixel_sigma, mc.huber_k
+        )
+        for k in window:
+            self.kf_rect_poses[k] = poses[k]
+        self.map.positions.update(points)
+        # Remove outliers; forget landmarks with fewer than two views left.
+        for (k, j, _, _), good in zip(obs, inl, strict=True):
+            if not good and k in self.obs.get(j, {}):
+                del self.obs[j][k]
+                self.kf_obs[k].discard(j)
+        dead = {j for j in lms if len(self.obs.get(j, {})) < 2}
+        live_tracks = np.array([int(j) not in dead for j in self.map.track_ids], bool)
+        cur_ok = np.array([kf in self.obs.get(int(j), {}) for j in self.map.track_ids], bool)
+        self.map.keep_tracks(self.map.track_uv, live_tracks & (cur_ok | (kf not in window)))
+        for j in dead:
+            self.map.positions.pop(j, None)
+            for k in self.obs.pop(j, {}):
+                self.kf_obs[k].discard(j)
+
+    # ------------------------------------------------------------------ loop closure
+
+    def _close_loop(self, kf: int) -> None:
+        """Detect a loop with an old keyframe, verify it by Sim(3), correct by a pose graph."""
+        mc = self.mcfg
+        if kf - self._last_loop_kf < mc.loop_cooldown_keyframes:
+            return
+        cur = self.kf_data[kf]
+        covisible = {k for j in cur.ids for k in self.obs.get(int(j), {})}
+        exclude = covisible | set(range(kf - mc.loop_min_gap_keyframes, kf + 1))
+        for cand, score in self.places.query(cur.desc, exclude)[:3]:
+            if score < mc.loop_min_score:
+                break
+            S, n_inl, pairs = self._verify_loop(kf, cand)
+            if S is None or n_inl < mc.loop_min_inliers:
+                continue
+            self._apply_loop(kf, cand, S, pairs)
+            self.loops.append({"keyframe": kf, "candidate": cand, "score": score, "inliers": n_inl})
+            self._last_loop_kf = kf
+            log.info(
+                "loop closed: keyframe %d -> %d (score %.2f, %d inliers)", kf, cand, score, n_inl
+            )
+            return
+
+    def _verify_loop(self, kf: int, cand: int):
+        """Sim(3) S_cand_kf from matched landmarks of the two keyframes (None if it fails)."""
+        a, b = self.kf_data[kf], self.kf_data[cand]
+        m = place.match_descriptors(a.desc, b.desc)
+        ok = np.array(
+            [
+                int(a.ids[i]) in self.map.positions and int(b.ids[j]) in self.map.positions
+                for i, j in m
+            ],
+            bool,
+        )
+        m = m[ok] if len(m) else m
+        if len(m) < self.mcfg.loop_min_inliers:
+            return None, 0, None
+        Tk, Tc = pose_inverse(self.kf_rect_poses[kf]), pose_inverse(self.kf_rect_poses[cand])
+        Pa = self.map.world_points(a.ids[m[:, 0]]) @ Tk[:3, :3].T + Tk[:3, 3]
+        Pb = self.map.world_points(b.ids[m[:, 1]]) @ Tc[:3, :3].T + Tc[:3, 3]
+        S, inl = place.estimate_sim3(Pa, Pb)
+        if S is None:
+            return None, 0, None
+        # The candidate's landmarks must reproject into this keyframe through the Sim(3).
+        S_inv = np.linalg.inv(S)
+        Q = Pb[inl] @ S_inv[:3, :3].T + S_inv[:3, 3]
+        ok2 = Q[:, 2] > 0
+        q = (Q @ self.K.T)[:, :2] / np.maximum(Q[:, 2:3], 1e-12)
+        err = np.linalg.norm(q - a.uv[m[inl, 0]], axis=1)
+        good = ok2 & (err < 4.0)
+        pairs = m[inl][good]
+        return S, int(good.sum()), pairs
+
+    def _apply_loop(self, kf: int, cand: int, S_cand_kf: np.ndarray, pairs: np.ndarray) -> None:
+        """Sim(3) pose graph over all keyframes, then landmarks follow their first keyframe and
+        the matched landmarks are merged (the current tracks continue on the old map)."""
+        ids = sorted(self.kf_times)
+        edges = [
+            (a, b, relative_pose(self.kf_rect_poses[a], self.kf_rect_poses[b]))
+            for a, b in zip(ids[:-1], ids[1:], strict=True)
+        ]
+        # Covisibility edges between keyframes that share many landmarks hold the local shape.
+        for k in ids:
+            for k2 in ids:
+                if k2 > k + 1 and len(self.kf_obs.get(k, set()) & self.kf_obs.get(k2, set())) > 40:
+                    edges.append(
+                        (k, k2, relative_pose(self.kf_rect_poses[k], self.kf_rect_poses[k2]))
+                    )
+        old = {k: self.kf_rect_poses[k].copy() for k in ids}
+        new = optimise_sim3_graph(old, edges, [(cand, kf, S_cand_kf)], fixed=ids[0])
+        # Landmarks move with the keyframe that first saw them.
+        for j in list(self.map.positions):
+            ks = self.obs.get(j)
+            k0 = min(ks) if ks else self.last_kf
+            p_cam = pose_inverse(old[k0]) @ np.r_[self.map.positions[j], 1.0]
+            self.map.positions[j] = (new[k0] @ p_cam)[:3]
+        for k in ids:
+            S = new[k]
+            s = float(np.cbrt(np.linalg.det(S[:3, :3])))
+            T = np.eye(4)
+            T[:3, :3] = S[:3, :3] / s
+            T[:3, 3] = S[:3, 3]
+            self.kf_rect_poses[k] = T
+        self.T_world_rect = self.kf_rect_poses[kf].copy()
+        # Merge: this keyframe's matched landmarks become the candidate's.
+        a, b = self.kf_data[kf], self.kf_data[cand]
+        remap = {int(a.ids[i]): int(b.ids[j]) for i, j in pairs}
+        for src, dst in remap.items():
+            if src == dst or dst not in self.map.positions:
+                continue
+            for k, uv in self.obs.pop(src, {}).items():
+                self.kf_obs[k].discard(src)
+                self._observe(k, dst, *uv)
+            self.map.positions.pop(src, None)
+        self.map.track_ids = np.array(
+            [remap.get(int(j), int(j)) for j in self.map.track_ids], np.int64
+        )
+        _, first = np.unique(self.map.track_ids, return_index=True)
+        keep = np.zeros(len(self.map.track_ids), bool)
+        keep[first] = True
+        self.map.keep_tracks(self.map.track_uv, keep)
+        self.kf_data[kf] = _KfData(
+            a.uv, np.array([remap.get(int(j), int(j)) for j in a.ids], np.int64), a.desc
+        )
+
+    # ------------------------------------------------------------------ dense depth and fusion
+
+    def _submit_depth(self, kf: int) -> None:
+        imgs = dict(self.kf_images)
+        if kf not in imgs or kf in {p.keyframe.id for p in self.pending}:
+            return
+        nbrs = sorted((k for k in imgs if k != kf), key=lambda k: abs(k - kf))
+        nbrs = nbrs[: self.mcfg.depth_neighbours]
+        views = [(imgs[k], self.kf_rect_poses[k].copy()) for k in nbrs]
+        T = self.kf_rect_poses[kf].copy()
+        f = self.kf_frames.pop(kf, None)
+        keyframe = Keyframe(kf, f.index if f else -1, self.kf_times[kf], T, imgs[kf])
+        depth = self.backend.submit("depth", self._mono_depth, imgs[kf], T, views)
+        self.pending.append(_Pending(keyframe, depth, imgs[kf]))
+
+    def _mono_depth(self, image: np.ndarray, T: np.ndarray, views: list) -> DepthMap | None:
+        if not views:
+            return None
+        try:
+            from engine.depth.mono import depth_from_views
+        except ImportError:
+            log.warning("engine.depth.mono is not available: keyframes get no dense depth")
+            return None
+        mask = self._feature_mask(image)
+        try:
+            cfg = getattr(self.cfg, "mono_depth", None)
+            return depth_from_views(image, T, views, self.K, cfg, mask)
+        except Exception as e:  # a failed keyframe depth must not stop tracking
+            log.warning("mono dense depth failed: %s", e)
+            return None
+
+    def _integrate(self, p: _Pending, T_world_cam: np.ndarray) -> None:
+        if p.depth.result() is None:
+            return
+        super()._integrate(p, T_world_cam)
+
+    def _finished_depth(self):
+        for p in self.pending + self._fused_unreported:
+            if not p.reported and p.depth.done():
+                p.reported = True
+                if p.depth.result() is not None:
+                    return p.keyframe, p.depth.result()
+        return None, None
+
+    def finish(self) -> None:
+        """Dense depth of the last keyframe, fuse everything waiting, wait for the worker."""
+        if self.kf_times:
+            self._submit_depth(max(self.kf_times))
+        elif self._black or self._init is not None:
+            log.warning("monocular map never initialised (no parallax or no features)")
+        super().finish()
+
+    def _prepare_mask(self, mask: np.ndarray | None) -> np.ndarray | None:
+        return None if mask is None else self._warp(mask, nearest=True)
+
+
+def check_calibration(cam: CameraModel, width: int, height: int) -> None:
+    """Raise CalibrationError when a camera does not fit frames of the given size."""
+    if (cam.width, cam.height) != (width, height):
+        raise CalibrationError(
+            f"calibration is for {cam.width}x{cam.height} images, the frames are {width}x{height}"
+        )
