@@ -2,9 +2,9 @@
 
 Charts: each connected region of one chosen view is projected into that view's image and scaled
 to the requested texel density (so a chart is the image patch the region was seen in, as in
-mvs-texturing); faces no view sees get one flattened chart each. xatlas packs the charts
-(`method="projection"`, the default), or computes charts and packs them itself
-(`method="xatlas"`, 12.6 s for a 35k-face mesh here, so for small meshes only).
+mvs-texturing); faces no view sees (baked from vertex colours) share one lattice chart.
+xatlas packs the charts (`method="projection"`, the default), or computes charts and packs
+them itself (`method="xatlas"`, 12.6 s for a 35k-face mesh here, so for small meshes only).
 Bake: every texel inside a face is lifted to its 3D point (barycentric), projected into the
 face's view and sampled bilinearly; seam offsets are interpolated over the face and added.
 """
@@ -23,6 +23,8 @@ from engine.errors import InputError
 from texture.views import Views, bilinear_sample, face_adjacency, label_regions, project
 
 log = logging.getLogger(__name__)
+
+FREE_CELL = 3.0  # texels per lattice cell of the faces no view sees
 
 
 @dataclass(frozen=True)
@@ -80,18 +82,15 @@ def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _flat_triangles(tri: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) triangles laid flat in 2D with their edge lengths: (N, 3, 2)."""
-    ab = tri[:, 1] - tri[:, 0]
-    ac = tri[:, 2] - tri[:, 0]
-    lab = np.linalg.norm(ab, axis=1)
-    ex = ab / np.maximum(lab, 1e-30)[:, None]
-    cx = np.einsum("ij,ij->i", ac, ex)
-    cy = np.linalg.norm(ac - cx[:, None] * ex, axis=1)
-    out = np.zeros((len(tri), 3, 2))
-    out[:, 1, 0] = lab
-    out[:, 2, 0], out[:, 2, 1] = cx, cy
-    return out
+def _group_median(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """Median of values per group id (every id of 0..G-1 present), vectorised: (G,)."""
+    order = np.lexsort((values, groups))
+    g = groups[order]
+    start = np.searchsorted(g, np.arange(g.max() + 1))
+    count = np.bincount(g)
+    lo = order[start + (count - 1) // 2]
+    hi = order[start + count // 2]
+    return 0.5 * (values[lo] + values[hi])
 
 
 def _projection_uv_mesh(vertices, faces, labels, views, texels_per_m):
@@ -102,23 +101,31 @@ def _projection_uv_mesh(vertices, faces, labels, views, texels_per_m):
     comp, _ = label_regions(labels, pairs)
     tri = vertices[faces]
     ppm = pixels_per_metre(vertices, faces, labels, views)
-    # Labelled regions: the image projection, scaled to the texel density.
+    # Labelled regions: the image projection, one scale per region (connected label component).
     lab_faces = np.nonzero(labels >= 0)[0]
+    _, region = np.unique(comp[lab_faces], return_inverse=True)
+    med = np.ones(n_faces)
+    if len(lab_faces):
+        med[lab_faces] = _group_median(np.nan_to_num(ppm[lab_faces], nan=1.0), region)[region]
     for i in np.unique(labels[lab_faces]):
         sel = lab_faces[labels[lab_faces] == i]
         px = project(views, int(i), tri[sel].reshape(-1, 3)).reshape(-1, 3, 2)
-        # One scale per region (connected component of the label).
-        c = comp[sel]
-        uniq, inv = np.unique(c, return_inverse=True)
-        med = np.array([np.median(ppm[sel][inv == k]) for k in range(len(uniq))])
-        corner_uv[sel] = px * (texels_per_m / np.maximum(med[inv], 1e-30))[:, None, None]
-    # Unlabelled faces: each one flattened on its own.
+        corner_uv[sel] = px * (texels_per_m / np.maximum(med[sel], 1e-30))[:, None, None]
+    # UV vertices of the regions: one per (mesh vertex, region).
+    keys = comp[lab_faces].repeat(3) * (int(faces.max()) + 1) + faces[lab_faces].ravel()
+    _, inv = np.unique(keys, return_inverse=True)
+    uv_index = np.zeros((n_faces, 3), np.int64)
+    uv_index[lab_faces] = inv.reshape(-1, 3)
+    # Unlabelled faces (vertex colours): one lattice chart, a half cell of FREE_CELL texels each.
     free = np.nonzero(labels < 0)[0]
-    corner_uv[free] = _flat_triangles(tri[free]) * texels_per_m
-    # UV vertices: one per (mesh vertex, region); free faces get their own three.
-    region = np.where(labels >= 0, comp, comp.max() + 1 + np.arange(n_faces))
-    keys = np.repeat(region, 3) * (int(faces.max()) + 1) + faces.ravel()
-    _, uv_index = np.unique(keys, return_inverse=True)
+    if len(free):
+        q = int(np.ceil(np.sqrt(len(free))))
+        r, c = np.divmod(np.arange(len(free)), q)
+        lattice = np.stack([r * (q + 1) + c, r * (q + 1) + c + 1, (r + 1) * (q + 1) + c], axis=1)
+        uv_index[free] = lattice + (inv.max() + 1 if len(inv) else 0)
+        corner_uv[free, :, 0] = np.stack([c, c + 1, c], axis=1) * FREE_CELL
+        corner_uv[free, :, 1] = np.stack([r, r, r + 1], axis=1) * FREE_CELL
+    _, uv_index = np.unique(uv_index, return_inverse=True)
     return corner_uv, uv_index.reshape(n_faces, 3)
 
 

@@ -423,10 +423,13 @@ def select_views(
     """
     # Per-face score (mean over the face's samples) and data cost.
     n_views = samples.score.shape[0]
-    s = np.zeros((n_faces, n_views), np.float64)
-    np.add.at(s, samples.face, samples.score.T)
-    cnt = np.bincount(samples.face, minlength=n_faces).astype(np.float64)
-    s /= np.maximum(cnt, 1)[:, None]
+    if len(samples.face) == n_faces and (samples.face == np.arange(n_faces)).all():
+        s = samples.score.T.astype(np.float64)
+    else:
+        s = np.zeros((n_faces, n_views), np.float64)
+        np.add.at(s, samples.face, samples.score.T)
+        cnt = np.bincount(samples.face, minlength=n_faces).astype(np.float64)
+        s /= np.maximum(cnt, 1)[:, None]
     best = s.max(axis=1) if n_views else np.zeros(n_faces)
     with np.errstate(divide="ignore", invalid="ignore"):
         cost = np.where(s > 0, 1.0 - s / best[:, None], np.inf)
