@@ -45,6 +45,10 @@ def dots(
     image: Annotated[Path, typer.Argument(help="camera image of the projected dots")],
     rig: Annotated[Path, typer.Option(help="RIG.yaml from `calibrate projector`")],
     out: Annotated[Path, typer.Option(help="output folder")],
+    rerun: Annotated[
+        Path | None,
+        typer.Option(help="also log dots, epipolar lines, matches, rays, points to FILE.rrd"),
+    ] = None,
 ) -> None:
     """Reconstruct the dots of one image: DIR/points.ply and DIR/report.json."""
     try:
@@ -76,6 +80,13 @@ def dots(
         write_text(out / "report.json", json.dumps(report, indent=2))
     except EndofuseError as e:
         _fail(e)
+    if rerun is not None:
+        from frontends.rerun_dots import log_scan  # rerun is a heavy import
+
+        if log_scan(rerun, img, r, det, m, irregular):
+            typer.echo(f"rerun recording -> {rerun}")
+        else:
+            typer.echo(f"endofuse: warning: could not write the rerun recording {rerun}", err=True)
     typer.echo(
         f"{len(det.uv)} dots, {summary['matched']} matched, {report['rejected']} rejected"
         f" -> {out / 'points.ply'}"
