@@ -38,6 +38,7 @@ import rerun.blueprint as rrb
 from engine.active.dots import STATUS_NAMES, DotDetections, DotMatches
 from engine.active.rays import ActiveRig
 from engine.camera import pose_inverse
+from engine.types import CameraModel
 from frontends.rerun_sink import _guarded
 
 log = logging.getLogger(__name__)
@@ -154,6 +155,17 @@ def _summary_markdown(summary: dict, n_irregular: int, gap_scale: float) -> str:
     return "\n".join(lines)
 
 
+def _pinhole(cam: CameraModel, color: tuple[int, int, int]) -> rr.Pinhole:
+    """A channel's linear model (K, size) as a Pinhole, its frustum drawn in `color`."""
+    return rr.Pinhole(
+        image_from_camera=cam.K,
+        resolution=[cam.width, cam.height],
+        camera_xyz=rr.ViewCoordinates.RDF,
+        image_plane_distance=IMAGE_PLANE_M,
+        color=color,
+    )
+
+
 class DotScanRecorder:
     """Logs dot scans to a Rerun recording (see the module docstring for the entity tree).
 
@@ -197,17 +209,7 @@ class DotScanRecorder:
             ),
             static=True,
         )
-        cam = rig.camera
-        s.log(
-            CAM_IMAGE,
-            rr.Pinhole(
-                image_from_camera=cam.K,
-                resolution=[cam.width, cam.height],
-                camera_xyz=rr.ViewCoordinates.RDF,
-                image_plane_distance=IMAGE_PLANE_M,
-            ),
-            static=True,
-        )
+        s.log(CAM_IMAGE, _pinhole(rig.camera, CAM_RAY_COLOR), static=True)
         # The projector's pose in the camera frame: the inverse of x_p = R x_c + T.
         T_proj_cam = np.eye(4)
         T_proj_cam[:3, :3] = rig.R
@@ -218,18 +220,7 @@ class DotScanRecorder:
             rr.Transform3D(translation=T_cam_proj[:3, 3], mat3x3=T_cam_proj[:3, :3]),
             static=True,
         )
-        pro = rig.projector
-        s.log(
-            PROJ_IMAGE,
-            rr.Pinhole(
-                image_from_camera=pro.K,
-                resolution=[pro.width, pro.height],
-                camera_xyz=rr.ViewCoordinates.RDF,
-                image_plane_distance=IMAGE_PLANE_M,
-                color=PROJ_RAY_COLOR,
-            ),
-            static=True,
-        )
+        s.log(PROJ_IMAGE, _pinhole(rig.projector, PROJ_RAY_COLOR), static=True)
         s.log(
             PROJ_GRID,
             rr.Points2D(np.asarray(rig.dots, np.float32), colors=[GRID_COLOR], radii=1.5),

@@ -5,13 +5,10 @@ from __future__ import annotations
 
 import json
 import logging
-from collections import defaultdict
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-import rerun as rr
 from typer.testing import CliRunner
 
 from engine.active.dots import STATUS_NAMES, scan
@@ -20,27 +17,9 @@ from frontends import rerun_dots as rd
 from frontends.cli_scan import app as scan_app
 from frontends.rig_io import save_rig
 from frontends.sources import dotsim as ds
+from tests.frontends.test_rerun_sink import _load
 
 MM = 1e-3
-
-
-def _load(path: Path) -> tuple[dict[str, list[dict]], dict[str, dict[str, list]]]:
-    """Read an .rrd: entity -> temporal rows (column -> value); entity -> column -> static."""
-    temporal: dict[str, list[dict]] = defaultdict(list)
-    static: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
-    for chunk in rr.chunk.RrdReader(path).stream():
-        table = chunk.to_record_batch().to_pydict()
-        table.pop("rerun.controls.RowId")
-        if chunk.is_static:
-            for c, values in table.items():
-                static[chunk.entity_path][c].extend(values)
-        else:
-            rows = [
-                dict(zip(table, values, strict=True))
-                for values in zip(*table.values(), strict=True)
-            ]
-            temporal[chunk.entity_path].extend(rows)
-    return temporal, static
 
 
 def _value(temporal: dict, entity: str, component: str, step: int = 0) -> list:
