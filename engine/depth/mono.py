@@ -21,6 +21,7 @@ import logging
 from collections.abc import Sequence
 
 import cv2
+import numba
 import numpy as np
 
 from engine.camera import pose_inverse
@@ -80,11 +81,23 @@ def _flow_input(image: np.ndarray, cfg: MonoDepthConfig) -> U8:
         return g
     # Local mean/std normalisation removes the smooth shading of a light that moves with the scope.
     f = g.astype(np.float32)
-    s = cfg.normalise_sigma_px * cfg.flow_scale
-    mean = cv2.GaussianBlur(f, (0, 0), s)
-    var = cv2.GaussianBlur(f * f, (0, 0), s) - mean * mean
+    mean, var = _local_moments(f, cfg.normalise_sigma_px * cfg.flow_scale)
     n = (f - mean) / np.sqrt(np.maximum(var, 4.0))
     return np.clip(n * 40.0 + 128.0, 0, 255).astype(np.uint8)
+
+
+def _local_moments(f: F32, sigma: float) -> tuple[F32, F32]:
+    """Gaussian-windowed local mean and variance, blurred at a quarter of the size when the
+    window is wide (the moments are smooth)."""
+    q = 4 if sigma >= 8.0 else 1
+    h, w = f.shape
+    small = cv2.resize(f, (w // q, h // q), interpolation=cv2.INTER_AREA) if q > 1 else f
+    m = cv2.GaussianBlur(small, (0, 0), sigma / q)
+    m2 = cv2.GaussianBlur(small * small, (0, 0), sigma / q)
+    if q > 1:
+        m = cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)
+        m2 = cv2.resize(m2, (w, h), interpolation=cv2.INTER_LINEAR)
+    return m, m2 - m * m
 
 
 def make_flow(cfg: MonoDepthConfig):
@@ -119,6 +132,45 @@ def _forward_backward(fwd: F32, bwd: F32, u: F32, v: F32) -> F32:
     return np.where(inside & np.isfinite(err), err, np.inf).astype(np.float32)
 
 
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _triangulate_kernel(rays, uv, K, R, t, z, sens, par):  # pragma: no cover - compiled
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    # Neighbour centre in the reference frame: c = -R^T t.
+    c0 = -(R[0, 0] * t[0] + R[1, 0] * t[1] + R[2, 0] * t[2])
+    c1 = -(R[0, 1] * t[0] + R[1, 1] * t[1] + R[2, 1] * t[2])
+    c2 = -(R[0, 2] * t[0] + R[1, 2] * t[1] + R[2, 2] * t[2])
+    for i in numba.prange(rays.shape[0]):
+        r0, r1, r2 = rays[i, 0], rays[i, 1], rays[i, 2]
+        A0 = R[0, 0] * r0 + R[0, 1] * r1 + R[0, 2] * r2
+        A1 = R[1, 0] * r0 + R[1, 1] * r1 + R[1, 2] * r2
+        C = R[2, 0] * r0 + R[2, 1] * r1 + R[2, 2] * r2
+        xn = (uv[i, 0] - cx) / fx
+        yn = (uv[i, 1] - cy) / fy
+        # z (A_x - xn C) = xn t_z - t_x, same in y; weighted by the focal (pixel residuals).
+        ax = fx * (A0 - xn * C)
+        ay = fy * (A1 - yn * C)
+        bx = fx * (xn * t[2] - t[0])
+        by = fy * (yn * t[2] - t[1])
+        den = ax * ax + ay * ay
+        zz = (ax * bx + ay * by) / den if den > _MIN_DENOMINATOR else np.nan
+        w = C * zz + t[2]
+        if not (np.isfinite(zz) and w > 0):
+            z[i], sens[i], par[i] = np.nan, 0.0, 0.0
+            continue
+        z[i] = zz
+        # d(pixel)/d(ln z) of the neighbour projection f (A z + t_xy) / (C z + t_z).
+        gx = fx * zz * (A0 * t[2] - C * t[0]) / (w * w)
+        gy = fy * zz * (A1 * t[2] - C * t[1]) / (w * w)
+        sens[i] = np.sqrt(gx * gx + gy * gy)
+        # Angle between the reference ray and the ray from the neighbour centre to the point.
+        X0, X1, X2 = r0 * zz, r1 * zz, r2 * zz
+        d0, d1, d2 = X0 - c0, X1 - c1, X2 - c2
+        nx = np.sqrt(X0 * X0 + X1 * X1 + X2 * X2)
+        nd = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        cosang = (X0 * d0 + X1 * d1 + X2 * d2) / (nx * nd)
+        par[i] = np.arccos(min(1.0, max(-1.0, cosang)))
+
+
 def triangulate_on_rays(rays: F64, uv_nbr: F64, K: F64, T_nbr_ref: F64) -> tuple[F64, F64, F64]:
     """Depth along the reference rays that best reprojects onto the neighbour pixels.
 
@@ -129,37 +181,18 @@ def triangulate_on_rays(rays: F64, uv_nbr: F64, K: F64, T_nbr_ref: F64) -> tuple
         T_nbr_ref: 4x4 neighbour-from-reference transform.
 
     Returns:
-        (z ...: reference z-depth (NaN where undetermined), sensitivity ...: neighbour pixels
-        moved per unit of relative depth change, parallax ...: triangulation angle in radians).
+        (z ...: reference z-depth (NaN where undetermined or behind the neighbour),
+        sensitivity ...: neighbour pixels moved per unit of relative depth change (0 where z is
+        NaN), parallax ...: triangulation angle in radians (0 where z is NaN)).
     """
-    R, t = T_nbr_ref[:3, :3], T_nbr_ref[:3, 3]
-    fx, fy = K[0, 0], K[1, 1]
-    Rr = rays @ R.T
-    xn = (uv_nbr[..., 0] - K[0, 2]) / fx
-    yn = (uv_nbr[..., 1] - K[1, 2]) / fy
-    # z (Rr_x - xn Rr_z) = xn t_z - t_x, same in y; weighted by the focal so residuals are pixels.
-    ax = fx * (Rr[..., 0] - xn * Rr[..., 2])
-    ay = fy * (Rr[..., 1] - yn * Rr[..., 2])
-    bx = fx * (xn * t[2] - t[0])
-    by = fy * (yn * t[2] - t[1])
-    den = ax * ax + ay * ay
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z = np.where(den > _MIN_DENOMINATOR, (ax * bx + ay * by) / den, np.nan)
-        # d(pixel)/d(ln z) of the neighbour projection f (A z + t_xy) / (C z + t_z).
-        w = Rr[..., 2] * z + t[2]
-        gx = fx * z * (Rr[..., 0] * t[2] - Rr[..., 2] * t[0]) / (w * w)
-        gy = fy * z * (Rr[..., 1] * t[2] - Rr[..., 2] * t[1]) / (w * w)
-        sens = np.hypot(gx, gy)
-        # Angle between the reference ray and the ray from the neighbour centre to the point.
-        c_ref = -R.T @ t  # neighbour centre in the reference frame
-        X = rays * z[..., None]
-        d2 = X - c_ref
-        cosang = np.sum(X * d2, axis=-1) / (
-            np.linalg.norm(X, axis=-1) * np.linalg.norm(d2, axis=-1)
-        )
-        parallax = np.arccos(np.clip(cosang, -1.0, 1.0))
-    z = np.where(np.isfinite(z) & (w > 0), z, np.nan)
-    return z, sens, parallax
+    shape = np.shape(rays)[:-1]
+    r = np.ascontiguousarray(rays, dtype=np.float64).reshape(-1, 3)
+    uv = np.ascontiguousarray(uv_nbr, dtype=np.float64).reshape(-1, 2)
+    T = np.asarray(T_nbr_ref, dtype=np.float64)
+    R, t = np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3])
+    z, sens, par = (np.empty(len(r)) for _ in range(3))
+    _triangulate_kernel(r, uv, np.asarray(K, dtype=np.float64), R, t, z, sens, par)
+    return z.reshape(shape), sens.reshape(shape), par.reshape(shape)
 
 
 def _check_inputs(
@@ -262,36 +295,46 @@ def depth_from_views(
     return DepthMap(depth=depth, confidence=conf, K=K.copy(), R_cam_depth=np.eye(3))
 
 
+@numba.njit(parallel=True, cache=True)
+def _fuse_kernel(logz, weight, tol, need, rel, depth, conf):  # pragma: no cover - compiled
+    n, h, w = logz.shape
+    for y in numba.prange(h):
+        for x in range(w):
+            depth[y, x], conf[y, x] = np.nan, 0.0
+            # 1. The view whose depth the largest weight agrees with.
+            best, best_support, total = -1, 0.0, 0.0
+            for j in range(n):
+                if weight[j, y, x] <= 0:
+                    continue
+                total += weight[j, y, x]
+                support = 0.0
+                for i in range(n):
+                    if weight[i, y, x] > 0 and abs(logz[i, y, x] - logz[j, y, x]) <= tol:
+                        support += weight[i, y, x]
+                if support > best_support:
+                    best, best_support = j, support
+            if best < 0:
+                continue
+            # 2. Inverse-variance mean (log depth) of the views agreeing with it.
+            s_w, s_z, count = 0.0, 0.0, 0
+            for i in range(n):
+                if weight[i, y, x] > 0 and abs(logz[i, y, x] - logz[best, y, x]) <= tol:
+                    s_w += weight[i, y, x]
+                    s_z += weight[i, y, x] * logz[i, y, x]
+                    count += 1
+            if count < need:
+                continue
+            # 3. Confidence: the agreeing share of the weight times the fused precision.
+            sigma = 1.0 / np.sqrt(s_w)
+            depth[y, x] = np.exp(s_z / s_w)
+            conf[y, x] = (s_w / total) / (1.0 + (sigma / rel) ** 2)
+
+
 def _fuse_views(logz: F64, weight: F64, cfg: MonoDepthConfig) -> tuple[F64, F64]:
     """Per-pixel consensus over views: (depth HxW, NaN where too few agree; confidence HxW)."""
-    n = logz.shape[0]
-    tol = np.log1p(cfg.consistency_rel)
-    valid = weight > 0
-    total = weight.sum(axis=0)
-    # 1. Support of each view's depth: the weight (and count) of the views agreeing with it.
-    best_support = np.zeros(logz.shape[1:])
-    best = np.full(logz.shape[1:], -1, dtype=np.int64)
-    for j in range(n):
-        with np.errstate(invalid="ignore"):
-            agree = valid & valid[j] & (np.abs(logz - logz[j]) <= tol)
-        support = np.where(agree, weight, 0.0).sum(axis=0)
-        better = support > best_support
-        best_support[better] = support[better]
-        best[better] = j
-    # 2. Average the views that agree with the best-supported one (inverse-variance, log depth).
-    ref = np.take_along_axis(logz, np.maximum(best, 0)[None], axis=0)[0]
-    with np.errstate(invalid="ignore"):
-        agree = valid & (np.abs(logz - ref) <= tol) & (best >= 0)
-    w_agree = np.where(agree, weight, 0.0)
-    s_w = w_agree.sum(axis=0)
-    count = agree.sum(axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(agree, logz * w_agree, 0.0).sum(axis=0) / s_w
-        fused_sigma = 1.0 / np.sqrt(s_w)
-        share = s_w / total
-    # 3. Confidence: agreeing share of the weight times precision; too few views -> 0.
+    n, h, w = logz.shape
+    depth, conf = np.empty((h, w)), np.empty((h, w))
+    tol = float(np.log1p(cfg.consistency_rel))
     need = min(cfg.min_consistent, n)
-    precision = 1.0 / (1.0 + (fused_sigma / cfg.consistency_rel) ** 2)
-    conf = np.where((count >= need) & (s_w > 0), share * precision, 0.0)
-    depth = np.where(conf > 0, np.exp(mean), np.nan)
+    _fuse_kernel(logz, weight, tol, need, float(cfg.consistency_rel), depth, conf)
     return depth, conf
