@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -133,6 +134,7 @@ def main(out_dir: Path = ROOT / "bench" / "results") -> dict:
         "faces_without_view": fig["faces_without_view"],
         "peer_open3d_color_map_0iter_s": round(peer, 2),
         "render_s": round(render_s, 1),
+        "load_average_1min_at_end": round(os.getloadavg()[0], 2),
     }
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
