@@ -78,6 +78,9 @@ def run(
     spawn: Annotated[bool, typer.Option(help="open a Rerun viewer")] = False,
     serve: Annotated[bool, typer.Option(help="serve the Rerun web viewer")] = False,
     max_frames: Annotated[int | None, typer.Option(help="stop after N frames")] = None,
+    live_queue: Annotated[
+        int, typer.Option(help="live sources: frames buffered before the oldest is dropped")
+    ] = 4,
     config: Annotated[
         Path | None, typer.Option(help="TOML config (missing keys: defaults)")
     ] = None,
@@ -95,7 +98,14 @@ def run(
         if mode == "mono":
             raise InputError("--mode mono is not available yet: the monocular issue adds it")
         src = open_source(
-            source, right=right, layout=layout, mode=mode, calib=calib, fps=fps, mask=mask
+            source,
+            right=right,
+            layout=layout,
+            mode=mode,
+            calib=calib,
+            fps=fps,
+            mask=mask,
+            live_queue=live_queue,
         )
         cfg = Config.load(config, mode or src.mode)
         if cfg.run.mode == "mono":

@@ -110,7 +110,11 @@ def is_live(source: str) -> bool:
 
 
 def _build(
-    source: str | None, right: str | None, layout: str | None, fps: float | None
+    source: str | None,
+    right: str | None,
+    layout: str | None,
+    fps: float | None,
+    live_queue: int = 4,
 ) -> tuple[Any, str]:
     """Construct the reader for a source; returns (source object, reader name)."""
     if source is None:
@@ -120,7 +124,7 @@ def _build(
     if is_live(str(source)):
         if right is not None:
             raise InputError("a live source takes layout=, not right=", path=source)
-        return reader("live")(source, layout=layout), "live"
+        return reader("live")(source, layout=layout, queue_size=live_queue), "live"
     path = Path(source)
     if not path.exists():
         raise InputError("source not found (expected a folder, a video file or a URL)", path=path)
@@ -186,6 +190,7 @@ def open_source(
     calib: str | Path | StereoRig | CameraModel | None = None,
     fps: float | None = None,
     mask: str | Path | None = None,
+    live_queue: int = 4,
 ) -> Any:
     """Open a FrameSource from what the user named.
 
@@ -198,6 +203,7 @@ def open_source(
         calib: a calibration file (or loaded model) overriding the source's own.
         fps: frame rate for timestamps of videos and image folders (overrides their clocks).
         mask: a valid-region mask image (nonzero = valid), attached as `source.mask`.
+        live_queue: frames a live source buffers before it drops the oldest.
 
     Returns:
         The source (FrameSource protocol), with `calibration` checked against the frame size.
@@ -214,6 +220,7 @@ def open_source(
         None if right is None else str(right),
         layout,
         fps,
+        live_queue,
     )
     # Mode: the source's own, or a left-only view of it; anything else is a mismatch.
     if mode is not None and mode != src.mode:

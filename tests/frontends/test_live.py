@@ -232,21 +232,23 @@ def test_endofuse_run_ingests_a_live_stereo_stream(serve, tmp_path: Path) -> Non
     n = 60
     packed = tmp_path / "sbs.avi"
     cmd = [
-        FFMPEG, "-y", "-loglevel", "error", "-i", str(rec / "left.mp4"), "-i", str(rec / "right.mp4"),
-        "-filter_complex", "hstack", "-frames:v", str(n), "-c:v", "mjpeg", "-q:v", "2", str(packed),
+        FFMPEG, "-y", "-loglevel", "error",
+        "-i", str(rec / "left.mp4"), "-i", str(rec / "right.mp4"), "-filter_complex", "hstack",
+        "-frames:v", str(n), "-c:v", "mjpeg", "-q:v", "2", str(packed),
     ]  # fmt: skip
     subprocess.run(cmd, check=True, timeout=60)
     url, _ = serve(packed, loop=False)
     out = tmp_path / "live_run"
     p = subprocess.run(
         [sys.executable, "-m", "frontends.cli", "run", url, "--layout", "side-by-side", "--calib",
-         str(rec / "calib.yaml"), "--out", str(out), "--no-progress"],
+         str(rec / "calib.yaml"), "--out", str(out), "--no-progress", "--live-queue", str(2 * n)],
         cwd=root, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert p.returncode == 0, p.stderr
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "complete" and run["tracking_losses"] == 0
-    # Every frame the server sent was either processed or counted as dropped.
-    assert n - 3 <= run["frames"] + run["dropped_frames"] <= n
-    assert run["frames"] >= n // 2 and run["keyframes"] >= 2
+    # The queue holds the whole clip, so however slow the machine nothing is dropped: every frame
+    # the server sent is processed.
+    assert run["dropped_frames"] == 0 and run["frames"] == n
+    assert run["keyframes"] >= 2
     assert (out / "mesh.ply").is_file() and (out / "trajectory.tum").is_file()
