@@ -214,11 +214,10 @@ def test_ctrl_c_keeps_the_outputs_so_far(tmp_path: Path):
         stderr=subprocess.PIPE,
         text=True,
     )
-    # Wait until the run has written its first checkpoint-independent files, then press Ctrl-C.
-    deadline = time.monotonic() + 120
-    while not (out / "config.toml").exists() and time.monotonic() < deadline:
-        time.sleep(0.2)
-    time.sleep(4.0)
+    # Wait until the run has made its second keyframe (frames were processed), then press Ctrl-C.
+    deadline = time.monotonic() + 300
+    while not (out / "keyframes" / "kf_000001.png").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130, err
