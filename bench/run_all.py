@@ -15,6 +15,7 @@ BENCHES = [
     "bench_memory",
     "bench_calibration",
     "bench_texture",
+    "bench_texture_speed",
     "bench_dots",
 ]
 

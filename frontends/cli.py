@@ -85,6 +85,9 @@ def run(
         Path | None, typer.Option(help="TOML config (missing keys: defaults)")
     ] = None,
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+    texture: Annotated[
+        bool, typer.Option("--texture", help="texture the fused mesh at the end (RUN_DIR/textured)")
+    ] = False,
 ) -> None:
     """Track, build keyframes, compute dense depth and fuse a mesh; write the run directory."""
     from engine.config import Config
@@ -134,6 +137,13 @@ def run(
         f"{s.status}: {s.frames} frames, {s.keyframes} keyframes, {s.tracking_losses} "
         f"tracking losses, {s.dropped_frames} dropped, {fps_:.1f} fps -> {out}"
     )
+    if texture and s.status == "complete":
+        from texture.run import main as texture_main
+
+        try:
+            typer.echo(f"textured -> {texture_main(out)}")
+        except EndofuseError as e:
+            _fail(e)
     if serve and s.status == "complete":
         typer.echo(
             f"serving the Rerun web viewer at {getattr(sink, 'web_url', '?')}; Ctrl-C to stop"
