@@ -75,16 +75,22 @@ def fusion(d: dict) -> list[str]:
         "(mean / p95) |",
         "|---|---|---|---|",
     ]
-    names = {"ours": "ours (confidence-weighted, numba)", "o3d_vbg": "Open3D VoxelBlockGrid",
-             "o3d_legacy_uniform": "Open3D legacy UniformTSDFVolume",
-             "o3d_legacy_scalable": "Open3D legacy ScalableTSDFVolume"}
+    names = {
+        "ours": "ours (confidence-weighted, numba)",
+        "o3d_vbg": "Open3D VoxelBlockGrid",
+        "o3d_legacy_uniform": "Open3D legacy UniformTSDFVolume",
+        "o3d_legacy_scalable": "Open3D legacy ScalableTSDFVolume",
+    }
     for k, label in names.items():
         if k not in m:
             continue
         v = m[k]
         a = v.get("agreement_with_ours") or {}
-        dist = (f"{a['ours_to_peer_m']['mean'] * 1e3:.2f} / {a['ours_to_peer_m']['p95'] * 1e3:.2f} mm"
-                if a else ("integrated nothing" if v.get("integrated_nothing") else "-"))
+        dist = (
+            f"{a['ours_to_peer_m']['mean'] * 1e3:.2f} / {a['ours_to_peer_m']['p95'] * 1e3:.2f} mm"
+            if a
+            else ("integrated nothing" if v.get("integrated_nothing") else "-")
+        )
         out.append(f"| {label} | {v['ms_per_frame_mean']:.1f} | {v['n_vertices']} | {dist} |")
     e = d.get("endoscope", {}).get("methods", {})
     if e:
@@ -108,13 +114,104 @@ def memory(d: dict) -> list[str]:
     ]
 
 
+def calibration(d: dict) -> list[str]:
+    def err(entry: dict, key: str) -> str:
+        o, r = entry["ours"], entry["reference"]
+        return f"{100 * (o[key] - r[key]) / r[key]:+.2f} %"
+
+    cs = d["opencv_stereo"]
+    lap = d["laparoscope"]
+    ap = lap["authors_procedure_k1k2p1p2_fixed_intrinsics"]
+    c = d["corners"]["summary"]
+    return [
+        "| check | ours | reference / peer |",
+        "|---|---|---|",
+        f"| OpenCV stereo set, fx vs intrinsics.yml | left {err(cs['left']['default_model'], 'fx')},"
+        f" right {err(cs['right']['default_model'], 'fx')} | OpenCV sample procedure: left "
+        f"{err(cs['left']['peer_opencv_sample'], 'fx')}, right "
+        f"{err(cs['right']['peer_opencv_sample'], 'fx')} |",
+        f"| corners vs opencv-extra reference files (12 chessboards) | mean "
+        f"{c['chessboard/ours']['mean_px']:.3f} px, max {c['chessboard/ours']['max_px']:.2f} px | "
+        f"OpenCV sample window: mean {c['chessboard/peer']['mean_px']:.3f} px, max "
+        f"{c['chessboard/peer']['max_px']:.1f} px |",
+        f"| laparoscope 9 pairs (default: mono intrinsics, then R, T) | fx left "
+        f"{err(ap['left'], 'fx')}, right {err(ap['right'], 'fx')}; baseline "
+        f"{ap['baseline_mm']:.3f} mm ({ap['baseline_err_pct']:+.2f} %) | authors "
+        f"{lap['authors']['baseline_mm']} mm; targets 1 % / 2 % |",
+        f"| laparoscope, joint refinement (`--joint`) | baseline "
+        f"{lap['default_joint_5coef']['baseline_mm']:.3f} mm "
+        f"({lap['default_joint_5coef']['baseline_err_pct']:+.2f} %), RMS "
+        f"{lap['default_joint_5coef']['rms_px']:.3f} px | |",
+    ]
+
+
+def dots(d: dict) -> list[str]:
+    o, p = d["ours"], d["published"]
+    n = d["simulation"]["noise"]
+    sa, ss = o["step_angle_deg_range"], o["step_separation_mm_range"]
+    return [
+        "| figure | published | ours | goal |",
+        "|---|---|---|---|",
+        f"| plane 15-45 mm: distance error (worst) | < 2 % depth | "
+        f"{o['plane_distance_error_pct_max']:.3f} %, normal {o['plane_normal_error_deg_max']:.2f} deg"
+        " | < 1 %, < 0.5 deg |",
+        f"| step target: angles between planes | {p['step_angle_deg']} deg | "
+        f"{sa[0]:.2f}-{sa[1]:.2f} deg | 90 +- 0.5 deg |",
+        f"| step target: separation (9.2 mm) | {p['step_separation_mm']} mm | "
+        f"{ss[0]:.3f}-{ss[1]:.3f} mm | +- 0.1 mm |",
+        f"| cylinder 12.34 mm | {p['cylinder_small_mm']} | {o['cylinder_small_mm']:.3f} mm | +- 0.1 |",
+        f"| cylinder 28.77 mm | {p['cylinder_large_mm']} | {o['cylinder_large_mm']:.3f} mm | +- 0.1 |",
+        f"| cylinder point-to-surface | {p['cylinder_point_to_surface_pct']} % | "
+        f"{o['cylinder_point_to_surface_pct']:.3f} % | |",
+        f"| calibration 3-D error camera / projector | {p['calib_3d_error_camera_pct']} / "
+        f"{p['calib_3d_error_projector_pct']} % | {o['calib_3d_error_camera_pct']:.4f} / "
+        f"{o['calib_3d_error_projector_pct']:.4f} % | |",
+        f"| visible dots reconstructed (worst target) | | {o['reconstructed_visible_pct_min']:.1f} % "
+        "| >= 95 % |",
+        f"| largest off-surface error | | {o['max_off_surface_mm']:.3f} mm | <= 0.5 mm |",
+        f"\nRig calibrated from rendered images by `calibrate camera --stage-z` and `calibrate "
+        f"projector`. Simulation: dot spot sigma {n['spot_sigma_px']} px, blur {n['blur_px']} px, "
+        f"read noise {n['read_noise']} DN, shot noise {n['shot']} sqrt(signal), dark field "
+        f"{n['dark']} DN, {n['glints']} glints, {d['simulation']['dot_gain']} dot gain.",
+    ]
+
+
+def texture(d: dict) -> list[str]:
+    ph = d["photometric"]
+    sm = d["seams"]["rgb"]
+    return [
+        "| method (held-out frames vs the known albedo) | MAE (grey levels, best global gain) |",
+        "|---|---|",
+        f"| (a) vertex colours | {ph['a_vertex_colours']['mae_gain']:.2f} |",
+        f"| (b) best view, no correction | {ph['b_best_view']['mae_gain']:.2f} |",
+        f"| (c) full method | {ph['c_full']['mae_gain']:.2f} |",
+        f"| peer: Open3D colour-map optimisation | {ph['peer']['mae_gain']:.2f} |",
+        f"\n(c)/(a) = {d['photometric_ratio_c_to_a']:.3f} (target <= 0.5). Colour jump across "
+        f"region borders (c)/(b): {sm['blur0']['ratio_c_to_b']:.3f} on raw pixels, "
+        f"{sm['blur2px']['ratio_c_to_b']:.3f} after a 2 px blur (target <= 0.3).",
+    ]
+
+
+def texture_speed(d: dict) -> list[str]:
+    st = ", ".join(f"{k} {v:.1f} s" for k, v in d["stages_s"].items())
+    return [
+        f"Texturing {d['faces']} faces from {d['keyframes']} keyframes: {d['texture_wall_s']:.1f} s "
+        f"(target {d['target_s']:.0f} s): {st}."
+    ]
+
+
 def main() -> str:
     parts = []
-    for title, name, fn in (("Pipeline", "bench_pipeline", pipeline),
-                            ("Dense stereo (dense evaluation: holes count as errors)",
-                             "bench_stereo", stereo),
-                            ("TSDF fusion against Open3D's own pipelines", "bench_fusion", fusion),
-                            ("Memory", "bench_memory", memory)):
+    for title, name, fn in (
+        ("Pipeline", "bench_pipeline", pipeline),
+        ("Dense stereo (dense evaluation: holes count as errors)", "bench_stereo", stereo),
+        ("TSDF fusion against Open3D's own pipelines", "bench_fusion", fusion),
+        ("Memory", "bench_memory", memory),
+        ("Calibration", "bench_calibration", calibration),
+        ("Projected dot matrix (simulated rig)", "bench_dots", dots),
+        ("Texture", "bench_texture", texture),
+        ("Texture speed", "bench_texture_speed", texture_speed),
+    ):
         d = _load(name)
         if d is not None:
             parts.append(f"### {title}\n\n" + "\n".join(fn(d)))
