@@ -15,7 +15,7 @@ import numpy as np
 
 from engine.errors import FrameError, InputError
 from engine.types import CameraModel, Frame, StereoRig
-from frontends.sources.folder import list_images, natural_key, read_image
+from frontends.sources.folder import PairedImageSource, list_images, natural_key, read_image
 from frontends.trajectory_io import poses_from_tq, read_tum
 
 log = logging.getLogger(__name__)
@@ -237,7 +237,7 @@ class SevenScenesSource:
         return np.arange(len(poses)) / self.fps, np.stack(poses)
 
 
-class HamlynSource:
+class HamlynSource(PairedImageSource):
     """Hamlyn stereo endoscopy frames (mode "stereo"): *_L_*.png / *_R_*.png pairs.
 
     Calibration comes from the calib.*.txt / calib.l2r.4x4 files through calib_io.
@@ -270,6 +270,7 @@ class HamlynSource:
         self.left_files = [left[n] for n in numbers]
         self.right_files = [right[n] for n in numbers]
         self.fps = float(fps)
+        self.timestamps = np.arange(len(numbers)) / self.fps
         self.dropped = 0
         masks = sorted(self.folder.glob("*_mask_*.png"), key=lambda p: natural_key(p.name))
         self.mask = None
@@ -278,25 +279,6 @@ class HamlynSource:
 
             self.mask = cv2.imread(str(masks[0]), cv2.IMREAD_GRAYSCALE)
         self.calibration = calibration if calibration is not None else _load_calibration(folder)
-
-    def __len__(self) -> int:
-        return len(self.left_files)
-
-    def frame_size(self) -> tuple[int, int]:
-        """(width, height) of the first left image."""
-        image = read_image(self.left_files[0], 0, None)
-        return image.shape[1], image.shape[0]
-
-    def ground_truth(self) -> None:
-        return None
-
-    def __iter__(self) -> Iterator[Frame]:
-        size = None
-        for i, (lp, rp) in enumerate(zip(self.left_files, self.right_files, strict=True)):
-            left = read_image(lp, i, size)
-            size = (left.shape[1], left.shape[0])
-            right = read_image(rp, i, size)
-            yield Frame(index=i, timestamp=i / self.fps, image=left, right=right)
 
 
 def find_scared(folder: str | Path) -> Path | None:
@@ -308,7 +290,7 @@ def find_scared(folder: str | Path) -> Path | None:
     return None
 
 
-class ScaredSource:
+class ScaredSource(PairedImageSource):
     """SCARED rectified stereo pairs (mode "stereo") with ground-truth disparity.
 
     The sample ships no intrinsics or baseline: `calibration` is None and the pairs are taken
@@ -337,21 +319,11 @@ class ScaredSource:
         if [p.name for p in self.left_files] != [p.name for p in self.right_files]:
             raise InputError("left/ and right/ hold different file names", path=root)
         self.fps = float(fps)
+        self.timestamps = np.arange(len(self.left_files)) / self.fps
         self.calibration = calibration
         self.dropped = 0
         if calibration is None:
             log.info("%s: %s", root, self.note)
-
-    def __len__(self) -> int:
-        return len(self.left_files)
-
-    def frame_size(self) -> tuple[int, int]:
-        """(width, height) of the first left image."""
-        image = read_image(self.left_files[0], 0, None)
-        return image.shape[1], image.shape[0]
-
-    def ground_truth(self) -> None:
-        return None
 
     def gt_disparity(self) -> dict[int, np.ndarray]:
         """Ground-truth disparity per frame index (float32 pixels, NaN where invalid).
@@ -373,11 +345,3 @@ class ScaredSource:
             d[~np.isfinite(d) | (d <= 0)] = np.nan
             out[i] = d
         return out
-
-    def __iter__(self) -> Iterator[Frame]:
-        size = None
-        for i, (lp, rp) in enumerate(zip(self.left_files, self.right_files, strict=True)):
-            left = read_image(lp, i, size)
-            size = (left.shape[1], left.shape[0])
-            right = read_image(rp, i, size)
-            yield Frame(index=i, timestamp=i / self.fps, image=left, right=right)

@@ -212,10 +212,39 @@ class ImageFolderSource:
             yield Frame(index=i, timestamp=float(t), image=image)
 
 
-class StereoFolderSource:
-    """Stereo frames from two image folders paired by natural name order (mode "stereo")."""
+class PairedImageSource:
+    """Stereo frames from two lists of image files (mode "stereo"); subclasses fill
+    `left_files`, `right_files`, `timestamps` (s), `calibration` and `dropped`."""
 
     mode = "stereo"
+    left_files: list[Path]
+    right_files: list[Path]
+    timestamps: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.left_files)
+
+    def frame_size(self) -> tuple[int, int]:
+        """(width, height) of the first left image."""
+        image = read_image(self.left_files[0], 0, None)
+        return image.shape[1], image.shape[0]
+
+    def ground_truth(self) -> None:
+        return None
+
+    def __iter__(self) -> Iterator[Frame]:
+        size = None
+        pairs = zip(self.left_files, self.right_files, self.timestamps, strict=True)
+        for i, (lp, rp, t) in enumerate(pairs):
+            # Decode both views; both must keep the first left image's size.
+            left = read_image(lp, i, size)
+            size = (left.shape[1], left.shape[0])
+            right = read_image(rp, i, size)
+            yield Frame(index=i, timestamp=float(t), image=left, right=right)
+
+
+class StereoFolderSource(PairedImageSource):
+    """Stereo frames from two image folders paired by natural name order (mode "stereo")."""
 
     def __init__(
         self,
@@ -251,24 +280,3 @@ class StereoFolderSource:
         self.timestamps = _times(self.left_folder, self.left_files, fps, timestamps)
         self.calibration = calibration
         self.dropped = 0
-
-    def __len__(self) -> int:
-        return len(self.left_files)
-
-    def frame_size(self) -> tuple[int, int]:
-        """(width, height) of the first left image."""
-        image = read_image(self.left_files[0], 0, None)
-        return image.shape[1], image.shape[0]
-
-    def ground_truth(self) -> None:
-        return None
-
-    def __iter__(self) -> Iterator[Frame]:
-        size = None
-        pairs = zip(self.left_files, self.right_files, self.timestamps, strict=True)
-        for i, (lp, rp, t) in enumerate(pairs):
-            # Decode both views; both must keep the first left image's size.
-            left = read_image(lp, i, size)
-            size = (left.shape[1], left.shape[0])
-            right = read_image(rp, i, size)
-            yield Frame(index=i, timestamp=float(t), image=left, right=right)
