@@ -1,0 +1,380 @@
+"""Monocular benchmark: our MonoEngine against pycolmap's incremental mapping on the same frames
+(sinus-35 and KITTI 07 first 160 frames: time, Sim(3)-aligned ATE against the reference and
+against each other) and monocular dense depth on synthetic keyframes with GT poses (MAE after
+scale alignment, density). Writes bench/results/bench_mono.json.
+
+pycolmap: SIFT (CPU) on the images scaled to a longest side of COLMAP_MAX_SIZE[set] px,
+sequential matching (10 following images, quadratic overlap), incremental mapping with one shared
+PINHOLE camera of the known intrinsics kept fixed. Our engine works on its own working image
+(MonoConfig.max_width). Both are timed wall-clock in the same run on this machine.
+
+Run alone: python -m bench.bench_mono [--skip-colmap] [--skip-ours]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from engine.config import Config, MonoDepthConfig
+from engine.depth.mono import Undistorter, depth_from_views
+from engine.eval.trajectory import evaluate
+
+log = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+SETS = {
+    "sinus-35": SHARED / "mono-endo" / "sinus-35",
+    "kitti07-mono-160": SHARED / "trajectories" / "kitti07-mono-160",
+}
+# Longest image side SIFT works at: the 1920x1080 sinus frames at half size, KITTI at full size.
+COLMAP_MAX_SIZE = {"sinus-35": 960, "kitti07-mono-160": -1}
+
+
+# ----------------------------------------------------------------------------------------------
+# pycolmap, headless
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ColmapResult:
+    """What one pycolmap run produced.
+
+    poses: image name -> T_world_cam of the largest model. seconds: stage -> wall time.
+    n_models: models COLMAP made. n_points: 3-D points of the largest model.
+    """
+
+    poses: dict[str, np.ndarray] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)
+    n_models: int = 0
+    n_points: int = 0
+    version: str = ""
+
+
+def run_colmap(
+    image_dir: Path,
+    names: list[str],
+    K: np.ndarray,
+    work_dir: Path,
+    max_image_size: int = -1,
+    mask_path: Path | None = None,
+    overlap: int = 10,
+    max_features: int = 4096,
+) -> ColmapResult:
+    """SIFT extraction, sequential matching and incremental mapping with one fixed PINHOLE camera.
+
+    Args:
+        image_dir: folder holding the images. names: their file names in time order.
+        K: 3x3 intrinsics of the full-size images (kept fixed in the bundle adjustment).
+        work_dir: scratch folder (database, models); emptied first.
+        max_image_size: SIFT works on images scaled to this longest side (-1: full size);
+            COLMAP reports keypoints in full-size pixels.
+        mask_path: optional single image-size mask (0 = no features) for every image.
+        overlap: sequential matching with this many following images (quadratic overlap).
+        max_features: SIFT features per image.
+
+    Returns:
+        ColmapResult.
+    """
+    import pycolmap
+
+    if work_dir.exists():
+        shutil.rmtree(work_dir)
+    work_dir.mkdir(parents=True)
+    db = work_dir / "database.db"
+    res = ColmapResult(version=pycolmap.__version__)
+    # 1. SIFT features with a single shared PINHOLE camera of the known intrinsics.
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = ",".join(f"{x:.6f}" for x in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    if mask_path is not None:
+        reader.camera_mask_path = str(mask_path)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = max_image_size
+    extraction.sift.max_num_features = max_features
+    t0 = time.perf_counter()
+    pycolmap.extract_features(
+        db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu,
+    )  # fmt: skip
+    res.seconds["extract"] = time.perf_counter() - t0
+    # 2. Sequential matching with geometric verification.
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = overlap
+    t0 = time.perf_counter()
+    pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.cpu)
+    res.seconds["match"] = time.perf_counter() - t0
+    # 3. Incremental mapping; the intrinsics stay fixed.
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = False
+    opts.mapper.abs_pose_refine_focal_length = False
+    opts.mapper.abs_pose_refine_extra_params = False
+    t0 = time.perf_counter()
+    models = pycolmap.incremental_mapping(db, image_dir, work_dir / "sparse", opts)
+    res.seconds["map"] = time.perf_counter() - t0
+    res.seconds["total"] = sum(res.seconds.values())
+    res.n_models = len(models)
+    if not models:
+        return res
+    rec = max(models.values(), key=lambda r: r.num_reg_images())
+    for img in rec.images.values():
+        if img.has_pose:
+            # COLMAP stores cam_from_world; the engine's convention is world-from-camera.
+            T_cam_world = np.eye(4)
+            T_cam_world[:3, :] = img.cam_from_world().matrix()
+            res.poses[img.name] = np.linalg.inv(T_cam_world)
+    res.n_points = rec.num_points3D()
+    return res
+
+
+# ----------------------------------------------------------------------------------------------
+# The two real sequences
+# ----------------------------------------------------------------------------------------------
+
+
+def open_mono_set(name: str):
+    """(source, image folder, image names in frame order, mask file or None) of a real set."""
+    from frontends.sources.datasets_mono import KittiMonoSource, SinusSource
+
+    folder = SETS[name]
+    if name == "sinus-35":
+        names = sorted(p.name for p in folder.glob("*.jpg"))
+        return SinusSource(folder), folder, names, folder / "undistorted_mask.bmp"
+    image_dir = folder / "image_0"
+    names = sorted(p.name for p in image_dir.glob("*.png"))
+    return KittiMonoSource(folder), image_dir, names, None
+
+
+def _ate(t_est, P_est, t_ref, P_ref) -> dict:
+    """Sim(3)-aligned ATE summary of an estimate against a reference (same time base)."""
+    ev = evaluate(t_est, P_est, t_ref, P_ref, align="sim3", max_diff=1e-3)
+    return {
+        "ate_rmse_m": ev["ate"]["rmse"],
+        "ate_percent_of_path": ev["ate_percent"],
+        "path_length_ref_m": ev["path_length_ref_m"],
+        "matched": ev["n_matched"],
+        "scale": ev["ate"]["scale"],
+    }
+
+
+def colmap_side(name: str, work: Path) -> tuple[dict, tuple[np.ndarray, np.ndarray] | None]:
+    """pycolmap on one set: figures, and its (timestamps, poses) on the source's time base."""
+    src, image_dir, names, mask = open_mono_set(name)
+    t_ref, P_ref = src.ground_truth()
+    K = np.asarray(src.calibration.K, dtype=np.float64)
+    res = run_colmap(image_dir, names, K, work / f"colmap-{name}", COLMAP_MAX_SIZE[name], mask)
+    out = {
+        "pycolmap_version": res.version,
+        "seconds": {k: round(v, 2) for k, v in res.seconds.items()},
+        "frames": len(names),
+        "registered": len(res.poses),
+        "models": res.n_models,
+        "points": res.n_points,
+        "sift_max_image_size": COLMAP_MAX_SIZE[name],
+    }
+    if len(res.poses) < 3:
+        return out, None
+    # Image names map to frame indices, hence to the reference timestamps.
+    idx = np.array(sorted(names.index(n) for n in res.poses))
+    P = np.array([res.poses[names[i]] for i in idx])
+    traj = (np.asarray(t_ref)[idx], P)
+    out["vs_reference"] = _ate(*traj, t_ref, P_ref)
+    return out, traj
+
+
+def ours_side(name: str, work: Path) -> tuple[dict, tuple[np.ndarray, np.ndarray] | None]:
+    """Our MonoEngine through the Runner on one set: figures and its trajectory."""
+    from engine.mono.engine import MonoEngine
+    from frontends.runner import Runner
+
+    src, _, _, _ = open_mono_set(name)
+    t_ref, P_ref = src.ground_truth()
+    cfg = Config.load(None, "mono")
+    engine = MonoEngine(cfg, src.calibration, mask=getattr(src, "mask", None))
+    out_dir = work / f"ours-{name}"
+    t0 = time.perf_counter()
+    Runner(engine, src, out_dir, cfg, progress=False, source_name=name).run()
+    wall = time.perf_counter() - t0
+    run = json.loads((out_dir / "run.json").read_text())
+    t, P = engine.trajectory()
+    out = {
+        "seconds": {"total": round(wall, 2)},
+        "frames": run["frames"],
+        "keyframes": run["keyframes"],
+        "tracking_losses": run["tracking_losses"],
+        "fps": run["fps"],
+        "working_size": list(engine.size),
+        "loops": len(engine.loops),
+        "relocalisations": engine.relocalisations,
+        "stages": run["stages"],
+    }
+    if len(P) < 3:
+        return out, None
+    out["vs_reference"] = _ate(t, P, t_ref, P_ref)
+    return out, (t, P)
+
+
+def bench_real(name: str, work: Path, colmap: bool = True, ours: bool = True) -> dict:
+    """Both systems on one real set, and each one's ATE against the other."""
+    if not SETS[name].is_dir():
+        return {"skipped": f"{SETS[name]} not found"}
+    res: dict = {"data": str(SETS[name])}
+    trajs = {}
+    for side, run, enabled in (("pycolmap", colmap_side, colmap), ("ours", ours_side, ours)):
+        if not enabled:
+            continue
+        try:
+            res[side], trajs[side] = run(name, work)
+        except Exception as e:  # keep the other side's figures
+            log.exception("%s on %s failed", side, name)
+            res[side] = {"failed": f"{type(e).__name__}: {e}"}
+    if trajs.get("pycolmap") is not None and trajs.get("ours") is not None:
+        res["ours_vs_pycolmap"] = _ate(*trajs["ours"], *trajs["pycolmap"])
+        res["pycolmap_vs_ours"] = _ate(*trajs["pycolmap"], *trajs["ours"])
+        res["time_ratio_ours_over_pycolmap"] = round(
+            res["ours"]["seconds"]["total"] / res["pycolmap"]["seconds"]["total"], 3
+        )
+    return res
+
+
+# ----------------------------------------------------------------------------------------------
+# Monocular dense depth on synthetic keyframes with GT poses
+# ----------------------------------------------------------------------------------------------
+
+DEPTH_KEYFRAMES = (60, 120, 180)
+DEPTH_OFFSETS = (-60, -40, -20, 20, 40, 60)  # neighbour frames (about 2-6 mm baselines)
+
+
+def depth_errors(depth: np.ndarray, gt: np.ndarray) -> dict:
+    """Density, unaligned and median-scale-aligned relative errors of one depth map."""
+    ok = np.isfinite(depth) & np.isfinite(gt)
+    e, g = depth[ok].astype(np.float64), gt[ok].astype(np.float64)
+    s = float(np.median(g / e))
+    rel = np.abs(s * e - g) / g
+    return {
+        "density_percent": 100.0 * float(ok.sum()) / float(np.isfinite(gt).sum()),
+        "mae_aligned_percent_of_depth": 100.0 * float(np.mean(np.abs(s * e - g)) / g.mean()),
+        "absrel_aligned_percent": 100.0 * float(rel.mean()),
+        "absrel_unaligned_percent": 100.0 * float(np.mean(np.abs(e - g) / g)),
+        "p95_rel_aligned_percent": 100.0 * float(np.percentile(rel, 95)),
+        "scale": s,
+    }
+
+
+def bench_depth(width: int = 640) -> dict:
+    """Mono dense depth of synthetic keyframes from GT-posed neighbours, per flow setting."""
+    from frontends.sources.synthetic import SyntheticStereoSource
+
+    src = SyntheticStereoSource(seed=0, n_frames=250, mono=True, width=width, height=width * 3 // 4)
+    und = Undistorter(src.calibration)
+    _, poses = src.ground_truth()
+    frames = sorted({k + o for k in DEPTH_KEYFRAMES for o in (0, *DEPTH_OFFSETS)})
+    images = {i: und(src.render(i)[0]) for i in frames}
+    gts = {k: und(src.depth(k), nearest=True) for k in DEPTH_KEYFRAMES}
+    variants = {
+        "dis_medium": MonoDepthConfig(),
+        "dis_fast": MonoDepthConfig(flow="dis_fast"),
+        "dis_medium_half_res_flow": MonoDepthConfig(flow_scale=0.5),
+        "dis_medium_3_views": MonoDepthConfig(max_neighbours=3),
+    }
+    out: dict = {"size": [width, width * 3 // 4], "keyframes": list(DEPTH_KEYFRAMES),
+                 "neighbour_offsets": list(DEPTH_OFFSETS), "poses": "ground truth"}  # fmt: skip
+    for vname, cfg in variants.items():
+        per, secs = [], []
+        for k in DEPTH_KEYFRAMES:
+            # Nearest views first, alternating sides, so max_neighbours keeps the closest ones.
+            order = sorted(DEPTH_OFFSETS, key=lambda o: (abs(o), o))
+            views = [(images[k + o], poses[k + o]) for o in order]
+            t0 = time.perf_counter()
+            dm = depth_from_views(images[k], poses[k], views, und.K, cfg)
+            secs.append(time.perf_counter() - t0)
+            per.append(depth_errors(dm.depth, gts[k]))
+        out[vname] = {key: float(np.mean([p[key] for p in per])) for key in per[0]}
+        out[vname]["seconds_per_keyframe"] = float(np.mean(secs))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Driver
+# ----------------------------------------------------------------------------------------------
+
+
+def _fmt(d: dict, *keys: str, scale: float = 1.0, spec: str = ".3f") -> str:
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return "-"
+        d = d[k]
+    return format(d * scale, spec) if isinstance(d, int | float) else str(d)
+
+
+def print_table(res: dict) -> None:
+    """The figures as a plain-text table."""
+    print(f"{'set':18} {'system':9} {'reg/frames':>10} {'time s':>8} {'ATE m':>9} {'ATE %':>7}")
+    for name in SETS:
+        r = res.get(name, {})
+        for side in ("pycolmap", "ours"):
+            s = r.get(side)
+            if not s:
+                continue
+            reg = f"{s.get('registered', s.get('frames', '-'))}/{s.get('frames', '-')}"
+            print(
+                f"{name:18} {side:9} {reg:>10} {_fmt(s, 'seconds', 'total', spec='.1f'):>8} "
+                f"{_fmt(s, 'vs_reference', 'ate_rmse_m', spec='.4f'):>9} "
+                f"{_fmt(s, 'vs_reference', 'ate_percent_of_path', spec='.2f'):>7}"
+            )
+        if "ours_vs_pycolmap" in r:
+            cross = r["ours_vs_pycolmap"]["ate_percent_of_path"]
+            print(
+                f"{name:18} ours vs pycolmap ATE {cross:.2f} %"
+                f"; time ratio ours/pycolmap {r['time_ratio_ours_over_pycolmap']:.3f}"
+            )
+    d = res.get("mono_depth_synthetic", {})
+    for v, f in d.items():
+        if isinstance(f, dict) and "density_percent" in f:
+            print(
+                f"mono depth {v:26} MAE(aligned) {f['mae_aligned_percent_of_depth']:.2f} % "
+                f"AbsRel(unaligned) {f['absrel_unaligned_percent']:.2f} % density "
+                f"{f['density_percent']:.1f} % {f['seconds_per_keyframe']:.2f} s/kf"
+            )
+
+
+def main(out_dir: Path | None = None, colmap: bool = True, ours: bool = True) -> dict:
+    """Run the monocular benchmark; write bench_mono.json into out_dir."""
+    out_dir = Path(out_dir or ROOT / "bench" / "results")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    res: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in SETS:
+            res[name] = bench_real(name, Path(tmp), colmap=colmap, ours=ours)
+    res["mono_depth_synthetic"] = bench_depth()
+    res["targets"] = {
+        "sinus_ate_percent_max": 2.0,
+        "kitti_ate_at_most_pycolmap": True,
+        "mono_depth_mae_percent_max": 3.0,
+    }
+    res["seconds"] = round(time.perf_counter() - t0, 1)
+    (out_dir / "bench_mono.json").write_text(json.dumps(res, indent=2))
+    print_table(res)
+    return res
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--skip-colmap", action="store_true")
+    ap.add_argument("--skip-ours", action="store_true")
+    a = ap.parse_args(sys.argv[1:])
+    logging.basicConfig(level=logging.WARNING)
+    main(colmap=not a.skip_colmap, ours=not a.skip_ours)
