@@ -132,7 +132,12 @@ def step_case(rig_true, rig, rot, noise, seed) -> dict:
     _, m, irr = scan(shot.image, rig)
     P = m.points[m.matched]
     fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15)
-    out = {"rotation_deg": rot, "planes_found": len(fits)}
+    vis = shot.dot_visible
+    out = {
+        "rotation_deg": rot,
+        "planes_found": len(fits),
+        "visible_dots_per_plane_ABC": [int((vis & (shot.dot_prim == k)).sum()) for k in range(3)],
+    }
     # Identify the two parallel planes and the riser among the fits.
     best = None
     for i in range(len(fits)):

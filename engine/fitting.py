@@ -14,6 +14,8 @@ from scipy.optimize import least_squares
 from engine.errors import InputError
 from engine.types import F64
 
+_TOL = {"ftol": 1e-12, "xtol": 1e-12, "gtol": 1e-12}
+
 
 @dataclass(frozen=True)
 class PlaneFit:
@@ -83,14 +85,24 @@ def fit_plane(points: npt.ArrayLike) -> PlaneFit:
     )
 
 
+def _robust_sigma(r: F64) -> float:
+    """Robust standard deviation (scaled median absolute deviation) of residuals."""
+    return float(1.4826 * np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
+
+
 def ransac_plane(
-    points: npt.ArrayLike, threshold: float, iterations: int = 500, seed: int = 0
+    points: npt.ArrayLike,
+    threshold: float,
+    iterations: int = 500,
+    seed: int = 0,
+    robust_k: float = 3.0,
 ) -> PlaneFit:
     """RANSAC plane, refined by least squares on its inliers.
 
     Args:
         points: Nx3 points. threshold: inlier distance (metres). iterations: samples.
-        seed: random seed.
+        seed: random seed. robust_k: the refinement keeps points within robust_k robust sigmas
+            of its plane (and within threshold), so biased points at creases and edges drop out.
 
     Returns:
         The PlaneFit with its inlier mask over the finite input points.
@@ -109,9 +121,16 @@ def ransac_plane(
             best = inl
     if best is None or best.sum() < 3:
         raise InputError("no plane found (degenerate points)")
-    for _ in range(3):
+    # Refine: least squares on the inliers, the band narrowed to the inliers' own robust spread.
+    band = threshold
+    for _ in range(5):
         f = fit_plane(P[best])
-        best = np.abs(P @ f.normal - f.d) < threshold
+        r = np.abs(P @ f.normal - f.d)
+        band = min(threshold, max(robust_k * _robust_sigma(r[best]), 1e-9))
+        new = r < band
+        if new.sum() < 3 or np.array_equal(new, best):
+            break
+        best = new
     f = fit_plane(P[best])
     return PlaneFit(f.normal, f.d, f.rms, f.max_abs, best)
 
@@ -140,7 +159,7 @@ def fit_planes(
         mask = np.zeros(len(P), bool)
         mask[np.flatnonzero(left)[f.inliers]] = True
         out.append(PlaneFit(f.normal, f.d, f.rms, f.max_abs, mask))
-        left &= ~mask
+        left &= ~mask & (np.abs(f.distance(P)) >= threshold)  # its whole band, not only inliers
     return out
 
 
@@ -166,14 +185,18 @@ def plane_separation(a: PlaneFit, b: PlaneFit, points_b: npt.ArrayLike | None = 
 
 
 def fit_cylinder(
-    points: npt.ArrayLike, axis_guess: npt.ArrayLike | None = None, threshold: float | None = None
+    points: npt.ArrayLike,
+    axis_guess: npt.ArrayLike | None = None,
+    threshold: float | None = None,
+    robust_k: float = 5.0,
 ) -> CylinderFit:
     """Least-squares cylinder (axis and radius), optionally with outlier trimming.
 
     Args:
         points: Nx3 points of one cylinder patch. axis_guess: an approximate axis direction
             (default: the patch's direction of least curvature from its principal axes).
-        threshold: if given, refit on points within this distance (metres) of the first fit.
+        threshold: if given, refit robustly on points within this distance (metres) of the
+            fit and within robust_k robust sigmas of it.
 
     Returns:
         The CylinderFit.
@@ -204,10 +227,18 @@ def fit_cylinder(
 
     keep = np.ones(len(P), bool)
     x = np.array([0, 0, 0, 0, 0, r0])
-    for _ in range(2 if threshold is not None else 1):
-        x = least_squares(resid, x, args=(P[keep],), method="lm").x
-        if threshold is not None:
-            keep = np.abs(resid(x, P)) < threshold
+    # Geometric (radial) distances, axis and radius free; then a robust (soft L1) refit scaled to
+    # the residuals' robust spread, keeping points within robust_k sigmas (and threshold).
+    x = least_squares(resid, x, args=(P,), method="lm", **_TOL).x
+    for _ in range(3 if threshold is not None else 0):
+        r = np.abs(resid(x, P))
+        scale = max(_robust_sigma(r[keep]), 1e-9)
+        keep = r < min(threshold, robust_k * scale)
+        if keep.sum() < 6:
+            raise InputError(f"a cylinder needs at least 6 inliers, got {keep.sum()}")
+        x = least_squares(
+            resid, x, args=(P[keep],), loss="soft_l1", f_scale=scale, x_scale="jac", **_TOL
+        ).x
     c, ax, r = unpack(x)
     res = resid(x, P[keep])
     return CylinderFit(

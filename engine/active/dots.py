@@ -49,13 +49,16 @@ class DotDetections:
     """Blobs found in a dot image.
 
     uv: Nx2 sub-pixel centres of gravity (pixels). area: N pixel counts. peak: N peak levels
-    above the background (DN). noise: the estimated background noise sigma (DN).
+    above the background (DN). noise: the estimated background noise sigma (DN). asymmetry: N
+    distances (px) between each blob's plain and windowed centres of gravity (large for a dot
+    cut by a crease or an edge, or merged with a glint's halo; zero without refinement).
     """
 
     uv: F64
     area: npt.NDArray[np.int64]
     peak: F64
     noise: float
+    asymmetry: F64 | None = None
 
 
 @dataclass(frozen=True)
@@ -63,14 +66,17 @@ class ExtractConfig:
     """Dot extraction parameters.
 
     rel_threshold: binarise at this fraction of the local peak above background. snr: and at
-    least this many noise sigmas. window: size (px) of the local-peak window (below the dot
-    spacing). min_area/max_area: accepted blob sizes (px); blobs touching the image border are
-    dropped. background_px: size of the grey opening that estimates the background (above
-    the dot size). window_sigma: Gaussian window (px) of the centre refinement (0: plain CoG).
+    least this many noise sigmas of the smoothed image. detect_sigma: Gaussian smoothing (px)
+    before binarisation (a light matched filter). window: size (px) of the local-peak window
+    (below the dot spacing). min_area/max_area: accepted blob sizes (px); blobs touching the
+    image border are dropped. background_px: size of the grey opening that estimates the
+    background (above the dot size). window_sigma: Gaussian window (px) of the centre
+    refinement (0: plain CoG).
     """
 
     rel_threshold: float = 0.3
-    snr: float = 6.0
+    snr: float = 4.5
+    detect_sigma: float = 1.0
     window: int = 9
     min_area: int = 3
     max_area: int = 400
@@ -115,31 +121,41 @@ def _windowed_centroid(
 
 
 def irregular_blobs(
-    det: DotDetections, ratio: float = 2.2, clearance_px: float = 12.0, k: int = 6
+    det: DotDetections,
+    ratio: float = 2.2,
+    clearance_px: float = 12.0,
+    k: int = 6,
+    max_asymmetry_px: float = 0.4,
 ) -> npt.NDArray[np.bool_]:
-    """Flag blobs unlike their neighbours (glints, merged dots) and the dots right beside them.
+    """Flag blobs unlike their neighbours (glints, merged dots) and the dots right beside them,
+    and lopsided blobs (a spot cut by a crease or an edge: its centre is not the dot's).
 
     Args:
         det: the detections. ratio: a blob whose area or peak exceeds this multiple of its k
-            nearest neighbours' median is irregular. clearance_px: blobs this close to an
+            nearest neighbours' median, or whose area is below that median over ratio**2
+            (a fragment), is irregular. clearance_px: blobs this close to an
             irregular one are flagged too (its halo biases their centres).
+        max_asymmetry_px: blobs whose plain and windowed centres differ by more are flagged.
 
     Returns:
         N mask of blobs to leave out of matching.
     """
     n = len(det.uv)
+    lopsided = np.zeros(n, bool) if det.asymmetry is None else det.asymmetry > max_asymmetry_px
     if n <= k:
-        return np.zeros(n, bool)
+        return lopsided
     tree = cKDTree(det.uv)
     _, nb = tree.query(det.uv, k=k + 1)
     nb = nb[:, 1:]
-    big = det.area > ratio * np.median(det.area[nb], axis=1)
+    med_area = np.median(det.area[nb], axis=1)
+    big = det.area > ratio * med_area
+    small = det.area * ratio**2 < med_area  # a fragment (a dot cut by a silhouette)
     bright = det.peak > ratio * np.median(det.peak[nb], axis=1)
     bad = big | bright
-    out = bad.copy()
+    out = bad | small
     for i in np.flatnonzero(bad):
         out[tree.query_ball_point(det.uv[i], clearance_px)] = True
-    return out
+    return out | lopsided
 
 
 def extract_dots(image: npt.ArrayLike, cfg: ExtractConfig | None = None) -> DotDetections:
@@ -165,10 +181,12 @@ def extract_dots(image: npt.ArrayLike, cfg: ExtractConfig | None = None) -> DotD
     res = grey - bg
     res -= np.median(res)  # the opening sits at the noise minima: re-centre on the dark field
     noise = float(_MAD_SCALE * np.median(np.abs(res - np.median(res)))) or 1.0
-    # Binarise against the local peak (weak far dots and saturated near ones alike).
-    smooth = cv2.GaussianBlur(res, (0, 0), 1.0)
+    # Binarise the dot-matched smoothed image against its own noise and the local peak (weak
+    # far or grazing dots and saturated near ones alike).
+    smooth = cv2.GaussianBlur(res, (0, 0), cfg.detect_sigma)
+    noise_s = float(_MAD_SCALE * np.median(np.abs(smooth - np.median(smooth)))) or noise
     peak = cv2.dilate(smooth, np.ones((cfg.window, cfg.window), np.uint8))
-    thr = np.maximum(cfg.snr * noise, cfg.rel_threshold * peak)
+    thr = np.maximum(cfg.snr * noise_s, cfg.rel_threshold * peak)
     binary = (smooth > thr).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
     # Intensity-weighted centre of gravity of each blob.
@@ -186,11 +204,18 @@ def extract_dots(image: npt.ArrayLike, cfg: ExtractConfig | None = None) -> DotD
     inside = (x0 > 0) & (y0 > 0) & (x1 < img.shape[1]) & (y1 < img.shape[0])
     keep = (np.arange(n) > 0) & (area >= cfg.min_area) & (area <= cfg.max_area) & (sw > 0)
     keep &= inside  # a blob cut by the image border has a biased centre
-    uv = np.column_stack([su[keep] / sw[keep], sv[keep] / sw[keep]])
+    cog = np.column_stack([su[keep] / sw[keep], sv[keep] / sw[keep]])
+    uv = cog
     if cfg.window_sigma > 0 and len(uv):
-        uv = _windowed_centroid(res, labels, np.flatnonzero(keep), uv, cfg.window_sigma)
+        uv = _windowed_centroid(res, labels, np.flatnonzero(keep), cog, cfg.window_sigma)
     log.debug("extract_dots: %d blobs, %d kept, noise %.2f DN", n - 1, keep.sum(), noise)
-    return DotDetections(uv=uv, area=area[keep].astype(np.int64), peak=pk[keep], noise=noise)
+    return DotDetections(
+        uv=uv,
+        area=area[keep].astype(np.int64),
+        peak=pk[keep],
+        noise=noise,
+        asymmetry=np.linalg.norm(uv - cog, axis=1),
+    )
 
 
 @dataclass(frozen=True)

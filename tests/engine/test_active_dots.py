@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from engine.active.dots import DUPLICATE, MATCHED, extract_dots, match_dots, scan
+from engine.active.dots import (
+    DUPLICATE,
+    MATCHED,
+    extract_dots,
+    irregular_blobs,
+    match_dots,
+    scan,
+)
 from engine.active.rays import ActiveRig, projector_rays, triangulate
 from engine.camera import project_distorted
 from engine.errors import CalibrationError, FrameError
@@ -33,6 +40,32 @@ def test_extraction_on_blurred_noisy_dots():
     assert len(det.uv) == 4
     d, _ = cKDTree(true).query(det.uv)
     np.testing.assert_allclose(d, 0, atol=0.15)  # sub-pixel centres of gravity
+
+
+def test_weak_dots_found():
+    rng = np.random.default_rng(1)
+    h, w = 120, 160
+    v, u = np.mgrid[0:h, 0:w]
+    img = np.full((h, w), 4.0)
+    weak = np.array([[30.4, 30.6], [60.2, 80.3], [100.7, 40.1], [130.2, 70.8]])
+    for x, y in weak:  # peak 9 DN over 2 DN read noise (a far or grazing dot)
+        img += 9.0 * np.exp(-((u - x) ** 2 + (v - y) ** 2) / (2 * 2.5**2))
+    img += rng.normal(0, 2.0, img.shape)
+    det = extract_dots(np.clip(np.rint(img), 0, 255).astype(np.uint8))
+    assert len(det.uv) == 4  # all four, and no noise blob
+    d, _ = cKDTree(weak).query(det.uv)
+    np.testing.assert_array_less(d, 0.5)
+
+
+def test_lopsided_dots_have_biased_centres(sim):
+    rig, _ = sim
+    shot = ds.render_dots(rig, ds.step_target(40.0), seed=5)
+    det = extract_dots(shot.image)
+    d, _ = cKDTree(shot.dot_uv[shot.dot_visible]).query(det.uv)
+    lop = irregular_blobs(det) & (det.asymmetry > 0.4)
+    assert lop.sum() >= 3
+    # Dots cut by the step's creases: their centres are off the true dot, so they are left out.
+    assert np.median(d[lop]) > 3 * np.median(d[~lop & (d < 3)])
 
 
 def test_triangulation_accuracy():
@@ -78,8 +111,8 @@ def test_correspondence_missing_and_spurious(sim):
 
 @pytest.mark.parametrize(
     "target",
-    [ds.plane_target(20 * MM), ds.step_target(20.0), ds.cylinders_target()],
-    ids=["plane", "step", "cylinders"],
+    [ds.plane_target(20 * MM), ds.step_target(20.0), ds.step_target(60.0), ds.cylinders_target()],
+    ids=["plane", "step", "step60", "cylinders"],
 )
 def test_targets_end_to_end(sim, target):
     rig, ar = sim
@@ -91,7 +124,8 @@ def test_targets_end_to_end(sim, target):
     rec = np.zeros(len(shot.dot_xyz), bool)
     rec[m.proj_index[ok]] = True
     bright = shot.dot_visible & (shot.dot_signal >= 15)
-    assert (rec & bright).sum() / bright.sum() > 0.93
+    assert (rec & bright).sum() / bright.sum() > 0.98
+    assert (rec & shot.dot_visible).sum() / shot.dot_visible.sum() > 0.95  # weak dots too
 
 
 def test_bad_input(sim):

@@ -45,6 +45,37 @@ def test_plane_and_pair():
     np.testing.assert_allclose(min(a, 180 - a), 90.0, atol=0.1)
 
 
+def test_refinement_drops_biased_edge_points_and_leaves_no_ghost_plane():
+    rng = np.random.default_rng(2)
+    n = np.array([0.0, 0.0, 1.0])
+    P = _plane_points(n, 0.03, rng, count=600, noise=1e-5)
+    # A strip of edge points pulled 0.2 mm off the plane (dots cut by a crease).
+    edge = P[:60].copy()
+    edge[:, 2] += 2e-4 * (edge[:, 0] > 0) - 2e-4 * (edge[:, 0] <= 0)
+    Q = _plane_points([1.0, 0.05, 0.0], 0.011, rng, count=300, noise=1e-5)
+    fits = fitting.fit_planes(np.vstack([P[60:], edge, Q]), 3, 3e-4, min_points=15)
+    f = fits[0]
+    np.testing.assert_allclose(abs(f.normal @ n), 1.0, atol=1e-6)
+    np.testing.assert_allclose(f.d, 0.03, atol=3e-6)
+    assert not f.inliers[540:600].any()  # the biased strip is not among the inliers
+    # The plane's whole band is used up: no parallel ghost of it comes back as a third plane.
+    for g in fits[1:]:
+        assert abs(g.normal @ n) < 0.5
+
+
+def test_cylinder_robust_to_outliers():
+    rng = np.random.default_rng(4)
+    r, c, axis = 0.014385, np.array([0.003, 0.0, 0.050]), np.array([0.0, 1.0, 0.0])
+    th = rng.uniform(-0.9, 0.5, 500) - np.pi / 2  # an 80 deg arc facing the viewer
+    h = rng.uniform(-0.01, 0.01, 500)
+    P = c + np.outer(h, axis) + r * np.column_stack([np.cos(th), np.zeros(500), np.sin(th)])
+    P += rng.normal(0, 1e-5, P.shape)
+    P[:15] += rng.uniform(1e-4, 2.5e-4, (15, 1)) * (P[:15] - c) / r  # outliers off the surface
+    f = fitting.fit_cylinder(P, threshold=3e-4)
+    np.testing.assert_allclose(f.diameter, 2 * r, atol=2e-5)
+    assert not f.inliers[:15].any()
+
+
 def test_cylinder():
     rng = np.random.default_rng(1)
     r, c, axis = 0.006170, np.array([-0.004, 0.001, 0.037]), np.array([0.05, 1.0, 0.02])
