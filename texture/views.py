@@ -198,6 +198,39 @@ def bilinear_sample(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return out.reshape(rows * cols, -1)[:n].astype(np.float32)
 
 
+@nb.njit(cache=True)
+def _project_cull(pts, nrm, R, t, K, border, margin, cos_min, depth_out):  # pragma: no cover
+    n = pts.shape[0]
+    h, w = border.shape
+    idx = np.empty(n, np.int64)
+    out = np.empty((n, 4), np.float64)  # x, y, dist, cos of the kept samples
+    k = 0
+    for j in range(n):
+        # Camera coordinates (R^T (p - t)), ray from the camera centre, incidence cosine.
+        r0, r1, r2 = pts[j, 0] - t[0], pts[j, 1] - t[1], pts[j, 2] - t[2]
+        cx = r0 * R[0, 0] + r1 * R[1, 0] + r2 * R[2, 0]
+        cy = r0 * R[0, 1] + r1 * R[1, 1] + r2 * R[2, 1]
+        z = r0 * R[0, 2] + r1 * R[1, 2] + r2 * R[2, 2]
+        depth_out[j] = z
+        if not z > 1e-9:
+            continue
+        dist = np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        cos = -(nrm[j, 0] * r0 + nrm[j, 1] * r1 + nrm[j, 2] * r2) / max(dist, 1e-30)
+        if not cos > cos_min:
+            continue
+        x = K[0, 0] * cx / z + K[0, 2]
+        y = K[1, 1] * cy / z + K[1, 2]
+        # Inside the image with a margin, and inside the lit region by that margin.
+        if not (x >= margin and y >= margin and x <= w - 1 - margin and y <= h - 1 - margin):
+            continue
+        if border[int(np.rint(y)), int(np.rint(x))] < margin:
+            continue
+        idx[k] = j
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = x, y, dist, cos
+        k += 1
+    return idx[:k], out[:k]
+
+
 def score_views(
     vertices: npt.ArrayLike,
     faces: npt.ArrayLike,
@@ -205,6 +238,9 @@ def score_views(
     params: ScoreParams | None = None,
 ) -> Samples:
     """Score every face centroid against every view.
+
+    Only the (view, sample) pairs that pass the cheap tests (in front, facing the camera, inside
+    the lit region) are ray cast and scored; the dense (V, N) arrays are filled at the end.
 
     Args:
         vertices: (M, 3) metres, world. faces: (F, 3), normals facing the cameras
@@ -218,94 +254,83 @@ def score_views(
     p = params or ScoreParams()
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    pts = v[f].mean(axis=1)
-    nrm = face_normals(v, f)
+    pts = np.ascontiguousarray(v[f].mean(axis=1))
+    nrm = np.ascontiguousarray(face_normals(v, f))
     n_views, n = len(views.images), len(pts)
-    K = views.K
+    K = np.ascontiguousarray(views.K, dtype=np.float64)
     # Distance to the edge of the lit region (or the image border), shared by all views.
     inside = np.pad(views.valid.astype(np.uint8), 1)
     border = cv2.distanceTransform(inside, cv2.DIST_L2, 3)[1:-1, 1:-1]
     # Ray-casting scene of the surface itself.
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(v.astype(np.float32), f.astype(np.uint32))
-    uv_all = np.full((n_views, n, 2), -1.0, np.float32)
     depth = np.zeros((n_views, n), np.float32)
-    seen = np.zeros((n_views, n), bool)
-    visible = np.zeros((n_views, n), bool)
-    score = np.zeros((n_views, n), np.float32)
-    ppm = np.zeros((n_views, n), np.float32)
+    z_row = np.empty(n, np.float64)
     per_view = []
-    cos_min = np.cos(np.deg2rad(p.max_angle_deg))
-    h, w = views.height, views.width
+    cos_min = float(np.cos(np.deg2rad(p.max_angle_deg)))
     for i, T in enumerate(views.T_world_image):
-        # Project the samples into view i.
-        R, t = T[:3, :3], T[:3, 3]
-        pc = (pts - t) @ R
-        z = pc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x = K[0, 0] * pc[:, 0] / z + K[0, 2]
-            y = K[1, 1] * pc[:, 1] / z + K[1, 2]
-        ray = pts - t
-        dist = np.linalg.norm(ray, axis=1)
-        cos = -np.einsum("ij,ij->i", nrm, ray) / np.maximum(dist, 1e-30)
-        m = p.margin_px
-        cand = (z > 1e-9) & (cos > cos_min) & (x >= m) & (y >= m) & (x <= w - 1 - m)
-        cand &= y <= h - 1 - m
-        idx = np.nonzero(cand)[0]
-        xi, yi = np.rint(x[idx]).astype(np.int64), np.rint(y[idx]).astype(np.int64)
-        keep = border[yi, xi] >= m
-        idx, xi, yi = idx[keep], xi[keep], yi[keep]
+        # Project the samples into view i; keep those in front, facing it, in the lit region.
+        R, t = np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3])
+        idx, g = _project_cull(pts, nrm, R, t, K, border, float(p.margin_px), cos_min, z_row)
+        depth[i] = z_row
+        x, y, dist, cos = g.T
         # Occlusion: the first hit along the camera ray must be the sample itself.
         if len(idx):
-            d = (ray[idx] / dist[idx, None]).astype(np.float32)
+            d = ((pts[idx] - t) / dist[:, None]).astype(np.float32)
             rays = np.concatenate([np.broadcast_to(t.astype(np.float32), d.shape), d], axis=1)
             t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-            ok = t_hit >= dist[idx] * (1.0 - p.occlusion_tol)
-            idx, xi, yi = idx[ok], xi[ok], yi[ok]
-        uv_all[i, :, 0], uv_all[i, :, 1] = x, y
-        depth[i] = z
-        seen[i, idx] = True
+            ok = t_hit >= dist * (1.0 - p.occlusion_tol)
+            idx, x, y, dist, cos = idx[ok], x[ok], y[ok], dist[ok], cos[ok]
+        xi, yi = np.rint(x).astype(np.int64), np.rint(y).astype(np.int64)
         spec = views.specular[i][yi, xi]
-        visible[i, idx] = ~spec
         # Geometric score: projected area (distance^-2 cos), extra obliqueness, border ramp.
-        geo = cos[idx] ** (1.0 + p.angle_power) / dist[idx] ** 2
+        geo = cos ** (1.0 + p.angle_power) / dist**2
         geo *= np.clip(border[yi, xi] / p.border_px, 0.0, 1.0)
         geo[spec] *= p.specular_penalty
-        score[i, idx] = geo
         # Resolution on the surface (pixels per metre) and the sharpness pyramid samples.
-        ppm[i, idx] = K[0, 0] * np.sqrt(cos[idx]) / dist[idx]
+        ppm = (K[0, 0] * np.sqrt(cos) / dist).astype(np.float32)
         pyr = _sharpness_pyramid(views.images[i], views.specular[i], p.sharpness_levels)
-        per_view.append(
-            (
-                idx,
-                np.stack(
-                    [
-                        bilinear_sample(
-                            e[..., None],
-                            np.stack([x[idx], y[idx]], 1) / 2**lv - (0.5 - 0.5 / 2**lv),
-                        )[:, 0]
-                        for lv, e in enumerate(pyr)
-                    ]
-                ),
-            )
+        xy = np.stack([x, y], 1)
+        e = np.stack(
+            [
+                bilinear_sample(e_lv[..., None], xy / 2**lv - (0.5 - 0.5 / 2**lv))[:, 0]
+                for lv, e_lv in enumerate(pyr)
+            ]
         )
+        per_view.append((idx, xy.astype(np.float32), spec, geo.astype(np.float32), ppm, e))
     # Sharpness at a common scale (the coarsest view of each sample), relative to the sharpest.
-    coarsest = np.where(seen, ppm, np.inf).min(axis=0)
-    sharp = np.zeros((n_views, n), np.float32)
-    for i, (idx, e) in enumerate(per_view):
-        lv = np.clip(np.log2(ppm[i, idx] / coarsest[idx]), 0, p.sharpness_levels - 1)
+    coarsest = np.full(n, np.inf, np.float32)
+    for idx, _, _, _, ppm, _ in per_view:
+        coarsest[idx] = np.minimum(coarsest[idx], ppm)
+    sharp_max = np.zeros(n, np.float32)
+    sharps = []
+    for idx, _, _, _, ppm, e in per_view:
+        lv = np.clip(np.log2(ppm / coarsest[idx]), 0, p.sharpness_levels - 1)
         lo = np.floor(lv).astype(np.int64)
         hi = np.minimum(lo + 1, p.sharpness_levels - 1)
         t = lv - lo
         cols = np.arange(len(idx))
-        sharp[i, idx] = (1 - t) * e[lo, cols] + t * e[hi, cols]
-    e0 = p.sharpness_floor * float(np.median(sharp[seen])) if seen.any() else 0.0
-    w_sharp = ((sharp + e0) / (sharp.max(axis=0, keepdims=True) + e0 + 1e-30)) ** p.sharpness_power
-    score *= np.where(seen, w_sharp, 0.0).astype(np.float32)
+        sharps.append((1 - t) * e[lo, cols] + t * e[hi, cols])
+        sharp_max[idx] = np.maximum(sharp_max[idx], sharps[-1])
+    all_sharp = np.concatenate(sharps) if sharps else np.zeros(0, np.float32)
+    e0 = p.sharpness_floor * float(np.median(all_sharp)) if len(all_sharp) else 0.0
+    scores = [
+        geo * ((sh + e0) / (sharp_max[idx] + e0 + 1e-30)) ** p.sharpness_power
+        for (idx, _, _, geo, _, _), sh in zip(per_view, sharps, strict=True)
+    ]
     # Normalise to a typical value of 1 (the ranking is unchanged).
-    if seen.any():
-        score /= max(float(np.median(score[visible | seen])), 1e-30)
-    uv_all[~seen] = -1.0
+    all_scores = np.concatenate(scores) if scores else np.zeros(0, np.float32)
+    norm = max(float(np.median(all_scores)), 1e-30) if len(all_scores) else 1.0
+    # The dense (V, N) arrays.
+    uv_all = np.full((n_views, n, 2), -1.0, np.float32)
+    seen = np.zeros((n_views, n), bool)
+    visible = np.zeros((n_views, n), bool)
+    score = np.zeros((n_views, n), np.float32)
+    for i, ((idx, xy, spec, _, _, _), sc) in enumerate(zip(per_view, scores, strict=True)):
+        uv_all[i, idx] = xy
+        seen[i, idx] = True
+        visible[i, idx] = ~spec
+        score[i, idx] = sc / norm
     return Samples(pts, nrm, np.arange(n, dtype=np.int64), uv_all, depth, seen, visible, score)
 
 
