@@ -150,11 +150,10 @@ def open_mono_set(name: str):
 
     folder = SETS[name]
     if name == "sinus-35":
-        names = sorted(p.name for p in folder.glob("*.jpg"))
-        return SinusSource(folder), folder, names, folder / "undistorted_mask.bmp"
-    image_dir = folder / "image_0"
-    names = sorted(p.name for p in image_dir.glob("*.png"))
-    return KittiMonoSource(folder), image_dir, names, None
+        src, mask = SinusSource(folder), folder / "undistorted_mask.bmp"
+    else:
+        src, mask = KittiMonoSource(folder), None
+    return src, src.files[0].parent, [p.name for p in src.files], mask
 
 
 def _ate(t_est, P_est, t_ref, P_ref) -> dict:
