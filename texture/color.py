@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import cv2
+import numba as nb
 import numpy as np
 import numpy.typing as npt
 import scipy.sparse as sp
@@ -186,16 +187,17 @@ def dense_field(
         - X * (Sy + Y * S0) - Y * (Sx + X * S0) - X * Y * S0
     )  # fmt: skip
     ridge = 0.05 * sig * sig * S0  # keeps the slope small where the samples are nearly collinear
-    M = np.stack(
-        [np.stack([S0, Sx, Sy], -1), np.stack([Sx, Sxx + ridge, Sxy], -1),
-         np.stack([Sy, Sxy, Syy + ridge], -1)], -2,
-    )  # fmt: skip
     known = S0 > min_weight * S0.max()
+    # The fit's value at the cell centre: the first row of the inverse of the symmetric 3x3
+    # moment matrix [[S0, Sx, Sy], [Sx, Sxx + ridge, Sxy], [Sy, Sxy, Syy + ridge]] (cofactors).
+    a, b, c = S0[known], Sx[known], Sy[known]
+    d, e, f = (Sxx + ridge)[known], Sxy[known], (Syy + ridge)[known]
+    row = np.stack([d * f - e * e, c * e - b * f, b * e - c * d], -1)
+    row /= (a * row[:, 0] + b * row[:, 1] + c * row[:, 2])[:, None]
     field = np.zeros((h, w, C), np.float32)
-    Mi = np.linalg.inv(M[known])
-    for c in range(C):
-        b = np.stack(central(*fv[c]), -1)[known]
-        field[known, c] = np.einsum("nj,nj->n", Mi[:, 0, :], b)
+    for ch in range(C):
+        rhs = np.stack(central(*fv[ch]), -1)[known]
+        field[known, ch] = np.einsum("nj,nj->n", row, rhs)
     # Cells far from every sample take the value of the nearest known cell.
     if not known.all():
         unknown = (~known).astype(np.uint8)
@@ -249,36 +251,43 @@ def _rho2(x: np.ndarray, y: np.ndarray, views: _Views) -> np.ndarray:
     return ((x - K[0, 2]) ** 2 + (y - K[1, 2]) ** 2) / (0.25 * (views.width**2 + views.height**2))
 
 
-def smooth_normals(points: np.ndarray, normals: np.ndarray, k: int = 24) -> F64:
+def _knn(points: np.ndarray, k: int) -> npt.NDArray[np.int64]:
+    """(N, k') indices of the k' = min(k, N) nearest points of every point (itself first)."""
+    P = np.asarray(points, np.float64)
+    k = int(min(max(k, 1), len(P)))
+    return cKDTree(P).query(P, k=k, workers=-1)[1].reshape(len(P), k)
+
+
+def smooth_normals(
+    points: np.ndarray, normals: np.ndarray, k: int = 24, nbr: np.ndarray | None = None
+) -> F64:
     """Normals averaged over the k nearest samples (the incidence angle of the light model must
     not follow the facets of a marching-cubes mesh).
 
     Args:
         points: (N, 3). normals: (N, 3) unit normals, consistently oriented. k: neighbours.
+        nbr: (N, >= k) nearest-neighbour indices sorted by distance, if already known.
 
     Returns:
         (N, 3) float64 unit normals.
     """
-    P = np.asarray(points, np.float64)
     n = np.asarray(normals, np.float64)
-    k = int(min(max(k, 1), len(P)))
-    _, nbr = cKDTree(P).query(P, k=k)
-    m = n[nbr.reshape(len(P), k)].sum(axis=1)
+    nbr = _knn(points, k) if nbr is None else nbr[:, : int(min(max(k, 1), len(n)))]
+    m = n[nbr].sum(axis=1)
     return m / np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12)
 
 
-def _sample_geometry(samples: _Samples, views: _Views, normals: np.ndarray) -> tuple[F64, F64, F64]:
-    """Incidence cosine, distance to the camera (m) and rho^2 of every sample in every view."""
-    P = np.asarray(samples.points, np.float64)
-    Nrm = normals
-    V = len(views.images)
-    cos, r = np.zeros((V, len(P))), np.ones((V, len(P)))
-    for v, T in enumerate(views.T_world_image):
-        d = np.asarray(T, np.float64)[:3, 3] - P
-        r[v] = np.linalg.norm(d, axis=1)
-        cos[v] = np.abs(np.einsum("nj,nj->n", Nrm, d)) / np.maximum(r[v], 1e-12)
-    uv = np.asarray(samples.uv, np.float64)
-    return cos, r, _rho2(uv[..., 0], uv[..., 1], views)
+def _obs_geometry(
+    samples: _Samples, views: _Views, normals: np.ndarray, view: np.ndarray, sample: np.ndarray
+) -> tuple[F64, F64, F64]:
+    """Incidence cosine, distance to the camera (m) and rho^2 of observations (view, sample)."""
+    P = np.asarray(samples.points, np.float64)[sample]
+    C = np.array([np.asarray(T, np.float64)[:3, 3] for T in views.T_world_image]).reshape(-1, 3)
+    d = C[view] - P
+    r = np.linalg.norm(d, axis=1)
+    cos = np.abs(np.einsum("nj,nj->n", normals[sample], d)) / np.maximum(r, 1e-12)
+    uv = np.asarray(samples.uv[view, sample], np.float64)
+    return cos, r, _rho2(uv[:, 0], uv[:, 1], views)
 
 
 def fit_light(
@@ -297,20 +306,39 @@ def fit_light(
     Returns:
         The LightModel (offset: median model shading over the weighted observations).
     """
+    w = np.asarray(w)
+    _, sample = np.nonzero(w > 0)
+    sel = w > 0
+    return _fit_light_obs(sample, log_grey[sel], cos[sel], r[sel], rho2[sel], w[sel], w.shape[1])
+
+
+def _fit_light_obs(
+    sample: np.ndarray,
+    log_grey: np.ndarray,
+    cos: np.ndarray,
+    r: np.ndarray,
+    rho2: np.ndarray,
+    w: np.ndarray,
+    n_samples: int,
+) -> LightModel:
+    """fit_light on a list of observations: (M,) sample index, log grey, geometry and weight."""
+    w = np.asarray(w, np.float64)
     geo = np.log(np.maximum(cos, _MIN_COS)) - 2.0 * np.log(np.maximum(r, 1e-9))
     X = np.stack([geo, rho2, rho2 * rho2], axis=-1)
-    y = np.where(w > 0, log_grey, 0.0)
-    ws = w.sum(axis=0)
-    multi = (w > 0).sum(axis=0) >= 2
-    ws = np.where(multi, ws, 0.0)
+    y = np.where(w > 0, log_grey, 0.0).astype(np.float64)
+    # Only samples with at least two weighted observations constrain the model.
+    multi = np.bincount(sample[w > 0], minlength=n_samples) >= 2
+    wm = w * multi[sample]
+    ws = np.bincount(sample, wm, minlength=n_samples)
     # Centre per sample (removes the unknown albedo), then solve the 3x3 normal equations.
-    wm = w * multi[None]
-    xm = np.einsum("vn,vnk->nk", wm, X) / np.maximum(ws, 1e-12)[:, None]
-    ym = (wm * y).sum(axis=0) / np.maximum(ws, 1e-12)
-    Xc = X - xm[None]
-    yc = y - ym[None]
-    A = np.einsum("vn,vnk,vnl->kl", wm, Xc, Xc)
-    b = np.einsum("vn,vnk,vn->k", wm, Xc, yc)
+    den = np.maximum(ws, 1e-12)
+    xm = np.stack([np.bincount(sample, wm * X[:, j], n_samples) for j in range(3)], 1)
+    xm /= den[:, None]
+    ym = np.bincount(sample, wm * y, n_samples) / den
+    Xc = X - xm[sample]
+    yc = y - ym[sample]
+    A = (wm[:, None] * Xc).T @ Xc
+    b = (wm[:, None] * Xc).T @ yc
     if not multi.any() or np.linalg.cond(A + 1e-12 * np.eye(3)) > 1e12:
         return LightModel()
     beta, a1, a2 = np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(3), b)
@@ -320,19 +348,57 @@ def fit_light(
     return dataclasses.replace(m, offset=off)
 
 
-def _pixel_shading(
+@nb.njit(cache=True)
+def _shading_kernel(
+    near, P, nrm, M, c, pp, q, coef, min_cos, field, n_lit, lim
+):  # pragma: no cover - numba
+    H, W = near.shape
+    beta, a1, a2, offset = coef[0], coef[1], coef[2], coef[3]
+    for yy in range(H):
+        for xx in range(W):
+            # The pixel's ray direction (world) and its nearest sample's tangent plane.
+            d0 = M[0, 0] * xx + M[0, 1] * yy + M[0, 2]
+            d1 = M[1, 0] * xx + M[1, 1] * yy + M[1, 2]
+            d2 = M[2, 0] * xx + M[2, 1] * yy + M[2, 2]
+            j = near[yy, xx]
+            n0, n1, n2 = nrm[j, 0], nrm[j, 1], nrm[j, 2]
+            p0, p1, p2 = P[j, 0] - c[0], P[j, 1] - c[1], P[j, 2] - c[2]
+            # Ray-plane intersection; fall back to the sample itself at grazing rays.
+            den = n0 * d0 + n1 * d1 + n2 * d2
+            t = (n0 * p0 + n1 * p1 + n2 * p2) / (den if abs(den) > 1e-9 else 1e-9)
+            r_s = np.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+            dn = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            r = abs(t) * dn
+            if not np.isfinite(r) or t <= 0 or r > 2.0 * r_s or r < 0.5 * r_s:
+                r = r_s
+            cos = abs(den) / dn
+            rho2 = ((xx - pp[0]) ** 2 + (yy - pp[1]) ** 2) / q
+            geo = np.log(max(cos, min_cos)) - 2.0 * np.log(max(r, 1e-9))
+            shade = beta * geo + a1 * rho2 + a2 * rho2 * rho2 - offset
+            # Gain = exp(clipped log gain); the light acts on the first n_lit channels.
+            for ch in range(field.shape[2]):
+                g = field[yy, xx, ch] - (shade if ch < n_lit else 0.0)
+                field[yy, xx, ch] = np.exp(min(max(g, -lim), lim))
+
+
+def _unlit_gain(
+    field: F32,
+    n_lit: int,
+    lim: float,
     samples: _Samples,
     views: _Views,
     v: int,
     light: LightModel,
-    ok: np.ndarray,
+    idx: np.ndarray,
     normals: np.ndarray,
 ) -> F32:
-    """Model log shading at every pixel of view v: each pixel's ray meets the tangent plane of
-    its nearest visible sample (cv2.distanceTransformWithLabels), which gives its distance and
+    """Gains exp(clip(field - shading)) of view v, in place on the (H, W, C) float32 log field;
+    the shading term only on the first n_lit channels.
+
+    Model log shading at every pixel of view v: each pixel's ray meets the tangent plane of its
+    nearest sample of `idx` (cv2.distanceTransformWithLabels), which gives its distance and
     incidence angle; the vignetting term uses the pixel's own radius."""
     H, W = views.height, views.width
-    idx = np.nonzero(ok)[0]
     x, y = samples.uv[v, idx, 0], samples.uv[v, idx, 1]
     xi = np.clip(np.round(x), 0, W - 1).astype(np.int64)
     yi = np.clip(np.round(y), 0, H - 1).astype(np.int64)
@@ -346,23 +412,28 @@ def _pixel_shading(
     lut = np.concatenate([[idx[0]], owner[zy, zx]])
     near = lut[lab]
     T = np.asarray(views.T_world_image[v], np.float64)
-    Kinv = np.linalg.inv(np.asarray(views.K, np.float64))
-    u, w = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    d = np.stack([u, w, np.ones_like(u)], -1) @ Kinv.T @ T[:3, :3].T
-    c = T[:3, 3]
-    P = np.asarray(samples.points, np.float64)[near]
-    n = normals[near]
-    # Ray-plane intersection; fall back to the sample itself at grazing rays.
-    den = np.einsum("hwk,hwk->hw", n, d)
-    t = np.einsum("hwk,hwk->hw", n, P - c) / np.where(np.abs(den) > 1e-9, den, 1e-9)
-    X = c + t[..., None] * d
-    r_s = np.linalg.norm(P - c, axis=-1)
-    r = np.linalg.norm(X - c, axis=-1)
-    bad = ~np.isfinite(r) | (t <= 0) | (r > 2.0 * r_s) | (r < 0.5 * r_s)
-    r = np.where(bad, r_s, r)
-    dirn = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    cos = np.abs(np.einsum("hwk,hwk->hw", n, dirn))
-    return light.log_shading(cos, r, _rho2(u, w, views)).astype(np.float32)
+    K = np.asarray(views.K, np.float64)
+    M = T[:3, :3] @ np.linalg.inv(K)
+    q = 0.25 * (views.width**2 + views.height**2)
+    coef = np.array([light.beta, light.a1, light.a2, light.offset])
+    P = np.ascontiguousarray(samples.points, np.float64)
+    _shading_kernel(
+        near, P, np.ascontiguousarray(normals, np.float64), M, np.ascontiguousarray(T[:3, 3]),
+        K[:2, 2].copy(), q, coef, _MIN_COS, field, n_lit, lim,
+    )  # fmt: skip
+    return field
+
+
+@dataclass(frozen=True)
+class _Obs:
+    """Observations (sample seen in a view with a colour), sorted by view."""
+
+    view: npt.NDArray[np.int64]  # (M,)
+    sample: npt.NDArray[np.int64]  # (M,)
+    log_gain: F32  # (M, C)
+    valid: npt.NDArray[np.bool_]  # (M,) enough views see the sample
+    model: F32  # (M,) the light model's part of the log gain
+    light: LightModel
 
 
 def sample_gains(
@@ -398,6 +469,34 @@ def sample_gains(
         (log_gain (V, N, C) float32, valid (V, N) bool, model (V, N) float32 the light model's
         part of the log gain (0 with light=None), the LightModel); C = 3 for rgb, 2 for hsv.
     """
+    obs = _obs_gains(
+        samples, views, mode, knn, blur_px, min_views, max_gain, border_frac, light, normals
+    )
+    V, N = len(views.images), len(samples.points)
+    log_gain = np.zeros((V, N, obs.log_gain.shape[1]), np.float32)
+    valid = np.zeros((V, N), bool)
+    model = np.zeros((V, N), np.float32)
+    log_gain[obs.view, obs.sample] = obs.log_gain
+    valid[obs.view, obs.sample] = obs.valid
+    model[obs.view, obs.sample] = obs.model
+    return log_gain, valid, model, obs.light
+
+
+def _obs_gains(
+    samples: _Samples,
+    views: _Views,
+    mode: str,
+    knn: int,
+    blur_px: float,
+    min_views: int,
+    max_gain: float,
+    border_frac: float,
+    light: str | None,
+    normals: np.ndarray | None,
+    nbr: np.ndarray | None = None,
+) -> _Obs:
+    """sample_gains on the observations only (the work is proportional to what the views see);
+    nbr: (N, >= knn) nearest-neighbour indices of the samples, if already known."""
     if mode not in MODES:
         raise InputError(f"unknown colour correction mode {mode!r}; expected one of {MODES}")
     if light not in LIGHTS:
@@ -412,51 +511,61 @@ def sample_gains(
         )
     C = 3 if mode == "rgb" else 2
     k = int(min(max(knn, 1), N))
-    _, nbr = cKDTree(P).query(P, k=k)
-    nbr = nbr.reshape(N, k)
-    logc = np.full((V, N, C), np.nan, np.float32)
+    nbr = _knn(P, k) if nbr is None else nbr[:, :k]
+    views_o, samples_o, logc_o = [], [], []
+    col = np.zeros((N, 3), np.float32)
     for v in range(V):
         vis = samples.visible[v]
-        if not vis.any():
+        idx = np.nonzero(vis)[0]
+        if len(idx) == 0:
             continue
         img = np.asarray(views.images[v], np.float32)
         if blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), blur_px)
-        col = np.zeros((N, 3), np.float32)
-        col[vis] = _bilinear(img, samples.uv[v, vis])
+        col[:] = 0.0
+        col[idx] = _bilinear(img, samples.uv[v, idx])
         # Mean colour over the visible nearest neighbours of each visible sample.
-        w = vis[nbr].astype(np.float32)
+        nb_ = nbr[idx]
+        w = vis[nb_].astype(np.float32)
         cnt = w.sum(axis=1)
-        mean = np.einsum("nk,nkc->nc", w, col[nbr]) / np.maximum(cnt, 1.0)[:, None]
-        ok = vis & (cnt >= 0.5 * k)
+        mean = np.einsum("nk,nkc->nc", w, col[nb_]) / np.maximum(cnt, 1.0)[:, None]
+        ok = cnt >= 0.5 * k
         val = mean[ok] if mode == "rgb" else _to_vs(mean[ok])
-        logc[v, ok] = np.log(np.maximum(val, 1e-2))
+        views_o.append(np.full(int(ok.sum()), v, np.int64))
+        samples_o.append(idx[ok])
+        logc_o.append(np.log(np.maximum(val, 1e-2)).astype(np.float32))
+    if not views_o:
+        e = np.zeros(0, np.int64)
+        z = np.zeros(0, np.float32)
+        return _Obs(e, e, np.zeros((0, C), np.float32), np.zeros(0, bool), z, LightModel())
+    ov, on, logc = np.concatenate(views_o), np.concatenate(samples_o), np.concatenate(logc_o)
+    n_seen = np.bincount(on, minlength=N)
     # Weights: distance to the image border (fading to 0 within `border_frac` of the image
     # size), so the reference does not jump where a view's footprint ends.
-    seen = np.isfinite(logc[..., 0])
-    n_seen = seen.sum(axis=0)
-    w = border_weight(samples.uv, views.width, views.height, border_frac) * seen
+    w = border_weight(samples.uv[ov, on], views.width, views.height, border_frac)
     # The light model's log shading of every observation (zero without a model).
-    model = np.zeros((V, N), np.float32)
+    model = np.zeros(len(ov), np.float32)
     lm = LightModel()
     if light == "tip":
         if normals is None:
             normals = smooth_normals(P, samples.normals)
-        cos, r, rho2 = _sample_geometry(samples, views, normals)
-        grey = logc.mean(axis=2) if mode == "rgb" else logc[..., 0]
-        lm = fit_light(np.where(seen, grey, 0.0), cos, r, rho2, w)
-        model = np.where(seen, lm.log_shading(cos, r, rho2), 0.0).astype(np.float32)
+        cos, r, rho2 = _obs_geometry(samples, views, normals, ov, on)
+        grey = logc.mean(axis=1) if mode == "rgb" else logc[:, 0]
+        sel = w > 0
+        lm = _fit_light_obs(on[sel], grey[sel], cos[sel], r[sel], rho2[sel], w[sel], N)
+        model = lm.log_shading(cos, r, rho2).astype(np.float32)
         log.info("light model: beta %.3f, vignetting %.3f %.3f", lm.beta, lm.a1, lm.a2)
     # Reference: weighted geometric mean over the views of the unlit colour (the brightness
     # channels only in hsv mode: the light does not change saturation).
-    lit = np.zeros((V, N, C), np.float32)
-    lit[..., : 1 if mode == "hsv" else C] = model[..., None]
-    ref = np.einsum("vn,vnc->nc", w, np.where(seen[..., None], logc - lit, 0.0))
-    ref /= np.maximum(w.sum(axis=0), 1e-9)[:, None]
-    valid = seen & (n_seen >= min_views)[None, :]
+    unlit = logc.astype(np.float64)
+    unlit[:, : 1 if mode == "hsv" else C] -= model[:, None]
+    ws = np.maximum(np.bincount(on, w, minlength=N), 1e-9)
+    ref = np.stack([np.bincount(on, w * unlit[:, c], minlength=N) for c in range(C)], 1)
+    ref /= ws[:, None]
+    valid = n_seen[on] >= min_views
     lim = np.log(max_gain)
-    log_gain = np.where(valid[..., None], np.clip(ref[None] - logc, -lim, lim), 0.0)
-    return log_gain.astype(np.float32), valid, -model, lm
+    log_gain = np.where(valid[:, None], np.clip(ref[on] - logc, -lim, lim), 0.0)
+    return _Obs(ov, on, log_gain.astype(np.float32), valid, -model, lm)
 
 
 def correct_colors(
@@ -491,31 +600,36 @@ def correct_colors(
         raise InputError(f"labels must be a 1-D array of view indices, got shape {labels.shape}")
     if labels.size and labels.max() >= len(views.images):
         raise InputError(f"label {labels.max()} out of range for {len(views.images)} views")
-    normals = smooth_normals(samples.points, samples.normals) if light is not None else None
-    log_gain, valid, model, lm = sample_gains(
-        samples, views, mode, knn, max_gain=max_gain, light=light, normals=normals
-    )
+    # One neighbour query serves the normal smoothing (24) and the colour averaging (knn).
+    nbr = _knn(samples.points, max(knn, 24) if light is not None else knn)
+    normals = smooth_normals(samples.points, samples.normals, nbr=nbr) if light else None
+    obs = _obs_gains(samples, views, mode, knn, 1.0, 2, max_gain, 0.1, light, normals, nbr)
     W, H = views.width, views.height
     sigma = sigma_frac * float(np.hypot(W, H))
     lim = np.log(max_gain)
-    nb = 1 if mode == "hsv" else log_gain.shape[2]  # channels the light acts on
+    nb_light = 1 if mode == "hsv" else obs.log_gain.shape[1]  # channels the light acts on
+    starts = np.searchsorted(obs.view, np.arange(len(views.images) + 1))
     gains = []
     for v in range(len(views.images)):
-        ok = valid[v]
+        sl = slice(starts[v], starts[v + 1])
+        ok = obs.valid[sl]
+        idx = obs.sample[sl][ok]
         # The light model's part at every pixel (sharp at occlusion edges) plus the smooth
         # spread of what it leaves at the samples (normalized convolution over the image).
-        resid = log_gain[v, ok].copy()
-        resid[:, :nb] -= model[v, ok, None]
-        field = dense_field(samples.uv[v, ok], resid, W, H, sigma)
-        if light is not None and ok.any():
-            field[..., :nb] -= _pixel_shading(samples, views, v, lm, ok, normals)[..., None]
-        field = np.exp(np.clip(field, -lim, lim))
+        resid = obs.log_gain[sl][ok].copy()
+        resid[:, :nb_light] -= obs.model[sl][ok, None]
+        field = np.ascontiguousarray(dense_field(samples.uv[v, idx], resid, W, H, sigma))
+        if light is not None and len(idx):
+            field = _unlit_gain(field, nb_light, lim, samples, views, v, obs.light, idx, normals)
+        else:
+            field = np.exp(np.clip(field, -lim, lim))
         if mode == "rgb":
             gains.append(field.astype(np.float32))
         else:
             img = np.asarray(views.images[v], np.float32)
             gains.append(_hsv_gain_image(img, field[..., 0], field[..., 1]))
-        log.debug("view %d: %d gain samples, median gain %.3f", v, ok.sum(), np.median(field))
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("view %d: %d gain samples, median gain %.3f", v, len(idx), np.median(field))
     return gains
 
 
