@@ -300,9 +300,13 @@ def bake(
         pts = np.einsum("nk,nkc->nc", b, vertices[faces[f]])
         col = np.zeros((len(f), 3), np.float32)
         lab = labels[f]
-        for i in np.unique(lab[lab >= 0]):
-            sel = lab == i
-            col[sel] = bilinear_sample(views.images[int(i)], project(views, int(i), pts[sel]))
+        # Texels grouped by label (one sort instead of a mask per label).
+        order = np.argsort(lab, kind="stable")
+        bounds = np.searchsorted(lab[order], np.arange(len(views.images) + 1))
+        for i in range(len(views.images)):
+            sel = order[bounds[i] : bounds[i + 1]]
+            if len(sel):
+                col[sel] = bilinear_sample(views.images[i], project(views, i, pts[sel]))
         # Seam offsets, interpolated over each face.
         if offsets is not None:
             col += np.einsum("nk,nkc->nc", b, offsets[f]).astype(np.float32)
