@@ -44,6 +44,13 @@ def texture(
             help="global colour correction and seam levelling",
         ),
     ] = True,
+    rerun: Annotated[
+        Path | None,
+        typer.Option(
+            "--rerun",
+            help="save a Rerun recording (.rrd): regions, gain fields, model before/after",
+        ),
+    ] = None,
 ) -> None:
     """Choose a source image per region, correct colours, bake an atlas; write RUN_DIR/textured/."""
     from texture.run import SURFACES, main
@@ -55,13 +62,23 @@ def texture(
             raise InputError(f"--faces must be positive, got {faces}")
         if texel_mm is not None and texel_mm <= 0:
             raise InputError(f"--texel-mm must be positive, got {texel_mm}")
-        out = main(
-            run_dir,
-            surface_kind=surface,
-            faces=faces,
-            texel_mm=texel_mm,
-            color_correction=color_correction,
-        )
+        sink = None
+        if rerun is not None:
+            from frontends.rerun_sink import RerunSink
+
+            sink = RerunSink(path=rerun, application_id="endofuse_texture")
+        try:
+            out = main(
+                run_dir,
+                surface_kind=surface,
+                faces=faces,
+                texel_mm=texel_mm,
+                color_correction=color_correction,
+                sink=sink,
+            )
+        finally:
+            if sink is not None:
+                sink.close()
     except EndofuseError as e:
         typer.echo(f"endofuse: error: {e}", err=True)
         raise typer.Exit(2) from None

@@ -18,6 +18,8 @@ Entity tree:
     world/map                      Points3D of the local map's landmarks
     world/mesh                     Mesh3D of the extracted surface
     world/textured_mesh            Mesh3D with texture coordinates / albedo, or an Asset3D file
+    world/texture/<name>           named texture meshes (regions, before/after correction)
+    texture/<name>                 texture images (e.g. gain fields, colour-mapped)
     depth/confidence               colour-mapped confidence image (2D)
     timings/<stage>                Scalars, milliseconds
     stats/inliers, stats/features  Scalars
@@ -58,6 +60,8 @@ DEPTH = "world/depth_keyframe/depth"
 MAP = "world/map"
 MESH = "world/mesh"
 TEXTURED = "world/textured_mesh"
+TEXTURE_MESHES = "world/texture"
+TEXTURE_IMAGES = "texture"
 CONF = "depth/confidence"
 TIMINGS = "timings"
 STATS = "stats"
@@ -480,20 +484,32 @@ class RerunSink:
 
     @_guarded
     def on_texture(self, **kwargs: object) -> None:
-        """Log a textured mesh.
+        """Log a textured mesh and/or texture images.
 
         Args:
             kwargs: either `path` (a .glb/.gltf/.obj/.stl file, logged as an Asset3D), or
                 `vertices` (Vx3), `triangles` (Tx3), `texcoords` (Vx2 in [0, 1], v down) and
-                `texture` (HxWx3 uint8 BGR atlas); optional `vertex_colors` (Vx3 RGB uint8).
+                `texture` (HxWx3 uint8 BGR atlas); optional `vertex_colors` (Vx3 RGB uint8);
+                optional `name` (log the mesh under world/texture/<name> instead of
+                world/textured_mesh); optional `images` (dict name -> HxWx3 uint8 BGR image,
+                each logged under texture/<name>). Only `images` may be given alone.
         """
+        images = kwargs.get("images") or {}
+        for key, img in dict(images).items():  # type: ignore[call-overload]
+            self.stream.log(
+                f"{TEXTURE_IMAGES}/{key}", self._encode_image(np.asarray(img, np.uint8))
+            )
+        name = kwargs.get("name")
+        entity = TEXTURED if name is None else f"{TEXTURE_MESHES}/{name}"
         path = kwargs.get("path")
         if path is not None:
-            self.stream.log(TEXTURED, rr.Asset3D(path=Path(str(path))))
+            self.stream.log(entity, rr.Asset3D(path=Path(str(path))))
+            return
+        if kwargs.get("vertices") is None:
             return
         texture = kwargs.get("texture")
         self.stream.log(
-            TEXTURED,
+            entity,
             rr.Mesh3D(
                 vertex_positions=np.asarray(kwargs["vertices"], dtype=np.float32).reshape(-1, 3),
                 triangle_indices=np.asarray(kwargs["triangles"], dtype=np.uint32).reshape(-1, 3),

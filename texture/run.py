@@ -112,11 +112,27 @@ def load_surface(
 
 def _region_colors(labels: np.ndarray) -> np.ndarray:
     """(F, 3) uint8 RGB: a distinct colour per chosen view (grey where none)."""
-    hues = (labels * 47 % 180).astype(np.uint8)
+    # One colour per label value, then a lookup (cvtColor's SIMD body and scalar tail round
+    # differently, so converting per face would give one view two colours).
+    n = int(labels.max()) + 1 if len(labels) else 0
+    hues = (np.arange(max(n, 1)) * 47 % 180).astype(np.uint8)
     hsv = np.stack([hues, np.full_like(hues, 200), np.full_like(hues, 230)], axis=1)
-    rgb = cv2.cvtColor(hsv[None], cv2.COLOR_HSV2RGB)[0]
-    rgb[labels < 0] = 128
-    return rgb
+    lut = np.concatenate([cv2.cvtColor(hsv[None], cv2.COLOR_HSV2RGB)[0], [[128, 128, 128]]])
+    return lut[np.where(labels >= 0, labels, len(lut) - 1)].astype(np.uint8)
+
+
+def _log_textured(sink: object, name: str, v: np.ndarray, at, pages: list[np.ndarray]) -> None:
+    """Log a baked model to the sink: one mesh per atlas page (wedge vertices, v-down uv)."""
+    uv = np.stack([at.wedge_uv[:, 0], 1.0 - at.wedge_uv[:, 1]], axis=1)
+    for k, page in enumerate(pages):
+        tris = at.wedge_faces[at.atlas_index == k]
+        sink.on_texture(
+            name=name if len(pages) == 1 else f"{name}/page_{k}",
+            vertices=v[at.vmap],
+            triangles=tris,
+            texcoords=uv,
+            texture=page,
+        )
 
 
 def main(
@@ -139,7 +155,10 @@ def main(
         texel_mm: texels per millimetre of surface (None: the median resolution of the chosen
             images on the surface).
         color_correction: run the colour correction and seam levelling of texture/color.py.
-        sink: optional observer with on_texture(**kw) (e.g. the Rerun sink).
+        sink: optional observer with on_texture(**kw) (e.g. the Rerun sink): it gets the regions
+            mesh coloured by chosen view (name "regions"), the gain fields (images
+            "gain/<keyframe id>"), the baked model before and after correction (names
+            "before_correction", "after_correction") and the GLB (path).
         poisson_depth: octree depth for surface_kind="poisson".
         chart_method: "projection" or "xatlas" (see texture/atlas.py).
         max_atlas: largest atlas side in texels.
@@ -173,6 +192,14 @@ def main(
     pairs, edges = views_mod.face_adjacency(f)
     labels = views_mod.select_views(samples, len(f), pairs)
     lap("view_selection")
+    reg = _region_colors(labels)
+    fv = np.repeat(np.arange(len(f)), 3)
+    if sink is not None:
+        # Regions coloured by the chosen view (faces unshared so each has its own colour).
+        sink.on_texture(
+            name="regions", vertices=v[f.ravel()], triangles=np.arange(3 * len(f)).reshape(-1, 3),
+            vertex_colors=reg[fv],
+        )  # fmt: skip
     # Colour correction and seam levelling.
     jump_before = views_mod.border_color_jump(v, f, labels, views, pairs_edges=(pairs, edges))
     offsets, gains, jump_after = None, None, None
@@ -202,13 +229,24 @@ def main(
     lap("atlas")
     images = atlas_mod.bake(v, f, labels, at, bake_views, offsets, s.vertex_colors)
     lap("bake")
+    if sink is not None:
+        # Gain fields, and the model before (an extra bake) and after the colour correction.
+        if gains is not None:
+            from texture import color
+
+            fields = color.gain_fields(gains)
+            sink.on_texture(images={f"gain/{views.ids[i]:06d}": g for i, g in enumerate(fields)})
+            raw = atlas_mod.bake(v, f, labels, at, views, None, s.vertex_colors)
+            _log_textured(sink, "before_correction", v, at, raw)
+        _log_textured(
+            sink, "after_correction" if gains is not None else "before_correction", v, at, images
+        )
+        lap("rerun")
     # Export.
     written = export.write_obj(out, v, f, at, images)
     glb = export.write_glb(out / "model.glb", v, f, at, images)
     rgb = export.vertex_colors_from_atlas(len(v), f, at, images)
     export.write_vertex_ply(out / "model_vertex_colors.ply", v, f, rgb)
-    reg = _region_colors(labels)
-    fv = np.repeat(np.arange(len(f)), 3)
     export.write_vertex_ply(
         out / "regions.ply", v[f.ravel()], np.arange(3 * len(f)).reshape(-1, 3), reg[fv]
     )

@@ -364,3 +364,37 @@ def test_rerun_cli_verifies_the_file(recording: tuple) -> None:
         [str(exe), "rrd", "verify", str(recording[3])], capture_output=True, text=True, timeout=60
     )
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_on_texture_named_meshes_and_images(tmp_path: Path) -> None:
+    path = tmp_path / "tex.rrd"
+    sink = rs.RerunSink(path=path, jpeg_quality=None)
+    verts = np.array([[0, 0, 0.05], [0.01, 0, 0.05], [0, 0.01, 0.05]], dtype=np.float64)
+    tris = np.array([[0, 1, 2]])
+    atlas = np.zeros((4, 5, 3), np.uint8)
+    atlas[..., 0] = 200  # blue in BGR
+    gain = _image(2)
+    sink.on_texture(images={"gain/000007": gain})
+    sink.on_texture(name="regions", vertices=verts, triangles=tris, vertex_colors=[[255, 0, 0]] * 3)
+    sink.on_texture(
+        name="after", vertices=verts, triangles=tris, texcoords=[[0, 0], [1, 0], [0, 1]],
+        texture=atlas,
+    )  # fmt: skip
+    sink.on_texture(vertices=verts, triangles=tris)
+    sink.close()
+    temporal, _ = _load(path)
+
+    def last(entity: str, component: str) -> object:
+        rows = temporal["/" + entity]
+        return [r[component] for r in rows if r.get(component) is not None][-1]
+
+    img = last(f"{rs.TEXTURE_IMAGES}/gain/000007", "Image:buffer")
+    np.testing.assert_array_equal(np.frombuffer(bytes(img[0]), np.uint8), gain.ravel())
+    pos = np.asarray(last(f"{rs.TEXTURE_MESHES}/regions", "Mesh3D:vertex_positions"))
+    np.testing.assert_allclose(pos, verts, atol=1e-7)
+    # Colours are packed RGBA (0xRRGGBBAA).
+    assert last(f"{rs.TEXTURE_MESHES}/regions", "Mesh3D:vertex_colors") == [0xFF0000FF] * 3
+    tex = np.asarray(last(f"{rs.TEXTURE_MESHES}/after", "Mesh3D:albedo_texture_buffer"), np.uint8)
+    np.testing.assert_array_equal(tex.reshape(4, 5, 3), atlas[..., ::-1])  # stored as RGB
+    # Without a name the mesh goes to the textured-mesh entity.
+    assert len(temporal["/" + rs.TEXTURED]) == 1

@@ -109,3 +109,44 @@ def test_cli_options(tmp_path):
     assert r.exit_code == 0, r.output
     fig = json.loads((tmp_path / "textured" / "texture.json").read_text())
     assert fig["texels_per_mm"] == 2.0 and not fig["color_correction"]
+
+
+def test_cli_rerun_recording(tmp_path):
+    from tests.frontends.test_rerun_sink import _load
+
+    v, f = make_run_dir(tmp_path)
+    rrd = tmp_path / "tex.rrd"
+    r = CliRunner().invoke(app, [str(tmp_path), "--rerun", str(rrd)])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "textured"
+    fig = json.loads((out / "texture.json").read_text())
+    temporal, _ = _load(rrd)
+
+    def last(entity, component):
+        return [row[component] for row in temporal[entity] if row.get(component) is not None][-1]
+
+    # Regions: one colour per chosen view; the faces per colour match texture.json's shares.
+    cols = np.asarray(last("/world/texture/regions", "Mesh3D:vertex_colors"), np.uint32)
+    assert cols.shape == (3 * len(f),)  # packed RGBA, one per unshared face corner
+    face_col = cols[::3]
+    assert (face_col == cols[1::3]).all() and (face_col == cols[2::3]).all()
+    counts = sorted(np.unique(face_col, return_counts=True)[1].tolist())
+    shares = [round(s * len(f)) for s in fig["share_of_faces_per_view"].values() if s > 0]
+    if fig["faces_without_view"]:
+        shares.append(fig["faces_without_view"])
+    assert counts == sorted(shares)
+    # One gain field per keyframe, as images of the run's size.
+    gains = [e for e in temporal if e.startswith("/texture/gain/")]
+    assert sorted(gains) == [f"/texture/gain/{i:06d}" for i in range(3)]
+    # The model after correction carries the exported atlas (RGB); the one before, the atlas of
+    # a run without colour correction (same charts: they do not depend on the colours).
+    atlas = cv2.imread(str(out / "model_atlas_0.png"))
+    run.main(tmp_path, color_correction=False)
+    atlas_raw = cv2.imread(str(out / "model_atlas_0.png"))
+    for name, expected in (("before_correction", atlas_raw), ("after_correction", atlas)):
+        buf = last(f"/world/texture/{name}", "Mesh3D:albedo_texture_buffer")
+        tex = np.asarray(buf, np.uint8).reshape(expected.shape)[..., ::-1]
+        np.testing.assert_array_equal(tex, expected)
+        uv = np.asarray(last(f"/world/texture/{name}", "Mesh3D:vertex_texcoords"))
+        assert uv.shape[1] == 2 and uv.min() >= 0 and uv.max() <= 1
+    assert not np.array_equal(atlas, atlas_raw)
