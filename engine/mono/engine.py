@@ -63,6 +63,7 @@ class MonoConfig(BaseModel):
     loop_min_inliers: int = Field(25, description="Sim(3) inliers to accept a loop")
     loop_min_gap_keyframes: int = Field(15, description="a loop joins keyframes this far apart")
     loop_cooldown_keyframes: int = Field(6, description="keyframes between two loop closures")
+    loop_covisible: float = Field(0.3, description="share of landmarks making a keyframe local")
     reloc_min_inliers: int = 20
     vocabulary_words: int = 256
     depth_neighbours: int = Field(3, description="keyframes a keyframe's dense depth uses")
@@ -551,7 +552,11 @@ class MonoEngine(Engine):
         if kf - self._last_loop_kf < mc.loop_cooldown_keyframes:
             return
         cur = self.kf_data[kf]
-        covisible = {k for j in cur.ids for k in self.obs.get(int(j), {})}
+        # Keyframes sharing many landmarks with this one are already joined by the BA.
+        mine = self.kf_obs.get(kf, set())
+        covisible = {
+            k for k, lms in self.kf_obs.items() if len(lms & mine) > mc.loop_covisible * len(mine)
+        }
         exclude = covisible | set(range(kf - mc.loop_min_gap_keyframes, kf + 1))
         for cand, score in self.places.query(cur.desc, exclude)[:3]:
             if score < mc.loop_min_score:
@@ -584,7 +589,7 @@ class MonoEngine(Engine):
         Tk, Tc = pose_inverse(self.kf_rect_poses[kf]), pose_inverse(self.kf_rect_poses[cand])
         Pa = self.map.world_points(a.ids[m[:, 0]]) @ Tk[:3, :3].T + Tk[:3, 3]
         Pb = self.map.world_points(b.ids[m[:, 1]]) @ Tc[:3, :3].T + Tc[:3, 3]
-        S, inl = place.estimate_sim3(Pa, Pb)
+        S, inl = place.estimate_sim3(Pa, Pb, rel_tol=0.02)
         if S is None:
             return None, 0, None
         # The candidate's landmarks must reproject into this keyframe through the Sim(3).

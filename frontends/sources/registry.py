@@ -37,6 +37,9 @@ READERS: dict[str, str] = {
     "scared": "frontends.sources.datasets:ScaredSource",
     "stereo-folder": "frontends.sources.folder:StereoFolderSource",
     "folder": "frontends.sources.folder:ImageFolderSource",
+    "kitti-mono": "frontends.sources.datasets_mono:KittiMonoSource",
+    "sinus": "frontends.sources.datasets_mono:SinusSource",
+    "tum": "frontends.sources.datasets_mono:TumMonoSource",
     "video": "frontends.sources.video:MonoVideoSource",
     "stereo-video": "frontends.sources.video:StereoVideoSource",
     "live": "frontends.sources.live:LiveSource",
@@ -84,6 +87,14 @@ def detect_folder(folder: Path) -> str:
         return "recording"
     if find_mav0(folder) is not None:
         return "euroc"
+    from frontends.sources.datasets_mono import is_kitti_mono, is_sinus, is_tum
+
+    if is_kitti_mono(folder):
+        return "kitti-mono"
+    if is_sinus(folder):
+        return "sinus"
+    if is_tum(folder):
+        return "tum"
     if any(folder.glob("frame-*.color.*")):
         return "7scenes"
     if any(folder.glob("calib.left.intrinsic*.txt")) and any(folder.glob("*_L_*.png")):
@@ -134,7 +145,7 @@ def _build(
         name = detect_folder(path)
         if layout is not None:
             raise InputError(f"layout= applies to videos, not to a {name} folder", path=path)
-        takes_fps = name in ("stereo-folder", "folder", "7scenes", "hamlyn", "scared")
+        takes_fps = name in ("stereo-folder", "folder", "7scenes", "hamlyn", "scared", "sinus")
         kwargs = {"fps": fps} if fps is not None and takes_fps else {}
         return reader(name)(path, **kwargs), name
     if path.suffix.lower() not in VIDEO_EXTS:

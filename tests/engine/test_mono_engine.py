@@ -1,0 +1,98 @@
+"""MonoEngine on synthetic mono recordings with exact ground truth, on the real sinus-35 frames
+against their COLMAP poses, relocalisation after withheld frames, and bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from engine.config import Config
+from engine.errors import FrameError, TrackingError
+from engine.eval.trajectory import ate, path_length
+from engine.mono.engine import MonoConfig, MonoEngine
+from engine.types import CameraModel, Frame
+from frontends.sources.synthetic import SyntheticStereoSource
+from tests.conftest import require_data
+
+
+def _cfg() -> Config:
+    cfg = Config.load(None, "mono")
+    cfg.run.async_backend = False
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    src = SyntheticStereoSource(
+        seed=1, n_frames=80, mono=True, loop=True, width=320, height=240, atlas_width=1024
+    )
+    return src, list(src)
+
+
+def _ate_percent(eng: MonoEngine, src) -> tuple[float, int]:
+    ts, P = eng.trajectory()
+    tg, G = src.ground_truth()
+    G = G[np.searchsorted(tg, ts)]
+    return 100.0 * ate(P, G, align="sim3")["rmse"] / path_length(G), len(ts)
+
+
+def test_synthetic_mono_trajectory_within_one_percent(synthetic):
+    src, frames = synthetic
+    eng = MonoEngine(_cfg(), src.calibration, mono=MonoConfig(loop_closure=False))
+    for f in frames:
+        eng.step(f)
+    eng.finish()
+    assert eng.initialised and eng.tracking_losses == 0
+    pct, n = _ate_percent(eng, src)
+    assert n >= len(frames) - 10  # only frames before the reference may be missing
+    assert pct < 1.0, f"Sim(3)-aligned ATE {pct:.3f} % of the path"
+
+
+def test_relocalisation_after_withheld_frames(synthetic):
+    src, frames = synthetic
+    eng = MonoEngine(_cfg(), src.calibration, mono=MonoConfig(loop_closure=False))
+    for f in frames[:40]:
+        eng.step(f)
+    # A blank frame breaks every track; the frames after it are withheld until frame 46.
+    eng.step(dataclasses.replace(frames[40], image=np.zeros_like(frames[40].image)))
+    results = [eng.step(f) for f in frames[46:]]
+    assert eng.tracking_losses == 1 and eng.relocalisations >= 1
+    assert results[-1].tracked
+    pct, _ = _ate_percent(eng, src)
+    assert pct < 3.0, f"ATE after relocalisation {pct:.3f} % of the path"
+
+
+def test_bad_input_is_refused_clearly(synthetic):
+    src, frames = synthetic
+    # A calibration for another frame size.
+    cam = src.calibration
+    wrong = CameraModel(K=cam.K, D=cam.D, width=640, height=480)
+    with pytest.raises(FrameError, match="calibration expects 640x480"):
+        MonoEngine(_cfg(), wrong).step(frames[0])
+    # A black video.
+    eng = MonoEngine(_cfg(), cam)
+    black = np.zeros_like(frames[0].image)
+    with pytest.raises(TrackingError, match="no trackable features"):
+        for i in range(40):
+            eng.step(Frame(i, i / 25.0, black))
+    # No parallax: the same image again and again never initialises a map.
+    eng = MonoEngine(_cfg(), cam)
+    for i in range(20):
+        r = eng.step(Frame(i, i / 25.0, frames[0].image))
+        assert not r.tracked
+    assert not eng.initialised and eng.trajectory()[0].size == 0
+
+
+def test_sinus35_against_colmap_reference():
+    from frontends.sources.datasets_mono import SinusSource
+
+    src = SinusSource(require_data("mono-endo", "sinus-35"))
+    eng = MonoEngine(_cfg(), src.calibration, mask=src.mask, mono=MonoConfig(max_width=960))
+    for f in src:
+        eng.step(f)
+    assert eng.size == (960, 540)
+    pct, n = _ate_percent(eng, src)
+    assert n >= 30
+    assert pct < 2.0, f"Sim(3)-aligned ATE {pct:.3f} % of the COLMAP path"
