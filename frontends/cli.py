@@ -98,8 +98,6 @@ def run(
     from frontends.sources.registry import open_source
 
     try:
-        if mode == "mono":
-            raise InputError("--mode mono is not available yet: the monocular issue adds it")
         src = open_source(
             source,
             right=right,
@@ -111,11 +109,15 @@ def run(
             live_queue=live_queue,
         )
         cfg = Config.load(config, mode or src.mode)
-        if cfg.run.mode == "mono":
-            raise InputError("this source is monocular; --mode mono is not available yet")
         if src.calibration is None:
             raise InputError("the source has no calibration: pass --calib FILE", path=source)
-        engine = Engine(cfg, src.calibration, mask=getattr(src, "mask", None))
+        if cfg.run.mode == "mono":
+            from engine.mono.engine import MonoEngine
+
+            cam = getattr(src.calibration, "left", src.calibration)
+            engine = MonoEngine(cfg, cam, mask=getattr(src, "mask", None))
+        else:
+            engine = Engine(cfg, src.calibration, mask=getattr(src, "mask", None))
         out.mkdir(parents=True, exist_ok=True)
         save_calibration(src.calibration, out / "calibration.yaml")
         sink = open_sink(rerun, spawn=spawn, serve=serve)

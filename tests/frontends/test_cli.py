@@ -143,8 +143,9 @@ def test_run_bad_inputs_give_one_line_errors(tmp_path: Path, recording: Path):
     bad.write_text(text.replace("image_width: 640", "image_width: 1280"))
     p = _cli("run", str(recording), "--calib", str(bad), "--out", str(tmp_path / "o3"), check=False)
     assert p.returncode != 0 and "1280" in p.stderr and "Traceback" not in p.stderr
-    p = _cli("run", str(recording), "--mode", "mono", "--out", str(tmp_path / "o4"), check=False)
-    assert p.returncode != 0 and "mono" in p.stderr
+    # A stereo recording asked for as RGB-D: the mode mismatch is named.
+    p = _cli("run", str(recording), "--mode", "rgbd", "--out", str(tmp_path / "o4"), check=False)
+    assert p.returncode != 0 and "rgbd" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_run_truncated_video_keeps_what_was_written(tmp_path: Path, recording: Path):
