@@ -17,6 +17,7 @@ BENCHES = [
     "bench_texture",
     "bench_texture_speed",
     "bench_dots",
+    "bench_mono",
 ]
 
 
