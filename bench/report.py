@@ -155,9 +155,9 @@ def dots(d: dict) -> list[str]:
         f"| plane 15-45 mm: distance error (worst) | < 2 % depth | "
         f"{o['plane_distance_error_pct_max']:.3f} %, normal {o['plane_normal_error_deg_max']:.2f} deg"
         " | < 1 %, < 0.5 deg |",
-        f"| step target: angles between planes | {p['step_angle_deg']} deg | "
+        f"| step target: angles between planes | {p['step_angle_deg_range']} deg | "
         f"{sa[0]:.2f}-{sa[1]:.2f} deg | 90 +- 0.5 deg |",
-        f"| step target: separation (9.2 mm) | {p['step_separation_mm']} mm | "
+        f"| step target: separation (9.2 mm) | {p['step_separation_mm_range']} mm | "
         f"{ss[0]:.3f}-{ss[1]:.3f} mm | +- 0.1 mm |",
         f"| cylinder 12.34 mm | {p['cylinder_small_mm']} | {o['cylinder_small_mm']:.3f} mm | +- 0.1 |",
         f"| cylinder 28.77 mm | {p['cylinder_large_mm']} | {o['cylinder_large_mm']:.3f} mm | +- 0.1 |",
