@@ -113,6 +113,7 @@ def main(out_dir: Path = ROOT / "bench" / "results") -> dict:
         t = time.perf_counter()
         images, depths, K, poses = _make_run(run)
         render_s = time.perf_counter() - t
+        load_start = os.getloadavg()
         t = time.perf_counter()
         out = texture_main(run)
         wall = time.perf_counter() - t
@@ -134,7 +135,9 @@ def main(out_dir: Path = ROOT / "bench" / "results") -> dict:
         "faces_without_view": fig["faces_without_view"],
         "peer_open3d_color_map_0iter_s": round(peer, 2),
         "render_s": round(render_s, 1),
+        "load_average_1_5_15min_at_texture_start": [round(x, 2) for x in load_start],
         "load_average_1min_at_end": round(os.getloadavg()[0], 2),
+        "cores": os.cpu_count(),
     }
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
