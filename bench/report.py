@@ -200,6 +200,40 @@ def texture_speed(d: dict) -> list[str]:
     ]
 
 
+def mono(d: dict) -> list[str]:
+    out = [
+        "| set | ours: ATE (Sim(3)) / time / losses | pycolmap: ATE / time / registered | ours vs pycolmap |",
+        "|---|---|---|---|",
+    ]
+    for name in ("sinus-35", "kitti07-mono-160"):
+        r = d.get(name, {})
+        o, c = r.get("ours", {}), r.get("pycolmap", {})
+
+        def cell(x: dict, extra: str) -> str:
+            if "vs_reference" not in x:
+                return x.get("failed", "not run")
+            a = x["vs_reference"]
+            return (
+                f"{a['ate_percent_of_path']:.2f} % of path / {x['seconds']['total']:.0f} s / "
+                f"{extra}"
+            )
+
+        ours = cell(o, f"{o.get('tracking_losses', '?')} losses, {o.get('working_size')} px")
+        peer = cell(c, f"{c.get('registered', '?')}/{c.get('frames', '?')}")
+        cross = r.get("ours_vs_pycolmap")
+        ratio = r.get("time_ratio_ours_over_pycolmap")
+        cross_s = f"ATE {cross['ate_percent_of_path']:.2f} %, time ratio {ratio}" if cross else "-"
+        out.append(f"| {name} | {ours} | {peer} | {cross_s} |")
+    md = d.get("mono_depth_synthetic", {}).get("dis_medium")
+    if md:
+        out.append(
+            f"\nMono dense depth (synthetic, GT poses): MAE {md['mae_aligned_percent_of_depth']:.2f} % of "
+            f"depth after scale alignment, density {md['density_percent']:.1f} %, "
+            f"{md['seconds_per_keyframe']:.2f} s per keyframe."
+        )
+    return out
+
+
 def main() -> str:
     parts = []
     for title, name, fn in (
@@ -211,6 +245,7 @@ def main() -> str:
         ("Projected dot matrix (simulated rig)", "bench_dots", dots),
         ("Texture", "bench_texture", texture),
         ("Texture speed", "bench_texture_speed", texture_speed),
+        ("Monocular (issue 3, in progress)", "bench_mono", mono),
     ):
         d = _load(name)
         if d is not None:
