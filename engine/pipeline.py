@@ -238,15 +238,35 @@ class Engine:
             self.scene_depth,
         ):
             keyframe, kf_poses = self._make_keyframe(frame, left, right, grey, T_kf_curr, timings)
-        self.frame_refs.append(
-            (
-                frame.timestamp,
-                self.last_kf,
-                relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect),
-            )
+        return self._end_step(
+            frame, grey, left, tracked, keyframe, kf_poses, n_inliers, timings, t0
         )
+
+    def _end_step(
+        self,
+        frame: Frame,
+        grey: np.ndarray,
+        image: np.ndarray,
+        tracked: bool,
+        keyframe: Keyframe | None,
+        kf_poses: dict | None,
+        n_inliers: int,
+        timings: dict[str, float],
+        t0: float,
+        record: bool = True,
+    ) -> StepResult:
+        """The common end of a step: remember the frame's pose relative to its keyframe (unless
+        record is False), keep its grey image, report finished depth, build the StepResult."""
+        if record:
+            self.frame_refs.append(
+                (
+                    frame.timestamp,
+                    self.last_kf,
+                    relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect),
+                )
+            )
         self.prev_grey = grey
-        # 6. Report the oldest keyframe whose dense depth has finished (on the worker thread).
+        # Report the oldest keyframe whose dense depth has finished (on the worker thread).
         depth_kf, depth = self._finished_depth()
         timings["total"] = 1e3 * (time.perf_counter() - t0)
         return StepResult(
@@ -260,7 +280,7 @@ class Engine:
             features=self.map.track_uv.copy(),
             track_ids=self.map.track_ids.copy(),
             timings_ms=timings,
-            rectified=left,
+            rectified=image,
             n_inliers=n_inliers,
             keyframe_poses=kf_poses,
         )

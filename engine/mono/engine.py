@@ -239,32 +239,18 @@ class MonoEngine(Engine):
         timings["track"] = 1e3 * (t2 - t1) - sum(
             timings.get(k, 0.0) for k in ("ba", "loop", "backend_submit")
         )
-        if self.initialised:
-            self.frame_refs.append(
-                (
-                    frame.timestamp,
-                    self.last_kf,
-                    relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect),
-                )
-            )
-        self.prev_grey = grey
-        # 4. Report the oldest keyframe whose dense depth has finished (on the worker thread).
-        depth_kf, depth = self._finished_depth()
-        timings["total"] = 1e3 * (time.perf_counter() - t0)
-        return StepResult(
-            frame_index=frame.index,
-            timestamp=frame.timestamp,
-            T_world_cam=self.T_world_rect.copy(),
-            tracked=tracked,
-            keyframe=keyframe,
-            depth=depth,
-            depth_keyframe=depth_kf,
-            features=self.map.track_uv.copy(),
-            track_ids=self.map.track_ids.copy(),
-            timings_ms=timings,
-            rectified=image,
-            n_inliers=n_inl,
-            keyframe_poses=kf_poses,
+        # 4. Frame bookkeeping, finished depth and the StepResult (shared with Engine).
+        return self._end_step(
+            frame,
+            grey,
+            image,
+            tracked,
+            keyframe,
+            kf_poses,
+            n_inl,
+            timings,
+            t0,
+            record=self.initialised,
         )
 
     # ------------------------------------------------------------------ initialisation
