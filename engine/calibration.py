@@ -783,27 +783,20 @@ def calibrate_stereo(
     for rnd in range(4):
         idx = np.flatnonzero(kept)
         sub = [obj[i] for i in idx], [pl[i] for i in idx], [pr[i] for i in idx]
-        cl = _calibrate_with_rejection(
-            sub[0],
-            sub[1],
-            [pair_names[i] for i in idx],
-            size,
-            model,
-            np.inf,
-            None,
-            min_views,
-            flags,
-        )
-        cr = _calibrate_with_rejection(
-            sub[0],
-            sub[2],
-            [pair_names[i] for i in idx],
-            size,
-            model,
-            np.inf,
-            None,
-            min_views,
-            flags,
+        # Each camera alone on the kept pairs (no rejection here: pairs are rejected jointly).
+        cl, cr = (
+            _calibrate_with_rejection(
+                sub[0],
+                side,
+                [pair_names[i] for i in idx],
+                size,
+                model,
+                np.inf,
+                None,
+                min_views,
+                flags,
+            )
+            for side in (sub[1], sub[2])
         )
         stereo_flags = flags | (cv2.CALIB_FIX_INTRINSIC if fix_intrinsics else 0)
         rig, rms = _stereo_refine(cl.camera, cr.camera, *sub, size, model, stereo_flags)
