@@ -150,8 +150,12 @@ class Engine:
         self.graph = PoseGraph(
             cfg.pose_graph, self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2], self.baseline
         )
+        self._init_state(scene_depth=0.05)
+
+    def _init_state(self, scene_depth: float) -> None:
+        """The per-run state (map, poses, keyframes, back-end), shared with MonoEngine."""
         self.tsdf: TsdfVolume | None = None  # made at the first fusion (its scale from the depth)
-        self.scene_depth = 0.05  # median feature depth at the last keyframe, metres
+        self.scene_depth = scene_depth  # median feature depth at the last keyframe, metres
         self.map = trk.LocalMap.empty()
         self.prev_grey: np.ndarray | None = None
         self.T_world_rect = pose_inverse(self.T_rect_cam)  # world = first camera frame
@@ -160,7 +164,7 @@ class Engine:
         self.kf_rect_poses: dict[int, np.ndarray] = {}  # keyframe id -> T_world_rect
         self.frame_refs: list[tuple[float, int, np.ndarray]] = []  # (t, kf id, T_kf_rect_frame)
         self.pending: list[_Pending] = []
-        self.backend = _Backend(threaded=cfg.run.async_backend)
+        self.backend = _Backend(threaded=self.cfg.run.async_backend)
         self._fused_unreported: list[_Pending] = []
         self.last_kf: int | None = None
         self.n_at_kf = 0

@@ -31,7 +31,7 @@ from engine.masks import specular_mask, valid_region_mask
 from engine.mono import place
 from engine.mono.ba import optimise_sim3_graph, windowed_ba
 from engine.mono.init import initialise_two_view, triangulate
-from engine.pipeline import Engine, _Backend, _Pending
+from engine.pipeline import Engine, _Pending
 from engine.pose_graph import relative_pose
 from engine.types import CameraModel, DepthMap, Frame, Keyframe, StepResult, StereoRig
 
@@ -128,23 +128,7 @@ class MonoEngine(Engine):
         self.matcher = None
         self.mask = None if mask is None else self._warp(mask, nearest=True)
         # State shared with Engine's back-end, fusion and trajectory methods.
-        self.tsdf = None
-        self.scene_depth = 1.0
-        self.map = trk.LocalMap.empty()
-        self.prev_grey: np.ndarray | None = None
-        self.T_world_rect = np.eye(4)
-        self.velocity = np.eye(4)
-        self.kf_times: dict[int, float] = {}
-        self.kf_rect_poses: dict[int, np.ndarray] = {}
-        self.frame_refs: list[tuple[float, int, np.ndarray]] = []
-        self.pending: list[_Pending] = []
-        self.backend = _Backend(threaded=cfg.run.async_backend)
-        self._fused_unreported: list[_Pending] = []
-        self.last_kf: int | None = None
-        self.n_at_kf = 0
-        self.frames_since_kf = 0
-        self.tracking_losses = 0
-        self.fused_keyframes = 0
+        self._init_state(scene_depth=1.0)
         # Monocular state.
         self.initialised = False
         self._black = 0
