@@ -116,6 +116,15 @@ class MonoDepthConfig(_Stage):
         2, ge=1, description="agreeing views a pixel needs (capped by the views available)"
     )
     min_confidence: float = Field(0.3, description="depth is NaN below this confidence")
+    fill_max_px: float = Field(
+        0.0,
+        ge=0.0,
+        description="holes (textureless walls, highlights) up to this far from measured depth "
+        "are filled by confidence-weighted multi-scale interpolation of log depth (0: off)",
+    )
+    fill_confidence: float = Field(
+        0.5, ge=0.0, le=1.0, description="confidence given to filled pixels (TSDF weight)"
+    )
 
 
 class FusionConfig(_Stage):
@@ -208,6 +217,9 @@ MODE_DEFAULTS: dict[str, dict[str, dict[str, object]]] = {
         "keyframes": {"max_rotation_deg": 8.0},
         "fusion": {"voxel_size_m": 0.01, "max_depth_m": 4.0},
     },
+    # Real monocular tissue: flow finds no match on textureless walls; fill those holes so the
+    # fused surface covers the view (measured depth only: fill_max_px = 0).
+    "mono": {"mono_depth": {"fill_max_px": 48.0}},
 }
 
 

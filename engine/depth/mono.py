@@ -292,7 +292,79 @@ def depth_from_views(
     depth = np.where(keep, depth, np.nan).astype(np.float32)
     conf = np.where(keep, conf, 0.0).astype(np.float32)
     log.debug("mono depth: %.1f %% dense from %d views", 100.0 * keep.mean(), len(views))
+    if cfg.fill_max_px > 0:
+        region = None if mask is None else _lit_region(mask)
+        depth, conf = fill_holes(depth, conf, region, cfg.fill_max_px, cfg.fill_confidence)
     return DepthMap(depth=depth, confidence=conf, K=K.copy(), R_cam_depth=np.eye(3))
+
+
+def _lit_region(mask: U8, highlight_px: int = 31) -> np.ndarray:
+    """The valid region of a mask with its small holes (specular highlights) closed."""
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (highlight_px, highlight_px))
+    return cv2.morphologyEx((mask > 0).astype(np.uint8), cv2.MORPH_CLOSE, kernel) > 0
+
+
+def _blur(a: F32, sigma: float) -> F32:
+    """Gaussian blur, computed at a lower resolution when the kernel is wide (smooth result)."""
+    q = max(1, int(sigma // 4))
+    h, w = a.shape
+    if q == 1:
+        return cv2.GaussianBlur(a, (0, 0), sigma)
+    small = cv2.resize(a, (max(1, w // q), max(1, h // q)), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), sigma / q)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def fill_holes(
+    depth: F32,
+    conf: F32,
+    region: np.ndarray | None,
+    max_px: float,
+    fill_confidence: float,
+    min_support: float = 0.05,
+) -> tuple[F32, F32]:
+    """Fill depth holes near measured depth by confidence-weighted normalised convolution of log
+    depth at doubling scales (each hole pixel takes the finest scale with enough support).
+
+    Real endoscopic tissue has smooth, textureless, shaded walls where dense flow finds no
+    consistent match; the surface there is smooth, so interpolating the surrounding depth gives a
+    surface the fusion can mesh and the texturing can cover.
+
+    Args:
+        depth: HxW float32 depth, NaN unknown. conf: HxW float32 confidence (0 unknown).
+        region: HxW bool pixels that may be filled (the lit region), or None for all.
+        max_px: fill only pixels at most this far (pixels) from a measured one.
+        fill_confidence: confidence given to filled pixels.
+        min_support: share of the Gaussian window's weight a scale needs to fill a pixel.
+
+    Returns:
+        (depth, confidence) with the holes filled (the measured pixels unchanged).
+    """
+    known = np.isfinite(depth) & (conf > 0)
+    if not known.any() or known.all():
+        return depth, conf
+    dist = cv2.distanceTransform((~known).astype(np.uint8), cv2.DIST_L2, 5)
+    todo = ~known & (dist <= max_px)
+    if region is not None:
+        todo &= region
+    w = np.where(known, conf, 0.0).astype(np.float32)
+    wz = np.where(known, conf * np.log(np.where(known, depth, 1.0)), 0.0).astype(np.float32)
+    out_z = np.full(depth.shape, np.nan, np.float32)
+    sigma = 2.0
+    # Coarser scales for the pixels the finer ones could not reach.
+    while todo.any():
+        last = sigma >= max_px / 2.0
+        W, Z = _blur(w, sigma), _blur(wz, sigma)
+        ok = todo & (W > (1e-6 if last else min_support))
+        out_z[ok] = Z[ok] / W[ok]
+        todo &= ~ok
+        if last:
+            break
+        sigma *= 2.0
+    filled = np.isfinite(out_z)
+    depth = np.where(filled, np.exp(out_z), depth).astype(np.float32)
+    conf = np.where(filled, np.float32(fill_confidence), conf).astype(np.float32)
+    return depth, conf
 
 
 @numba.njit(parallel=True, cache=True)
