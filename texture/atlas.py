@@ -20,6 +20,7 @@ import numpy as np
 import xatlas
 
 from engine.errors import InputError
+from texture.color import poisson_strip, seam_distance
 from texture.views import Views, bilinear_sample, face_adjacency, label_regions, project
 
 log = logging.getLogger(__name__)
@@ -215,7 +216,7 @@ def make_atlas(
 
 
 @nb.njit(cache=True)
-def _rasterise(tex, atlas_index, face_map, bary):  # pragma: no cover - numba
+def _rasterise(tex, atlas_index, face_map, bary, best, gutter):  # pragma: no cover - numba
     n_faces = tex.shape[0]
     h, w = face_map.shape[1], face_map.shape[2]
     for f in range(n_faces):
@@ -226,17 +227,25 @@ def _rasterise(tex, atlas_index, face_map, bary):  # pragma: no cover - numba
         den = (y1 - y2) * (x0 - x2) + (x2 - x1) * (y0 - y2)
         if abs(den) < 1e-12:
             continue
-        xmin = max(int(np.floor(min(x0, x1, x2))), 0)
-        xmax = min(int(np.ceil(max(x0, x1, x2))), w - 1)
-        ymin = max(int(np.floor(min(y0, y1, y2))), 0)
-        ymax = min(int(np.ceil(max(y0, y1, y2))), h - 1)
-        # Texel centres inside the triangle get the face and its barycentric weights.
+        # Texel heights of the corners over their opposite edges (barycentric -> texels).
+        h0 = abs(den) / max(np.hypot(x2 - x1, y2 - y1), 1e-12)
+        h1 = abs(den) / max(np.hypot(x0 - x2, y0 - y2), 1e-12)
+        h2 = abs(den) / max(np.hypot(x1 - x0, y1 - y0), 1e-12)
+        xmin = max(int(np.floor(min(x0, x1, x2) - gutter)), 0)
+        xmax = min(int(np.ceil(max(x0, x1, x2) + gutter)), w - 1)
+        ymin = max(int(np.floor(min(y0, y1, y2) - gutter)), 0)
+        ymax = min(int(np.ceil(max(y0, y1, y2) + gutter)), h - 1)
+        # Each texel goes to the face it is deepest inside (signed distance to the nearest
+        # edge, in texels); texels up to `gutter` outside a face's edges are included, with
+        # extrapolated weights, so bilinear lookups on a chart's border read the face itself.
         for y in range(ymin, ymax + 1):
             for x in range(xmin, xmax + 1):
                 b0 = ((y1 - y2) * (x - x2) + (x2 - x1) * (y - y2)) / den
                 b1 = ((y2 - y0) * (x - x2) + (x0 - x2) * (y - y2)) / den
                 b2 = 1.0 - b0 - b1
-                if b0 >= -1e-6 and b1 >= -1e-6 and b2 >= -1e-6:
+                d = min(b0 * h0, b1 * h1, b2 * h2)
+                if d >= -gutter and d > best[a, y, x]:
+                    best[a, y, x] = d
                     face_map[a, y, x] = f
                     bary[a, y, x, 0] = b0
                     bary[a, y, x, 1] = b1
@@ -263,6 +272,100 @@ def texel_coords(atlas: Atlas) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
+@dataclass(frozen=True)
+class _SeamGeometry:
+    """What the strip blending needs to know about the region borders of a mesh.
+
+    region: (F,) region id per face (-1 unlabelled). across: (F, 3) the face on the other side
+    of the edge opposite each corner when that edge is a region border, else -1. height: (F, 3)
+    texel distance of each corner from its opposite edge. dist: (M,) vertex distance to the
+    nearest border (m). strip: strip width (texels). texels_per_m: atlas density.
+    """
+
+    region: np.ndarray
+    across: np.ndarray
+    height: np.ndarray
+    dist: np.ndarray
+    strip: float
+    texels_per_m: float
+
+    @staticmethod
+    def make(vertices, faces, labels, tex, strip, texels_per_m) -> _SeamGeometry | None:
+        """The seam geometry of a labelled mesh (tex: (F, 3, 2) texel coordinates), or None
+        when strip <= 0 or there is no border."""
+        if strip <= 0:
+            return None
+        pairs, edges = face_adjacency(faces)
+        la, lb = labels[pairs[:, 0]], labels[pairs[:, 1]]
+        border = (la != lb) & (la >= 0) & (lb >= 0)
+        if not border.any():
+            return None
+        comp, _ = label_regions(labels, pairs)
+        region = np.where(labels >= 0, comp, -1)
+        across = np.full((len(faces), 3), -1, np.int64)
+        for side in range(2):
+            fa, fb = pairs[border, side], pairs[border, 1 - side]
+            fv = faces[fa]
+            e = edges[border]
+            # The corner of face fa that is not on the shared edge.
+            corner = np.argmax((fv != e[:, :1]) & (fv != e[:, 1:]), axis=1)
+            across[fa, corner] = fb
+        # Height of each corner over its opposite edge, in texels: 2 * area / edge length.
+        area2 = np.abs(_cross2(tex[:, 1] - tex[:, 0], tex[:, 2] - tex[:, 0]))
+        opp = np.stack([tex[:, 2] - tex[:, 1], tex[:, 0] - tex[:, 2], tex[:, 1] - tex[:, 0]], 1)
+        height = area2[:, None] / np.maximum(np.linalg.norm(opp, axis=2), 1e-12)
+        dist = seam_distance(vertices, faces, labels, limit=2.0 * strip / texels_per_m)
+        return _SeamGeometry(region, across, height, dist, float(strip), float(texels_per_m))
+
+    def blend(self, img, ys, xs, f, b, vertices, faces, labels, views, offsets) -> np.ndarray:
+        """Poisson-blend the strip of one atlas page (img (h, w, 3) float32, its texels at
+        rows ys, columns xs, on faces f with barycentric weights b (n, 3))."""
+        lab = labels[f]
+        # Distance (texels) of each texel to the border edges of its own face.
+        d_edge = np.where(self.across[f] >= 0, b * self.height[f], np.inf)
+        k = np.argmin(d_edge, axis=1)
+        on_seam = (lab >= 0) & (d_edge[np.arange(len(f)), k] < 1.0)
+        # Texels on a border take the mean of both sides' colours at their foot on the edge.
+        s = np.nonzero(on_seam)[0]
+        fa, ks = f[s], k[s]
+        bf = b[s].copy()
+        bf[np.arange(len(s)), ks] = 0.0
+        bf = np.maximum(bf, 0.0)  # texels beyond the edge's ends: its nearer end
+        bf /= np.maximum(bf.sum(axis=1, keepdims=True), 1e-12)
+        foot = np.einsum("nk,nkc->nc", bf, vertices[faces[fa]])
+        fb = self.across[fa, ks]
+        # Barycentric weights of the foot in the face across (same vertices, its corner order).
+        bb = np.einsum("nj,njc->nc", bf, (faces[fa][:, :, None] == faces[fb][:, None, :]))
+        mean = 0.5 * (
+            _face_colors(foot, fa, bf, labels, views, offsets)
+            + _face_colors(foot, fb, bb, labels, views, offsets)
+        )
+        # The strip: texels of labelled faces within `strip` texels of a border.
+        near = np.einsum("nk,nk->n", b, self.dist[faces[f]]) * self.texels_per_m < self.strip
+        h, w = img.shape[:2]
+        region = np.full((h, w), -1, np.int64)
+        region[ys, xs] = self.region[f]
+        seam = np.zeros((h, w), bool)
+        seam[ys[s], xs[s]] = True
+        value = np.zeros_like(img)
+        value[ys[s], xs[s]] = mean
+        free = np.zeros((h, w), bool)
+        free[ys, xs] = near & (lab >= 0) & ~on_seam
+        return poisson_strip(img, region, seam, value, free)
+
+
+def _face_colors(points, face, bary, labels, views, offsets) -> np.ndarray:
+    """Colours (n, 3) of points on faces as baked: the face's view plus its seam offsets."""
+    col = np.zeros((len(points), 3), np.float32)
+    lab = labels[face]
+    for i in np.unique(lab):
+        sel = lab == i
+        col[sel] = bilinear_sample(views.images[i], project(views, int(i), points[sel]))
+    if offsets is not None:
+        col += np.einsum("nk,nkc->nc", bary, offsets[face]).astype(np.float32)
+    return col
+
+
 def bake(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -272,6 +375,8 @@ def bake(
     offsets: np.ndarray | None = None,
     vertex_colors: np.ndarray | None = None,
     pad_px: int = 3,
+    seam_strip: float = 0.0,
+    gutter: float = 1.5,
 ) -> list[np.ndarray]:
     """Bake the chosen (corrected) images into the atlas.
 
@@ -281,6 +386,11 @@ def bake(
         offsets: (F, 3, 3) additive BGR seam offsets per face corner, or None.
         vertex_colors: (M, 3) uint8 RGB for unlabelled faces (grey when None).
         pad_px: texels grown around every chart (against bilinear/mipmap bleeding).
+        seam_strip: width (texels) of the strip along region borders that is Poisson blended
+            (texture.color.poisson_strip: the texels on a border take the mean of both sides'
+            colours there, the strip keeps its own gradients); 0 = no blending.
+        gutter: texels up to this far outside a chart's faces are baked from the face (its
+            image continued beyond the edge); the rest of the padding repeats the border.
 
     Returns:
         atlas.n_atlases images, each (height, width, 3) uint8 BGR.
@@ -288,7 +398,10 @@ def bake(
     n_at, h, w = atlas.n_atlases, atlas.height, atlas.width
     face_map = np.full((n_at, h, w), -1, np.int32)
     bary = np.zeros((n_at, h, w, 2), np.float32)
-    _rasterise(texel_coords(atlas), atlas.atlas_index, face_map, bary)
+    tex = texel_coords(atlas)
+    best = np.full((n_at, h, w), -np.inf, np.float32)
+    _rasterise(tex, atlas.atlas_index, face_map, bary, best, float(gutter))
+    seams = _SeamGeometry.make(vertices, faces, labels, tex, seam_strip, atlas.texels_per_m)
     out = []
     for k in range(n_at):
         ys, xs = np.nonzero(face_map[k] >= 0)
@@ -321,6 +434,9 @@ def bake(
             col[free] = np.einsum("nk,nkc->nc", b[free], vc[faces[f[free]]])
         img = np.zeros((h, w, 3), np.float32)
         img[ys, xs] = col
+        # Local seam levelling: Poisson blending of a strip along the region borders.
+        if seams is not None:
+            img = seams.blend(img, ys, xs, f, b, vertices, faces, labels, views, offsets)
         img = _pad(img, face_map[k] >= 0, pad_px)
         out.append(np.clip(img + 0.5, 0, 255).astype(np.uint8))
     return out

@@ -762,3 +762,116 @@ def level_seams(
     jump1 = np.abs(d + g[a] - g[b]).mean() if len(d) else 0.0
     log.info("level_seams: %d seam pairs, mean |jump| %.2f -> %.2f", len(a), jump0, jump1)
     return offsets
+
+
+# ----------------------------------------------------------------------------------------------
+# Local seam levelling: Poisson blending of a strip along the region borders
+# ----------------------------------------------------------------------------------------------
+
+
+def seam_distance(
+    vertices: npt.ArrayLike, faces: npt.ArrayLike, labels: npt.ArrayLike, limit: float = np.inf
+) -> F64:
+    """Distance of every vertex to the nearest seam vertex, along the edges of labelled faces.
+
+    A seam vertex lies on an edge between two faces of different labels (both >= 0); faces with
+    label -1 neither make seams nor carry paths.
+
+    Args:
+        vertices: (M, 3) metres. faces: (F, 3). labels: (F,) view per face, -1 = none.
+        limit: stop the search beyond this distance (m); farther vertices get inf.
+
+    Returns:
+        (M,) float64 distances (m), 0 on the seams, inf where no seam is within limit.
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    from texture.views import face_adjacency
+
+    vertices = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    labels = np.asarray(labels, np.int64)
+    out = np.full(len(vertices), np.inf)
+    pairs, edges = face_adjacency(faces)
+    la, lb = labels[pairs[:, 0]], labels[pairs[:, 1]]
+    seam_v = np.unique(edges[(la != lb) & (la >= 0) & (lb >= 0)])
+    if len(seam_v) == 0:
+        return out
+    # Graph of the edges of labelled faces, weighted by their length.
+    lf = faces[labels >= 0]
+    e = np.unique(np.sort(np.concatenate([lf[:, [0, 1]], lf[:, [1, 2]], lf[:, [2, 0]]]), 1), axis=0)
+    length = np.maximum(np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1), 1e-12)
+    n = len(vertices)
+    g = sp.csr_matrix((length, (e[:, 0], e[:, 1])), shape=(n, n))
+    return dijkstra(g, directed=False, indices=seam_v, min_only=True, limit=limit)
+
+
+def poisson_strip(
+    image: npt.ArrayLike,
+    region: npt.ArrayLike,
+    seam: npt.ArrayLike,
+    seam_value: npt.ArrayLike,
+    free: npt.ArrayLike,
+) -> F32:
+    """Poisson blending of a strip of texels (local seam levelling, Waechter et al. 2014 sec. 5.2).
+
+    Unknowns: the `free` texels. Guidance field: the image's own gradient between 4-neighbour
+    texels of the same region. Dirichlet values: `seam_value` at the `seam` texels, the image
+    itself at every other texel of the region (the strip's inner border keeps its colour).
+    Neighbours in another region or outside every chart are left out (natural boundary).
+    Equivalently the correction d = result - image is harmonic on the free texels, equal to
+    seam_value - image on the seam and 0 beyond the strip.
+
+    Args:
+        image: (h, w, C) float texels.
+        region: (h, w) int region (chart) id per texel, -1 = no texel.
+        seam: (h, w) bool Dirichlet texels on the seams. seam_value: (h, w, C) their values.
+        free: (h, w) bool texels to solve for (texels also in `seam` stay fixed).
+
+    Returns:
+        (h, w, C) float32 image with the seam values at the seam texels and the blended strip.
+    """
+    img = np.asarray(image, np.float32)
+    region = np.asarray(region)
+    seam = np.asarray(seam, bool) & (region >= 0)
+    free = np.asarray(free, bool) & (region >= 0) & ~seam
+    h, w, C = img.shape
+    out = img.copy()
+    out[seam] = np.asarray(seam_value, np.float32)[seam]
+    n = int(free.sum())
+    if n == 0:
+        return out
+    # Correction d at every texel: known on the seam, 0 elsewhere, unknown on the free texels.
+    d = np.zeros((h, w, C), np.float64)
+    d[seam] = out[seam] - img[seam]
+    index = np.full((h, w), -1, np.int64)
+    index[free] = np.arange(n)
+    fy, fx = np.nonzero(free)
+    deg = np.zeros(n)
+    rhs = np.zeros((n, C))
+    rows, cols = [], []
+    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        qy, qx = fy + dy, fx + dx
+        ok = (qy >= 0) & (qy < h) & (qx >= 0) & (qx < w)
+        ok[ok] = region[qy[ok], qx[ok]] == region[fy[ok], fx[ok]]
+        p, qy, qx = np.nonzero(ok)[0], qy[ok], qx[ok]
+        deg[p] += 1.0
+        q = index[qy, qx]
+        # Free neighbours couple; known neighbours move their correction to the right side.
+        rows.append(p[q >= 0])
+        cols.append(q[q >= 0])
+        rhs[p[q < 0]] += d[qy[q < 0], qx[q < 0]]
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    # A tiny pull to 0 keeps free components without any known neighbour well posed.
+    A = sp.csr_matrix(
+        (
+            np.concatenate([deg + 1e-6, -np.ones(len(r))]),
+            (np.r_[np.arange(n), r], np.r_[np.arange(n), c]),
+        ),
+        shape=(n, n),
+    )
+    # Direct solve (the strips are narrow, so the factor stays sparse), all channels at once.
+    sol = spla.splu(A.tocsc()).solve(rhs)
+    out[fy, fx] = (img[fy, fx] + sol).astype(np.float32)
+    log.debug("poisson_strip: %d free texels, %d seam texels", n, int(seam.sum()))
+    return out

@@ -227,3 +227,81 @@ def render_face_values(hits: Hits, values: npt.ArrayLike, fill: float = -1) -> n
     out = values[np.maximum(hits.face, 0)].copy()
     out[~hits.mask] = fill
     return out
+
+
+def model_border_jump(
+    vertices: npt.ArrayLike,
+    faces: npt.ArrayLike,
+    labels: npt.ArrayLike,
+    face_uv: npt.ArrayLike,
+    atlas: U8 | list[U8],
+    face_page: npt.ArrayLike | None = None,
+    edge_mean: bool = False,
+) -> float:
+    """Mean colour jump across region borders of the textured model, read from its atlas.
+
+    At the points 1/4, 1/2, 3/4 along every edge between two faces of different (valid) labels,
+    each side's colour is what a renderer shows there: its atlas sampled bilinearly at the
+    point's texture coordinate in that face; the jump is the L2 BGR distance of the two sides
+    (the definition of texture.views.border_color_jump, on the baked model). With edge_mean,
+    each side's colour is first averaged over the edge's three points (the same surface points
+    on both sides, so no texture of either side's interior enters), which averages texel noise
+    along the border; the jump is then one value per edge.
+
+    Args:
+        vertices: (M, 3). faces: (F, 3). labels: (F,) region label per face (-1: none).
+        face_uv: (F, 3, 2) texture coordinates (u right, v up, [0, 1]) of the face corners.
+        atlas: the atlas image (h, w, 3) uint8 BGR or a list of pages.
+        face_page: (F,) page per face for a list of pages (default: page 0).
+        edge_mean: compare the sides' mean colours per edge instead of per point.
+
+    Returns:
+        The mean jump in grey levels (0.0 when there is no border).
+    """
+    from texture.views import face_adjacency
+
+    faces = np.asarray(faces, np.int64)
+    labels = np.asarray(labels, np.int64)
+    face_uv = np.asarray(face_uv, np.float64)
+    pages = atlas if isinstance(atlas, list) else [atlas]
+    fpage = np.zeros(len(faces), np.int64) if face_page is None else np.asarray(face_page)
+    pairs, edges = face_adjacency(faces)
+    la, lb = labels[pairs[:, 0]], labels[pairs[:, 1]]
+    border = (la != lb) & (la >= 0) & (lb >= 0)
+    pairs, edges = pairs[border], edges[border]
+    if len(pairs) == 0:
+        return 0.0
+    sides = []
+    for side in range(2):
+        fa = pairs[:, side]
+        fv = faces[fa]
+        # Corner weights of the edge's two vertices in this face.
+        w0 = (fv == edges[:, :1]).astype(np.float64)
+        w1 = (fv == edges[:, 1:]).astype(np.float64)
+        cols = []
+        for t in (0.25, 0.5, 0.75):
+            uv = np.einsum("nk,nkc->nc", (1.0 - t) * w0 + t * w1, face_uv[fa])
+            cols.append(_sample_pages(pages, fpage[fa], uv))
+        cols = np.stack(cols)  # (3 points, edges, 3)
+        sides.append(cols.mean(axis=0, keepdims=True) if edge_mean else cols)
+    return float(np.mean(np.linalg.norm(sides[0] - sides[1], axis=-1)))
+
+
+def _sample_pages(pages: list[U8], page: np.ndarray, uv: np.ndarray) -> F32:
+    """Bilinear colours (n, 3) of normalised uv (u right, v up) on the given atlas pages."""
+    out = np.zeros((len(uv), 3), np.float32)
+    for p, img in enumerate(pages):
+        sel = np.nonzero(page == p)[0]
+        if len(sel) == 0:
+            continue
+        h, w = img.shape[:2]
+        mx = (uv[sel, 0] * w - 0.5).astype(np.float32).reshape(1, -1)
+        my = ((1.0 - uv[sel, 1]) * h - 0.5).astype(np.float32).reshape(1, -1)
+        # cv2.remap maps are at most 32767 wide: sample in rows.
+        for a in range(0, len(sel), 32000):
+            r = cv2.remap(
+                img, mx[:, a : a + 32000], my[:, a : a + 32000], cv2.INTER_LINEAR, None,
+                cv2.BORDER_REPLICATE,
+            )  # fmt: skip
+            out[sel[a : a + 32000]] = r.reshape(-1, 3)
+    return out

@@ -20,10 +20,12 @@ from frontends.atomic import write_text
 from texture import atlas as atlas_mod
 from texture import export, surface
 from texture import views as views_mod
+from texture.render import model_border_jump
 
 log = logging.getLogger(__name__)
 
 SURFACES = ("tsdf", "poisson")
+SEAM_STRIP_TEXELS = 12.0  # width of the Poisson-blended strip along region borders
 
 
 def load_views(run_dir: Path) -> views_mod.Views:
@@ -145,6 +147,7 @@ def main(
     poisson_depth: int = 9,
     chart_method: str = "projection",
     max_atlas: int = 8192,
+    seam_blend: bool = True,
 ) -> Path:
     """Texture the surface of a run and write RUN_DIR/textured/.
 
@@ -162,6 +165,8 @@ def main(
         poisson_depth: octree depth for surface_kind="poisson".
         chart_method: "projection" or "xatlas" (see texture/atlas.py).
         max_atlas: largest atlas side in texels.
+        seam_blend: with colour correction, Poisson-blend a strip of SEAM_STRIP_TEXELS texels
+            along the region borders in the atlas (local seam levelling, texture/atlas.bake).
 
     Returns:
         The textured/ folder.
@@ -204,6 +209,9 @@ def main(
     jump_before = views_mod.border_color_jump(v, f, labels, views, pairs_edges=(pairs, edges))
     offsets, gains, jump_after = None, None, None
     bake_views = views
+    if color_correction and len(views.images) < 2:
+        log.warning("one keyframe: no other view to correct colours against; correction skipped")
+        color_correction = False
     if color_correction:
         from texture import color
 
@@ -227,7 +235,10 @@ def main(
         v, f, labels, views, texels_per_m, max_size=max_atlas, method=chart_method
     )
     lap("atlas")
-    images = atlas_mod.bake(v, f, labels, at, bake_views, offsets, s.vertex_colors)
+    strip = SEAM_STRIP_TEXELS if color_correction and seam_blend else 0.0
+    images = atlas_mod.bake(
+        v, f, labels, at, bake_views, offsets, s.vertex_colors, seam_strip=strip
+    )
     lap("bake")
     if sink is not None:
         # Gain fields, and the model before (an extra bake) and after the colour correction.
@@ -274,6 +285,10 @@ def main(
         "color_correction": bool(color_correction),
         "border_color_jump_before": round(jump_before, 3),
         "border_color_jump_after": None if jump_after is None else round(jump_after, 3),
+        "seam_blend_texels": strip,
+        "border_color_jump_model": round(
+            model_border_jump(v, f, labels, at.uv, images, at.atlas_index), 3
+        ),
         "seconds": secs,
         "seconds_total": round(sum(secs.values()), 3),
         "files": [p.name for p in written] + [glb.name, "model_vertex_colors.ply", "regions.ply"],
