@@ -60,6 +60,39 @@ class PoseGraphConfig(_Stage):
     odom_trans_sigma: float = 0.005
 
 
+class LoopConfig(_Stage):
+    """Stereo/RGB-D loop closure: a bag-of-words keyframe index, rigid (SE(3)) verification on
+    the keyframes' stereo landmarks, a global SE(3) pose graph over every keyframe."""
+
+    enabled: bool = True
+    vocabulary_words: int = Field(256, description="binary words of the bag-of-words vocabulary")
+    train_after_keyframes: int = Field(8, description="keyframes the vocabulary is trained on")
+    min_score: float = Field(0.1, description="bag-of-words L1 score of a loop candidate")
+    candidates: int = Field(4, description="best bag-of-words candidates verified")
+    min_gap_keyframes: int = Field(15, description="a loop joins keyframes this far apart")
+    cooldown_keyframes: int = Field(2, description="keyframes between two loop closures")
+    min_matches: int = Field(20, description="descriptor matches to try a rigid RANSAC")
+    min_ransac_inliers: int = Field(15, description="rigid RANSAC inliers to go on")
+    min_inliers: int = Field(50, description="guided-search inliers to accept a loop")
+    min_inlier_ratio: float = Field(0.5, description="share of the guided matches that agree")
+    gate_px: float = Field(3.0, description="reprojection inlier gate in both keyframes")
+    search_radius_px: float = Field(8.0, description="projection-guided search radius")
+    ransac_iterations: int = 200
+    edge_neighbours: int = Field(3, description="pose-graph edges from a keyframe to the next N")
+    edge_rot_sigma: float = Field(0.01, description="odometry edge rotation std (rad)")
+    edge_trans_sigma_ratio: float = Field(
+        0.01, description="odometry edge translation std as a share of the scene depth"
+    )
+    loop_sigma_factor: float = Field(1.0, description="loop edge std relative to an odometry edge")
+    huber_k: float = Field(1.345, description="Huber threshold of every pose-graph edge (sigmas)")
+    reintegrate: bool = Field(
+        True, description="after a loop, re-fuse every keyframe with its corrected pose at finish"
+    )
+    reintegrate_max_mb: float = Field(
+        2048.0, description="memory for the kept keyframe depth maps (beyond it: no re-fusion)"
+    )
+
+
 class StereoDepthConfig(_Stage):
     """Dense stereo matching for keyframes."""
 
@@ -166,6 +199,7 @@ class Config(_Stage):
     mono_depth: MonoDepthConfig = MonoDepthConfig()
     fusion: FusionConfig = FusionConfig()
     run: RunConfig = RunConfig()
+    loop: LoopConfig = LoopConfig()
 
     @classmethod
     def load(cls, path: str | Path | None, mode: str | None = None) -> Config:
@@ -218,8 +252,9 @@ MODE_DEFAULTS: dict[str, dict[str, dict[str, object]]] = {
         "fusion": {"voxel_size_m": 0.01, "max_depth_m": 4.0},
     },
     # Real monocular tissue: flow finds no match on textureless walls; fill those holes so the
-    # fused surface covers the view (measured depth only: fill_max_px = 0).
-    "mono": {"mono_depth": {"fill_max_px": 48.0}},
+    # fused surface covers the view (measured depth only: fill_max_px = 0). Filled pixels weigh 1
+    # so a wall seen by one keyframe reaches the fusion's min_weight (1.0) and is meshed.
+    "mono": {"mono_depth": {"fill_max_px": 48.0, "fill_confidence": 1.0}},
 }
 
 
