@@ -17,7 +17,9 @@ BENCHES = [
     "bench_texture",
     "bench_texture_speed",
     "bench_dots",
+    "bench_texture_real",
     "bench_mono",
+    "bench_mono_speed",
 ]
 
 
