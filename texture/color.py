@@ -30,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 from scipy.spatial import cKDTree
 
 from engine.errors import InputError
@@ -870,8 +871,15 @@ def poisson_strip(
         ),
         shape=(n, n),
     )
-    # Direct solve (the strips are narrow, so the factor stays sparse), all channels at once.
-    sol = spla.splu(A.tocsc()).solve(rhs)
+    # Direct solve, all channels at once: the strips are narrow, so in reverse Cuthill-McKee
+    # order the factor stays banded (SPD: no pivoting needed).
+    perm = reverse_cuthill_mckee(A, symmetric_mode=True)
+    lu = spla.splu(
+        A[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0,
+        options={"SymmetricMode": True},
+    )  # fmt: skip
+    sol = np.empty_like(rhs)
+    sol[perm] = lu.solve(rhs[perm])
     out[fy, fx] = (img[fy, fx] + sol).astype(np.float32)
     log.debug("poisson_strip: %d free texels, %d seam texels", n, int(seam.sum()))
     return out

@@ -35,7 +35,7 @@ def baked(tmp_path_factory):
     export.write_glb(out / "model.glb", v, f, at, images)
     rgb = export.vertex_colors_from_atlas(len(v), f, at, images)
     export.write_vertex_ply(out / "model_vertex_colors.ply", v, f, rgb)
-    return dict(v=v, f=f, labels=labels, atlas=at, images=images, out=out, tpm=tpm)
+    return dict(v=v, f=f, labels=labels, atlas=at, images=images, out=out, tpm=tpm, views=views)
 
 
 def test_both_views_are_used(baked):
@@ -104,3 +104,33 @@ def test_empty_mesh_and_bad_density_are_refused(baked):
         atlas_mod.make_atlas(v, f, baked["labels"], None, 0.0)
     with pytest.raises(InputError, match="no faces"):
         atlas_mod.make_atlas(v, f[:0], baked["labels"][:0], None, 5000.0)
+
+
+def test_chart_borders_match_the_albedo(baked):
+    """Bilinear lookups ON the region borders read the face's own image (the baker's gutter
+    continues each chart beyond its edges): as close to the albedo as the interior."""
+    v, f, labels, at = baked["v"], baked["f"], baked["labels"], baked["atlas"]
+    pairs, edges = face_adjacency(f)
+    border = labels[pairs[:, 0]] != labels[pairs[:, 1]]
+    assert border.sum() > 10
+
+    def border_error(images):
+        errs = []
+        for side in range(2):
+            fa = pairs[border, side]
+            fv = f[fa]
+            for t in (0.25, 0.5, 0.75):
+                w = (1 - t) * (fv == edges[border, :1]) + t * (fv == edges[border, 1:])
+                pts = np.einsum("nk,nkc->nc", w, v[fv])
+                uv = np.einsum("nk,nkc->nc", w, at.uv[fa])
+                x = (uv[:, 0] * at.width - 0.5).astype(np.float32)
+                y = ((1 - uv[:, 1]) * at.height - 0.5).astype(np.float32)
+                col = cv2.remap(images[0], x[None], y[None], cv2.INTER_LINEAR)[0].astype(float)
+                errs.append(np.abs(col - albedo(pts)))
+        return np.concatenate(errs)
+
+    err = border_error(baked["images"])
+    assert err.mean() < 3.0 and np.percentile(err, 99) < 15.0  # the interior's tolerances
+    no_gutter = atlas_mod.bake(v, f, labels, at, baked["views"], gutter=0.0)
+    # Without the gutter the lookups mix in the padding (measured: mean 2.6, p99 18 here).
+    assert err.mean() < 0.5 * border_error(no_gutter).mean()
