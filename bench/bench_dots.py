@@ -31,6 +31,13 @@ from engine.calibration import Board, calibrate_camera, detect_board
 from frontends.sources import dotsim as ds
 
 MM = 1e-3
+VISIBLE_DN = 10.0  # 5 read-noise sigmas (Rose's detectability criterion)
+VISIBLE_DEFINITION = (
+    "visible: the dot's projector ray hits the target first at a point the camera sees inside "
+    "the image, with an expected peak level (dot gain x Lambert cos x 1/d^2, before blur) of at "
+    f"least {VISIBLE_DN:g} DN = 5 read-noise sigmas; lit_and_seen: the same without the "
+    "brightness bound; bright: peak >= 15 DN"
+)
 PUBLISHED = {
     "plane_depth_error_pct_mean_per_point_max": "< 2",
     "step_angle_deg_range": "90.38-91.22",
@@ -85,8 +92,9 @@ def dot_stats(rig_true: ds.DotRig, target: ds.Target, shot: ds.DotShot, m, irreg
     pts = m.points[ok]
     rec = np.zeros(len(shot.dot_xyz), bool)
     rec[m.proj_index[ok]] = True
-    vis = shot.dot_visible
-    strong = vis & (shot.dot_signal >= 15.0)
+    lit = shot.dot_visible
+    vis = lit & (shot.dot_signal >= VISIBLE_DN)
+    strong = lit & (shot.dot_signal >= 15.0)
     off = ds.surface_distance(target, pts)
     # Depth error along each camera ray against the true surface.
     t_true, _, _ = ds.intersect(target.primitives, np.zeros(3), m.cam_rays[ok])
@@ -95,6 +103,10 @@ def dot_stats(rig_true: ds.DotRig, target: ds.Target, shot: ds.DotShot, m, irreg
     rel = rel[np.isfinite(rel)]
     return {
         "visible_dots": int(vis.sum()),
+        "lit_and_seen_dots": int(lit.sum()),
+        "reconstructed_lit_and_seen_pct": round(
+            100 * float((rec & lit).sum()) / max(lit.sum(), 1), 2
+        ),
         "found": int(len(irregular)),
         "matched": int(ok.sum()),
         "reconstructed_visible_pct": round(100 * float((rec & vis).sum()) / max(vis.sum(), 1), 2),
@@ -132,7 +144,7 @@ def step_case(rig_true, rig, rot, noise, seed) -> dict:
     _, m, irr = scan(shot.image, rig)
     P = m.points[m.matched]
     fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15)
-    vis = shot.dot_visible
+    vis = shot.dot_visible & (shot.dot_signal >= VISIBLE_DN)
     out = {
         "rotation_deg": rot,
         "planes_found": len(fits),
@@ -315,6 +327,7 @@ def main(out_dir: Path | None = None) -> dict:
             "true_projector_centre_mm": np.round(rig_true.projector_centre / MM, 4).tolist(),
             "grid_angle_deg": round(proj.grid_angle_deg, 4),
         },
+        "visible_definition": VISIBLE_DEFINITION,
         "published": PUBLISHED,
         "ours": ours,
         "planes": planes,

@@ -20,7 +20,7 @@ Metres; OpenCV camera frame; x_p = R x_c + T.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -28,6 +28,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from engine.active.rays import ActiveRig, normalised_to_rays, projector_rays, triangulate
+from engine.active.refine import RefineConfig, refine_points
 from engine.camera import undistort_points
 from engine.errors import FrameError
 from engine.types import F64
@@ -52,6 +53,8 @@ class DotDetections:
     above the background (DN). noise: the estimated background noise sigma (DN). asymmetry: N
     distances (px) between each blob's plain and windowed centres of gravity (large for a dot
     cut by a crease or an edge, or merged with a glint's halo; zero without refinement).
+    cov: Nx2x2 blob covariances (px^2) from the windowed second moments with the window divided
+    out (NaN where that fails; None without refinement).
     """
 
     uv: F64
@@ -59,6 +62,7 @@ class DotDetections:
     peak: F64
     noise: float
     asymmetry: F64 | None = None
+    cov: F64 | None = None
 
 
 @dataclass(frozen=True)
@@ -86,12 +90,16 @@ class ExtractConfig:
 
 def _windowed_centroid(
     res: np.ndarray, labels: np.ndarray, ids: np.ndarray, uv: F64, sigma: float, iterations: int = 5
-) -> F64:
+) -> tuple[F64, F64]:
     """Refine centres by Gaussian-windowed centroids over each blob and the background around it.
 
     The window (sigma px, radius 3 sigma) follows the estimate; pixels of other blobs are masked
     out, so close neighbours do not pull the centre. A centre that moves more than the radius is
     kept at its plain centre of gravity.
+
+    Returns:
+        (Nx2 centres, Nx2x2 blob covariances: the windowed second moments about the centre with
+        the Gaussian window divided out, NaN where they are not positive definite).
     """
     h, w = res.shape
     r = int(np.ceil(3 * sigma))
@@ -117,7 +125,26 @@ def _windowed_centroid(
             )
         good = (sw > 0) & np.all(np.isfinite(c_new), axis=1) & (np.abs(c_new - uv).max(axis=1) < r)
         c = np.where(good[:, None], c_new, uv)
-    return c
+    # Second moments of the last window about the centre; a Gaussian blob's covariance S seen
+    # through the window W = sigma^2 I has moments (S^-1 + W^-1)^-1.
+    du = (U - c[:, 0, None, None]).reshape(len(c), -1)
+    dv = (V - c[:, 1, None, None]).reshape(len(c), -1)
+    wt = np.maximum(wt, 0).reshape(len(c), -1)
+    sw = np.maximum(wt.sum(axis=1), 1e-300)
+    m = (
+        np.stack([np.sum(wt * du * du, 1), np.sum(wt * du * dv, 1), np.sum(wt * dv * dv, 1)], 1)
+        / sw[:, None]
+    )
+    M = np.stack([m[:, [0, 1]], m[:, [1, 2]]], axis=1)
+    det = M[:, 0, 0] * M[:, 1, 1] - M[:, 0, 1] ** 2
+    ok = det > 1e-9
+    inv = np.full_like(M, np.nan)
+    inv[ok] = np.linalg.inv(M[ok]) - np.eye(2) / sigma**2
+    det_i = inv[:, 0, 0] * inv[:, 1, 1] - inv[:, 0, 1] ** 2
+    ok &= (det_i > 1e-12) & (inv[:, 0, 0] > 0)
+    cov = np.full_like(M, np.nan)
+    cov[ok] = np.linalg.inv(inv[ok])
+    return c, cov
 
 
 def irregular_blobs(
@@ -205,9 +232,9 @@ def extract_dots(image: npt.ArrayLike, cfg: ExtractConfig | None = None) -> DotD
     keep = (np.arange(n) > 0) & (area >= cfg.min_area) & (area <= cfg.max_area) & (sw > 0)
     keep &= inside  # a blob cut by the image border has a biased centre
     cog = np.column_stack([su[keep] / sw[keep], sv[keep] / sw[keep]])
-    uv = cog
+    uv, cov = cog, None
     if cfg.window_sigma > 0 and len(uv):
-        uv = _windowed_centroid(res, labels, np.flatnonzero(keep), cog, cfg.window_sigma)
+        uv, cov = _windowed_centroid(res, labels, np.flatnonzero(keep), cog, cfg.window_sigma)
     log.debug("extract_dots: %d blobs, %d kept, noise %.2f DN", n - 1, keep.sum(), noise)
     return DotDetections(
         uv=uv,
@@ -215,6 +242,7 @@ def extract_dots(image: npt.ArrayLike, cfg: ExtractConfig | None = None) -> DotD
         peak=pk[keep],
         noise=noise,
         asymmetry=np.linalg.norm(uv - cog, axis=1),
+        cov=cov,
     )
 
 
@@ -465,13 +493,18 @@ def scan(
     extract: ExtractConfig | None = None,
     match: MatchConfig | None = None,
     min_dots: int = 8,
+    refine: RefineConfig | None = None,
 ) -> tuple[DotDetections, DotMatches, npt.NDArray[np.bool_]]:
-    """Extract, match and triangulate the dots of one image.
+    """Extract, match, triangulate and refine the dots of one image.
+
+    After matching, each matched dot is corrected for its expected shape on its local surface and
+    re-triangulated, and points off every clean local surface are rejected as inconsistent
+    (engine.active.refine).
 
     Args:
         image: the camera image (grey or BGR uint8) of the projected dots.
         rig: the calibrated active rig (its camera size must match the image).
-        extract/match: stage parameters. min_dots: fewest dots to attempt matching.
+        extract/match/refine: stage parameters. min_dots: fewest dots to attempt matching.
 
     Returns:
         (detections, matches of the regular blobs, irregular mask over the detections): the
@@ -480,6 +513,7 @@ def scan(
     Raises:
         FrameError: wrong image size, or fewer than min_dots dots found.
     """
+    extract = extract or ExtractConfig()
     img = np.asarray(image)
     if img.shape[:2] != (rig.camera.height, rig.camera.width):
         raise FrameError(
@@ -493,4 +527,28 @@ def scan(
             "(is the projector on and the target in view?)"
         )
     irregular = irregular_blobs(det)
-    return det, match_dots(rig, det.uv[~irregular], match), irregular
+    m = match_dots(rig, det.uv[~irregular], match)
+    # Second pass over the matched dots: shape correction, re-triangulation, surface check.
+    mk = np.flatnonzero(m.matched)
+    cov = None if det.cov is None else det.cov[~irregular][mk]
+    ref = refine_points(
+        rig, m.cam_uv[mk], m.proj_index[mk], m.points[mk], cov, extract.window_sigma, refine
+    )
+    points, gap, status, proj = m.points.copy(), m.gap.copy(), m.status.copy(), m.proj_index.copy()
+    points[mk], gap[mk] = ref.points, ref.gap
+    cam_rays = m.cam_rays.copy()
+    cam_rays[mk] = ref.cam_rays
+    off = mk[ref.rejected]
+    status[off], proj[off] = INCONSISTENT, -1
+    points[off], gap[off] = np.nan, np.nan
+    m = replace(
+        m,
+        points=points,
+        gap=gap,
+        status=status,
+        proj_index=proj,
+        cam_rays=cam_rays,
+        epipolar_px=np.where(proj >= 0, m.epipolar_px, np.nan),
+        n_consistent=np.where(proj >= 0, m.n_consistent, 0),
+    )
+    return det, m, irregular

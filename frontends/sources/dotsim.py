@@ -206,33 +206,36 @@ def plane_target(distance: float, tilt_deg: tuple[float, float] = (6.0, -4.0)) -
     return Target(f"plane_{distance / MM:g}mm", (prim,), {"normal": -n, "d": float(-n @ c)})
 
 
-def step_target(rotation_deg: float, axis_distance: float = 43.0 * MM) -> Target:
+def step_target(
+    rotation_deg: float, axis_distance: float = 43.0 * MM, base_tilt_deg: float = 10.0
+) -> Target:
     """The step target: planes A and B 9.2 mm apart joined by the perpendicular riser C.
 
-    Unrotated (with a 15 deg base tilt so the riser shows at 0 deg) A lies 13 mm in front of a
-    vertical rotation axis at `axis_distance`, B 9.2 mm behind A, and the riser at the edge;
-    the target is turned about that axis by rotation_deg.
+    A vertical rotation axis `axis_distance` in front of the camera passes through the middle of
+    the riser: A (the near plane, left) and B (the far plane, right) lie 4.6 mm before and behind
+    the axis, the riser joins their edges. The target is turned about that axis by
+    base_tilt_deg + rotation_deg (the small base tilt lets the camera see the riser at 0 deg).
 
     Returns:
         Target with truth {planes: [(normal, d)] for A, B, C, separation, angle}.
     """
     a = np.array([0.0, 0.0, axis_distance])
-    Rr = _rot("y", 15.0 + rotation_deg)
+    Rr = _rot("y", base_tilt_deg + rotation_deg)
     sep = 9.2 * MM
-    zA = axis_distance - 13.0 * MM
     big = 30.0 * MM
-    # In the unrotated frame: A at z=zA for x<0, B at z=zA+sep for x>0, riser at x=0 facing +x.
-    A = (np.array([-big / 2, 0, zA]), np.array([0, 0, -1.0]), big / 2)
-    B = (np.array([big / 2, 0, zA + sep]), np.array([0, 0, -1.0]), big / 2)
-    C = (np.array([0, 0, zA + sep / 2]), np.array([1.0, 0, 0]), sep / 2)
+    # Relative to the axis, unrotated: A at z=-sep/2 for x<0, B at z=+sep/2 for x>0, the riser
+    # at x=0 facing +x.
+    A = (np.array([-big / 2, 0, -sep / 2]), np.array([0, 0, -1.0]), big / 2)
+    B = (np.array([big / 2, 0, sep / 2]), np.array([0, 0, -1.0]), big / 2)
+    C = (np.zeros(3), np.array([1.0, 0, 0]), sep / 2)
     prims, planes = [], []
     for centre, n, hu in (A, B, C):
-        c = a + Rr @ (centre - a)
+        c = a + Rr @ centre
         nn = Rr @ n
         u = Rr @ (np.array([1.0, 0, 0]) if abs(n[0]) < 0.5 else np.array([0, 0, 1.0]))
         prims.append(_rect(c, nn, u, hu, 20.0 * MM))
         planes.append((nn, float(nn @ c)))
-    truth = {"planes": planes, "separation": sep, "angle": 90.0}
+    truth = {"planes": planes, "separation": sep, "angle": 90.0, "axis": a}
     return Target(f"step_{rotation_deg:g}deg", tuple(prims), truth)
 
 

@@ -31,6 +31,25 @@ def test_rig_is_faithful():
     np.testing.assert_allclose(np.degrees(np.arccos(r[0] @ r[1])), 35.0 * 31 / 31, atol=1.5)
 
 
+@pytest.mark.parametrize("rot", [0.0, 20.0, 40.0, 60.0])
+def test_step_target_geometry(rot):
+    # The step: two parallel planes 9.2 mm apart joined by a perpendicular plane, turned
+    # about an axis about 43 mm from the camera; all three faces stay lit and in view.
+    rig = ds.default_rig()
+    t = ds.step_target(rot)
+    (nA, dA), (nB, dB), (nC, dC) = t.truth["planes"]
+    np.testing.assert_allclose(abs(nA @ nB), 1.0, atol=1e-12)
+    np.testing.assert_allclose(nA @ nC, 0.0, atol=1e-12)
+    np.testing.assert_allclose(abs(dB - dA), 9.2 * MM, atol=1e-9)
+    # The axis (vertical, through (0, 0, 43 mm)) lies between A and B and on the riser.
+    axis = np.array([0.0, 0.0, 43 * MM])
+    assert (nA @ axis - dA) * (nB @ axis - dB) < 0
+    np.testing.assert_allclose(nC @ axis - dC, 0.0, atol=1e-9)
+    _, vis, _, prim = ds.dot_truth(rig, t)
+    seen = [int((vis & (prim == k)).sum()) for k in range(3)]
+    assert min(seen) >= 50, seen
+
+
 def test_projector_calibration_and_rig_file(tmp_path):
     rig = ds.default_rig()
     zs = (18 * MM, 30 * MM, 42 * MM)

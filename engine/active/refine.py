@@ -1,0 +1,376 @@
+"""Second pass over triangulated dots: expected-dot-shape correction and local-surface checks.
+
+A dot's centre of gravity in the camera is not the image of its projector ray's hit: on a slanted
+or curved surface the spot's footprint is stretched unevenly (perspective, the local slope and
+curvature, Lambert shading and 1/d^2 across the spot), so the centre slides along the epipolar
+line and the point along its ray. The first-pass points give each dot a local surface (a quadric
+fitted to its matched neighbours in the dot matrix); the spot, a Gaussian in the projector's image
+plane of the size measured from the blobs themselves, is cast onto that surface and imaged by the
+camera model, and the same windowed centre of gravity as the extraction is taken of it: its
+offset from the ray's own image is subtracted from the observed centre before re-triangulating.
+
+Then each point must lie on a clean local surface around it (its neighbours' quadric, or one of
+four half-neighbourhood planes that stop at a crease); a dot cut by a crease or an edge, whose
+centre is no dot's, fits none and is rejected (a missing dot is better than a wrong one).
+
+Metres; OpenCV camera frame; x_p = R x_c + T.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from engine.active.rays import ActiveRig, camera_rays, normalised_to_rays, triangulate
+from engine.camera import project_distorted, undistort_points
+from engine.types import F64
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Second-pass parameters.
+
+    reach: neighbourhood radius in dot-matrix steps. min_quadric: fewest neighbours of a local
+    quadric. clean_rms: largest rms (metres) of a clean local surface. surface_tol: a point
+    farther (metres) from every clean local surface around it is rejected (0: no check).
+    correct: apply the expected-dot-shape correction. samples: spot samples per axis.
+    spot_extent: spot half-width sampled (sigmas). max_offset_px: larger predicted offsets (a
+    spot running off its local surface) are not applied. rounds: correction rounds.
+    """
+
+    reach: int = 2
+    min_quadric: int = 6
+    clean_rms: float = 1e-3
+    surface_tol: float = 0.0
+    correct: bool = True
+    samples: int = 11
+    spot_extent: float = 3.0
+    max_offset_px: float = 0.8
+    rounds: int = 2
+
+
+@dataclass(frozen=True)
+class LocalSurfaces:
+    """Local quadrics of matched points: z = q(x, y) in a frame E (rows e1, e2, n) at centre.
+
+    coef: Mx6 [1, x, y, x^2, xy, y^2] coefficients. rms: M fit rms (metres, inf if unfitted).
+    residual: M distance of each point from its quadric (metres). clean: M usable quadrics.
+    """
+
+    centre: F64
+    frame: F64
+    coef: F64
+    rms: F64
+    residual: F64
+    clean: npt.NDArray[np.bool_]
+
+
+def grid_neighbours(
+    proj_index: npt.ArrayLike, rows: int, cols: int, offsets: npt.ArrayLike
+) -> npt.NDArray[np.int64]:
+    """Matched neighbours of each matched dot at dot-matrix offsets.
+
+    Args:
+        proj_index: M projector dots of the matched points (row-major over the matrix).
+        rows, cols: the matrix size. offsets: Kx2 (row, col) offsets.
+
+    Returns:
+        MxK indices into the matched points (-1 where the neighbour is not matched).
+    """
+    pi = np.asarray(proj_index, np.int64)
+    off = np.asarray(offsets, np.int64).reshape(-1, 2)
+    G = np.full((rows, cols), -1, np.int64)
+    G[pi // cols, pi % cols] = np.arange(len(pi))
+    r = pi[:, None] // cols + off[:, 0]
+    c = pi[:, None] % cols + off[:, 1]
+    inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+    return np.where(inside, G[np.clip(r, 0, rows - 1), np.clip(c, 0, cols - 1)], -1)
+
+
+def _square(reach: int) -> F64:
+    """(row, col) offsets of the square neighbourhood without its centre."""
+    r = np.arange(-reach, reach + 1)
+    rr, cc = np.meshgrid(r, r, indexing="ij")
+    off = np.column_stack([rr.ravel(), cc.ravel()])
+    return off[np.any(off != 0, axis=1)]
+
+
+def _frames(P: F64, nb: npt.NDArray[np.int64]) -> tuple[F64, F64, F64, npt.NDArray[np.int64]]:
+    """Centroid, principal frame (rows e1 e2 n, n towards the camera), smallest-axis rms and
+    count of each point's neighbours."""
+    have = nb >= 0
+    cnt = have.sum(axis=1)
+    Q = np.where(have[..., None], P[np.maximum(nb, 0)], 0.0)
+    cen = Q.sum(axis=1) / np.maximum(cnt, 1)[:, None]
+    D = np.where(have[..., None], Q - cen[:, None, :], 0.0)
+    w, V = np.linalg.eigh(np.einsum("nki,nkj->nij", D, D))
+    E = np.transpose(V[:, :, ::-1], (0, 2, 1)).copy()  # rows: largest axis first, normal last
+    flip = np.einsum("ni,ni->n", E[:, 2], cen) > 0
+    E[flip, 2] *= -1
+    E[:, 1] = np.cross(E[:, 2], E[:, 0])
+    rms = np.sqrt(np.maximum(w[:, 0], 0) / np.maximum(cnt, 1))
+    return cen, E, rms, cnt
+
+
+def _monomials(x: F64, y: F64) -> F64:
+    return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)
+
+
+def local_quadrics(
+    points: F64, proj_index: npt.ArrayLike, rows: int, cols: int, cfg: RefineConfig
+) -> LocalSurfaces:
+    """Fit each matched point's local quadric to its matched neighbours (not to itself).
+
+    Args:
+        points: Mx3 matched points. proj_index: their projector dots. rows, cols: the matrix.
+        cfg: the reach, the fewest neighbours and the clean rms.
+
+    Returns:
+        The LocalSurfaces.
+    """
+    P = np.asarray(points, float).reshape(-1, 3)
+    nb = grid_neighbours(proj_index, rows, cols, _square(cfg.reach))
+    cen, E, _, cnt = _frames(P, nb)
+    have = nb >= 0
+    L = np.einsum("nij,nkj->nki", E, P[np.maximum(nb, 0)] - cen[:, None, :])
+    A = _monomials(L[..., 0], L[..., 1]) * have[..., None]
+    z = L[..., 2] * have
+    # Weighted normal equations (masked neighbours), lightly damped for thin neighbourhoods.
+    AtA = np.einsum("nki,nkj->nij", A, A) + 1e-18 * np.eye(6)
+    coef = np.linalg.solve(AtA, np.einsum("nki,nk->ni", A, z)[..., None])[..., 0]
+    res = np.einsum("nki,ni->nk", A, coef) - z
+    dof = np.maximum(cnt - 6, 1)
+    rms = np.sqrt(np.sum(res**2, axis=1) / dof)
+    ok = cnt >= cfg.min_quadric
+    rms = np.where(ok, rms, np.inf)
+    own = np.einsum("nij,nj->ni", E, P - cen)
+    resid = np.abs(own[:, 2] - np.einsum("ni,ni->n", _monomials(own[:, 0], own[:, 1]), coef))
+    return LocalSurfaces(cen, E, coef, rms, resid, ok & (rms < cfg.clean_rms))
+
+
+def _half_plane_residual(
+    P: F64, proj_index: npt.ArrayLike, rows: int, cols: int, cfg: RefineConfig
+) -> F64:
+    """Smallest distance of each point from its clean half-neighbourhood planes (inf if none).
+
+    The four half-neighbourhoods (left, right, above, below in the matrix, reach steps deep and
+    2 reach + 1 wide) stop at a crease on one side at least.
+    """
+    best = np.full(len(P), np.inf)
+    span = np.arange(-cfg.reach, cfg.reach + 1)
+    for axis in (0, 1):
+        for sign in (-1, 1):
+            off = [
+                (sign * a, b) if axis == 0 else (b, sign * a)
+                for a in range(1, cfg.reach + 1)
+                for b in span
+            ]
+            nb = grid_neighbours(proj_index, rows, cols, off)
+            cen, E, rms, cnt = _frames(P, nb)
+            ok = (cnt >= (len(off) + 1) // 2 + 1) & (rms < cfg.clean_rms)
+            d = np.abs(np.einsum("ni,ni->n", P - cen, E[:, 2]))
+            best = np.where(ok, np.minimum(best, d), best)
+    return best
+
+
+def _spot_samples(cfg: RefineConfig, sigma: float) -> tuple[F64, F64, float]:
+    """Offsets (projector px, SxS grid, centre included), Gaussian weights, grid step."""
+    n = cfg.samples | 1
+    g = np.linspace(-cfg.spot_extent, cfg.spot_extent, n) * sigma
+    du, dv = np.meshgrid(g, g)
+    off = np.column_stack([du.ravel(), dv.ravel()])
+    return off, np.exp(-np.sum(off**2, axis=1) / (2 * sigma**2)), float(g[1] - g[0])
+
+
+def _cast(rig: ActiveRig, surf: LocalSurfaces, sel: F64, proj_uv: F64) -> tuple[F64, F64]:
+    """Cast projector pixels (MxSx2) of the dots `sel` onto their local quadrics.
+
+    Returns:
+        (X MxSx3 surface points, MxSx3 unit normals), NaN where a ray misses its quadric.
+    """
+    m, s = proj_uv.shape[:2]
+    xy = undistort_points(rig.projector, proj_uv.reshape(-1, 2))
+    d = (normalised_to_rays(xy) @ rig.R).reshape(m, s, 3)
+    E, cen, c = surf.frame[sel], surf.centre[sel], surf.coef[sel]
+    o = np.einsum("mij,mj->mi", E, rig.projector_centre - cen)[:, None, :]
+    d = np.einsum("mij,msj->msi", E, d)
+    ox, oy, oz = o[..., 0], o[..., 1], o[..., 2]
+    dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+    c0, c1, c2, c3, c4, c5 = (c[:, k, None] for k in range(6))
+    # Ray o + t d against z = q(x, y): a quadratic in t; take the root nearest the plane's.
+    A = c3 * dx * dx + c4 * dx * dy + c5 * dy * dy
+    B = c1 * dx + c2 * dy + 2 * c3 * ox * dx + c4 * (ox * dy + oy * dx) + 2 * c5 * oy * dy - dz
+    C = c0 + c1 * ox + c2 * oy + c3 * ox * ox + c4 * ox * oy + c5 * oy * oy - oz
+    disc = B * B - 4 * A * C
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = -2 * C / (B + np.sign(B) * np.sqrt(disc))
+    t[disc < 0] = np.nan
+    L = o + t[..., None] * d
+    x, y = L[..., 0], L[..., 1]
+    nl = np.stack([-(c1 + 2 * c3 * x + c4 * y), -(c2 + c4 * x + 2 * c5 * y), np.ones_like(x)], -1)
+    nl /= np.linalg.norm(nl, axis=-1, keepdims=True)
+    X = cen[:, None, :] + np.einsum("mji,msj->msi", E, L)
+    return X, np.einsum("mji,msj->msi", E, nl)
+
+
+def spot_jacobians(rig: ActiveRig, surf: LocalSurfaces, sel: F64, proj_index: F64) -> F64:
+    """Camera-pixel per projector-pixel Jacobians (Mx2x2) of dots on their local quadrics."""
+    h = 0.5
+    off = np.array([[0, 0], [h, 0], [0, h]])
+    X, _ = _cast(rig, surf, sel, rig.dots[proj_index][:, None, :] + off)
+    u = project_distorted(rig.camera, X.reshape(-1, 3)).reshape(len(sel), 3, 2)
+    return np.stack([(u[:, 1] - u[:, 0]) / h, (u[:, 2] - u[:, 0]) / h], axis=-1)
+
+
+def estimate_spot_sigma(J: F64, blob_cov: F64) -> float:
+    """The projector spot's sigma (projector px) from blob covariances and spot Jacobians.
+
+    A Gaussian spot of sigma s images as J J^T s^2 (camera blur folded in): s^2 is the median
+    of trace(cov) / trace(J J^T) over the dots.
+
+    Returns:
+        The sigma, NaN without usable dots.
+    """
+    jj = np.einsum("nij,nij->n", J, J)
+    tr = blob_cov[:, 0, 0] + blob_cov[:, 1, 1]
+    ok = np.isfinite(jj) & np.isfinite(tr) & (jj > 0) & (tr > 0)
+    return float(np.sqrt(np.median(tr[ok] / jj[ok]))) if ok.sum() >= 10 else float("nan")
+
+
+def expected_offsets(
+    rig: ActiveRig,
+    surf: LocalSurfaces,
+    sel: F64,
+    proj_index: F64,
+    spot_sigma: float,
+    window_sigma: float,
+    cfg: RefineConfig,
+) -> F64:
+    """Predicted offset (camera px, Mx2) of each dot's windowed centre of gravity from the image
+    of its projector ray's hit, for a Gaussian spot on the dot's local quadric.
+
+    The camera image of the spot is sampled in the projector plane: each sample carries the spot
+    weight, Lambert's cosine, 1/d^2 from the projector and the area it covers in the camera
+    (|det J|); the centre is the fixed point of the Gaussian-windowed (window_sigma px; 0 for the
+    plain) centre of gravity, as in extraction.
+    """
+    off, g, step = _spot_samples(cfg, spot_sigma)
+    n = int(round(np.sqrt(len(off))))
+    X, nrm = _cast(rig, surf, sel, rig.dots[proj_index][:, None, :] + off)
+    to_p = rig.projector_centre - X
+    dist = np.linalg.norm(to_p, axis=-1)
+    w = g * np.abs(np.einsum("msi,msi->ms", nrm, to_p)) / dist**3
+    u = project_distorted(rig.camera, X.reshape(-1, 3)).reshape(len(sel), n, n, 2)
+    du, dv = np.gradient(u, step, axis=2), np.gradient(u, step, axis=1)
+    w = w * np.abs(du[..., 0] * dv[..., 1] - du[..., 1] * dv[..., 0]).reshape(len(sel), -1)
+    u = u.reshape(len(sel), -1, 2)
+    centre = u[:, len(off) // 2]
+    w = np.where(np.isfinite(w), w, 0.0)
+    u = np.where(np.isfinite(u), u, 0.0)
+    sw = np.maximum(w.sum(axis=1), 1e-300)
+    c = np.einsum("ms,msi->mi", w, u) / sw[:, None]
+    # Windowed centre of gravity: iterate to its fixed point.
+    for _ in range(10 if window_sigma > 0 else 0):
+        a = w * np.exp(-np.sum((u - c[:, None]) ** 2, axis=-1) / (2 * window_sigma**2))
+        c = np.einsum("ms,msi->mi", a, u) / np.maximum(a.sum(axis=1), 1e-300)[:, None]
+    miss = (g[None, :] > 0.05) & ~np.isfinite(X[..., 0])
+    return np.where(miss.any(axis=1)[:, None], np.nan, c - centre)
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """Result of `refine_points`: corrected points and centres, rejections, spot size.
+
+    points: Mx3 corrected points. gap: M ray gaps. cam_uv: Mx2 corrected camera centres.
+    cam_rays: Mx3 their unit rays. rejected: M off every clean local surface. corrected: M
+    the shape correction was applied. spot_sigma_px: the projector spot size used.
+    """
+
+    points: F64
+    gap: F64
+    cam_uv: F64
+    cam_rays: F64
+    rejected: npt.NDArray[np.bool_]
+    corrected: npt.NDArray[np.bool_]
+    spot_sigma_px: float
+
+
+def refine_points(
+    rig: ActiveRig,
+    cam_uv: npt.ArrayLike,
+    proj_index: npt.ArrayLike,
+    points: npt.ArrayLike,
+    blob_cov: npt.ArrayLike | None,
+    window_sigma: float,
+    cfg: RefineConfig | None = None,
+) -> Refinement:
+    """Correct matched dots for their expected shape, re-triangulate, reject off-surface ones.
+
+    Args:
+        rig: the active rig. cam_uv: Mx2 observed camera centres of the matched dots.
+        proj_index: M their projector dots. points: Mx3 their first-pass points.
+        blob_cov: Mx2x2 blob covariances (camera px^2; None: no shape correction).
+        window_sigma: the extraction's centre window (px; 0 for the plain centre of gravity).
+        cfg: second-pass parameters.
+
+    Returns:
+        The Refinement.
+    """
+    cfg = cfg or RefineConfig()
+    uv0 = np.asarray(cam_uv, float).reshape(-1, 2)
+    pi = np.asarray(proj_index, np.int64)
+    P = np.asarray(points, float).reshape(-1, 3).copy()
+    rows, cols = rig.dot_rows, rig.dot_cols
+    o_p = rig.projector_centre
+    d_p = normalised_to_rays(rig.dot_normalised[pi]) @ rig.R
+    uv = uv0.copy()
+    corrected = np.zeros(len(P), bool)
+    sigma = float("nan")
+    gap = np.full(len(P), np.nan)
+    if len(P) and cfg.correct and blob_cov is not None:
+        cov = np.asarray(blob_cov, float).reshape(-1, 2, 2)
+        for _ in range(cfg.rounds):
+            # Local surfaces from the current points; the spot size from the clean dots' blobs.
+            surf = local_quadrics(P, pi, rows, cols, cfg)
+            sel = np.flatnonzero(surf.clean)
+            if len(sel) < 10:
+                break
+            J = spot_jacobians(rig, surf, sel, pi[sel])
+            sigma = estimate_spot_sigma(J, cov[sel])
+            if not np.isfinite(sigma):
+                break
+            off = expected_offsets(rig, surf, sel, pi[sel], sigma, window_sigma, cfg)
+            good = np.all(np.isfinite(off), axis=1) & (
+                np.linalg.norm(off, axis=1) < cfg.max_offset_px
+            )
+            uv = uv0.copy()
+            uv[sel[good]] -= off[good]
+            corrected[:] = False
+            corrected[sel[good]] = True
+            P, gap, _, _ = triangulate(np.zeros(3), camera_rays(rig.camera, uv), o_p, d_p)
+    else:
+        _, gap, _, _ = triangulate(np.zeros(3), camera_rays(rig.camera, uv), o_p, d_p)
+    rejected = np.zeros(len(P), bool)
+    if len(P) and cfg.surface_tol > 0:
+        # Off-surface check: the nearest clean local surface (quadric or half-plane) must be
+        # within tolerance; points without any clean surface around them are kept.
+        surf = local_quadrics(P, pi, rows, cols, cfg)
+        best = np.minimum(
+            np.where(surf.clean, surf.residual, np.inf),
+            _half_plane_residual(P, pi, rows, cols, cfg),
+        )
+        rejected = np.isfinite(best) & (best > cfg.surface_tol)
+    log.debug(
+        "refine_points: %d corrected (spot sigma %.2f px), %d off-surface",
+        corrected.sum(),
+        sigma,
+        rejected.sum(),
+    )
+    return Refinement(
+        P, gap, uv, camera_rays(rig.camera, uv), rejected, corrected, spot_sigma_px=sigma
+    )
