@@ -15,10 +15,19 @@ levels (0..255), where R is the render, A the albedo truth and g the single glob
 minimises it (the weighted median of A / R, weights R): the albedo carries no light, so every
 method is allowed one exposure. Reported with and without g, and as a ratio (c) / (a).
 
-Border colour jump: texture/views.border_color_jump (mean L2 BGR difference between the images of
-the two regions at points along region-border edges) for (b) (raw images) and (c) (corrected
-images + seam offsets), on the images as they are and after a Gaussian blur of sigma 2 px (the
-visible seam, without the sensor noise and sub-pixel misregistration of the texture detail).
+Border colour jump, two definitions, both reported:
+- "images" (the earlier figure): texture/views.border_color_jump, the mean L2 BGR difference
+  between the SOURCE images of the two regions (plus the global seam offsets) at points 1/4, 1/2,
+  3/4 along region-border edges, for (b) (raw images) and (c) (corrected images + offsets), as
+  they are and after a Gaussian blur of sigma 2 px. It never looks at the baked atlas, so it
+  cannot see the local Poisson strip blending that the baker does.
+- "model" (the rendered model, the same definition for every variant): texture/render.
+  model_border_jump on the exported OBJ + atlas, i.e. at the same edge points each side's colour
+  is what a renderer shows (its atlas chart sampled bilinearly at the point's uv in that face);
+  raw pixels, no blur. Also with edge_mean (each side averaged over the edge's three points, the
+  same surface points on both sides, before the difference: less texel noise, no texture of
+  either side's interior mixed in).
+The ablation (c0) = the full method without the local strip blending (seam_blend=False).
 
 Peer: Open3D's colour map optimisation (Zhou & Koltun 2014, rigid) of the TSDF mesh's vertex
 colours from the keyframes, timed and scored the same way.
@@ -181,6 +190,32 @@ def _seam_figures(run: Path) -> dict:
     return res
 
 
+def _model_jumps(run: Path, models: dict) -> dict:
+    """Border colour jumps of the rendered models (texture/render.model_border_jump) on the
+    exported OBJ + atlas of every variant, at the region borders of the run's labels."""
+    from texture import run as trun
+    from texture import views as tv
+    from texture.render import model_border_jump
+
+    views = trun.load_views(run)
+    s = trun.load_surface(run, "tsdf", views.centers)
+    v, f = s.vertices, tv.orient_faces(s.vertices, s.faces, views.centers)
+    labels = tv.select_views(tv.score_views(v, f, views), len(f), tv.face_adjacency(f)[0])
+    res: dict = {"edge_mean": {}}
+    for name, (mv, mf, uv, pages, page) in models.items():
+        # The OBJ is the same surface (vertices to the OBJ's printed precision, same faces).
+        if not (np.array_equal(mf, f) and np.allclose(mv, v, atol=1e-6)):
+            raise RuntimeError(f"{name}: exported OBJ does not match the run's surface")
+        res[name] = round(model_border_jump(v, f, labels, uv, pages, page), 3)
+        res["edge_mean"][name] = round(
+            model_border_jump(v, f, labels, uv, pages, page, edge_mean=True), 3
+        )
+    for r in (res, res["edge_mean"]):
+        r["ratio_c_to_b"] = round(r["c_full"] / r["b_best_view"], 3)
+        r["ratio_c0_to_b"] = round(r["c0_no_seam_blend"] / r["b_best_view"], 3)
+    return res
+
+
 def _peer_colormap(run: Path, mesh_path: Path) -> tuple[np.ndarray, float]:
     """Open3D colour map optimisation (rigid) of the TSDF mesh from the keyframes (BGR colours)."""
     import open3d as o3d
@@ -238,15 +273,21 @@ def main(out_dir: Path | None = None) -> dict:
         res["pipeline_s"] = round(time.perf_counter() - t0, 1)
         # Texture the run twice: (b) no colour correction, (c) the full method.
         models, texture_json = {}, {}
-        for name, cc in (("b_best_view", False), ("c_full", True)):
+        variants = (
+            ("b_best_view", {"color_correction": False}),
+            ("c0_no_seam_blend", {"seam_blend": False}),
+            ("c_full", {}),
+        )
+        for name, kw in variants:
             d = _variant(run, name)
             t0 = time.perf_counter()
-            tex = trun.main(d, color_correction=cc)
+            tex = trun.main(d, **kw)
             texture_json[name] = json.loads((tex / "texture.json").read_text())
             texture_json[name]["wall_s"] = round(time.perf_counter() - t0, 2)
             models[name] = _read_obj(tex / "model.obj")
         peer_colors, peer_s = _peer_colormap(run, run / "mesh.ply")
         seams = _seam_figures(run)
+        model_jumps = _model_jumps(run, models)
         # Held-out frames: evenly spread, never a keyframe.
         cams = json.loads((run / "keyframes" / "cameras.json").read_text())
         kf_frames = {round(k["timestamp"] * meta["fps"]) for k in cams["keyframes"]}
@@ -258,7 +299,7 @@ def main(out_dir: Path | None = None) -> dict:
         a_v, a_f, a_c = _read_ply_colors(run / "mesh.ply")
         tsdf_rc = MeshRaycaster(a_v, a_f)
         rcs = {k: MeshRaycaster(m[0], m[1]) for k, m in models.items()}
-        renders: dict = {"a_vertex_colours": [], "b_best_view": [], "c_full": [], "peer": []}
+        renders: dict = {"a_vertex_colours": [], "peer": [], **{k: [] for k in models}}
         truths, masks = [], []
         for i in held:
             A, ok = _truth(src.renderer, src.poses[i])
@@ -280,6 +321,7 @@ def main(out_dir: Path | None = None) -> dict:
     photo = _photometric(renders, truths, masks)
     ratio = photo["c_full"]["mae_gain"] / photo["a_vertex_colours"]["mae_gain"]
     rgb = seams["rgb"]
+    mj = model_jumps
     res.update(
         {
             "held_out_frames": held,
@@ -287,13 +329,16 @@ def main(out_dir: Path | None = None) -> dict:
             "photometric": photo,
             "photometric_ratio_c_to_a": round(ratio, 3),
             "seams": {k: v for k, v in seams.items() if not k.startswith("_")},
+            "seams_model": mj,
             "texture_json": texture_json,
             "peer_open3d_color_map_s": round(peer_s, 2),
             "targets": {"photometric_ratio_c_to_a_max": 0.5, "jump_ratio_c_to_b_max": 0.3},
             "met": {
                 "photometric": bool(ratio <= 0.5),
-                "jump_blur0": bool(rgb["blur0"]["ratio_c_to_b"] <= 0.3),
-                "jump_blur2px": bool(rgb["blur2px"]["ratio_c_to_b"] <= 0.3),
+                "jump_model_raw": bool(mj["ratio_c_to_b"] <= 0.3),
+                "jump_model_edge_mean": bool(mj["edge_mean"]["ratio_c_to_b"] <= 0.3),
+                "jump_images_blur0": bool(rgb["blur0"]["ratio_c_to_b"] <= 0.3),
+                "jump_images_blur2px": bool(rgb["blur2px"]["ratio_c_to_b"] <= 0.3),
             },
         }
     )
@@ -305,13 +350,29 @@ def main(out_dir: Path | None = None) -> dict:
         ]
         strip = np.concatenate([np.clip(r, 0, 255) for r in row], axis=1).astype(np.uint8)
         cv2.imwrite(str(out_dir / f"bench_texture_frame{held[j]:03d}.png"), strip)
+    # Seams close up: (b) | (c0) no strip blending | (c) | 8 x (c - c0) + 128 (where the strip
+    # blending acts: along the region borders), centre of a held-out frame, 3x.
+    j = len(held) // 2
+    H, W = truths[j].shape[:2]
+    crop = (slice(H // 2 - 60, H // 2 + 60), slice(W // 2 - 80, W // 2 + 80))
+    tiles = [
+        np.clip(photo[k]["gain"] * renders[k][j][crop].astype(np.float32), 0, 255)
+        for k in ("b_best_view", "c0_no_seam_blend", "c_full")
+    ]
+    diff = renders["c_full"][j][crop].astype(np.float32) - renders["c0_no_seam_blend"][j][crop]
+    tiles.append(np.clip(128.0 + 8.0 * diff, 0, 255))
+    zoom = np.concatenate(tiles, axis=1).astype(np.uint8)
+    zoom = cv2.resize(zoom, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+    cv2.imwrite(str(out_dir / f"bench_texture_seams_frame{held[j]:03d}.png"), zoom)
     gains_png = np.concatenate(seams["_gain_images"], axis=1)
     cv2.imwrite(str(out_dir / "bench_texture_gains.png"), gains_png)
     (out_dir / "bench_texture.json").write_text(json.dumps(res, indent=2) + "\n")
     print(
         f"photometric MAE (global gain): a {photo['a_vertex_colours']['mae_gain']}, "
         f"b {photo['b_best_view']['mae_gain']}, c {photo['c_full']['mae_gain']}, "
-        f"peer {photo['peer']['mae_gain']} -> c/a {ratio:.3f}; border jump b "
+        f"peer {photo['peer']['mae_gain']} -> c/a {ratio:.3f}; border jump (model) b "
+        f"{mj['b_best_view']} c0 {mj['c0_no_seam_blend']} c {mj['c_full']} -> c/b "
+        f"{mj['ratio_c_to_b']} (edge mean {mj['edge_mean']['ratio_c_to_b']}); images: b "
         f"{rgb['blur0']['jump_b_best_view']} c {rgb['blur0']['jump_c_full']} "
         f"(blur 2 px: {rgb['blur2px']['jump_b_best_view']} -> {rgb['blur2px']['jump_c_full']})"
     )

@@ -132,6 +132,8 @@ def main(out_dir: Path = ROOT / "bench" / "results") -> dict:
         "texels_per_mm": fig["texels_per_mm"],
         "border_color_jump_before": fig["border_color_jump_before"],
         "border_color_jump_after": fig["border_color_jump_after"],
+        "border_color_jump_model": fig["border_color_jump_model"],
+        "seam_blend_texels": fig["seam_blend_texels"],
         "faces_without_view": fig["faces_without_view"],
         "peer_open3d_color_map_0iter_s": round(peer, 2),
         "render_s": round(render_s, 1),
