@@ -122,6 +122,7 @@ def optimise_sim3_graph(
     loops: Sequence[tuple[int, int, F64]],
     fixed: int,
     iterations: int = 20,
+    loop_sigma: float = 0.01,
 ) -> dict[int, F64]:
     """Sim(3) pose-graph optimisation after a loop closure (Strasdat et al. 2010).
 
@@ -134,6 +135,8 @@ def optimise_sim3_graph(
         edges: (a, b, S_a_b) odometry/covisibility constraints (4x4 similarity matrices).
         loops: (a, b, S_a_b) loop constraints (4x4 [sR t; 0 1] mapping b coords to a coords).
         fixed: keyframe id held (the gauge). iterations: LM iterations.
+        loop_sigma: std of the loop edges (the odometry edges have 0.01 in every coordinate);
+            smaller makes the loops win over the drifted odometry.
 
     Returns:
         keyframe id -> 4x4 corrected world-from-camera similarity [sR t; 0 1] (scale s per
@@ -143,7 +146,7 @@ def optimise_sim3_graph(
     values = gtsam.Values()
     # Tangent order of Similarity3: rotation (3), translation (3), log-scale (1).
     odo = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.01] * 3 + [0.01] * 3 + [0.01]))
-    lp = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.01] * 3 + [0.01] * 3 + [0.01]))
+    lp = gtsam.noiseModel.Isotropic.Sigma(7, loop_sigma)
     for k, T in poses.items():
         values.insert(X(k), _sim3(T))
     graph.add(

@@ -60,7 +60,17 @@ class MonoConfig(BaseModel):
     huber_k: float = 1.345
     loop_closure: bool = True
     loop_min_score: float = Field(0.12, description="bag-of-words L1 score of a loop candidate")
-    loop_min_inliers: int = Field(25, description="Sim(3) inliers to accept a loop")
+    loop_candidates: int = Field(8, description="best bag-of-words candidates verified")
+    loop_min_ransac_inliers: int = Field(12, description="Sim(3) RANSAC inliers to go on")
+    loop_min_inliers: int = Field(60, description="guided-search Sim(3) inliers to accept")
+    loop_gate_px: float = Field(4.0, description="reprojection inlier gate of the loop Sim(3)")
+    loop_search_radius_px: float = Field(12.0, description="projection-guided search radius")
+    loop_local_keyframes: int = Field(3, description="candidate's covisible keyframes searched")
+    loop_max_hamming: int = Field(80, description="ORB distance of a guided match at most")
+    loop_min_inlier_ratio: float = Field(0.6, description="share of guided matches that fit")
+    loop_sigma: float = Field(1e-3, description="loop edge std in the pose graph (odometry 1e-2)")
+    loop_ba_keyframes: int = Field(300, description="keyframes the BA after a loop spans")
+    loop_ba_iterations: int = Field(30, description="LM iterations of the BA after a loop")
     loop_min_gap_keyframes: int = Field(15, description="a loop joins keyframes this far apart")
     loop_cooldown_keyframes: int = Field(6, description="keyframes between two loop closures")
     loop_covisible: float = Field(0.3, description="share of landmarks making a keyframe local")
@@ -76,6 +86,7 @@ class _KfData:
     uv: np.ndarray  # (N,2) landmark pixels with a descriptor
     ids: np.ndarray  # (N,) landmark ids
     desc: np.ndarray  # (N,32) uint8
+    grey: np.ndarray  # the tracking image (loop verification tracks into and out of it)
 
 
 class MonoEngine(Engine):
@@ -311,8 +322,10 @@ class MonoEngine(Engine):
         self._init = None
         # 4. Keyframe records: images, descriptors, dense depth; report KF 0 now and KF 1 next.
         ref_grey = self._track_image(trk.to_grey(st["image"]))
-        self._keyframe_record(0, ref_grey, st["image"], st["frame"])
+        self._keyframe_record(0, ref_grey, st["image"], st["frame"], st["uv0"][tv.inliers], ids)
         self._keyframe_record(1, grey, image, frame)
+        self.places.add(0, self.kf_data[0].desc)
+        self.places.add(1, self.kf_data[1].desc)
         self.n_at_kf = len(self.map.track_ids)
         self.frames_since_kf = 0
         self._add_candidates(grey, image, 1)
@@ -411,11 +424,21 @@ class MonoEngine(Engine):
         self.cand_uv0 = np.vstack([self.cand_uv0, new]).astype(np.float32)
         self.cand_kf = np.concatenate([self.cand_kf, np.full(len(new), kf, np.int64)])
 
-    def _keyframe_record(self, kf: int, grey: np.ndarray, image: np.ndarray, frame: Frame):
-        """Descriptors for place recognition, the image for dense depth; index the keyframe."""
-        uv, ids = self.map.track_uv, self.map.track_ids
+    def _keyframe_record(
+        self,
+        kf: int,
+        grey: np.ndarray,
+        image: np.ndarray,
+        frame: Frame,
+        uv: np.ndarray | None = None,
+        ids: np.ndarray | None = None,
+    ):
+        """Descriptors for place recognition, the image for dense depth and loop verification.
+        uv, ids: the keyframe's landmark pixels and ids (default: the current tracks)."""
+        if uv is None or ids is None:
+            uv, ids = self.map.track_uv, self.map.track_ids
         desc, got = place.orb_at(grey, uv, self.orb)
-        self.kf_data[kf] = _KfData(uv[got].copy(), ids[got].copy(), desc)
+        self.kf_data[kf] = _KfData(uv[got].astype(np.float64), ids[got].copy(), desc, grey)
         self.kf_images.append((kf, image))
         self.kf_frames[kf] = frame
 
@@ -482,11 +505,12 @@ class MonoEngine(Engine):
         self.cand_uv, self.cand_uv0 = self.cand_uv[stay], self.cand_uv0[stay]
         self.cand_kf = self.cand_kf[stay]
 
-    def _ba(self, kf: int) -> None:
-        """Windowed BA over the newest keyframes; older observers and the oldest of the window
-        are held. Outlier observations are removed, landmarks left with one view forgotten."""
+    def _ba(self, kf: int, window: list[int] | None = None, iterations: int | None = None) -> None:
+        """Windowed BA over the newest keyframes (or the given window); older observers and the
+        oldest of the window are held. Outlier observations are removed, landmarks left with one
+        view forgotten."""
         mc = self.mcfg
-        window = sorted(self.kf_times)[-mc.window_keyframes :]
+        window = window or sorted(self.kf_times)[-mc.window_keyframes :]
         lms = set().union(*(self.kf_obs.get(k, set()) for k in window))
         lms &= set(self.map.positions)
         obs = [(k, j, u, v) for j in lms for k, (u, v) in self.obs[j].items()]
@@ -495,7 +519,14 @@ class MonoEngine(Engine):
         poses = {k: self.kf_rect_poses[k] for k in kfs}
         points = {j: self.map.positions[j] for j in lms}
         poses, points, inl = windowed_ba(
-            poses, points, obs, self.K, fixed, mc.ba_iterations, mc.pixel_sigma, mc.huber_k
+            poses,
+            points,
+            obs,
+            self.K,
+            fixed,
+            iterations or mc.ba_iterations,
+            mc.pixel_sigma,
+            mc.huber_k,
         )
         for k in window:
             self.kf_rect_poses[k] = poses[k]
@@ -517,7 +548,8 @@ class MonoEngine(Engine):
     # ------------------------------------------------------------------ loop closure
 
     def _close_loop(self, kf: int) -> None:
-        """Detect a loop with an old keyframe, verify it by Sim(3), correct by a pose graph."""
+        """Detect a loop with an old keyframe (bag of words), verify it geometrically (Sim(3)
+        from descriptor matches, then a projection-guided search and a refit), correct it."""
         mc = self.mcfg
         if kf - self._last_loop_kf < mc.loop_cooldown_keyframes:
             return
@@ -528,101 +560,225 @@ class MonoEngine(Engine):
             k for k, lms in self.kf_obs.items() if len(lms & mine) > mc.loop_covisible * len(mine)
         }
         exclude = covisible | set(range(kf - mc.loop_min_gap_keyframes, kf + 1))
-        for cand, score in self.places.query(cur.desc, exclude)[:3]:
+        best = None
+        for cand, score in self.places.query(cur.desc, exclude)[: mc.loop_candidates]:
             if score < mc.loop_min_score:
                 break
-            S, n_inl, pairs = self._verify_loop(kf, cand)
-            if S is None or n_inl < mc.loop_min_inliers:
-                continue
-            self._apply_loop(kf, cand, S, pairs)
-            self.loops.append({"keyframe": kf, "candidate": cand, "score": score, "inliers": n_inl})
-            self._last_loop_kf = kf
-            log.info(
-                "loop closed: keyframe %d -> %d (score %.2f, %d inliers)", kf, cand, score, n_inl
-            )
+            found = self._verify_loop(kf, cand)
+            if found is not None and (best is None or found["inliers"] > best["inliers"]):
+                best = dict(found, candidate=cand, score=score)
+        if best is None:
             return
+        self._apply_loop(kf, best["candidate"], best["S"], best["old"], best["new"])
+        self.loops.append(
+            {k: best[k] for k in ("candidate", "score", "inliers", "ransac_inliers")}
+            | {"keyframe": kf}
+        )
+        self._last_loop_kf = kf
+        log.info(
+            "loop closed: keyframe %d -> %d (score %.2f, %d RANSAC, %d guided inliers)",
+            kf, best["candidate"], best["score"], best["ransac_inliers"], best["inliers"],
+        )  # fmt: skip
 
-    def _verify_loop(self, kf: int, cand: int):
-        """Sim(3) S_cand_kf from matched landmarks of the two keyframes (None if it fails)."""
+    def _local_keyframes(self, kf: int, n: int) -> list[int]:
+        """The keyframe and the n keyframes sharing the most landmarks with it."""
+        mine = self.kf_obs.get(kf, set())
+        shared = [(len(mine & lms), k) for k, lms in self.kf_obs.items() if k != kf]
+        return [kf] + [k for c, k in sorted(shared, reverse=True)[:n] if c > 0]
+
+    def _guided(self, src: int, dst: int, S_dst_src: np.ndarray, skip: set[int]):
+        """Track keyframe src's landmarks into keyframe dst through a Sim(3) guess: the src image
+        is rotated into dst's orientation (homography K R K^-1), KLT starts at the predicted
+        pixels, then a forward-backward check, the search radius and an ORB descriptor check.
+
+        Returns:
+            (landmark ids, their Nx2 pixels in dst, their Nx3 world points).
+        """
+        mc = self.mcfg
+        d, g = self.kf_data[src], self.kf_data[dst].grey
+        keep = np.array([int(j) in self.map.positions and int(j) not in skip for j in d.ids], bool)
+        ids, uv, desc = d.ids[keep], d.uv[keep], d.desc[keep]
+        T = pose_inverse(self.kf_rect_poses[src])
+        P = self.map.world_points(ids) @ T[:3, :3].T + T[:3, 3]
+        pred, front = place.project_points(S_dst_src, P, self.K)
+        w, h = self.size
+        m = 20
+        vis = (
+            front
+            & (pred[:, 0] > m)
+            & (pred[:, 1] > m)
+            & (pred[:, 0] < w - m)
+            & (pred[:, 1] < h - m)
+        )
+        ids, uv, desc, P, pred = ids[vis], uv[vis], desc[vis], P[vis], pred[vis]
+        empty = (np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3)))
+        if len(ids) == 0:
+            return empty
+        s = float(np.cbrt(np.linalg.det(S_dst_src[:3, :3])))
+        H = self.K @ (S_dst_src[:3, :3] / s) @ np.linalg.inv(self.K)
+        warped = cv2.warpPerspective(d.grey, H, self.size, flags=cv2.INTER_LINEAR)
+        start = cv2.perspectiveTransform(uv.reshape(-1, 1, 2), H).reshape(-1, 2)
+        got, ok = trk.track_klt(
+            warped, g, start.astype(np.float32), self.cfg.tracking, guess=pred.astype(np.float32)
+        )
+        ok &= np.linalg.norm(got - pred, axis=1) < mc.loop_search_radius_px
+        dd, has = place.orb_at(g, got[ok].astype(np.float32), self.orb)
+        idx = np.flatnonzero(ok)[has]
+        ham = np.unpackbits(dd ^ desc[idx], axis=1).sum(1)
+        idx = idx[ham <= mc.loop_max_hamming]
+        return ids[idx], got[idx].astype(np.float64), self.map.world_points(ids[idx])
+
+    def _verify_loop(self, kf: int, cand: int) -> dict | None:
+        """Geometric verification of a loop candidate (after ORB-SLAM's scheme).
+
+        1. Descriptor matches between the two keyframes' landmarks, RANSAC Sim(3) S_cand_kf
+           scored by reprojection in both images. 2. Guided search through the Sim(3): the
+        landmarks of the candidate and its most covisible keyframes are tracked into this
+        keyframe, this keyframe's into the candidate (see _guided). 3. Robust refit on the
+        reprojection errors in both images. Accept with enough inliers.
+
+        Returns:
+            None, or {"S": S_cand_kf, "inliers", "ransac_inliers", "old": (old landmark ids,
+            their pixels here), "new": (this keyframe's landmark ids, their pixels in cand)}.
+        """
+        mc = self.mcfg
         a, b = self.kf_data[kf], self.kf_data[cand]
         m = place.match_descriptors(a.desc, b.desc)
-        ok = np.array(
-            [
-                int(a.ids[i]) in self.map.positions and int(b.ids[j]) in self.map.positions
-                for i, j in m
-            ],
-            bool,
-        )
-        m = m[ok] if len(m) else m
-        if len(m) < self.mcfg.loop_min_inliers:
-            return None, 0, None
-        Tk, Tc = pose_inverse(self.kf_rect_poses[kf]), pose_inverse(self.kf_rect_poses[cand])
-        Pa = self.map.world_points(a.ids[m[:, 0]]) @ Tk[:3, :3].T + Tk[:3, 3]
-        Pb = self.map.world_points(b.ids[m[:, 1]]) @ Tc[:3, :3].T + Tc[:3, 3]
-        S, inl = place.estimate_sim3(Pa, Pb, rel_tol=0.02)
-        if S is None:
-            return None, 0, None
-        # The candidate's landmarks must reproject into this keyframe through the Sim(3).
-        S_inv = np.linalg.inv(S)
-        Q = Pb[inl] @ S_inv[:3, :3].T + S_inv[:3, 3]
-        ok2 = Q[:, 2] > 0
-        q = (Q @ self.K.T)[:, :2] / np.maximum(Q[:, 2:3], 1e-12)
-        err = np.linalg.norm(q - a.uv[m[inl, 0]], axis=1)
-        good = ok2 & (err < 4.0)
-        pairs = m[inl][good]
-        return S, int(good.sum()), pairs
+        live = [int(a.ids[i]) in self.map.positions and int(b.ids[j]) in self.map.positions
+                for i, j in m]  # fmt: skip
+        m = m[np.array(live, bool)] if len(m) else m
+        if len(m) < mc.loop_min_ransac_inliers:
+            return None
+        T_kw, T_cw = pose_inverse(self.kf_rect_poses[kf]), pose_inverse(self.kf_rect_poses[cand])
+        Pa = self.map.world_points(a.ids[m[:, 0]]) @ T_kw[:3, :3].T + T_kw[:3, 3]
+        Pb = self.map.world_points(b.ids[m[:, 1]]) @ T_cw[:3, :3].T + T_cw[:3, 3]
+        gate = mc.loop_gate_px
+        S, inl = place.ransac_sim3(Pa, Pb, a.uv[m[:, 0]], b.uv[m[:, 1]], self.K, gate)
+        n_ransac = int(inl.sum())
+        if S is None or n_ransac < mc.loop_min_ransac_inliers:
+            return None
+        # 2. Guided search both ways; the old side from the candidate's covisible keyframes too.
+        seen = set(self.kf_obs.get(kf, set()))
+        old_ids, old_uv, old_X = [], [], []
+        for k in self._local_keyframes(cand, mc.loop_local_keyframes):
+            S_kf_k = np.linalg.inv(S) @ T_cw @ self.kf_rect_poses[k]
+            j, q, X = self._guided(k, kf, S_kf_k, seen)
+            seen |= set(j.tolist())
+            old_ids.append(j), old_uv.append(q), old_X.append(X)
+        old_ids, old_uv = np.concatenate(old_ids), np.vstack(old_uv)
+        Pb = np.vstack(old_X) @ T_cw[:3, :3].T + T_cw[:3, 3]
+        new_ids, new_uv, new_X = self._guided(kf, cand, S, set())
+        Pa = new_X @ T_kw[:3, :3].T + T_kw[:3, 3]
+        if len(old_ids) + len(new_ids) < mc.loop_min_inliers:
+            return None
+        # 3. Refit on the reprojection errors of both directions; inliers by the gate.
+        S = place.refine_sim3(S, Pa, new_uv, Pb, old_uv, self.K)
+        e_new, e_old = place.sim3_reprojection_errors(S, Pa, new_uv, Pb, old_uv, self.K)
+        good_old, good_new = e_old < gate, e_new < gate
+        n_inl = int(good_old.sum() + good_new.sum())
+        if n_inl < mc.loop_min_inliers or n_inl < mc.loop_min_inlier_ratio * (len(Pa) + len(Pb)):
+            return None
+        return {
+            "S": S,
+            "inliers": n_inl,
+            "ransac_inliers": n_ransac,
+            "old": (old_ids[good_old], old_uv[good_old]),
+            "new": (new_ids[good_new], new_uv[good_new]),
+        }
 
-    def _apply_loop(self, kf: int, cand: int, S_cand_kf: np.ndarray, pairs: np.ndarray) -> None:
-        """Sim(3) pose graph over all keyframes, then landmarks follow their first keyframe and
-        the matched landmarks are merged (the current tracks continue on the old map)."""
+    def _apply_loop(
+        self,
+        kf: int,
+        cand: int,
+        S_cand_kf: np.ndarray,
+        old: tuple[np.ndarray, np.ndarray],
+        new: tuple[np.ndarray, np.ndarray],
+    ) -> None:
+        """Sim(3) pose graph over all keyframes (odometry, covisibility and loop edges), the
+        landmarks follow their first keyframe, the guided matches are merged (this keyframe's
+        landmarks become the old ones, its candidate features become tracks of old landmarks,
+        so tracking continues on the old map), then a bundle adjustment over all keyframes."""
+        mc = self.mcfg
         ids = sorted(self.kf_times)
+        # 1. Essential graph: consecutive keyframes, covisible pairs, earlier loops, this loop.
         edges = [
             (a, b, relative_pose(self.kf_rect_poses[a], self.kf_rect_poses[b]))
             for a, b in zip(ids[:-1], ids[1:], strict=True)
         ]
-        # Covisibility edges between keyframes that share many landmarks hold the local shape.
         for k in ids:
             for k2 in ids:
                 if k2 > k + 1 and len(self.kf_obs.get(k, set()) & self.kf_obs.get(k2, set())) > 40:
                     edges.append(
                         (k, k2, relative_pose(self.kf_rect_poses[k], self.kf_rect_poses[k2]))
                     )
-        old = {k: self.kf_rect_poses[k].copy() for k in ids}
-        new = optimise_sim3_graph(old, edges, [(cand, kf, S_cand_kf)], fixed=ids[0])
-        # Landmarks move with the keyframe that first saw them.
+        old_poses = {k: self.kf_rect_poses[k].copy() for k in ids}
+        S_world = optimise_sim3_graph(
+            old_poses, edges, [(cand, kf, S_cand_kf)], fixed=ids[0], loop_sigma=mc.loop_sigma
+        )
+        # 2. Landmarks move with the keyframe that first saw them; poses drop their scale; the
+        # frames between keyframes keep their pose relative to their keyframe, scaled.
         for j in list(self.map.positions):
             ks = self.obs.get(j)
             k0 = min(ks) if ks else self.last_kf
-            p_cam = pose_inverse(old[k0]) @ np.r_[self.map.positions[j], 1.0]
-            self.map.positions[j] = (new[k0] @ p_cam)[:3]
+            p_cam = pose_inverse(old_poses[k0]) @ np.r_[self.map.positions[j], 1.0]
+            self.map.positions[j] = (S_world[k0] @ p_cam)[:3]
+        scale = {}
         for k in ids:
-            S = new[k]
-            s = float(np.cbrt(np.linalg.det(S[:3, :3])))
+            S = S_world[k]
+            scale[k] = float(np.cbrt(np.linalg.det(S[:3, :3])))
             T = np.eye(4)
-            T[:3, :3] = S[:3, :3] / s
+            T[:3, :3] = S[:3, :3] / scale[k]
             T[:3, 3] = S[:3, 3]
             self.kf_rect_poses[k] = T
-        self.T_world_rect = self.kf_rect_poses[kf].copy()
-        # Merge: this keyframe's matched landmarks become the candidate's.
-        a, b = self.kf_data[kf], self.kf_data[cand]
-        remap = {int(a.ids[i]): int(b.ids[j]) for i, j in pairs}
+        self.frame_refs = [
+            (t, k, T if k not in scale else np.block([[T[:3, :3], scale[k] * T[:3, 3:]], [T[3:]]]))
+            for t, k, T in self.frame_refs
+        ]
+        # 3. Merge: a landmark tracked here at an old landmark's pixel takes the old id; an old
+        # landmark with no track here becomes one (tracking continues on the old map).
+        remap: dict[int, int] = {}
+        add_uv, add_ids = [], []
+        tracked = set(self.map.track_ids.tolist())
+        for j_old, q in zip(*old, strict=True):
+            dist = np.linalg.norm(self.map.track_uv - q, axis=1)
+            i = int(np.argmin(dist)) if len(dist) else -1
+            if i >= 0 and dist[i] < 1.5:
+                j_new = int(self.map.track_ids[i])
+                if j_new != j_old and j_new not in remap and j_new not in set(remap.values()):
+                    remap[j_new] = int(j_old)
+            elif int(j_old) not in tracked:
+                self._observe(kf, int(j_old), float(q[0]), float(q[1]))
+                add_uv.append(q)
+                add_ids.append(int(j_old))
+                tracked.add(int(j_old))
+        # This keyframe's landmarks found in the candidate: one more (old) observation each.
+        for j_new, q in zip(*new, strict=True):
+            if int(j_new) not in remap and int(j_new) in self.map.positions:
+                self._observe(cand, int(j_new), float(q[0]), float(q[1]))
+        olds = set(remap.values())
         for src, dst in remap.items():
-            if src == dst or dst not in self.map.positions:
+            if dst not in self.map.positions or src in olds:
                 continue
             for k, uv in self.obs.pop(src, {}).items():
                 self.kf_obs[k].discard(src)
-                self._observe(k, dst, *uv)
+                if k not in self.obs.get(dst, {}):
+                    self._observe(k, dst, *uv)
             self.map.positions.pop(src, None)
-        self.map.track_ids = np.array(
-            [remap.get(int(j), int(j)) for j in self.map.track_ids], np.int64
-        )
+        ids_now = np.array([remap.get(int(j), int(j)) for j in self.map.track_ids], np.int64)
+        if add_uv:
+            self.map.track_uv = np.vstack([self.map.track_uv, add_uv]).astype(np.float32)
+            ids_now = np.r_[ids_now, add_ids].astype(np.int64)
+        self.map.track_ids = ids_now
         _, first = np.unique(self.map.track_ids, return_index=True)
         keep = np.zeros(len(self.map.track_ids), bool)
         keep[first] = True
         self.map.keep_tracks(self.map.track_uv, keep)
-        self.kf_data[kf] = _KfData(
-            a.uv, np.array([remap.get(int(j), int(j)) for j in a.ids], np.int64), a.desc
-        )
+        a = self.kf_data[kf]
+        a.ids = np.array([remap.get(int(j), int(j)) for j in a.ids], np.int64)
+        # 5. Bundle adjustment over all keyframes (a larger window beyond loop_ba_keyframes).
+        self._ba(kf, window=ids[-mc.loop_ba_keyframes :], iterations=mc.loop_ba_iterations)
+        self.T_world_rect = self.kf_rect_poses[kf].copy()
+        log.info("loop merge: %d landmarks fused, %d new tracks", len(remap), len(add_uv))
 
     # ------------------------------------------------------------------ dense depth and fusion
 

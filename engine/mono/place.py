@@ -255,3 +255,133 @@ def estimate_sim3(
     S[:3, :3] = s * R
     S[:3, 3] = t
     return S, best
+
+
+def project_points(S: F64, P: F64, K: F64) -> tuple[F64, npt.NDArray[np.bool_]]:
+    """Pixels of points P mapped by the similarity S ([sR t; 0 1]) into a pinhole camera K.
+
+    Returns:
+        (Nx2 pixels, N bool: in front of the camera).
+    """
+    Q = P @ S[:3, :3].T + S[:3, 3]
+    front = Q[:, 2] > 1e-9
+    q = (Q @ K.T)[:, :2] / np.where(front, Q[:, 2], 1.0)[:, None]
+    return q, front
+
+
+def sim3_reprojection_errors(
+    S: F64, Pa: F64, uvb: F64, Pb: F64, uva: F64, K: F64
+) -> tuple[F64, F64]:
+    """Reprojection errors of a similarity S_b_a between two cameras of the same intrinsics.
+
+    Args:
+        S: 4x4 [sR t; 0 1] mapping camera-a points to camera b. Pa, uvb: points of camera a and
+            their observed pixels in image b. Pb, uva: points of camera b and their pixels in a.
+        K: 3x3 intrinsics.
+
+    Returns:
+        (errors (px) of Pa projected into b, errors of Pb projected into a; inf behind a camera).
+    """
+    qa, fa = project_points(S, Pa, K)
+    qb, fb = project_points(np.linalg.inv(S), Pb, K)
+    ea = np.where(fa, np.linalg.norm(qa - uvb, axis=1), np.inf)
+    eb = np.where(fb, np.linalg.norm(qb - uva, axis=1), np.inf)
+    return ea, eb
+
+
+def _umeyama_batch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Umeyama similarities of a batch of point samples (B,n,3) -> (B,4,4) [sR t], valid (B,)."""
+    mp, mq = P.mean(1, keepdims=True), Q.mean(1, keepdims=True)
+    Pc, Qc = P - mp, Q - mq
+    U, S, Vt = np.linalg.svd(np.einsum("bni,bnj->bij", Qc, Pc) / P.shape[1])
+    d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
+    D = np.ones((len(P), 3))
+    D[:, 2] = d
+    R = np.einsum("bij,bj,bjk->bik", U, D, Vt)
+    var = (Pc**2).sum((1, 2)) / P.shape[1]
+    s = (S * D).sum(1) / np.maximum(var, 1e-300)
+    M = np.tile(np.eye(4), (len(P), 1, 1))
+    M[:, :3, :3] = s[:, None, None] * R
+    M[:, :3, 3] = mq[:, 0] - np.einsum("bij,bj->bi", M[:, :3, :3], mp[:, 0])
+    return M, np.isfinite(s) & (s > 0) & (var > 1e-18)
+
+
+def ransac_sim3(
+    Pa: F64,
+    Pb: F64,
+    uva: F64,
+    uvb: F64,
+    K: F64,
+    gate_px: float = 4.0,
+    iterations: int = 300,
+    seed: int = 0,
+) -> tuple[F64 | None, npt.NDArray[np.bool_]]:
+    """RANSAC Sim(3) S_b_a from 3-D/3-D pairs scored by reprojection in both images (ORB-SLAM).
+
+    A pair is an inlier when a's point reprojects within gate_px of its pixel in b and b's point
+    within gate_px of its pixel in a.
+
+    Args:
+        Pa, Pb: Nx3 corresponding points in cameras a and b. uva, uvb: their Nx2 pixels.
+        K: 3x3 intrinsics. gate_px: inlier gate. iterations: samples. seed: sampling.
+
+    Returns:
+        (4x4 [sR t; 0 1] refit on the inliers, or None below 3 inliers; N bool inliers).
+    """
+    n = len(Pa)
+    if n < 3:
+        return None, np.zeros(n, bool)
+    rng = np.random.default_rng(seed)
+    # All minimal samples at once: three distinct pairs each.
+    idx = np.argsort(rng.random((iterations, n)), axis=1)[:, :3]
+    M, valid = _umeyama_batch(Pa[idx], Pb[idx])
+    M, Mi = M[valid], np.linalg.inv(M[valid])
+
+    def errors(M: np.ndarray, P: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        Q = np.einsum("bij,nj->bni", M[:, :3, :3], P) + M[:, None, :3, 3]
+        z = Q[..., 2]
+        q = np.einsum("ij,bnj->bni", K, Q)[..., :2] / np.where(z > 1e-9, z, 1.0)[..., None]
+        return np.where(z > 1e-9, np.linalg.norm(q - uv[None], axis=2), np.inf)
+
+    inl = (errors(M, Pa, uvb) < gate_px) & (errors(Mi, Pb, uva) < gate_px)
+    if not len(inl) or inl.sum(1).max() < 3:
+        return None, np.zeros(n, bool)
+    best = inl[np.argmax(inl.sum(1))]
+    s, R, t = umeyama(Pa[best], Pb[best])
+    S = np.eye(4)
+    S[:3, :3], S[:3, 3] = s * R, t
+    ea, eb = sim3_reprojection_errors(S, Pa, uvb, Pb, uva, K)
+    return S, (ea < gate_px) & (eb < gate_px)
+
+
+def refine_sim3(S: F64, Pa: F64, uvb: F64, Pb: F64, uva: F64, K: F64, huber_px: float = 2.0) -> F64:
+    """Similarity S_b_a minimising the robust reprojection errors in both images.
+
+    Args:
+        S: initial 4x4 [sR t; 0 1]. Pa, uvb: camera-a points and their pixels in image b.
+        Pb, uva: camera-b points and their pixels in image a. K: intrinsics.
+        huber_px: Huber threshold (px).
+
+    Returns:
+        The refined 4x4 similarity.
+    """
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    s0 = float(np.cbrt(np.linalg.det(S[:3, :3])))
+
+    def matrix(x: np.ndarray) -> F64:
+        M = np.eye(4)
+        M[:3, :3] = np.exp(x[6]) * Rotation.from_rotvec(x[:3]).as_matrix()
+        M[:3, 3] = x[3:6]
+        return M
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        M = matrix(x)
+        qa, _ = project_points(M, Pa, K)
+        qb, _ = project_points(np.linalg.inv(M), Pb, K)
+        return np.concatenate([(qa - uvb).ravel(), (qb - uva).ravel()])
+
+    x0 = np.r_[Rotation.from_matrix(S[:3, :3] / s0).as_rotvec(), S[:3, 3], np.log(s0)]
+    sol = least_squares(residuals, x0, loss="huber", f_scale=huber_px, max_nfev=50)
+    return matrix(sol.x)
