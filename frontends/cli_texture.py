@@ -44,6 +44,13 @@ def texture(
             help="global colour correction and seam levelling",
         ),
     ] = True,
+    seam_blend: Annotated[
+        bool,
+        typer.Option(
+            "--seam-blend/--no-seam-blend",
+            help="local Poisson blending of a strip along region borders (with colour correction)",
+        ),
+    ] = True,
     rerun: Annotated[
         Path | None,
         typer.Option(
@@ -74,6 +81,7 @@ def texture(
                 faces=faces,
                 texel_mm=texel_mm,
                 color_correction=color_correction,
+                seam_blend=seam_blend,
                 sink=sink,
             )
         finally:

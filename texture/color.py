@@ -65,11 +65,19 @@ class _Samples(Protocol):
 
 def _bilinear(img: F32, xy: npt.ArrayLike) -> F32:
     """Bilinear lookup of an HxWxC float32 image at pixel coordinates (n, 2) -> (n, C)."""
-    xy = np.asarray(xy, np.float32).reshape(-1, 1, 2)
-    if len(xy) == 0:
+    xy = np.asarray(xy, np.float32).reshape(-1, 2)
+    n = len(xy)
+    if n == 0:
         return np.zeros((0, img.shape[2]), np.float32)
-    out = cv2.remap(img, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, None, cv2.BORDER_REPLICATE)
-    return out.reshape(len(xy), img.shape[2])
+    # cv2.remap takes maps of fewer than 32768 rows and columns: lay the points out as a
+    # (rows, 4096) map, padded.
+    cols = min(n, 4096)
+    rows = -(-n // cols)
+    pad = np.zeros((rows * cols, 2), np.float32)
+    pad[:n] = xy
+    m = pad.reshape(rows, cols, 2)
+    out = cv2.remap(img, m[..., 0], m[..., 1], cv2.INTER_LINEAR, None, cv2.BORDER_REPLICATE)
+    return out.reshape(rows * cols, img.shape[2])[:n]
 
 
 def _check_views(views: _Views) -> None:

@@ -262,3 +262,23 @@ def test_bad_input():
         level_seams(verts, np.array([[0, 1, 2]]), np.array([7]), views)
     with pytest.raises(InputError, match="out of range"):
         level_seams(verts, np.array([[0, 1, 9]]), np.array([0]), views)
+
+
+def test_bilinear_lookup_of_many_points_matches_numpy():
+    """More points than cv2.remap takes in one map row (32767) are all looked up correctly."""
+    from texture.color import _bilinear
+
+    rng = np.random.default_rng(7)
+    img = rng.random((50, 60, 3)).astype(np.float32)
+    xy = rng.random((70000, 2)) * [58.999, 48.999]
+    i = np.floor(xy).astype(int)
+    f = xy - i
+    x0, y0, x1, y1 = i[:, 0], i[:, 1], i[:, 0] + 1, i[:, 1] + 1
+    fx, fy = f[:, :1], f[:, 1:]
+    ref = (
+        img[y0, x0] * (1 - fx) * (1 - fy)
+        + img[y0, x1] * fx * (1 - fy)
+        + img[y1, x0] * (1 - fx) * fy
+        + img[y1, x1] * fx * fy
+    )
+    np.testing.assert_allclose(_bilinear(img, xy), ref, atol=1e-4)
