@@ -8,7 +8,13 @@ sequential matching (10 following images, quadratic overlap), incremental mappin
 PINHOLE camera of the known intrinsics kept fixed. Our engine works on its own working image
 (MonoConfig.max_width). Both are timed wall-clock in the same run on this machine.
 
-Run alone: python -m bench.bench_mono [--skip-colmap] [--skip-ours]
+Synthetic loop (section "synthetic_loop"): a rendered out-and-back mono sequence whose last pose
+equals its first, run with loop closure off and on: Sim(3)-aligned ATE and the start-return gap
+(the error of the estimated relative pose between the first and the last frame, translation scaled
+by the ATE's Sim(3) scale; no alignment can hide it since ground truth has them equal).
+
+Run alone: python -m bench.bench_mono [--skip-colmap] [--skip-ours] [--only synthetic_loop]
+(--only runs one section and merges it into the existing bench_mono.json).
 """
 
 from __future__ import annotations
@@ -306,6 +312,82 @@ def bench_depth(width: int = 640) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
+# Synthetic loop: drift between start and return with and without loop closure
+# ----------------------------------------------------------------------------------------------
+
+LOOP_SCENES = {"seed2_200f_30mm": (2, 200, 0.03), "seed1_300f_40mm": (1, 300, 0.04)}
+
+
+def loop_source(seed: int, n_frames: int, advance: float, width: int = 320):
+    """A mono out-and-back synthetic sequence (last pose = first pose)."""
+    from frontends.sources.synthetic import SyntheticStereoSource, make_scene, make_trajectory
+
+    poses = make_trajectory(make_scene("tube", seed, 1024), n_frames, 25.0, seed, True, advance)
+    return SyntheticStereoSource(
+        seed=seed, mono=True, width=width, height=width * 3 // 4, atlas_width=1024, poses=poses
+    )
+
+
+def start_return_gap(t_est, P_est, t_ref, P_ref) -> dict:
+    """Drift between the first and the last estimated frame against ground truth.
+
+    The error E = (G0^-1 Gn)^-1 (P0^-1 Pn) of the relative pose between the first and last
+    frame (the estimate's translation scaled by the Sim(3) ATE scale); no other alignment.
+
+    Returns:
+        {"gap_percent_of_path", "gap_m", "gap_deg", "ate_percent_of_path", "path_length_m"}.
+    """
+    from engine.eval.trajectory import ate, path_length
+
+    G = np.asarray(P_ref)[np.searchsorted(t_ref, t_est)]
+    P = np.asarray(P_est)
+    a = ate(P, G, align="sim3")
+    Ep = np.linalg.inv(P[0]) @ P[-1]
+    Ep[:3, 3] *= a["scale"]
+    E = np.linalg.inv(np.linalg.inv(G[0]) @ G[-1]) @ Ep
+    L = path_length(G)
+    cos = np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return {
+        "gap_percent_of_path": 100.0 * float(np.linalg.norm(E[:3, 3])) / L,
+        "gap_m": float(np.linalg.norm(E[:3, 3])),
+        "gap_deg": float(np.degrees(np.arccos(cos))),
+        "ate_percent_of_path": 100.0 * a["rmse"] / L,
+        "path_length_m": L,
+    }
+
+
+def bench_loop() -> dict:
+    """MonoEngine on the synthetic loops with loop closure off and on."""
+    from engine.mono.engine import MonoConfig, MonoEngine
+
+    out: dict = {"size": [320, 240], "scenes": {}}
+    for name, (seed, n, adv) in LOOP_SCENES.items():
+        src = loop_source(seed, n, adv)
+        frames = list(src)
+        r: dict = {"frames": n, "advance_m": adv}
+        for key, lc in (("without_loop_closure", False), ("with_loop_closure", True)):
+            cfg = Config.load(None, "mono")
+            cfg.run.async_backend = False
+            eng = MonoEngine(cfg, src.calibration, mono=MonoConfig(loop_closure=lc))
+            t0 = time.perf_counter()
+            for f in frames:
+                eng.step(f)
+            eng.finish()
+            sec = time.perf_counter() - t0
+            r[key] = start_return_gap(*eng.trajectory(), *src.ground_truth()) | {
+                "seconds": round(sec, 2),
+                "keyframes": len(eng.kf_times),
+                "loops": [{k: v for k, v in lp.items() if k != "S"} for lp in eng.loops],
+                "tracking_losses": eng.tracking_losses,
+            }
+        off, on = r["without_loop_closure"], r["with_loop_closure"]
+        r["gap_reduction"] = off["gap_m"] / max(on["gap_m"], 1e-12)
+        r["gap_rotation_reduction"] = off["gap_deg"] / max(on["gap_deg"], 1e-12)
+        out["scenes"][name] = r
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
 # Driver
 # ----------------------------------------------------------------------------------------------
 
@@ -349,31 +431,64 @@ def print_table(res: dict) -> None:
             )
 
 
-def main(out_dir: Path | None = None, colmap: bool = True, ours: bool = True) -> dict:
-    """Run the monocular benchmark; write bench_mono.json into out_dir."""
+def main(
+    out_dir: Path | None = None, colmap: bool = True, ours: bool = True, only: str | None = None
+) -> dict:
+    """Run the monocular benchmark; write bench_mono.json into out_dir.
+
+    Args:
+        out_dir: results folder. colmap, ours: run either side on the real sets.
+        only: "synthetic_loop" runs that section alone and merges it into the existing file.
+    """
     out_dir = Path(out_dir or ROOT / "bench" / "results")
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    if only == "synthetic_loop":
+        path = out_dir / "bench_mono.json"
+        res = json.loads(path.read_text()) if path.exists() else {}
+        res["synthetic_loop"] = bench_loop()
+        res["synthetic_loop"]["seconds"] = round(time.perf_counter() - t0, 1)
+        path.write_text(json.dumps(res, indent=2))
+        print_loop(res["synthetic_loop"])
+        return res
     res: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in SETS:
             res[name] = bench_real(name, Path(tmp), colmap=colmap, ours=ours)
     res["mono_depth_synthetic"] = bench_depth()
+    res["synthetic_loop"] = bench_loop()
     res["targets"] = {
         "sinus_ate_percent_max": 2.0,
         "kitti_ate_at_most_pycolmap": True,
         "mono_depth_mae_percent_max": 3.0,
+        "synthetic_loop_ate_percent_max": 1.0,
+        "synthetic_loop_gap_reduction_min": 5.0,
     }
     res["seconds"] = round(time.perf_counter() - t0, 1)
     (out_dir / "bench_mono.json").write_text(json.dumps(res, indent=2))
     print_table(res)
+    print_loop(res["synthetic_loop"])
     return res
+
+
+def print_loop(loop: dict) -> None:
+    """The synthetic-loop figures as text."""
+    for name, r in loop["scenes"].items():
+        for key in ("without_loop_closure", "with_loop_closure"):
+            f = r[key]
+            print(
+                f"loop {name:16} {key:21} ATE {f['ate_percent_of_path']:.2f} % gap "
+                f"{f['gap_percent_of_path']:.2f} % {1e3 * f['gap_m']:.3f} mm {f['gap_deg']:.2f} deg"
+                f" loops {len(f['loops'])} kfs {f['keyframes']} {f['seconds']:.1f} s"
+            )
+        print(f"loop {name:16} gap reduction x{r['gap_reduction']:.2f}")
 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--skip-colmap", action="store_true")
     ap.add_argument("--skip-ours", action="store_true")
+    ap.add_argument("--only", choices=["synthetic_loop"], default=None)
     a = ap.parse_args(sys.argv[1:])
     logging.basicConfig(level=logging.WARNING)
-    main(colmap=not a.skip_colmap, ours=not a.skip_ours)
+    main(colmap=not a.skip_colmap, ours=not a.skip_ours, only=a.only)

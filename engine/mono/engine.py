@@ -571,7 +571,7 @@ class MonoEngine(Engine):
             return
         self._apply_loop(kf, best["candidate"], best["S"], best["old"], best["new"])
         self.loops.append(
-            {k: best[k] for k in ("candidate", "score", "inliers", "ransac_inliers")}
+            {k: best[k] for k in ("candidate", "score", "inliers", "ransac_inliers", "S")}
             | {"keyframe": kf}
         )
         self._last_loop_kf = kf
