@@ -65,19 +65,28 @@ class LoopConfig(_Stage):
     the keyframes' stereo landmarks, a global SE(3) pose graph over every keyframe."""
 
     enabled: bool = True
-    vocabulary_words: int = Field(256, description="binary words of the bag-of-words vocabulary")
-    train_after_keyframes: int = Field(8, description="keyframes the vocabulary is trained on")
+    vocabulary_words: int = Field(1024, description="binary words of the bag-of-words vocabulary")
+    train_after_keyframes: int = Field(20, description="keyframes the vocabulary is trained on")
     min_score: float = Field(0.1, description="bag-of-words L1 score of a loop candidate")
-    candidates: int = Field(4, description="best bag-of-words candidates verified")
+    candidates: int = Field(12, description="best bag-of-words candidates matched")
+    verify_candidates: int = Field(
+        2, description="of those, the ones with the most descriptor matches verified"
+    )
     min_gap_keyframes: int = Field(15, description="a loop joins keyframes this far apart")
+    covisible_share: float = Field(
+        0.02, description="keyframes sharing more of this keyframe's landmarks are not loops"
+    )
     cooldown_keyframes: int = Field(2, description="keyframes between two loop closures")
     min_matches: int = Field(20, description="descriptor matches to try a rigid RANSAC")
     min_ransac_inliers: int = Field(15, description="rigid RANSAC inliers to go on")
-    min_inliers: int = Field(50, description="guided-search inliers to accept a loop")
+    min_inliers: int = Field(30, description="guided-search inliers to accept a loop")
     min_inlier_ratio: float = Field(0.5, description="share of the guided matches that agree")
     gate_px: float = Field(3.0, description="reprojection inlier gate in both keyframes")
     search_radius_px: float = Field(8.0, description="projection-guided search radius")
     ransac_iterations: int = 200
+    loop_neighbours: int = Field(
+        2, description="an accepted loop is also measured against the candidate's +-N keyframes"
+    )
     edge_neighbours: int = Field(3, description="pose-graph edges from a keyframe to the next N")
     edge_rot_sigma: float = Field(0.01, description="odometry edge rotation std (rad)")
     edge_trans_sigma_ratio: float = Field(

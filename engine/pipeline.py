@@ -27,6 +27,7 @@ from engine.config import Config, FusionConfig
 from engine.depth.stereo import depth_from_stereo, make_stereo_matcher
 from engine.errors import FrameError, InputError
 from engine.fusion.tsdf import TsdfVolume
+from engine.loop import StereoLoopCloser
 from engine.masks import specular_mask, valid_region_mask
 from engine.pose_graph import PoseGraph, StereoObservation, relative_pose
 from engine.types import CameraModel, DepthMap, Frame, Keyframe, StepResult, StereoRig
@@ -151,6 +152,10 @@ class Engine:
             cfg.pose_graph, self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2], self.baseline
         )
         self._init_state(scene_depth=0.05)
+        if cfg.loop.enabled:
+            self.loop_closer = StereoLoopCloser(cfg.loop, self.K)
+            # Compact keyframe depth maps for re-fusion with corrected poses after a loop.
+            self._kept = {} if cfg.loop.reintegrate else None
 
     def _init_state(self, scene_depth: float) -> None:
         """The per-run state (map, poses, keyframes, back-end), shared with MonoEngine."""
@@ -171,6 +176,10 @@ class Engine:
         self.frames_since_kf = 0
         self.tracking_losses = 0
         self.fused_keyframes = 0
+        self.loop_closer: StereoLoopCloser | None = None  # stereo/RGB-D loop closure (Engine)
+        self.loops: list[dict] = []  # accepted loop closures
+        self._kept: dict[int, tuple] | None = None  # keyframe id -> compact depth for re-fusion
+        self._kept_bytes = 0
 
     def _prepare_mask(self, mask: np.ndarray | None) -> np.ndarray | None:
         if mask is None:
@@ -390,6 +399,7 @@ class Engine:
         obs_ids = np.concatenate([ids[ok[:n_old]], new_ids])
         obs_uv = np.vstack([uv_all[:n_old][ok[:n_old]], new_uv[new_ok]])
         obs_d = np.concatenate([disp[:n_old][ok[:n_old]], disp[n_old:][new_ok]])
+        obs_z = np.concatenate([z[:n_old][ok[:n_old]], z[n_old:][new_ok]])
         t1 = time.perf_counter()
         timings["stereo_features"] = 1e3 * (t1 - t0)
         # 5c. Pose graph: one iSAM2 step; optimised poses and landmarks flow back into the map.
@@ -417,13 +427,40 @@ class Engine:
         self.frames_since_kf = 0
         t2 = time.perf_counter()
         timings["pose_graph"] = 1e3 * (t2 - t1)
-        # 5d. Dense depth of the keyframe (on the back-end worker).
+        # 5d. Place recognition on the keyframe's stereo landmarks; a loop corrects every pose.
+        if self.loop_closer is not None:
+            P_kf = unproject(self.K, obs_uv, obs_z)
+            found = self.loop_closer.add_keyframe(
+                kf_id, grey, obs_uv, P_kf, obs_ids, self.kf_rect_poses
+            )
+            if found is not None:
+                self._apply_loop(kf_id)
+                poses = dict(self.kf_rect_poses)
+                keyframe = Keyframe(
+                    kf_id, frame.index, frame.timestamp, self.T_world_cam(self.T_world_rect), left
+                )
+            t3 = time.perf_counter()
+            timings["loop"] = 1e3 * (t3 - t2)
+            t2 = t3
+        # 5e. Dense depth of the keyframe (on the back-end worker).
         depth = self.backend.submit("depth", self._dense_depth, frame, left, right)
-        # 5e. Fuse the keyframes whose poses have left the optimisation window (worker, in order).
+        # 5f. Fuse the keyframes whose poses have left the optimisation window (worker, in order).
         self.pending.append(_Pending(keyframe, depth, left))
         self._fuse_settled(set(self.graph.window))
         timings["backend_submit"] = 1e3 * (time.perf_counter() - t2)
         return keyframe, {k: self.T_world_cam(T) for k, T in poses.items()}
+
+    def _apply_loop(self, kf_id: int) -> None:
+        """Global SE(3) pose graph with every loop so far; every keyframe, the window's
+        landmarks (so the sliding BA continues consistently) and the current pose follow. Frames
+        keep their pose relative to their keyframe, so the whole trajectory follows too."""
+        new = self.loop_closer.correct(self.kf_rect_poses, self.scene_depth)
+        for j, p in self.graph.apply_correction(new).items():
+            if j in self.map.positions:
+                self.map.positions[j] = p
+        self.kf_rect_poses.update(new)
+        self.T_world_rect = new[kf_id].copy()
+        self.loops = self.loop_closer.loops
 
     def _dense_depth(self, frame: Frame, left: np.ndarray, right: np.ndarray | None) -> DepthMap:
         if self.mode == "stereo":
@@ -439,6 +476,45 @@ class Engine:
             self.tsdf = TsdfVolume(resolve_fusion_scale(self.cfg.fusion, depth))
         self.tsdf.integrate(depth, T_world_cam, p.color)
         self.fused_keyframes += 1
+        if self._kept is not None:
+            self._keep(p.keyframe.id, depth, p.color)
+
+    def _keep(self, kf_id: int, depth: DepthMap, color: np.ndarray) -> None:
+        """Keep a compact copy of a fused keyframe (float16 depth, uint8 confidence and colour)
+        within the memory budget; beyond it re-fusion is given up (warned once)."""
+        item = (
+            depth.depth.astype(np.float16),
+            np.round(255 * np.clip(depth.confidence, 0, 1)).astype(np.uint8),
+            color,
+            depth.K,
+            depth.R_cam_depth,
+        )
+        self._kept_bytes += sum(a.nbytes for a in item[:3])
+        if self._kept_bytes > 2**20 * self.cfg.loop.reintegrate_max_mb:
+            log.warning(
+                "kept keyframe depth exceeds %.0f MB: no re-fusion after loop closures",
+                self.cfg.loop.reintegrate_max_mb,
+            )
+            self._kept = None
+            return
+        self._kept[kf_id] = item
+
+    def _refuse(self) -> None:
+        """Fuse every kept keyframe again, from an empty volume, with its corrected pose."""
+        t0 = time.perf_counter()
+        self.tsdf.reset()
+        self.fused_keyframes = 0
+        for k in sorted(self._kept):
+            d, c, color, K, R = self._kept[k]
+            dm = DepthMap(depth=d.astype(np.float32), confidence=c / np.float32(255), K=K,
+                          R_cam_depth=R)  # fmt: skip
+            self.tsdf.integrate(dm, self.T_world_cam(self.kf_rect_poses[k]), color)
+            self.fused_keyframes += 1
+        self.backend.ms["refusion"].append(1e3 * (time.perf_counter() - t0))
+        log.info(
+            "re-fused %d keyframes with loop-corrected poses (%.1f MB kept)",
+            len(self._kept), self._kept_bytes / 2**20,
+        )  # fmt: skip
 
     def _fuse_settled(self, window: set[int], everything: bool = False) -> None:
         keep = []
@@ -454,9 +530,14 @@ class Engine:
         self.pending = keep
 
     def finish(self) -> None:
-        """Fuse every keyframe still waiting and wait for the worker (once, at the end of a run)."""
+        """Fuse every keyframe still waiting and wait for the worker (once, at the end of a run);
+        after a loop closure, fuse every keyframe again with its corrected pose."""
+        # 1. The keyframes still in the window.
         self._fuse_settled(set(), everything=True)
         self.backend.drain()
+        # 2. After a loop closure the keyframes fused earlier are stale: fuse all again.
+        if self.loops and self._kept and self.tsdf is not None:
+            self._refuse()
 
     def extract_mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """The fused mesh so far: (vertices Nx3 world metres, triangles Mx3, RGB colours or

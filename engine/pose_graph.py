@@ -17,6 +17,7 @@ factors, and keeps the problem bounded. Keyframes that leave the window keep the
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import gtsam
@@ -188,6 +189,30 @@ class PoseGraph:
                 )
         return graph, values
 
+    def apply_correction(self, new_poses: dict[int, F64]) -> dict[int, np.ndarray]:
+        """Move keyframes to corrected poses (a loop closure); each window landmark moves with
+        the oldest window keyframe that observes it, so the next window optimisation starts
+        consistent.
+
+        Args:
+            new_poses: keyframe id -> corrected T_world_cam (any subset of the keyframes).
+
+        Returns:
+            landmark id -> corrected world position for the landmarks in the window.
+        """
+        owner: dict[int, int] = {}
+        for k in self.order:  # oldest first: the first keyframe seen owns the landmark
+            for j in self.records[k].obs.landmark_ids:
+                owner.setdefault(int(j), k)
+        for j, k in owner.items():
+            if j in self.landmarks and k in new_poses:
+                C = new_poses[k] @ pose_inverse(self.poses[k])
+                self.landmarks[j] = C[:3, :3] @ self.landmarks[j] + C[:3, 3]
+        for k, T in new_poses.items():
+            self.poses[k] = np.asarray(T, dtype=np.float64).copy()
+        self._last = None
+        return dict(self.landmarks)
+
     def marginal_covariance(self, kf_id: int) -> F64 | None:
         """6x6 marginal covariance (rotation, translation) of a keyframe in the window."""
         if kf_id not in self.order or self._last is None:
@@ -199,3 +224,62 @@ class PoseGraph:
 def relative_pose(T_world_a: F64, T_world_b: F64) -> F64:
     """T_a_b from two world-from-camera poses."""
     return pose_inverse(T_world_a) @ T_world_b
+
+
+def optimise_pose_graph(
+    poses: dict[int, F64],
+    edges: Sequence[tuple[int, int, F64]],
+    loops: Sequence[tuple[int, int, F64]],
+    fixed: int,
+    sigmas: tuple[float, float] = (0.01, 0.0005),
+    loop_sigmas: tuple[float, float] | None = None,
+    huber_k: float = 1.345,
+    iterations: int = 30,
+) -> dict[int, F64]:
+    """Global SE(3) pose-graph optimisation over every keyframe (after a loop closure).
+
+    Nodes are the keyframes' world-from-camera poses; odometry/covisibility edges hold relative
+    poses taken from the current estimates, loop edges the relative poses measured by place
+    recognition. Every edge has a Huber kernel (a wrong loop cannot drag the whole graph).
+
+    Args:
+        poses: keyframe id -> 4x4 T_world_cam current estimates (metres).
+        edges: (a, b, T_a_b) odometry/covisibility constraints.
+        loops: (a, b, T_a_b) loop constraints (maps b coordinates to a coordinates).
+        fixed: keyframe id held at its current pose (the gauge).
+        sigmas: (rotation rad, translation m) std of an odometry edge.
+        loop_sigmas: the same for the loop edges (None: as the odometry edges).
+        huber_k: Huber threshold in sigmas. iterations: Levenberg-Marquardt iterations.
+
+    Returns:
+        keyframe id -> corrected 4x4 T_world_cam (the input poses when the optimisation fails).
+    """
+
+    def noise(rot: float, trans: float) -> gtsam.noiseModel.Base:
+        # Pose3 tangent order: rotation (3), translation (3).
+        return gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(huber_k),
+            gtsam.noiseModel.Diagonal.Sigmas(np.array([rot] * 3 + [trans] * 3)),
+        )
+
+    odo = noise(*sigmas)
+    lp = noise(*(loop_sigmas or sigmas))
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k, T in poses.items():
+        values.insert(X(k), gtsam.Pose3(T))
+    graph.add(
+        gtsam.PriorFactorPose3(
+            X(fixed), gtsam.Pose3(poses[fixed]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-9)
+        )
+    )
+    for (a, b, T), model in [(e, odo) for e in edges] + [(lo, lp) for lo in loops]:
+        graph.add(gtsam.BetweenFactorPose3(X(a), X(b), gtsam.Pose3(T), model))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(iterations)
+    try:
+        est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    except RuntimeError as e:
+        log.warning("SE(3) pose graph failed: %s", str(e).strip().splitlines()[0])
+        return {k: T.copy() for k, T in poses.items()}
+    return {k: est.atPose3(X(k)).matrix() for k in poses}

@@ -56,6 +56,7 @@ class RunSummary:
     rss_mb_at: dict[str, float] = field(default_factory=dict)
     mesh_vertices: int = 0
     mesh_triangles: int = 0
+    loops: int = 0
 
     def to_json(self, mode: str, source: str) -> dict:
         stages = {}
@@ -75,6 +76,7 @@ class RunSummary:
             "keyframes": self.keyframes,
             "dropped_frames": self.dropped_frames,
             "tracking_losses": self.tracking_losses,
+            "loops": self.loops,
             "wall_s": round(self.wall_s, 3),
             "fps": round(self.frames / self.wall_s, 2) if self.wall_s > 0 else 0.0,
             "stages": stages,
@@ -209,6 +211,7 @@ class Runner:
 
     def _finish(self) -> None:
         s = self.summary
+        s.loops = len(getattr(self.engine, "loops", []))
         self._write_trajectories()
         if self.save_keyframes and self.engine.kf_times:
             write_text(

@@ -1,0 +1,389 @@
+"""Stereo/RGB-D loop closure: place recognition over keyframes, rigid verification, correction.
+
+Each keyframe contributes ORB descriptors at its stereo landmarks' pixels (the rectified left grey
+image) with their metric 3-D points in the keyframe's camera frame (from its own stereo match),
+indexed by the bag of words of engine.mono.place. A new keyframe queries the index (recent
+keyframes excluded); each candidate is verified by descriptor matches, a RANSAC rigid SE(3)
+between the two point sets scored by reprojection into both keyframes, a robust refit, a
+projection-guided search for more matches and a refit on them. An accepted loop adds an SE(3)
+edge to a global pose graph over every keyframe (engine.pose_graph.optimise_pose_graph).
+Stereo is metric: no scale is estimated (unlike the monocular Sim(3) loop).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from engine.camera import pose_inverse
+from engine.config import LoopConfig
+from engine.mono.place import PlaceIndex, Vocabulary, hamming_matrix, match_descriptors, orb_at
+from engine.mono.place import umeyama as _umeyama
+from engine.pose_graph import optimise_pose_graph, relative_pose
+from engine.types import F64
+
+log = logging.getLogger(__name__)
+
+U8 = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class Place:
+    """One keyframe's place-recognition record."""
+
+    uv: F64  # (N, 2) rectified pixels
+    P: F64  # (N, 3) points in the keyframe's camera frame, metres
+    desc: U8  # (N, 32) ORB descriptors
+    ids: npt.NDArray[np.int64]  # (N,) landmark ids (shared ids: the keyframes are covisible)
+
+
+def _rigid(R: F64, t: F64) -> F64:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def _project(T: F64, P: F64, K: F64) -> tuple[F64, npt.NDArray[np.bool_]]:
+    """Pixels of points P moved by T into a pinhole camera K, and which are in front."""
+    Q = P @ T[:3, :3].T + T[:3, 3]
+    front = Q[:, 2] > 1e-9
+    q = (Q @ K.T)[:, :2] / np.where(front, Q[:, 2], 1.0)[:, None]
+    return q, front
+
+
+def _pixel_error(Q: np.ndarray, uv: F64, K: F64) -> np.ndarray:
+    """Distances (px) between the projections of camera points Q (...x3) and pixels uv (inf
+    behind the camera)."""
+    z = Q[..., 2]
+    front = z > 1e-9
+    q = (Q @ K.T)[..., :2] / np.where(front, z, 1.0)[..., None]
+    return np.where(front, np.linalg.norm(q - uv, axis=-1), np.inf)
+
+
+def reprojection_errors(
+    T_b_a: F64, Pa: F64, uva: F64, Pb: F64, uvb: F64, K: F64
+) -> tuple[F64, F64]:
+    """Reprojection errors of corresponding points under a rigid motion, both ways.
+
+    Args:
+        T_b_a: 4x4 maps camera-a points to camera b. Pa, uva: camera-a points and pixels.
+        Pb, uvb: the corresponding camera-b points and pixels. K: intrinsics (both cameras).
+
+    Returns:
+        (errors (px) of Pa projected into b against uvb, of Pb into a against uva; inf behind).
+    """
+    qb, fb = _project(T_b_a, Pa, K)
+    qa, fa = _project(pose_inverse(T_b_a), Pb, K)
+    eb = np.where(fb, np.linalg.norm(qb - uvb, axis=1), np.inf)
+    ea = np.where(fa, np.linalg.norm(qa - uva, axis=1), np.inf)
+    return eb, ea
+
+
+def ransac_se3(
+    Pa: F64,
+    uva: F64,
+    Pb: F64,
+    uvb: F64,
+    K: F64,
+    gate_px: float = 3.0,
+    iterations: int = 200,
+    seed: int = 0,
+) -> tuple[F64 | None, npt.NDArray[np.bool_]]:
+    """RANSAC rigid motion T_b_a from 3-D/3-D pairs, scored by reprojection in both images.
+
+    A pair is an inlier when a's point reprojects within gate_px of its pixel in b and b's point
+    within gate_px of its pixel in a (depth-error tolerant, unlike a 3-D distance gate).
+
+    Args:
+        Pa, uva: Nx3 camera-a points and their pixels. Pb, uvb: the corresponding camera-b ones.
+        K: intrinsics. gate_px: inlier gate. iterations: 3-point samples. seed: sampling.
+
+    Returns:
+        (4x4 T_b_a refit on the inliers, or None below 3 inliers; N bool inliers).
+    """
+    n = len(Pa)
+    best = np.zeros(n, bool)
+    if n < 3:
+        return None, best
+    rng = np.random.default_rng(seed)
+    # 1. All hypotheses at once: Kabsch on random 3-point samples (batched SVD).
+    idx = np.argsort(rng.random((iterations, n)), axis=1)[:, :3]
+    A, B = Pa[idx], Pb[idx]
+    ma, mb = A.mean(1), B.mean(1)
+    H = np.einsum("sij,sik->sjk", B - mb[:, None], A - ma[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
+    U[:, :, 2] *= d[:, None]
+    R = U @ Vt
+    t = mb - np.einsum("sij,sj->si", R, ma)
+    # 2. Score every hypothesis by reprojection in both images; keep the best.
+    Qb = np.einsum("sij,nj->sni", R, Pa) + t[:, None]
+    Qa = np.einsum("sji,snj->sni", R, Pb[None] - t[:, None])
+    inl = (_pixel_error(Qb, uvb, K) < gate_px) & (_pixel_error(Qa, uva, K) < gate_px)
+    best = inl[np.argmax(inl.sum(1))]
+    if best.sum() < 3:
+        return None, best
+
+    def score(T: F64) -> npt.NDArray[np.bool_]:
+        eb, ea = reprojection_errors(T, Pa, uva, Pb, uvb, K)
+        return (eb < gate_px) & (ea < gate_px)
+
+    # 3. Refit on the inliers (Kabsch, then robust reprojection) and re-score.
+    _, R, t = _umeyama(Pa[best], Pb[best], with_scale=False)
+    T = refine_se3(_rigid(R, t), Pa[best], uva[best], Pb[best], uvb[best], K, gate_px)
+    return T, score(T)
+
+
+def refine_se3(
+    T_b_a: F64, Pa: F64, uva: F64, Pb: F64, uvb: F64, K: F64, huber_px: float = 2.0
+) -> F64:
+    """Rigid motion T_b_a minimising the robust reprojection errors in both images.
+
+    Args:
+        T_b_a: initial 4x4. Pa, uva / Pb, uvb: corresponding points and pixels of each camera.
+        K: intrinsics. huber_px: Huber threshold (px).
+
+    Returns:
+        The refined 4x4 T_b_a.
+    """
+
+    def matrix(x: np.ndarray) -> F64:
+        return _rigid(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:])
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        T = matrix(x)
+        qb, _ = _project(T, Pa, K)
+        qa, _ = _project(pose_inverse(T), Pb, K)
+        return np.concatenate([(qb - uvb).ravel(), (qa - uva).ravel()])
+
+    x0 = np.r_[Rotation.from_matrix(T_b_a[:3, :3]).as_rotvec(), T_b_a[:3, 3]]
+    sol = least_squares(residuals, x0, loss="huber", f_scale=huber_px, max_nfev=30)
+    return matrix(sol.x)
+
+
+def guided_matches(
+    T_b_a: F64, a: Place, b: Place, K: F64, radius_px: float, max_dist: float = 50.0
+) -> np.ndarray:
+    """Matches found by projecting a's points into b and taking the closest descriptor among
+    b's features within a radius (ratio-tested, one-to-one).
+
+    Returns:
+        Mx2 int (index in a, index in b).
+    """
+    q, front = _project(T_b_a, a.P, K)
+    if len(a.P) == 0 or len(b.P) < 2:
+        return np.zeros((0, 2), int)
+    near = np.linalg.norm(q[:, None, :] - b.uv[None, :, :], axis=2) < radius_px
+    near &= front[:, None]
+    D = np.where(near, hamming_matrix(a.desc, b.desc), np.inf)
+    j = np.argmin(D, 1)
+    part = np.partition(D, 1, axis=1)
+    best, second = part[:, 0], part[:, 1]
+    i = np.flatnonzero((best <= max_dist) & (best < 0.9 * second))
+    # One point of a per feature of b: the closest descriptor wins.
+    i = i[np.argsort(best[i])]
+    _, first = np.unique(j[i], return_index=True)
+    i = i[first]
+    return np.stack([i, j[i]], axis=1)
+
+
+class StereoLoopCloser:
+    """Place recognition and loop verification over metric (stereo or RGB-D) keyframes.
+
+    Args:
+        cfg: the loop stage config. K: 3x3 intrinsics of the (rectified) keyframe images.
+    """
+
+    def __init__(self, cfg: LoopConfig, K: F64):
+        self.cfg = cfg
+        self.K = np.asarray(K, dtype=np.float64)
+        self.orb = cv2.ORB_create(nfeatures=1)
+        self.index = PlaceIndex(Vocabulary(cfg.vocabulary_words), cfg.train_after_keyframes)
+        self.places: dict[int, Place] = {}
+        self.loops: list[dict] = []  # accepted loops: candidate, keyframe, T (T_cand_kf), ...
+        self._last_loop = -(10**9)
+        self.queries = 0  # index queries that found old enough candidates
+        self.verifications = 0  # candidates geometrically verified (accepted or not)
+
+    def add_keyframe(
+        self,
+        kf_id: int,
+        grey: np.ndarray,
+        uv: np.ndarray,
+        P: np.ndarray,
+        ids: np.ndarray,
+        poses: dict[int, F64] | None = None,
+    ) -> dict | None:
+        """Describe and index a keyframe, then look for a loop with an older one.
+
+        Args:
+            kf_id: keyframe id (increasing). grey: its uint8 rectified left image.
+            uv: Nx2 pixels of its landmarks. P: Nx3 their points in its camera frame (metres).
+            ids: N landmark ids (keyframes sharing landmarks are covisible: no loop between).
+            poses: keyframe id -> T_world_cam estimates; with them an accepted loop is also
+                measured against the candidate's neighbours (more, independent loop edges).
+
+        Returns:
+            None, or the accepted loop {"candidate", "keyframe", "T" (4x4 T_cand_kf), "score",
+            "matches", "ransac_inliers", "inliers", "extra": [(neighbour, T_neighbour_kf)]}
+            (also appended to self.loops).
+        """
+        desc, got = orb_at(grey, np.asarray(uv, np.float32), self.orb)
+        place = Place(
+            np.asarray(uv, np.float64)[got],
+            np.asarray(P, np.float64)[got],
+            desc,
+            np.asarray(ids, np.int64)[got],
+        )
+        self.places[kf_id] = place
+        found = None
+        if kf_id - self._last_loop >= self.cfg.cooldown_keyframes:
+            found = self._detect(kf_id, place)
+        self.index.add(kf_id, desc)
+        if found is not None:
+            found["extra"] = self._neighbour_edges(found, place, poses) if poses else []
+            self.loops.append(found)
+            self._last_loop = kf_id
+            log.info(
+                "loop closed: keyframe %d -> %d (score %.3f, %d matches, %d RANSAC, %d inliers, "
+                "%d neighbour edges)", kf_id, found["candidate"], found["score"], found["matches"],
+                found["ransac_inliers"], found["inliers"], len(found["extra"]),
+            )  # fmt: skip
+        return found
+
+    def _detect(self, kf_id: int, place: Place) -> dict | None:
+        cfg = self.cfg
+        # 1. Bag-of-words candidates older than the minimum gap and not covisible (sharing
+        # tracked landmarks with this keyframe: the scope never left that place).
+        recent = {k for k in self.places if k > kf_id - cfg.min_gap_keyframes}
+        share = cfg.covisible_share * len(place.ids)
+        ranked = []
+        found = self.index.query(place.desc, recent)
+        self.queries += bool(found)
+        for c, s in found:
+            if s < cfg.min_score or len(ranked) == cfg.candidates:
+                break
+            if len(np.intersect1d(self.places[c].ids, place.ids, True)) <= share:
+                ranked.append((c, s))
+        # 2. Re-rank them by their mutual descriptor matches (the words alone are coarse).
+        matched = []
+        for cand, score in ranked:
+            m = match_descriptors(place.desc, self.places[cand].desc)
+            if len(m) >= cfg.min_matches:
+                matched.append((len(m), cand, score, m))
+        matched.sort(key=lambda x: -x[0])
+        # 3. Geometric verification; the candidate with the most inliers wins.
+        best = None
+        for _, cand, score, m in matched[: cfg.verify_candidates]:
+            self.verifications += 1
+            found = self.verify(place, self.places[cand], m)
+            if found is not None and (best is None or found["inliers"] > best["inliers"]):
+                best = dict(found, candidate=cand, keyframe=kf_id, score=score)
+        return best
+
+    def verify(self, a: Place, b: Place, m: np.ndarray | None = None) -> dict | None:
+        """Geometric verification of a loop between keyframe a (new) and b (old).
+
+        1. Mutual ratio-tested descriptor matches; 2. RANSAC rigid T_b_a scored by reprojection
+        in both keyframes, robust refit; 3. projection-guided search of a's points in b with the
+        refit motion, refit on the guided matches, once more with half the radius; 4. accept with
+        enough guided inliers that are a large enough share of the guided matches.
+
+        Args:
+            a, b: the two keyframes' places. m: their descriptor matches if already known.
+
+        Returns:
+            None, or {"T": 4x4 T_b_a, "matches", "ransac_inliers", "inliers"}.
+        """
+        cfg = self.cfg
+        m = match_descriptors(a.desc, b.desc) if m is None else m
+        if len(m) < cfg.min_matches:
+            return None
+        T, inl = ransac_se3(
+            a.P[m[:, 0]], a.uv[m[:, 0]], b.P[m[:, 1]], b.uv[m[:, 1]], self.K,
+            cfg.gate_px, cfg.ransac_iterations,
+        )  # fmt: skip
+        n_ransac = int(inl.sum())
+        if T is None or n_ransac < cfg.min_ransac_inliers:
+            return None
+        guided = self.guided_refine(a, b, T)
+        if guided is None:
+            return None
+        T, n_inl = guided
+        return {"T": T, "matches": len(m), "ransac_inliers": n_ransac, "inliers": n_inl}
+
+    def guided_refine(self, a: Place, b: Place, T: F64) -> tuple[F64, int] | None:
+        """Projection-guided search of a's points in b from a motion guess T_b_a, robust refit,
+        once more with half the radius.
+
+        Returns:
+            None when too few guided matches agree, else (refined T_b_a, inliers).
+        """
+        cfg = self.cfg
+        good = np.zeros(0, bool)
+        g = np.zeros((0, 2), int)
+        for radius in (cfg.search_radius_px, 0.5 * cfg.search_radius_px):
+            g = guided_matches(T, a, b, self.K, radius)
+            if len(g) < cfg.min_inliers:
+                return None
+            args = (a.P[g[:, 0]], a.uv[g[:, 0]], b.P[g[:, 1]], b.uv[g[:, 1]], self.K)
+            T = refine_se3(T, *args, huber_px=cfg.gate_px)
+            eb, ea = reprojection_errors(T, *args)
+            good = (eb < cfg.gate_px) & (ea < cfg.gate_px)
+        n_inl = int(good.sum())
+        if n_inl < cfg.min_inliers or n_inl < cfg.min_inlier_ratio * len(g):
+            return None
+        return T, n_inl
+
+    def _neighbour_edges(
+        self, loop: dict, place: Place, poses: dict[int, F64]
+    ) -> list[tuple[int, F64]]:
+        """The loop keyframe measured against the candidate's neighbours too (guided search from
+        the loop motion and the neighbours' current relative poses): independent stereo points
+        and detections, so the loop's noise averages down in the pose graph."""
+        c, out = loop["candidate"], []
+        for nb in range(c - self.cfg.loop_neighbours, c + self.cfg.loop_neighbours + 1):
+            if nb == c or nb not in self.places or nb not in poses or c not in poses:
+                continue
+            T0 = relative_pose(poses[nb], poses[c]) @ loop["T"]
+            refined = self.guided_refine(place, self.places[nb], T0)
+            if refined is not None:
+                out.append((nb, refined[0]))
+        return out
+
+    def correct(self, poses: dict[int, F64], scene_depth: float) -> dict[int, F64]:
+        """Global SE(3) pose graph over every keyframe with all accepted loops.
+
+        Args:
+            poses: keyframe id -> T_world_cam current estimates. scene_depth: median feature
+                depth (m), the scale of the odometry edges' translation std.
+
+        Returns:
+            keyframe id -> corrected T_world_cam (the oldest keyframe is held).
+        """
+        cfg = self.cfg
+        ids = sorted(poses)
+        # Odometry/covisibility edges: each keyframe to its next few (the sliding BA joined them).
+        edges = [
+            (a, b, relative_pose(poses[a], poses[b]))
+            for i, a in enumerate(ids)
+            for b in ids[i + 1 : i + 1 + cfg.edge_neighbours]
+        ]
+        loops = [(lo["candidate"], lo["keyframe"], lo["T"]) for lo in self.loops]
+        loops += [(nb, lo["keyframe"], T) for lo in self.loops for nb, T in lo["extra"]]
+        sig = (cfg.edge_rot_sigma, cfg.edge_trans_sigma_ratio * scene_depth)
+        return optimise_pose_graph(
+            poses,
+            edges,
+            loops,
+            fixed=ids[0],
+            sigmas=sig,
+            loop_sigmas=(sig[0] * cfg.loop_sigma_factor, sig[1] * cfg.loop_sigma_factor),
+            huber_k=cfg.huber_k,
+        )
