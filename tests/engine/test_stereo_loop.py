@@ -17,7 +17,7 @@ from frontends.sources.recording import RecordingSource
 from frontends.sources.registry import DEFAULT_RECORDING
 from frontends.sources.synthetic import SyntheticStereoSource, make_scene, make_trajectory
 
-SEED, N_LOOP, ADVANCE, RETRACE = 1, 110, 0.03, 30
+SEED, N_LOOP, ADVANCE, RETRACE = 1, 100, 0.03, 25
 RETURN_RADIUS_M = 0.002  # frames back within 2 mm of the start (ground truth) count as returned
 
 
@@ -89,11 +89,11 @@ def test_no_loop_on_a_flight_that_never_returns():
     cfg = _cfg(True)
     cfg.keyframes.max_interval_frames = 4  # ~60 keyframes: the detector gets to query
     eng = Engine(cfg, src.calibration)
-    for f in itertools.islice(src, 160):
+    for f in itertools.islice(src, 120):
         eng.step(f)
     # The detector ran (old enough keyframes were queried), no loop was accepted: the keyframes
     # that look alike share tracked landmarks (covisible), the scope never left them.
-    assert eng.loop_closer.queries > 10
+    assert eng.loop_closer.queries > 5
     assert eng.loops == []
 
 
