@@ -13,6 +13,7 @@ Stereo is metric: no scale is estimated (unlike the monocular Sim(3) loop).
 from __future__ import annotations
 
 import logging
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -23,7 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from engine.camera import pose_inverse
 from engine.config import LoopConfig
-from engine.mono.place import PlaceIndex, Vocabulary, hamming_matrix, match_descriptors, orb_at
+from engine.mono.place import PlaceIndex, Vocabulary, orb_at
 from engine.mono.place import umeyama as _umeyama
 from engine.pose_graph import optimise_pose_graph, relative_pose
 from engine.types import F64
@@ -181,7 +182,10 @@ def guided_matches(
         return np.zeros((0, 2), int)
     near = np.linalg.norm(q[:, None, :] - b.uv[None, :, :], axis=2) < radius_px
     near &= front[:, None]
-    D = np.where(near, hamming_matrix(a.desc, b.desc), np.inf)
+    # Hamming distances of the nearby pairs only (a few per point).
+    pi, pj = np.nonzero(near)
+    D = np.full(near.shape, np.inf)
+    D[pi, pj] = np.unpackbits(a.desc[pi] ^ b.desc[pj], axis=1).sum(1)
     j = np.argmin(D, 1)
     part = np.partition(D, 1, axis=1)
     best, second = part[:, 0], part[:, 1]
@@ -198,13 +202,19 @@ class StereoLoopCloser:
 
     Args:
         cfg: the loop stage config. K: 3x3 intrinsics of the (rectified) keyframe images.
+        threaded: train the vocabulary on a worker thread (False: at once, deterministic).
     """
 
-    def __init__(self, cfg: LoopConfig, K: F64):
+    def __init__(self, cfg: LoopConfig, K: F64, threaded: bool = True):
         self.cfg = cfg
+        self.threaded = threaded
         self.K = np.asarray(K, dtype=np.float64)
         self.orb = cv2.ORB_create(nfeatures=1)
-        self.index = PlaceIndex(Vocabulary(cfg.vocabulary_words), cfg.train_after_keyframes)
+        self._bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+        # The index exists once its vocabulary is trained (on a worker thread: ~1 s).
+        self.index: PlaceIndex | None = None
+        self._voc = Vocabulary(cfg.vocabulary_words)
+        self._training: Future | None = None
         self.places: dict[int, Place] = {}
         self.loops: list[dict] = []  # accepted loops: candidate, keyframe, T (T_cand_kf), ...
         self._last_loop = -(10**9)
@@ -243,9 +253,12 @@ class StereoLoopCloser:
         )
         self.places[kf_id] = place
         found = None
-        if kf_id - self._last_loop >= self.cfg.cooldown_keyframes:
+        if self.index is None:
+            self._train_index()
+        elif kf_id - self._last_loop >= self.cfg.cooldown_keyframes:
             found = self._detect(kf_id, place)
-        self.index.add(kf_id, desc)
+        if self.index is not None:
+            self.index.add(kf_id, desc)
         if found is not None:
             found["extra"] = self._neighbour_edges(found, place, poses) if poses else []
             self.loops.append(found)
@@ -256,6 +269,30 @@ class StereoLoopCloser:
                 found["ransac_inliers"], found["inliers"], len(found["extra"]),
             )  # fmt: skip
         return found
+
+    def _train_index(self) -> None:
+        """Train the vocabulary on the first keyframes, off the tracking thread when threaded
+        (numpy releases the GIL); once it is ready, index every keyframe but the newest (the
+        caller adds it)."""
+        if self._training is None:
+            if len(self.places) < self.cfg.train_after_keyframes:
+                return
+            docs = [self.places[k].desc for k in sorted(self.places)]
+            args = (np.vstack(docs), [len(d) for d in docs])
+            if self.threaded:
+                pool = ThreadPoolExecutor(1, thread_name_prefix="endofuse-vocabulary")
+                self._training = pool.submit(self._voc.train, *args)
+                pool.shutdown(wait=False)
+            else:
+                self._training = Future()
+                self._training.set_result(self._voc.train(*args))
+        if not self._training.done():
+            return
+        self._training.result()  # raises what the training raised
+        self.index = PlaceIndex(self._voc)
+        for k in sorted(self.places)[:-1]:
+            self.index.add(k, self.places[k].desc)
+        log.info("place vocabulary trained on %d keyframes", self.cfg.train_after_keyframes)
 
     def _detect(self, kf_id: int, place: Place) -> dict | None:
         cfg = self.cfg
@@ -271,21 +308,38 @@ class StereoLoopCloser:
                 break
             if len(np.intersect1d(self.places[c].ids, place.ids, True)) <= share:
                 ranked.append((c, s))
-        # 2. Re-rank them by their mutual descriptor matches (the words alone are coarse).
-        matched = []
-        for cand, score in ranked:
-            m = match_descriptors(place.desc, self.places[cand].desc)
-            if len(m) >= cfg.min_matches:
-                matched.append((len(m), cand, score, m))
-        matched.sort(key=lambda x: -x[0])
+        # 2. Re-rank them by their ratio-tested descriptor matches (the words alone are coarse).
+        counts = [(self._match_count(place.desc, self.places[c].desc), c, s) for c, s in ranked]
+        counts = sorted((x for x in counts if x[0] >= cfg.min_matches), key=lambda x: -x[0])
         # 3. Geometric verification; the candidate with the most inliers wins.
         best = None
-        for _, cand, score, m in matched[: cfg.verify_candidates]:
+        for _, cand, score in counts[: cfg.verify_candidates]:
             self.verifications += 1
-            found = self.verify(place, self.places[cand], m)
+            found = self.verify(place, self.places[cand])
             if found is not None and (best is None or found["inliers"] > best["inliers"]):
                 best = dict(found, candidate=cand, keyframe=kf_id, score=score)
         return best
+
+    def _ratio_matches(self, a: U8, b: U8, max_dist: float = 64.0, ratio: float = 0.8) -> dict:
+        """Nearest neighbours in b of a's descriptors that pass the distance and ratio tests of
+        place.match_descriptors, by OpenCV's brute-force Hamming matcher (~20x faster than the
+        float matrix product on this machine). Returns {index in a: index in b}."""
+        if len(a) == 0 or len(b) < 2:
+            return {}
+        return {
+            m[0].queryIdx: m[0].trainIdx for m in self._bf.knnMatch(a, b, k=2)
+            if len(m) == 2 and m[0].distance <= max_dist and m[0].distance < ratio * m[1].distance
+        }  # fmt: skip
+
+    def _match_count(self, a: U8, b: U8) -> int:
+        """Ratio-tested one-way matches (no mutual check): a fast score to rank candidates."""
+        return len(self._ratio_matches(a, b))
+
+    def _mutual_matches(self, a: U8, b: U8) -> np.ndarray:
+        """Mutual ratio-tested nearest neighbours (as place.match_descriptors), Mx2 (a, b)."""
+        ab, ba = self._ratio_matches(a, b), self._ratio_matches(b, a)
+        m = [(i, j) for i, j in ab.items() if ba.get(j) == i]
+        return np.array(m, int).reshape(-1, 2)
 
     def verify(self, a: Place, b: Place, m: np.ndarray | None = None) -> dict | None:
         """Geometric verification of a loop between keyframe a (new) and b (old).
@@ -302,7 +356,7 @@ class StereoLoopCloser:
             None, or {"T": 4x4 T_b_a, "matches", "ransac_inliers", "inliers"}.
         """
         cfg = self.cfg
-        m = match_descriptors(a.desc, b.desc) if m is None else m
+        m = self._mutual_matches(a.desc, b.desc) if m is None else m
         if len(m) < cfg.min_matches:
             return None
         T, inl = ransac_se3(

@@ -1,8 +1,10 @@
 """The streaming core: Engine.step(frame) -> StepResult.
 
 Per frame: prepare (rectify) -> track (KLT) -> pose (PnP against the local map) -> keyframe? ->
-stereo landmarks -> pose graph (iSAM2 window) -> dense depth -> fuse keyframes whose pose has
-settled. The Runner in frontends/runner.py drives a source through it and writes the outputs.
+stereo landmarks -> pose graph (iSAM2 window) -> loop closure (engine.loop: place recognition,
+a global SE(3) pose graph) -> dense depth -> fuse keyframes whose pose has settled (all again at
+finish, with the corrected poses, after a loop). The Runner in frontends/runner.py drives a
+source through it and writes the outputs.
 
 Frames: tracking runs in the rectified left camera ("rect"); poses that leave the engine are of the
 unrectified left camera ("cam"), world = the first frame's camera: T_world_cam = T_world_rect @
@@ -153,7 +155,7 @@ class Engine:
         )
         self._init_state(scene_depth=0.05)
         if cfg.loop.enabled:
-            self.loop_closer = StereoLoopCloser(cfg.loop, self.K)
+            self.loop_closer = StereoLoopCloser(cfg.loop, self.K, cfg.run.async_backend)
             # Compact keyframe depth maps for re-fusion with corrected poses after a loop.
             self._kept = {} if cfg.loop.reintegrate else None
 
