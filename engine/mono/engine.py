@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from concurrent.futures import Future
 from dataclasses import dataclass
 
 import cv2
@@ -30,6 +31,7 @@ from engine.errors import CalibrationError, FrameError, InputError, TrackingErro
 from engine.masks import specular_mask, valid_region_mask
 from engine.mono import place
 from engine.mono.ba import optimise_sim3_graph, windowed_ba
+from engine.mono.ba_worker import BAWorker
 from engine.mono.init import initialise_two_view, triangulate
 from engine.pipeline import Engine, _Pending
 from engine.pose_graph import relative_pose
@@ -56,6 +58,10 @@ class MonoConfig(BaseModel):
     window_keyframes: int = 10
     fixed_keyframes: int = Field(2, description="oldest keyframes of the window held (gauge)")
     ba_iterations: int = 8
+    ba_process: bool = Field(
+        True,
+        description="windowed BA in a child process beside tracking (when the back-end is async)",
+    )
     pixel_sigma: float = 1.0
     huber_k: float = 1.345
     loop_closure: bool = True
@@ -77,6 +83,7 @@ class MonoConfig(BaseModel):
     reloc_min_inliers: int = 20
     vocabulary_words: int = 256
     depth_neighbours: int = Field(3, description="keyframes a keyframe's dense depth uses")
+    dense_depth: bool = Field(True, description="dense depth and fusion (off: poses only)")
 
 
 @dataclass
@@ -87,6 +94,19 @@ class _KfData:
     ids: np.ndarray  # (N,) landmark ids
     desc: np.ndarray  # (N,32) uint8
     grey: np.ndarray  # the tracking image (loop verification tracks into and out of it)
+
+
+@dataclass
+class _BAJob:
+    """A windowed BA being solved beside tracking."""
+
+    future: Future
+    kf: int  # the newest keyframe of the window
+    window: list[int]
+    obs: list
+    lms: set[int]
+    T_kf_before: np.ndarray  # that keyframe's pose when the problem was posed
+    n_loops: int  # loops closed by then (a later loop makes the result stale)
 
 
 class MonoEngine(Engine):
@@ -160,6 +180,12 @@ class MonoEngine(Engine):
         self.relocalisations = 0
         self.lost = False
         self._last_loop_kf = -(10**9)
+        # Windowed BA beside tracking (a child process: gtsam holds the GIL while it solves).
+        in_process = not (self.mcfg.ba_process and cfg.run.async_backend)
+        self.ba_worker = BAWorker(in_process=in_process)
+        self._ba_job: _BAJob | None = None
+        self._ba_due = False
+        self.ba_solves = 0
 
     # ------------------------------------------------------------------ preparation
 
@@ -172,7 +198,13 @@ class MonoEngine(Engine):
         scope changes the local brightness, not the texture)."""
         if not self.mcfg.normalise:
             return grey
-        blur = cv2.GaussianBlur(grey, (0, 0), self.mcfg.normalise_sigma_px)
+        # The local mean, a wide Gaussian, is taken at a quarter of the size (16x fewer pixels;
+        # it differs from the full-size blur by ~0.3 grey levels).
+        h, w = grey.shape
+        f = 4 if self.mcfg.normalise_sigma_px >= 8 else 1
+        small = cv2.resize(grey, (w // f, h // f), interpolation=cv2.INTER_AREA)
+        blur = cv2.GaussianBlur(small, (0, 0), self.mcfg.normalise_sigma_px / f)
+        blur = cv2.resize(blur, (w, h), interpolation=cv2.INTER_LINEAR)
         return cv2.addWeighted(grey, 2.0, blur, -2.0, 128.0)
 
     def _feature_mask(self, image: np.ndarray) -> np.ndarray:
@@ -212,7 +244,9 @@ class MonoEngine(Engine):
             keyframe, kf_poses = self._initialise(frame, image, grey)
             tracked = self.initialised
         else:
-            # 2b. Track landmarks and candidates (KLT), pose by PnP, relocalise when lost.
+            # 2b. A BA finished beside tracking is applied; track landmarks and candidates (KLT),
+            # pose by PnP, relocalise when lost.
+            self._ba_collect(wait=False)
             tracked, n_inl = self._track(frame, image, grey)
             if self._emit is not None:
                 keyframe, self._emit = self._emit, None
@@ -455,10 +489,9 @@ class MonoEngine(Engine):
             self._observe(kf, int(j), float(u), float(v))
         # 2. Candidates with enough parallax become landmarks.
         self._triangulate_candidates(kf)
-        # 3. Windowed bundle adjustment; the current pose follows its keyframe.
+        # 3. Windowed bundle adjustment, solved beside tracking (or now when in process).
         t1 = time.perf_counter()
-        self._ba(kf)
-        self.T_world_rect = self.kf_rect_poses[kf].copy()
+        self._ba_start(kf)
         timings["ba"] = 1e3 * (time.perf_counter() - t1)
         # 4. New candidates, descriptors, the place index; loop closure.
         self._add_candidates(grey, image, kf)
@@ -506,31 +539,37 @@ class MonoEngine(Engine):
         self.cand_kf = self.cand_kf[stay]
 
     def _ba(self, kf: int, window: list[int] | None = None, iterations: int | None = None) -> None:
-        """Windowed BA over the newest keyframes (or the given window); older observers and the
-        oldest of the window are held. Outlier observations are removed, landmarks left with one
-        view forgotten."""
+        """Windowed BA over the newest keyframes (or the given window), solved now; older
+        observers and the oldest of the window are held. Outlier observations are removed,
+        landmarks left with one view forgotten."""
+        problem, window, obs, lms = self._ba_problem(window, iterations)
+        self._ba_apply(kf, window, obs, lms, windowed_ba(**problem))
+
+    def _ba_problem(self, window: list[int] | None, iterations: int | None):
+        """The windowed BA problem (windowed_ba's arguments) and what applying it needs."""
         mc = self.mcfg
         window = window or sorted(self.kf_times)[-mc.window_keyframes :]
         lms = set().union(*(self.kf_obs.get(k, set()) for k in window))
         lms &= set(self.map.positions)
         obs = [(k, j, u, v) for j in lms for k, (u, v) in self.obs[j].items()]
         kfs = {k for k, _, _, _ in obs} | set(window)
-        fixed = (kfs - set(window)) | set(window[: mc.fixed_keyframes])
-        poses = {k: self.kf_rect_poses[k] for k in kfs}
-        points = {j: self.map.positions[j] for j in lms}
-        poses, points, inl = windowed_ba(
-            poses,
-            points,
-            obs,
-            self.K,
-            fixed,
-            iterations or mc.ba_iterations,
-            mc.pixel_sigma,
-            mc.huber_k,
-        )
+        problem = {
+            "poses": {k: self.kf_rect_poses[k] for k in kfs},
+            "points": {j: self.map.positions[j] for j in lms},
+            "obs": obs,
+            "K": self.K,
+            "fixed": (kfs - set(window)) | set(window[: mc.fixed_keyframes]),
+            "iterations": iterations or mc.ba_iterations,
+            "pixel_sigma": mc.pixel_sigma,
+            "huber_k": mc.huber_k,
+        }
+        return problem, window, obs, lms
+
+    def _ba_apply(self, kf: int, window: list[int], obs: list, lms: set[int], result) -> None:
+        poses, points, inl = result
         for k in window:
             self.kf_rect_poses[k] = poses[k]
-        self.map.positions.update(points)
+        self.map.positions.update({j: p for j, p in points.items() if j in self.map.positions})
         # Remove outliers; forget landmarks with fewer than two views left.
         for (k, j, _, _), good in zip(obs, inl, strict=True):
             if not good and k in self.obs.get(j, {}):
@@ -544,6 +583,44 @@ class MonoEngine(Engine):
             self.map.positions.pop(j, None)
             for k in self.obs.pop(j, {}):
                 self.kf_obs[k].discard(j)
+
+    def _ba_start(self, kf: int) -> None:
+        """Pose the windowed BA of a new keyframe to the worker; if one is still being solved,
+        the next one is posed as soon as it is in (tracking never waits for a BA)."""
+        if self._ba_job is not None:
+            self._ba_collect(wait=False)
+            if self._ba_job is not None:
+                self._ba_due = True
+                return
+        problem, window, obs, lms = self._ba_problem(None, None)
+        fut = self.ba_worker.submit(problem)
+        T = self.kf_rect_poses[kf].copy()
+        self._ba_job = _BAJob(fut, kf, window, obs, lms, T, len(self.loops))
+        self._ba_collect(wait=False)  # solved already when in process
+
+    def _ba_collect(self, wait: bool) -> None:
+        """Apply a finished BA: the window's keyframes and landmarks take the solution, the
+        keyframes made since and the current pose follow the newest keyframe's correction."""
+        job = self._ba_job
+        if job is None or (not wait and not job.future.done()):
+            return
+        self._ba_job = None
+        try:
+            result = job.future.result()
+        except RuntimeError as e:
+            log.warning("windowed BA at keyframe %d failed (%s): estimates kept", job.kf, e)
+            result = None
+        if result is not None and len(self.loops) == job.n_loops:
+            D = result[0][job.kf] @ pose_inverse(job.T_kf_before)
+            for k in self.kf_times:
+                if k > job.kf:
+                    self.kf_rect_poses[k] = D @ self.kf_rect_poses[k]
+            self.T_world_rect = D @ self.T_world_rect
+            self._ba_apply(job.kf, job.window, job.obs, job.lms, result)
+            self.ba_solves += 1
+        if self._ba_due and self.last_kf is not None:
+            self._ba_due = False
+            self._ba_start(self.last_kf)
 
     # ------------------------------------------------------------------ loop closure
 
@@ -783,6 +860,8 @@ class MonoEngine(Engine):
     # ------------------------------------------------------------------ dense depth and fusion
 
     def _submit_depth(self, kf: int) -> None:
+        if not self.mcfg.dense_depth:
+            return
         imgs = dict(self.kf_images)
         if kf not in imgs or kf in {p.keyframe.id for p in self.pending}:
             return
@@ -825,7 +904,11 @@ class MonoEngine(Engine):
         return None, None
 
     def finish(self) -> None:
-        """Dense depth of the last keyframe, fuse everything waiting, wait for the worker."""
+        """The last BA, dense depth of the last keyframe, fuse everything waiting, wait for the
+        workers."""
+        while self._ba_job is not None:  # a BA posed late is collected too
+            self._ba_collect(wait=True)
+        self.ba_worker.close()
         if self.kf_times:
             self._submit_depth(max(self.kf_times))
         elif self._black or self._init is not None:
