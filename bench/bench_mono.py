@@ -335,7 +335,8 @@ def start_return_gap(t_est, P_est, t_ref, P_ref) -> dict:
     frame (the estimate's translation scaled by the Sim(3) ATE scale); no other alignment.
 
     Returns:
-        {"gap_percent_of_path", "gap_m", "gap_deg", "ate_percent_of_path", "path_length_m"}.
+        {"gap_percent_of_path", "gap_m", "gap_deg", "ate_percent_of_path", "path_length_m",
+        "scale" (of the Sim(3) ATE fit, metres per map unit)}.
     """
     from engine.eval.trajectory import ate, path_length
 
@@ -353,6 +354,32 @@ def start_return_gap(t_est, P_est, t_ref, P_ref) -> dict:
         "gap_deg": float(np.degrees(np.arccos(cos))),
         "ate_percent_of_path": 100.0 * a["rmse"] / L,
         "path_length_m": L,
+        "scale": float(a["scale"]),
+    }
+
+
+def loop_sim3_error(kf_times: dict, lp: dict, t_ref, P_ref, scale: float) -> dict:
+    """Error of a loop's verified Sim(3) S_cand_kf against the ground-truth relative pose of the
+    two keyframes (the Sim(3)'s translation in map units, times the ATE scale).
+
+    Returns:
+        {"rotation_deg", "translation_m", "direction_deg", "gt_distance_m"}.
+    """
+    Ga, Gb = (
+        np.asarray(P_ref)[np.searchsorted(t_ref, kf_times[k])]
+        for k in (lp["keyframe"], lp["candidate"])
+    )
+    T = np.linalg.inv(Gb) @ Ga
+    S = lp["S"]
+    R = S[:3, :3] / np.cbrt(np.linalg.det(S[:3, :3]))
+    t = S[:3, 3] * scale
+    cos = np.clip((np.trace(T[:3, :3].T @ R) - 1.0) / 2.0, -1.0, 1.0)
+    d = np.clip(t @ T[:3, 3] / max(np.linalg.norm(t) * np.linalg.norm(T[:3, 3]), 1e-300), -1, 1)
+    return {
+        "rotation_deg": float(np.degrees(np.arccos(cos))),
+        "translation_m": float(np.linalg.norm(t - T[:3, 3])),
+        "direction_deg": float(np.degrees(np.arccos(d))),
+        "gt_distance_m": float(np.linalg.norm(T[:3, 3])),
     }
 
 
@@ -368,16 +395,26 @@ def bench_loop() -> dict:
         for key, lc in (("without_loop_closure", False), ("with_loop_closure", True)):
             cfg = Config.load(None, "mono")
             cfg.run.async_backend = False
-            eng = MonoEngine(cfg, src.calibration, mono=MonoConfig(loop_closure=lc))
+            mono = MonoConfig(loop_closure=lc, dense_depth=False)  # poses only
+            eng = MonoEngine(cfg, src.calibration, mono=mono)
             t0 = time.perf_counter()
             for f in frames:
                 eng.step(f)
             eng.finish()
             sec = time.perf_counter() - t0
-            r[key] = start_return_gap(*eng.trajectory(), *src.ground_truth()) | {
+            gap = start_return_gap(*eng.trajectory(), *src.ground_truth())
+            r[key] = gap | {
                 "seconds": round(sec, 2),
                 "keyframes": len(eng.kf_times),
-                "loops": [{k: v for k, v in lp.items() if k != "S"} for lp in eng.loops],
+                "loops": [
+                    {k: v for k, v in lp.items() if k != "S"}
+                    | {
+                        "sim3_vs_gt": loop_sim3_error(
+                            eng.kf_times, lp, *src.ground_truth(), gap["scale"]
+                        )
+                    }
+                    for lp in eng.loops
+                ],
                 "tracking_losses": eng.tracking_losses,
             }
         off, on = r["without_loop_closure"], r["with_loop_closure"]
@@ -481,6 +518,13 @@ def print_loop(loop: dict) -> None:
                 f"{f['gap_percent_of_path']:.2f} % {1e3 * f['gap_m']:.3f} mm {f['gap_deg']:.2f} deg"
                 f" loops {len(f['loops'])} kfs {f['keyframes']} {f['seconds']:.1f} s"
             )
+            for lp in f["loops"]:
+                e = lp["sim3_vs_gt"]
+                print(
+                    f"    loop kf {lp['keyframe']} -> {lp['candidate']}: {lp['inliers']} inliers"
+                    f" ({lp['ransac_inliers']} RANSAC), Sim(3) vs GT {e['rotation_deg']:.3f} deg"
+                    f" {1e3 * e['translation_m']:.3f} mm (of {1e3 * e['gt_distance_m']:.2f} mm)"
+                )
         print(f"loop {name:16} gap reduction x{r['gap_reduction']:.2f}")
 
 

@@ -61,6 +61,9 @@ class MonoConfig(BaseModel):
     loop_closure: bool = True
     loop_min_score: float = Field(0.12, description="bag-of-words L1 score of a loop candidate")
     loop_candidates: int = Field(8, description="best bag-of-words candidates verified")
+    loop_near_depth: float = Field(0.5, description="nearby-keyframe candidates: scene depths")
+    loop_near_deg: float = Field(30.0, description="nearby-keyframe candidates: axis angle")
+    loop_near_candidates: int = Field(3, description="nearest keyframes verified besides BoW")
     loop_min_ransac_inliers: int = Field(12, description="Sim(3) RANSAC inliers to go on")
     loop_min_inliers: int = Field(60, description="guided-search Sim(3) inliers to accept")
     loop_gate_px: float = Field(4.0, description="reprojection inlier gate of the loop Sim(3)")
@@ -77,6 +80,7 @@ class MonoConfig(BaseModel):
     reloc_min_inliers: int = 20
     vocabulary_words: int = 256
     depth_neighbours: int = Field(3, description="keyframes a keyframe's dense depth uses")
+    dense_depth: bool = Field(True, description="dense depth and TSDF fusion of the keyframes")
 
 
 @dataclass
@@ -560,10 +564,12 @@ class MonoEngine(Engine):
             k for k, lms in self.kf_obs.items() if len(lms & mine) > mc.loop_covisible * len(mine)
         }
         exclude = covisible | set(range(kf - mc.loop_min_gap_keyframes, kf + 1))
+        words = [
+            (c, s) for c, s in self.places.query(cur.desc, exclude)[: mc.loop_candidates]
+            if s >= mc.loop_min_score
+        ]  # fmt: skip
         best = None
-        for cand, score in self.places.query(cur.desc, exclude)[: mc.loop_candidates]:
-            if score < mc.loop_min_score:
-                break
+        for cand, score in words + self._nearby_keyframes(kf, exclude - {c for c, _ in words}):
             found = self._verify_loop(kf, cand)
             if found is not None and (best is None or found["inliers"] > best["inliers"]):
                 best = dict(found, candidate=cand, score=score)
@@ -579,6 +585,28 @@ class MonoEngine(Engine):
             "loop closed: keyframe %d -> %d (score %.2f, %d RANSAC, %d guided inliers)",
             kf, best["candidate"], best["score"], best["ransac_inliers"], best["inliers"],
         )  # fmt: skip
+
+    def _nearby_keyframes(self, kf: int, exclude: set[int]) -> list[tuple[int, float]]:
+        """Old keyframes close to this one by the current estimates (drift is small against the
+        scene depth): the centre within loop_near_depth scene depths, the optical axes within
+        loop_near_deg. They complement the bag of words on repetitive texture.
+
+        Returns:
+            [(keyframe id, score 0)], nearest first, at most loop_near_candidates.
+        """
+        mc = self.mcfg
+        T = self.kf_rect_poses[kf]
+        near = []
+        for k, Tk in self.kf_rect_poses.items():
+            if k in exclude:
+                continue
+            d = float(np.linalg.norm(Tk[:3, 3] - T[:3, 3]))
+            cos = float(Tk[:3, 2] @ T[:3, 2])
+            if d < mc.loop_near_depth * self.scene_depth and cos > np.cos(
+                np.radians(mc.loop_near_deg)
+            ):
+                near.append((d, k))
+        return [(k, 0.0) for _, k in sorted(near)[: mc.loop_near_candidates]]
 
     def _local_keyframes(self, kf: int, n: int) -> list[int]:
         """The keyframe and the n keyframes sharing the most landmarks with it."""
@@ -648,6 +676,7 @@ class MonoEngine(Engine):
                 for i, j in m]  # fmt: skip
         m = m[np.array(live, bool)] if len(m) else m
         if len(m) < mc.loop_min_ransac_inliers:
+            log.debug("loop %d-%d: %d descriptor matches", kf, cand, len(m))
             return None
         T_kw, T_cw = pose_inverse(self.kf_rect_poses[kf]), pose_inverse(self.kf_rect_poses[cand])
         Pa = self.map.world_points(a.ids[m[:, 0]]) @ T_kw[:3, :3].T + T_kw[:3, 3]
@@ -656,6 +685,7 @@ class MonoEngine(Engine):
         S, inl = place.ransac_sim3(Pa, Pb, a.uv[m[:, 0]], b.uv[m[:, 1]], self.K, gate)
         n_ransac = int(inl.sum())
         if S is None or n_ransac < mc.loop_min_ransac_inliers:
+            log.debug("loop %d-%d: %d of %d RANSAC inliers", kf, cand, n_ransac, len(m))
             return None
         # 2. Guided search both ways; the old side from the candidate's covisible keyframes too.
         seen = set(self.kf_obs.get(kf, set()))
@@ -670,6 +700,7 @@ class MonoEngine(Engine):
         new_ids, new_uv, new_X = self._guided(kf, cand, S, set())
         Pa = new_X @ T_kw[:3, :3].T + T_kw[:3, 3]
         if len(old_ids) + len(new_ids) < mc.loop_min_inliers:
+            log.debug("loop %d-%d: %d+%d guided", kf, cand, len(old_ids), len(new_ids))
             return None
         # 3. Refit on the reprojection errors of both directions; inliers by the gate.
         S = place.refine_sim3(S, Pa, new_uv, Pb, old_uv, self.K)
@@ -677,6 +708,7 @@ class MonoEngine(Engine):
         good_old, good_new = e_old < gate, e_new < gate
         n_inl = int(good_old.sum() + good_new.sum())
         if n_inl < mc.loop_min_inliers or n_inl < mc.loop_min_inlier_ratio * (len(Pa) + len(Pb)):
+            log.debug("loop %d-%d: %d of %d refit inliers", kf, cand, n_inl, len(Pa) + len(Pb))
             return None
         return {
             "S": S,
@@ -775,16 +807,45 @@ class MonoEngine(Engine):
         self.map.keep_tracks(self.map.track_uv, keep)
         a = self.kf_data[kf]
         a.ids = np.array([remap.get(int(j), int(j)) for j in a.ids], np.int64)
-        # 5. Bundle adjustment over all keyframes (a larger window beyond loop_ba_keyframes).
-        self._ba(kf, window=ids[-mc.loop_ba_keyframes :], iterations=mc.loop_ba_iterations)
+        # 5. Bundle adjustment over all keyframes, only the first one held.
+        self._global_ba()
         self.T_world_rect = self.kf_rect_poses[kf].copy()
         log.info("loop merge: %d landmarks fused, %d new tracks", len(remap), len(add_uv))
+
+    def _global_ba(self) -> None:
+        """Bundle adjustment over the newest loop_ba_keyframes keyframes (all, on small maps) and
+        their landmarks after a loop. Only the first keyframe and those older than the span are
+        held: the windowed BA holds the two oldest of its window, so the relative pose of the two
+        initial keyframes (a small-parallax two-view fit) is corrected only here. The scale is
+        left to the damping of Levenberg-Marquardt; outliers are culled by the next windowed BA."""
+        mc = self.mcfg
+        ids = sorted(self.kf_times)
+        fixed = {ids[0]} | set(ids[: -mc.loop_ba_keyframes])
+        obs = [
+            (k, j, u, v) for j in self.map.positions for k, (u, v) in self.obs.get(j, {}).items()
+        ]
+        poses, points, _ = windowed_ba(
+            {k: self.kf_rect_poses[k] for k in ids},
+            dict(self.map.positions),
+            obs,
+            self.K,
+            fixed,
+            mc.loop_ba_iterations,
+            mc.pixel_sigma,
+            mc.huber_k,
+        )
+        self.kf_rect_poses.update(poses)
+        self.map.positions.update(points)
 
     # ------------------------------------------------------------------ dense depth and fusion
 
     def _submit_depth(self, kf: int) -> None:
         imgs = dict(self.kf_images)
-        if kf not in imgs or kf in {p.keyframe.id for p in self.pending}:
+        if (
+            not self.mcfg.dense_depth
+            or kf not in imgs
+            or kf in {p.keyframe.id for p in self.pending}
+        ):
             return
         nbrs = sorted((k for k in imgs if k != kf), key=lambda k: abs(k - kf))
         nbrs = nbrs[: self.mcfg.depth_neighbours]

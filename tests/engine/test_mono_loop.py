@@ -1,14 +1,15 @@
 """Monocular loop closure on a rendered out-and-back sequence (last pose = first pose): loops are
 detected where the ground truth revisits a place, false pairs are refused by the geometric
 verification, and closing the loop shrinks the start-return drift (error of the estimated
-relative pose between the first and the last frame against the ground truth, which is identity)."""
+relative pose between the first and the last frame against the ground truth, which is identity)
+at least five times (issue 3). Dense depth is off in these runs: only the poses are checked."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from bench.bench_mono import loop_source, start_return_gap
+from bench.bench_mono import loop_sim3_error, loop_source, start_return_gap
 from engine.config import Config
 from engine.mono.engine import MonoConfig, MonoEngine
 
@@ -16,7 +17,8 @@ from engine.mono.engine import MonoConfig, MonoEngine
 def _run(src, frames, loop_closure: bool) -> MonoEngine:
     cfg = Config.load(None, "mono")
     cfg.run.async_backend = False
-    eng = MonoEngine(cfg, src.calibration, mono=MonoConfig(loop_closure=loop_closure))
+    mono = MonoConfig(loop_closure=loop_closure, dense_depth=False)
+    eng = MonoEngine(cfg, src.calibration, mono=mono)
     for f in frames:
         eng.step(f)
     eng.finish()
@@ -32,11 +34,8 @@ def loop_runs():
 
 def _rotation_error_deg(eng: MonoEngine, src, kf: int, cand: int, S: np.ndarray) -> float:
     """Angle between the verified Sim(3)'s rotation and the ground-truth relative rotation."""
-    tg, G = src.ground_truth()
-    Ga, Gb = (G[np.searchsorted(tg, eng.kf_times[k])] for k in (kf, cand))
-    R_gt = (np.linalg.inv(Gb) @ Ga)[:3, :3]  # cand <- kf
-    R = S[:3, :3] / np.cbrt(np.linalg.det(S[:3, :3]))
-    return float(np.degrees(np.arccos(np.clip((np.trace(R_gt.T @ R) - 1) / 2, -1, 1))))
+    lp = {"keyframe": kf, "candidate": cand, "S": S}
+    return loop_sim3_error(eng.kf_times, lp, *src.ground_truth(), 1.0)["rotation_deg"]
 
 
 def test_loops_are_detected_and_agree_with_ground_truth(loop_runs):
@@ -60,19 +59,13 @@ def test_geometric_verification_accepts_no_false_pair(loop_runs):
     assert not wrong, f"pairs accepted with a Sim(3) that disagrees with ground truth: {wrong}"
 
 
-def test_loop_closure_reduces_start_return_drift(loop_runs):
+def test_loop_closure_reduces_start_return_drift_five_times(loop_runs):
     src, off, on = loop_runs
     g_off = start_return_gap(*off.trajectory(), *src.ground_truth())
     g_on = start_return_gap(*on.trajectory(), *src.ground_truth())
     assert off.tracking_losses == 0 and on.tracking_losses == 0
     assert g_on["ate_percent_of_path"] < 1.0, g_on
-    assert g_on["gap_m"] < 0.8 * g_off["gap_m"], (g_off, g_on)
-    assert g_on["gap_deg"] < 0.8 * g_off["gap_deg"], (g_off, g_on)
-
-
-@pytest.mark.xfail(strict=True, reason="issue 3 target not reached yet: about 1.6x, not 5x")
-def test_loop_closure_reduces_drift_five_times(loop_runs):
-    src, off, on = loop_runs
-    g_off = start_return_gap(*off.trajectory(), *src.ground_truth())
-    g_on = start_return_gap(*on.trajectory(), *src.ground_truth())
+    assert g_on["ate_percent_of_path"] < g_off["ate_percent_of_path"], (g_off, g_on)
+    # Issue 3: the start-return drift (translation and rotation) at least 5x smaller.
     assert g_on["gap_m"] * 5.0 <= g_off["gap_m"], (g_off, g_on)
+    assert g_on["gap_deg"] * 5.0 <= g_off["gap_deg"], (g_off, g_on)
