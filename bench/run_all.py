@@ -20,6 +20,7 @@ BENCHES = [
     "bench_texture_real",
     "bench_mono",
     "bench_mono_speed",
+    "bench_loop",
 ]
 
 
