@@ -181,7 +181,24 @@ def step_case(rig_true, rig, rot, noise, seed) -> dict:
     return out
 
 
-def cylinder_case(rig_true, rig, noise, seed) -> dict:
+def cylinder_case(rig_true, rig, noise, seed, shots: int = 5) -> dict:
+    """One shot's full figures (seed), plus each diameter's mean +- std over `shots` noise
+    seeds (seed, seed + 1, ...), as the published +- figures are."""
+    out = _cylinder_shot(rig_true, rig, noise, seed)
+    diam = {"small": [out["small"]["diameter_mm"]], "large": [out["large"]["diameter_mm"]]}
+    for s in range(seed + 1, seed + shots):
+        o = _cylinder_shot(rig_true, rig, noise, s)
+        for name in diam:
+            diam[name].append(o[name]["diameter_mm"])
+    for name, vals in diam.items():
+        out[name]["shots"] = shots
+        out[name]["diameter_mean_mm"] = round(float(np.mean(vals)), 4)
+        out[name]["diameter_std_mm"] = round(float(np.std(vals, ddof=1)), 4)
+        out[name]["mean_error_mm"] = round(abs(float(np.mean(vals)) - out[name]["true_mm"]), 4)
+    return out
+
+
+def _cylinder_shot(rig_true, rig, noise, seed) -> dict:
     target = ds.cylinders_target()
     shot = ds.render_dots(rig_true, target, noise, seed=seed)
     _, m, irr = scan(shot.image, rig)
@@ -298,6 +315,14 @@ def main(out_dir: Path | None = None) -> dict:
         ],
         "cylinder_small_mm": cyl["small"]["diameter_mm"],
         "cylinder_large_mm": cyl["large"]["diameter_mm"],
+        "cylinder_small_mm_mean_std_5shots": [
+            cyl["small"]["diameter_mean_mm"],
+            cyl["small"]["diameter_std_mm"],
+        ],
+        "cylinder_large_mm_mean_std_5shots": [
+            cyl["large"]["diameter_mean_mm"],
+            cyl["large"]["diameter_std_mm"],
+        ],
         "cylinder_point_to_surface_pct": round(
             0.5 * (cyl["small"]["point_to_surface_pct"] + cyl["large"]["point_to_surface_pct"]), 4
         ),

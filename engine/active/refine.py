@@ -9,9 +9,12 @@ plane of the size measured from the blobs themselves, is cast onto that surface 
 camera model, and the same windowed centre of gravity as the extraction is taken of it: its
 offset from the ray's own image is subtracted from the observed centre before re-triangulating.
 
-Then each point must lie on a clean local surface around it (its neighbours' quadric, or one of
-four half-neighbourhood planes that stop at a crease); a dot cut by a crease or an edge, whose
-centre is no dot's, fits none and is rejected (a missing dot is better than a wrong one).
+The correction is applied only where the neighbourhood is one smooth surface: a quadric whose
+rms exceeds a few times the scan's typical rms at that depth (triangulation noise grows with
+depth squared) spans a crease, its model would be wrong, and the dot is left as seen. Optionally
+(surface_tol) such a crease dot must also lie on one clean face beside it (one of four
+half-neighbourhood planes that stop at the crease) or it is rejected (a missing dot is better
+than a wrong one).
 
 Metres; OpenCV camera frame; x_p = R x_c + T.
 """
@@ -19,7 +22,7 @@ Metres; OpenCV camera frame; x_p = R x_c + T.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -36,11 +39,15 @@ class RefineConfig:
     """Second-pass parameters.
 
     reach: neighbourhood radius in dot-matrix steps. min_quadric: fewest neighbours of a local
-    quadric. clean_rms: largest rms (metres) of a clean local surface. surface_tol: a point
-    farther (metres) from every clean local surface around it is rejected (0: no check).
+    quadric. clean_rms: largest rms (metres) of a clean local surface. surface_tol: a crease
+    dot farther (metres) from every clean face around it is rejected (0: no check).
     correct: apply the expected-dot-shape correction. samples: spot samples per axis.
     spot_extent: spot half-width sampled (sigmas). max_offset_px: larger predicted offsets (a
     spot running off its local surface) are not applied. rounds: correction rounds.
+    crease_k: a neighbourhood whose quadric rms exceeds crease_k times the scan's typical rms
+    (scaled with depth^2) holds a crease: its dot is not corrected (the quadric spans two
+    faces), and with surface_tol > 0 it is rejected unless it lies within surface_tol of a
+    clean half-neighbourhood plane (rms below crease_k typical).
     """
 
     reach: int = 2
@@ -52,6 +59,7 @@ class RefineConfig:
     spot_extent: float = 3.0
     max_offset_px: float = 0.8
     rounds: int = 2
+    crease_k: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -102,7 +110,7 @@ def _square(reach: int) -> F64:
 
 def _frames(P: F64, nb: npt.NDArray[np.int64]) -> tuple[F64, F64, F64, npt.NDArray[np.int64]]:
     """Centroid, principal frame (rows e1 e2 n, n towards the camera), smallest-axis rms and
-    count of each point's neighbours."""
+    count of each point's neighbours (0 where they lie along a line: no plane)."""
     have = nb >= 0
     cnt = have.sum(axis=1)
     Q = np.where(have[..., None], P[np.maximum(nb, 0)], 0.0)
@@ -114,7 +122,8 @@ def _frames(P: F64, nb: npt.NDArray[np.int64]) -> tuple[F64, F64, F64, npt.NDArr
     E[flip, 2] *= -1
     E[:, 1] = np.cross(E[:, 2], E[:, 0])
     rms = np.sqrt(np.maximum(w[:, 0], 0) / np.maximum(cnt, 1))
-    return cen, E, rms, cnt
+    flat = w[:, 1] > 0.05 * w[:, 2]  # spread in two directions (not a line of points)
+    return cen, E, rms, np.where(flat, cnt, 0)
 
 
 def _monomials(x: F64, y: F64) -> F64:
@@ -148,34 +157,70 @@ def local_quadrics(
     rms = np.sqrt(np.sum(res**2, axis=1) / dof)
     ok = cnt >= cfg.min_quadric
     rms = np.where(ok, rms, np.inf)
-    own = np.einsum("nij,nj->ni", E, P - cen)
-    resid = np.abs(own[:, 2] - np.einsum("ni,ni->n", _monomials(own[:, 0], own[:, 1]), coef))
-    return LocalSurfaces(cen, E, coef, rms, resid, ok & (rms < cfg.clean_rms))
+    surf = LocalSurfaces(cen, E, coef, rms, np.zeros(len(P)), ok & (rms < cfg.clean_rms))
+    return replace(surf, residual=_surface_residual(surf, P))
+
+
+def _surface_residual(surf: LocalSurfaces, X: F64) -> F64:
+    """Distance (metres, M) of each point X from its own local quadric (along its normal)."""
+    own = np.einsum("nij,nj->ni", surf.frame, X - surf.centre)
+    return np.abs(own[:, 2] - np.einsum("ni,ni->n", _monomials(own[:, 0], own[:, 1]), surf.coef))
+
+
+def _half_offsets(reach: int) -> list[list[tuple[int, int]]]:
+    """(row, col) offsets of the four half-neighbourhoods (left, right, above, below in the
+    matrix, reach steps deep and 2 reach + 1 wide): a crease on one side leaves one clean."""
+    span = range(-reach, reach + 1)
+    out = []
+    for axis in (0, 1):
+        for sign in (-1, 1):
+            out.append(
+                [
+                    (sign * a, b) if axis == 0 else (b, sign * a)
+                    for a in range(1, reach + 1)
+                    for b in span
+                ]
+            )
+    return out
+
+
+def _half_planes(
+    P: F64, proj_index: npt.ArrayLike, rows: int, cols: int, cfg: RefineConfig
+) -> tuple[F64, F64, F64, npt.NDArray[np.bool_]]:
+    """The four half-neighbourhood planes of each point.
+
+    Returns:
+        (Mx4x3 centroids, Mx4x3x3 frames (rows e1 e2 n), Mx4 rms, Mx4 enough neighbours).
+    """
+    res = []
+    for off in _half_offsets(cfg.reach):
+        cen, E, rms, cnt = _frames(P, grid_neighbours(proj_index, rows, cols, off))
+        res.append((cen, E, rms, cnt >= (len(off) + 1) // 2 + 1))
+    return tuple(np.stack([r[i] for r in res], axis=1) for i in range(4))
 
 
 def _half_plane_residual(
-    P: F64, proj_index: npt.ArrayLike, rows: int, cols: int, cfg: RefineConfig
+    P: F64, proj_index: npt.ArrayLike, rows: int, cols: int, clean: F64, cfg: RefineConfig
 ) -> F64:
-    """Smallest distance of each point from its clean half-neighbourhood planes (inf if none).
+    """Smallest distance of each point from its clean half-neighbourhood planes (rms below
+    clean, M metres; inf if none)."""
+    cen, E, rms, enough = _half_planes(P, proj_index, rows, cols, cfg)
+    d = np.abs(np.einsum("nki,nki->nk", P[:, None, :] - cen, E[:, :, 2]))
+    return np.where(enough & (rms < clean[:, None]), d, np.inf).min(axis=1)
 
-    The four half-neighbourhoods (left, right, above, below in the matrix, reach steps deep and
-    2 reach + 1 wide) stop at a crease on one side at least.
-    """
-    best = np.full(len(P), np.inf)
-    span = np.arange(-cfg.reach, cfg.reach + 1)
-    for axis in (0, 1):
-        for sign in (-1, 1):
-            off = [
-                (sign * a, b) if axis == 0 else (b, sign * a)
-                for a in range(1, cfg.reach + 1)
-                for b in span
-            ]
-            nb = grid_neighbours(proj_index, rows, cols, off)
-            cen, E, rms, cnt = _frames(P, nb)
-            ok = (cnt >= (len(off) + 1) // 2 + 1) & (rms < cfg.clean_rms)
-            d = np.abs(np.einsum("ni,ni->n", P - cen, E[:, 2]))
-            best = np.where(ok, np.minimum(best, d), best)
-    return best
+
+def typical_rms(P: F64, surf: LocalSurfaces) -> F64:
+    """Each point's typical local-quadric rms at its depth (metres, M): the scan's median of
+    rms / z^2 (triangulation noise grows with depth squared) times z^2."""
+    z2 = P[:, 2] ** 2
+    ok = np.isfinite(surf.rms) & (z2 > 0)
+    return (np.median(surf.rms[ok] / z2[ok]) if ok.any() else np.inf) * z2
+
+
+def creased(P: F64, surf: LocalSurfaces, cfg: RefineConfig) -> npt.NDArray[np.bool_]:
+    """Points whose neighbourhood is not one smooth surface: its quadric rms exceeds crease_k
+    times the typical rms at the point's depth (M)."""
+    return np.isfinite(surf.rms) & (surf.rms > cfg.crease_k * typical_rms(P, surf))
 
 
 def _spot_samples(cfg: RefineConfig, sigma: float) -> tuple[F64, F64, float]:
@@ -330,12 +375,14 @@ def refine_points(
     d_p = normalised_to_rays(rig.dot_normalised[pi]) @ rig.R
     uv = uv0.copy()
     corrected = np.zeros(len(P), bool)
+    rejected = np.zeros(len(P), bool)
     sigma = float("nan")
     gap = np.full(len(P), np.nan)
     if len(P) and cfg.correct and blob_cov is not None:
         cov = np.asarray(blob_cov, float).reshape(-1, 2, 2)
         for _ in range(cfg.rounds):
-            # Local surfaces from the current points; the spot size from the clean dots' blobs.
+            # Local surfaces from the current points and the spot size from the blobs; only
+            # smooth neighbourhoods (one surface, no crease) are corrected.
             surf = local_quadrics(P, pi, rows, cols, cfg)
             sel = np.flatnonzero(surf.clean)
             if len(sel) < 10:
@@ -344,27 +391,32 @@ def refine_points(
             sigma = estimate_spot_sigma(J, cov[sel])
             if not np.isfinite(sigma):
                 break
+            sel = np.flatnonzero(surf.clean & ~creased(P, surf, cfg))
             off = expected_offsets(rig, surf, sel, pi[sel], sigma, window_sigma, cfg)
             good = np.all(np.isfinite(off), axis=1) & (
                 np.linalg.norm(off, axis=1) < cfg.max_offset_px
             )
             uv = uv0.copy()
             uv[sel[good]] -= off[good]
+            Pn, gap, _, _ = triangulate(np.zeros(3), camera_rays(rig.camera, uv), o_p, d_p)
+            # A correction must not take the point off its neighbours' surface (a spot model
+            # that does not hold, e.g. a crease the quadric smoothed over): such dots stay as seen.
+            allowed = np.maximum(surf.residual, cfg.crease_k * typical_rms(P, surf))
+            undo = sel[good][_surface_residual(surf, Pn)[sel[good]] > allowed[sel[good]]]
+            uv[undo] = uv0[undo]
             corrected[:] = False
             corrected[sel[good]] = True
+            corrected[undo] = False
             P, gap, _, _ = triangulate(np.zeros(3), camera_rays(rig.camera, uv), o_p, d_p)
     else:
         _, gap, _, _ = triangulate(np.zeros(3), camera_rays(rig.camera, uv), o_p, d_p)
-    rejected = np.zeros(len(P), bool)
     if len(P) and cfg.surface_tol > 0:
-        # Off-surface check: the nearest clean local surface (quadric or half-plane) must be
-        # within tolerance; points without any clean surface around them are kept.
+        # Crease check: a dot at a crease (its spot cut, its centre no dot's) must still lie on
+        # one clean face beside it (a half-neighbourhood plane); otherwise it is rejected.
         surf = local_quadrics(P, pi, rows, cols, cfg)
-        best = np.minimum(
-            np.where(surf.clean, surf.residual, np.inf),
-            _half_plane_residual(P, pi, rows, cols, cfg),
-        )
-        rejected = np.isfinite(best) & (best > cfg.surface_tol)
+        clean = cfg.crease_k * typical_rms(P, surf)
+        best = _half_plane_residual(P, pi, rows, cols, clean, cfg)
+        rejected = creased(P, surf, cfg) & np.isfinite(best) & (best > cfg.surface_tol)
     log.debug(
         "refine_points: %d corrected (spot sigma %.2f px), %d off-surface",
         corrected.sum(),

@@ -28,6 +28,30 @@ def sim():
     return rig, ar
 
 
+_TARGETS = {
+    "plane": lambda: ds.plane_target(20 * MM),
+    "step": lambda: ds.step_target(20.0),
+    "step60": lambda: ds.step_target(60.0),
+    "cylinders": ds.cylinders_target,
+}
+
+
+@pytest.fixture(scope="module")
+def shots(sim):
+    """Target, rendered shot (seed 5) and scan per target name, rendered once per module."""
+    rig, ar = sim
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            target = _TARGETS[name]()
+            shot = ds.render_dots(rig, target, seed=5)
+            cache[name] = (target, shot, scan(shot.image, ar))
+        return cache[name]
+
+    return get
+
+
 def test_extraction_on_blurred_noisy_dots():
     rng = np.random.default_rng(0)
     h, w = 120, 160
@@ -58,9 +82,8 @@ def test_weak_dots_found():
     np.testing.assert_array_less(d, 0.5)
 
 
-def test_lopsided_dots_have_biased_centres(sim):
-    rig, _ = sim
-    shot = ds.render_dots(rig, ds.step_target(40.0), seed=5)
+def test_lopsided_dots_have_biased_centres(shots):
+    _, shot, _ = shots("step60")
     det = extract_dots(shot.image)
     d, _ = cKDTree(shot.dot_uv[shot.dot_visible]).query(det.uv)
     lop = irregular_blobs(det) & (det.asymmetry > 0.4)
@@ -110,24 +133,23 @@ def test_correspondence_missing_and_spurious(sim):
     assert (m2.status == DUPLICATE).sum() + (m2.proj_index == -1).sum() >= 1
 
 
-# Known gap (issue 5): on the issue's step geometry one dot cut by a crease still lands
-# 0.52-0.54 mm off the surface at this seed; strict, so the test reports when it is fixed.
-_CREASE_GAP = pytest.mark.xfail(strict=True, reason="a crease dot 0.52-0.54 mm off the surface")
+# Known gap (issue 5): at this seed, step 20 deg keeps a face-A dot at the wide-angle image
+# corner 0.52 mm off (its centre is within 0.15 px; the corner's compressed scale magnifies it)
+# and step 60 deg a crease dot 0.55 mm off; strict, so the test reports when it is fixed.
+_CREASE_GAP = pytest.mark.xfail(strict=True, reason="one dot 0.52-0.55 mm off the surface")
 
 
 @pytest.mark.parametrize(
-    "target",
+    "name",
     [
-        pytest.param(ds.plane_target(20 * MM), id="plane"),
-        pytest.param(ds.step_target(20.0), id="step", marks=_CREASE_GAP),
-        pytest.param(ds.step_target(60.0), id="step60", marks=_CREASE_GAP),
-        pytest.param(ds.cylinders_target(), id="cylinders"),
+        "plane",
+        pytest.param("step", marks=_CREASE_GAP),
+        pytest.param("step60", marks=_CREASE_GAP),
+        "cylinders",
     ],
 )
-def test_targets_end_to_end(sim, target):
-    rig, ar = sim
-    shot = ds.render_dots(rig, target, seed=5)
-    det, m, irr = scan(shot.image, ar)
+def test_targets_end_to_end(shots, name):
+    target, shot, (det, m, irr) = shots(name)
     ok = m.matched
     off = ds.surface_distance(target, m.points[ok])
     assert off.max() < 0.5 * MM  # no mismatch: every point on the surface
@@ -139,14 +161,13 @@ def test_targets_end_to_end(sim, target):
     assert (rec & visible).sum() / visible.sum() > 0.95  # weak dots too
 
 
-def test_shape_correction_moves_centres_to_the_rays(sim):
+def test_shape_correction_moves_centres_to_the_rays(sim, shots):
     # On the cylinders the spots' centres of gravity slide along the epipolar lines (slope,
     # curvature, shading); the expected-shape correction must bring them nearer the true images
     # of the dots' projector rays.
     rig, ar = sim
-    shot = ds.render_dots(rig, ds.cylinders_target(), seed=7)
+    _, shot, (_, cor, _) = shots("cylinders")
     _, raw, _ = scan(shot.image, ar, refine=RefineConfig(correct=False))
-    _, cor, _ = scan(shot.image, ar)
     errs = []
     for m in (raw, cor):
         ok = m.matched

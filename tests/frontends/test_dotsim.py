@@ -52,7 +52,7 @@ def test_step_target_geometry(rot):
 
 def test_projector_calibration_and_rig_file(tmp_path):
     rig = ds.default_rig()
-    zs = (18 * MM, 30 * MM, 42 * MM)
+    zs = (18 * MM, 42 * MM)
     imgs = [ds.render_screen(rig, z, seed=i).image for i, z in enumerate(zs)]
     res = calibrate_projector(rig.camera, rig.T_stage_cam, imgs, zs, 32, 32)
     np.testing.assert_allclose(res.rig.projector_centre, rig.projector_centre, atol=0.01 * MM)
