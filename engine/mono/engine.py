@@ -573,15 +573,20 @@ class MonoEngine(Engine):
         for k in window:
             self.kf_rect_poses[k] = poses[k]
         self.map.positions.update({j: p for j, p in points.items() if j in self.map.positions})
-        # Remove outliers; forget landmarks with fewer than two views left.
+        # Remove outliers; forget landmarks with fewer than two views left; tracks whose
+        # observation in the newest keyframe was an outlier stop.
+        bad_now = set()
         for (k, j, _, _), good in zip(obs, inl, strict=True):
             if not good and k in self.obs.get(j, {}):
                 del self.obs[j][k]
                 self.kf_obs[k].discard(j)
+                if k == kf and kf in window:
+                    bad_now.add(j)
         dead = {j for j in lms if len(self.obs.get(j, {})) < 2}
-        live_tracks = np.array([int(j) not in dead for j in self.map.track_ids], bool)
-        cur_ok = np.array([kf in self.obs.get(int(j), {}) for j in self.map.track_ids], bool)
-        self.map.keep_tracks(self.map.track_uv, live_tracks & (cur_ok | (kf not in window)))
+        stop = dead | bad_now
+        self.map.keep_tracks(
+            self.map.track_uv, np.array([int(j) not in stop for j in self.map.track_ids], bool)
+        )
         for j in dead:
             self.map.positions.pop(j, None)
             for k in self.obs.pop(j, {}):
@@ -600,6 +605,16 @@ class MonoEngine(Engine):
         T = self.kf_rect_poses[kf].copy()
         self._ba_job = _BAJob(fut, kf, window, obs, lms, T, len(self.loops))
         self._ba_collect(wait=False)  # solved already when in process
+
+    def _ba_discard(self) -> None:
+        """Drop the BA being solved (posed before a loop correction moved the map)."""
+        job, self._ba_job = self._ba_job, None
+        self._ba_due = False
+        if job is not None:
+            try:
+                job.future.result()
+            except RuntimeError:
+                pass
 
     def _ba_collect(self, wait: bool) -> None:
         """Apply a finished BA: the window's keyframes and landmarks take the solution, the
@@ -900,16 +915,28 @@ class MonoEngine(Engine):
         obs = [
             (k, j, u, v) for j in self.map.positions for k, (u, v) in self.obs.get(j, {}).items()
         ]
-        poses, points, _ = windowed_ba(
-            {k: self.kf_rect_poses[k] for k in ids},
-            dict(self.map.positions),
-            obs,
-            self.K,
-            fixed,
-            mc.loop_ba_iterations,
-            mc.pixel_sigma,
-            mc.huber_k,
-        )
+        problem = {
+            "poses": {k: self.kf_rect_poses[k] for k in ids},
+            "points": dict(self.map.positions),
+            "obs": obs,
+            "K": self.K,
+            "fixed": fixed,
+            "iterations": mc.loop_ba_iterations,
+            "pixel_sigma": mc.pixel_sigma,
+            "huber_k": mc.huber_k,
+        }
+        if not self.ba_worker.in_process:
+            # Beside tracking, like the windowed BA (seconds on a long map): a BA posed before
+            # the loop is stale; this one counts the loop being closed (appended after this).
+            self._ba_discard()
+            window = [k for k in ids if k not in fixed]
+            kf = ids[-1]
+            fut = self.ba_worker.submit(problem)
+            T = self.kf_rect_poses[kf].copy()
+            lms = set(self.map.positions)
+            self._ba_job = _BAJob(fut, kf, window, obs, lms, T, len(self.loops) + 1)
+            return
+        poses, points, _ = windowed_ba(**problem)
         self.kf_rect_poses.update(poses)
         self.map.positions.update(points)
 
