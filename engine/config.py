@@ -169,6 +169,56 @@ class MonoDepthConfig(_Stage):
     )
 
 
+class MonoConfig(_Stage):
+    """Monocular SLAM (engine/mono): working image, tracking, windowed BA, loop closure."""
+
+    max_width: int = Field(960, description="working image: longest side at most this (px)")
+    known_scale_m: float | None = Field(
+        None, description="length of the first baseline in metres (None: it is the unit)"
+    )
+    normalise: bool = Field(True, description="track on a locally normalised (DC-free) image")
+    normalise_sigma_px: float = 10.0
+    max_features: int = Field(500, description="landmark tracks + candidates per frame")
+    min_distance_px: int = 12
+    init_min_flow_px: float = Field(6.0, description="median flow before trying to initialise")
+    init_min_parallax_deg: float = 1.0
+    init_min_inliers: int = 60
+    max_black_frames: int = Field(25, description="frames without features before refusing")
+    tri_min_parallax_deg: float = Field(1.0, description="candidate becomes a landmark above")
+    window_keyframes: int = 10
+    fixed_keyframes: int = Field(2, description="oldest keyframes of the window held (gauge)")
+    ba_iterations: int = 8
+    ba_process: bool = Field(
+        True,
+        description="windowed BA in a child process beside tracking (when the back-end is async)",
+    )
+    pixel_sigma: float = 1.0
+    huber_k: float = 1.345
+    loop_closure: bool = True
+    loop_min_score: float = Field(0.12, description="bag-of-words L1 score of a loop candidate")
+    loop_candidates: int = Field(8, description="best bag-of-words candidates verified")
+    loop_near_depth: float = Field(0.5, description="nearby-keyframe candidates: scene depths")
+    loop_near_deg: float = Field(30.0, description="nearby-keyframe candidates: axis angle")
+    loop_near_candidates: int = Field(3, description="nearest keyframes verified besides BoW")
+    loop_min_ransac_inliers: int = Field(12, description="Sim(3) RANSAC inliers to go on")
+    loop_min_inliers: int = Field(60, description="guided-search Sim(3) inliers to accept")
+    loop_gate_px: float = Field(4.0, description="reprojection inlier gate of the loop Sim(3)")
+    loop_search_radius_px: float = Field(12.0, description="projection-guided search radius")
+    loop_local_keyframes: int = Field(3, description="candidate's covisible keyframes searched")
+    loop_max_hamming: int = Field(80, description="ORB distance of a guided match at most")
+    loop_min_inlier_ratio: float = Field(0.6, description="share of guided matches that fit")
+    loop_sigma: float = Field(1e-3, description="loop edge std in the pose graph (odometry 1e-2)")
+    loop_ba_keyframes: int = Field(300, description="keyframes the BA after a loop spans")
+    loop_ba_iterations: int = Field(30, description="LM iterations of the BA after a loop")
+    loop_min_gap_keyframes: int = Field(15, description="a loop joins keyframes this far apart")
+    loop_cooldown_keyframes: int = Field(6, description="keyframes between two loop closures")
+    loop_covisible: float = Field(0.3, description="share of landmarks making a keyframe local")
+    reloc_min_inliers: int = 20
+    vocabulary_words: int = 256
+    depth_neighbours: int = Field(3, description="keyframes a keyframe's dense depth uses")
+    dense_depth: bool = Field(True, description="dense depth and TSDF fusion (off: poses only)")
+
+
 class FusionConfig(_Stage):
     """TSDF fusion (Open3D VoxelBlockGrid on CPU)."""
 
@@ -209,6 +259,7 @@ class Config(_Stage):
     fusion: FusionConfig = FusionConfig()
     run: RunConfig = RunConfig()
     loop: LoopConfig = LoopConfig()
+    mono: MonoConfig = MonoConfig()
 
     @classmethod
     def load(cls, path: str | Path | None, mode: str | None = None) -> Config:

@@ -22,11 +22,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from engine import tracking as trk
 from engine.camera import pose_inverse
-from engine.config import Config
+from engine.config import Config, MonoConfig
 from engine.errors import CalibrationError, FrameError, InputError, TrackingError
 from engine.masks import specular_mask, valid_region_mask
 from engine.mono import place
@@ -38,55 +37,6 @@ from engine.pose_graph import relative_pose
 from engine.types import CameraModel, DepthMap, Frame, Keyframe, StepResult, StereoRig
 
 log = logging.getLogger(__name__)
-
-
-class MonoConfig(BaseModel):
-    """Monocular SLAM settings (Config.mono when the lead adds it; these defaults otherwise)."""
-
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
-
-    max_width: int = Field(960, description="working image: longest side at most this (px)")
-    normalise: bool = Field(True, description="track on a locally normalised (DC-free) image")
-    normalise_sigma_px: float = 10.0
-    max_features: int = Field(500, description="landmark tracks + candidates per frame")
-    min_distance_px: int = 12
-    init_min_flow_px: float = Field(6.0, description="median flow before trying to initialise")
-    init_min_parallax_deg: float = 1.0
-    init_min_inliers: int = 60
-    max_black_frames: int = Field(25, description="frames without features before refusing")
-    tri_min_parallax_deg: float = Field(1.0, description="candidate becomes a landmark above")
-    window_keyframes: int = 10
-    fixed_keyframes: int = Field(2, description="oldest keyframes of the window held (gauge)")
-    ba_iterations: int = 8
-    ba_process: bool = Field(
-        True,
-        description="windowed BA in a child process beside tracking (when the back-end is async)",
-    )
-    pixel_sigma: float = 1.0
-    huber_k: float = 1.345
-    loop_closure: bool = True
-    loop_min_score: float = Field(0.12, description="bag-of-words L1 score of a loop candidate")
-    loop_candidates: int = Field(8, description="best bag-of-words candidates verified")
-    loop_near_depth: float = Field(0.5, description="nearby-keyframe candidates: scene depths")
-    loop_near_deg: float = Field(30.0, description="nearby-keyframe candidates: axis angle")
-    loop_near_candidates: int = Field(3, description="nearest keyframes verified besides BoW")
-    loop_min_ransac_inliers: int = Field(12, description="Sim(3) RANSAC inliers to go on")
-    loop_min_inliers: int = Field(60, description="guided-search Sim(3) inliers to accept")
-    loop_gate_px: float = Field(4.0, description="reprojection inlier gate of the loop Sim(3)")
-    loop_search_radius_px: float = Field(12.0, description="projection-guided search radius")
-    loop_local_keyframes: int = Field(3, description="candidate's covisible keyframes searched")
-    loop_max_hamming: int = Field(80, description="ORB distance of a guided match at most")
-    loop_min_inlier_ratio: float = Field(0.6, description="share of guided matches that fit")
-    loop_sigma: float = Field(1e-3, description="loop edge std in the pose graph (odometry 1e-2)")
-    loop_ba_keyframes: int = Field(300, description="keyframes the BA after a loop spans")
-    loop_ba_iterations: int = Field(30, description="LM iterations of the BA after a loop")
-    loop_min_gap_keyframes: int = Field(15, description="a loop joins keyframes this far apart")
-    loop_cooldown_keyframes: int = Field(6, description="keyframes between two loop closures")
-    loop_covisible: float = Field(0.3, description="share of landmarks making a keyframe local")
-    reloc_min_inliers: int = 20
-    vocabulary_words: int = 256
-    depth_neighbours: int = Field(3, description="keyframes a keyframe's dense depth uses")
-    dense_depth: bool = Field(True, description="dense depth and TSDF fusion (off: poses only)")
 
 
 @dataclass
@@ -119,7 +69,7 @@ class MonoEngine(Engine):
         cfg: the whole config (uses tracking, keyframes, mono_depth, fusion, run).
         calibration: the camera (a StereoRig's left camera is used).
         mask: optional uint8 valid-region mask of the raw image (255 valid).
-        mono: monocular settings (default: cfg.mono if present, else MonoConfig()).
+        mono: monocular settings (default: cfg.mono).
         known_scale: length of the first baseline in metres (None: the baseline is the unit).
     """
 
@@ -136,9 +86,9 @@ class MonoEngine(Engine):
             raise InputError("mono mode needs a camera calibration (K, D, image size)")
         self.cfg = cfg
         self.mode = "mono"
-        self.mcfg = mono or getattr(cfg, "mono", None) or MonoConfig()
+        self.mcfg = mono or cfg.mono
         self.cam = cam
-        self.known_scale = known_scale
+        self.known_scale = known_scale if known_scale is not None else self.mcfg.known_scale_m
         # Working image: undistorted pinhole, longest side <= max_width.
         s = min(1.0, self.mcfg.max_width / max(cam.width, cam.height))
         w, h = int(round(cam.width * s)), int(round(cam.height * s))
