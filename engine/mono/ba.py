@@ -94,14 +94,22 @@ def windowed_ba(
         out_pts[j] = np.asarray(est.atPoint3(L(j)), dtype=np.float64)
     # 4. Outliers: observations that reproject far or behind the camera after the optimisation.
     inlier = np.zeros(len(obs), bool)
-    for i in use:
-        k, j, u, v = obs[i]
-        T = out_poses[k]
-        c = T[:3, :3].T @ (out_pts[j] - T[:3, 3])
-        if c[2] <= 1e-9:
-            continue
-        q = K @ (c / c[2])
-        inlier[i] = np.hypot(q[0] - u, q[1] - v) < outlier_px
+    if use:
+        o = np.array([obs[i] for i in use], dtype=np.float64)
+        kk, jj = o[:, 0].astype(np.int64), o[:, 1].astype(np.int64)
+        kf_ids = np.array(list(out_poses))
+        Ts = np.array([out_poses[k] for k in kf_ids])
+        row = np.searchsorted(kf_ids, kk, sorter=np.argsort(kf_ids))
+        row = np.argsort(kf_ids)[row]
+        P = np.array([out_pts[j] for j in jj])
+        R, t = Ts[row, :3, :3], Ts[row, :3, 3]
+        c = np.einsum("nji,nj->ni", R, P - t)  # R^T (P - t)
+        z = c[:, 2]
+        front = z > 1e-9
+        q = c[:, :2] / np.where(front, z, 1.0)[:, None]
+        u = K[0, 0] * q[:, 0] + K[0, 2]
+        v = K[1, 1] * q[:, 1] + K[1, 2]
+        inlier[np.asarray(use)] = front & (np.hypot(u - o[:, 2], v - o[:, 3]) < outlier_px)
     return out_poses, out_pts, inlier
 
 

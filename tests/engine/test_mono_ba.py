@@ -101,3 +101,16 @@ def test_worker_death_is_reported_and_the_next_problem_solved():
         worker.close()
     dt, _ = _pose_errors(poses, truth)
     assert dt < 1e-4
+
+
+def test_outlier_observations_are_flagged():
+    problem, truth, _ = _problem(seed=9)
+    obs = list(problem["obs"])
+    bad = [5, 50, 500]
+    for i in bad:
+        k, j, u, v = obs[i]
+        obs[i] = (k, j, u + 25.0, v - 20.0)  # 32 px off
+    problem["obs"] = obs
+    _, _, inlier = windowed_ba(**problem)
+    assert not inlier[bad].any()
+    assert inlier.sum() >= len(obs) - len(bad) - 5  # the rest (nearly all) stay inliers
