@@ -145,6 +145,10 @@ def calibration(d: dict) -> list[str]:
     ]
 
 
+def _ms(x) -> str:
+    return f"{x[0]:.3f} +- {x[1]:.3f} mm" if x else "-"
+
+
 def dots(d: dict) -> list[str]:
     o, p = d["ours"], d["published"]
     n = d["simulation"]["noise"]
@@ -159,8 +163,10 @@ def dots(d: dict) -> list[str]:
         f"{sa[0]:.2f}-{sa[1]:.2f} deg | 90 +- 0.5 deg |",
         f"| step target: separation (9.2 mm) | {p['step_separation_mm_range']} mm | "
         f"{ss[0]:.3f}-{ss[1]:.3f} mm | +- 0.1 mm |",
-        f"| cylinder 12.34 mm | {p['cylinder_small_mm']} | {o['cylinder_small_mm']:.3f} mm | +- 0.1 |",
-        f"| cylinder 28.77 mm | {p['cylinder_large_mm']} | {o['cylinder_large_mm']:.3f} mm | +- 0.1 |",
+        f"| cylinder 12.34 mm: one shot; mean +- std of 5 | {p['cylinder_small_mm']} | "
+        f"{o['cylinder_small_mm']:.3f} mm; {_ms(o.get('cylinder_small_mm_mean_std_5shots'))} | +- 0.1 |",
+        f"| cylinder 28.77 mm: one shot; mean +- std of 5 | {p['cylinder_large_mm']} | "
+        f"{o['cylinder_large_mm']:.3f} mm; {_ms(o.get('cylinder_large_mm_mean_std_5shots'))} | +- 0.1 |",
         f"| cylinder point-to-surface | {p['cylinder_point_to_surface_pct']} % | "
         f"{o['cylinder_point_to_surface_pct']:.3f} % | |",
         f"| calibration 3-D error camera / projector | {p['calib_3d_error_camera_pct']} / "
@@ -169,6 +175,17 @@ def dots(d: dict) -> list[str]:
         f"| visible dots reconstructed (worst target) | | {o['reconstructed_visible_pct_min']:.1f} % "
         "| >= 95 % |",
         f"| largest off-surface error | | {o['max_off_surface_mm']:.3f} mm | <= 0.5 mm |",
+        "",
+        "| step target rotation | angles between planes | separation | visible dots "
+        "reconstructed | largest off-surface |",
+        "|---|---|---|---|---|",
+        *(
+            f"| {st['rotation_deg']} deg | {st['angles_deg'][0]:.2f} / {st['angles_deg'][1]:.2f} deg"
+            f" | {st['separation_mm']:.3f} mm | {st['reconstructed_visible_pct']:.1f} % | "
+            f"{st['max_off_surface_mm']:.3f} mm |"
+            for st in d.get("steps", [])
+        ),
+        f"\nVisible: {d.get('visible_definition', '')}",
         f"\nRig calibrated from rendered images by `calibrate camera --stage-z` and `calibrate "
         f"projector`. Simulation: dot spot sigma {n['spot_sigma_px']} px, blur {n['blur_px']} px, "
         f"read noise {n['read_noise']} DN, shot noise {n['shot']} sqrt(signal), dark field "
@@ -179,17 +196,35 @@ def dots(d: dict) -> list[str]:
 def texture(d: dict) -> list[str]:
     ph = d["photometric"]
     sm = d["seams"]["rgb"]
-    return [
+    out = [
         "| method (held-out frames vs the known albedo) | MAE (grey levels, best global gain) |",
         "|---|---|",
         f"| (a) vertex colours | {ph['a_vertex_colours']['mae_gain']:.2f} |",
         f"| (b) best view, no correction | {ph['b_best_view']['mae_gain']:.2f} |",
         f"| (c) full method | {ph['c_full']['mae_gain']:.2f} |",
         f"| peer: Open3D colour-map optimisation | {ph['peer']['mae_gain']:.2f} |",
-        f"\n(c)/(a) = {d['photometric_ratio_c_to_a']:.3f} (target <= 0.5). Colour jump across "
-        f"region borders (c)/(b): {sm['blur0']['ratio_c_to_b']:.3f} on raw pixels, "
-        f"{sm['blur2px']['ratio_c_to_b']:.3f} after a 2 px blur (target <= 0.3).",
+        f"\n(c)/(a) = {d['photometric_ratio_c_to_a']:.3f} (target <= 0.5).",
     ]
+    mj = d.get("seams_model")
+    if mj:
+        out += [
+            "",
+            "| colour jump across region borders (0..255 BGR) | (b) best view | (c0) no seam strip "
+            "| (c) full | (c)/(b) |",
+            "|---|---|---|---|---|",
+            f"| on the baked model, raw texels | {mj['b_best_view']:.3f} | "
+            f"{mj['c0_no_seam_blend']:.3f} | {mj['c_full']:.3f} | {mj['ratio_c_to_b']:.3f} |",
+            f"| on the baked model, mean per border edge | {mj['edge_mean']['b_best_view']:.3f} | "
+            f"{mj['edge_mean']['c0_no_seam_blend']:.3f} | {mj['edge_mean']['c_full']:.3f} | "
+            f"{mj['edge_mean']['ratio_c_to_b']:.3f} |",
+            f"| source images + seam offsets (cannot see the strip), raw | "
+            f"{sm['blur0']['jump_b_best_view']:.3f} | - | {sm['blur0']['jump_c_full']:.3f} | "
+            f"{sm['blur0']['ratio_c_to_b']:.3f} |",
+            f"| same, after a 2 px blur | {sm['blur2px']['jump_b_best_view']:.3f} | - | "
+            f"{sm['blur2px']['jump_c_full']:.3f} | {sm['blur2px']['ratio_c_to_b']:.3f} |",
+            "\nTarget (c)/(b) <= 0.3.",
+        ]
+    return out
 
 
 def texture_speed(d: dict) -> list[str]:
@@ -234,6 +269,101 @@ def mono(d: dict) -> list[str]:
     return out
 
 
+def texture_real(d: dict) -> list[str]:
+    out = [
+        "| set, view | coverage of the lit view (a / c) | MAE vs the real image: (a) vertex / "
+        "(b) best view / (c) full | faces | texture s |",
+        "|---|---|---|---|---|",
+    ]
+    for st in d["sets"].values():
+        for vname, v in st["views"].items():
+            cov, mae = v["coverage"], v["photometric_mae_gain"]
+            out.append(
+                f"| {st['set']}, {vname} | {cov['a_vertex_colours']:.2f} / {cov['c_full']:.2f} | "
+                f"{mae['a_vertex_colours']:.2f} / {mae['b_best_view']:.2f} / {mae['c_full']:.2f} | "
+                f"{st['faces']} ({st['surface']}) | {_total(st.get('texture_wall_s'))} |"
+            )
+    out.append(
+        "\nRenders (real | a | b | c) are in `bench/results/texture_*.png`. (c) removes the scope's "
+        "light by design (it estimates albedo), so against a lit real image it scores worse than "
+        "(a), which keeps the light baked in."
+    )
+    return out
+
+
+def _total(x) -> str:
+    if isinstance(x, dict):
+        x = x.get("c_full", next(iter(x.values())))
+    return f"{x:.1f}" if isinstance(x, (int, float)) else "-"
+
+
+def mono_loop(d: dict) -> list[str]:
+    sl = d.get("synthetic_loop")
+    if not sl:
+        return []
+    out = [
+        f"Synthetic mono loops ({sl['size'][0]}x{sl['size'][1]}, out and back, last pose = first): "
+        "start-return drift = error of the estimated first-to-last relative pose (Sim(3) scale only).",
+        "",
+        "| loop | loop closure | drift mm / deg | ATE % of path | loops | reduction (trans / rot) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, sc in sl["scenes"].items():
+        for key, label in (("without_loop_closure", "off"), ("with_loop_closure", "on")):
+            r = sc[key]
+            red = (
+                f"x{sc['gap_reduction']:.2f} / x{sc['gap_rotation_reduction']:.2f}"
+                if label == "on"
+                else ""
+            )
+            out.append(
+                f"| {name} | {label} | {1e3 * r['gap_m']:.3f} / {r['gap_deg']:.2f} | "
+                f"{r['ate_percent_of_path']:.2f} | {len(r['loops'])} | {red} |"
+            )
+    out.append("\nTarget: ATE <= 1 %, drift reduced >= 5x.")
+    return out
+
+
+def mono_speed(d: dict) -> list[str]:
+    syn = d["synthetic_640x480"]
+    out = [
+        "| run | tracking fps (frames / time in step) | step ms median / p95 | BA solves |",
+        "|---|---|---|---|",
+    ]
+    for name, r in syn.items():
+        out.append(
+            f"| synthetic 640x480, {name.replace('_', ' ')} | {r['tracking_fps']:.1f} | "
+            f"{r['step_ms']['median']:.1f} / {r['step_ms']['p95']:.1f} | {r['ba_solves']} |"
+        )
+    for name, r in d.get("sinus35_1920x1080", {}).items():
+        out.append(
+            f"| sinus-35 1920x1080 at {r['working_size'][0]}x{r['working_size'][1]}, "
+            f"{name.replace('_', ' ')} | {r['tracking_fps']:.1f} | {r['step_ms']['median']:.1f} / "
+            f"{r['step_ms']['p95']:.1f} | {r['ba_solves']} |"
+        )
+    la = d.get("load_average_start", [0])[0]
+    out.append(f"\nTarget >= 30 fps at 640x480. Load average at the start: {la:.1f}.")
+    return out
+
+
+def stereo_loop(d: dict) -> list[str]:
+    sl = d["synthetic_loop"]
+    a, b = sl["without_loop_closure"], sl["with_loop_closure"]
+    nl = d.get("default_recording_no_loop", {})
+    return [
+        f"{sl['sequence']}.",
+        "",
+        "| stereo loop closure | drift to the returning frames (mm / deg) | ATE (SE(3)) | loops |",
+        "|---|---|---|---|",
+        f"| off | {1e3 * a['drift_trans_mean_m']:.3f} / {a['drift_rot_mean_deg']:.2f} | "
+        f"{1e3 * a['ate_se3_rmse_m']:.3f} mm | {a['loops']} |",
+        f"| on | {1e3 * b['drift_trans_mean_m']:.3f} / {b['drift_rot_mean_deg']:.2f} | "
+        f"{1e3 * b['ate_se3_rmse_m']:.3f} mm | {b['loops']} |",
+        f"\nDrift reduced x{sl['drift_reduction_factor']:.2f}. Default recording (no loop): "
+        f"{nl.get('queries', '?')} queries, {nl.get('loops', '?')} loops closed.",
+    ]
+
+
 def main() -> str:
     parts = []
     for title, name, fn in (
@@ -245,7 +375,11 @@ def main() -> str:
         ("Projected dot matrix (simulated rig)", "bench_dots", dots),
         ("Texture", "bench_texture", texture),
         ("Texture speed", "bench_texture_speed", texture_speed),
-        ("Monocular (issue 3, in progress)", "bench_mono", mono),
+        ("Texture on real data", "bench_texture_real", texture_real),
+        ("Monocular", "bench_mono", mono),
+        ("Monocular loop closure", "bench_mono", mono_loop),
+        ("Monocular tracking speed", "bench_mono_speed", mono_speed),
+        ("Stereo loop closure", "bench_loop", stereo_loop),
     ):
         d = _load(name)
         if d is not None:
