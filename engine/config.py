@@ -98,7 +98,7 @@ class LoopConfig(_Stage):
         True, description="after a loop, re-fuse every keyframe with its corrected pose at finish"
     )
     reintegrate_max_mb: float = Field(
-        2048.0, description="memory for the kept keyframe depth maps (beyond it: no re-fusion)"
+        512.0, description="memory for the kept keyframe depth maps (beyond it: no re-fusion)"
     )
 
 
