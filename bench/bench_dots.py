@@ -96,6 +96,13 @@ def dot_stats(rig_true: ds.DotRig, target: ds.Target, shot: ds.DotShot, m, irreg
     vis = lit & (shot.dot_signal >= VISIBLE_DN)
     strong = lit & (shot.dot_signal >= 15.0)
     off = ds.surface_distance(target, pts)
+    # Stricter: the distance to the surface the dot really hit (a point between two surfaces,
+    # e.g. a spot cut by an occluding edge, is near the other one but off its own).
+    prim = shot.dot_prim[m.proj_index[ok]]
+    own = np.full(len(pts), np.inf)
+    for k, p in enumerate(target.primitives):
+        own[prim == k] = ds.surface_distance(ds.Target("p", (p,)), pts[prim == k])
+    crease = m.creased[ok] if m.creased is not None else np.zeros(len(pts), bool)
     # Depth error along each camera ray against the true surface.
     t_true, _, _ = ds.intersect(target.primitives, np.zeros(3), m.cam_rays[ok])
     t_est = np.linalg.norm(pts, axis=1)
@@ -115,6 +122,10 @@ def dot_stats(rig_true: ds.DotRig, target: ds.Target, shot: ds.DotShot, m, irreg
         ),
         "max_off_surface_mm": round(float(off.max()) * 1e3, 4) if len(off) else None,
         "over_0.5mm": int(np.sum(off > 0.5 * MM)),
+        "max_off_own_surface_mm": round(float(own.max()) * 1e3, 4) if len(own) else None,
+        "over_0.5mm_own_surface": int(np.sum(own > 0.5 * MM)),
+        "creased_flagged": int(crease.sum()),
+        "over_0.5mm_own_surface_not_creased": int(np.sum((own > 0.5 * MM) & ~crease)),
         "mean_depth_error_pct": round(100 * float(np.mean(rel)), 4) if len(rel) else None,
     }
 
@@ -203,19 +214,24 @@ def _cylinder_shot(rig_true, rig, noise, seed) -> dict:
     shot = ds.render_dots(rig_true, target, noise, seed=seed)
     _, m, irr = scan(shot.image, rig)
     P = m.points[m.matched]
+    creased = m.creased[m.matched]
     # Split the points by the nearer true cylinder (the user's selection of each patch).
     dist = np.stack([ds.surface_distance(ds.Target("c", (p,)), P) for p in target.primitives])
     lab = np.argmin(dist, axis=0)
     out = {}
     for k, name, true_d in ((0, "small", 12.34), (1, "large", 28.77)):
-        Q = P[lab == k]
-        f = fitting.fit_cylinder(Q, threshold=0.3 * MM)
+        # Crease-flagged dots (spots cut by the small cylinder's occluding edge) are left out,
+        # as `endofuse fit cylinder` does by default.
+        Q, ex = P[lab == k], creased[lab == k]
+        f = fitting.fit_cylinder(Q, threshold=0.3 * MM, exclude=ex)
+        Q = Q[~ex]
         r = np.abs(f.distance(Q))
         out[name] = {
             "diameter_mm": round(f.diameter / MM, 4),
             "true_mm": true_d,
             "error_mm": round(abs(f.diameter / MM - true_d), 4),
             "points": int(len(Q)),
+            "creased_excluded": int(ex.sum()),
             "point_to_surface_mean_mm": round(float(np.mean(r)) / MM, 4),
             "point_to_surface_pct": round(100 * float(np.mean(r / np.linalg.norm(Q, axis=1))), 4),
             "axis_error_deg": round(

@@ -85,6 +85,18 @@ def fit_plane(points: npt.ArrayLike) -> PlaneFit:
     )
 
 
+def _exclusion(points: npt.ArrayLike, exclude: npt.ArrayLike | None) -> npt.NDArray[np.bool_]:
+    """The exclusion mask over the finite rows of points (all False without one)."""
+    P = np.asarray(points, float).reshape(-1, 3)
+    fin = np.all(np.isfinite(P), axis=1)
+    if exclude is None:
+        return np.zeros(int(fin.sum()), bool)
+    ex = np.asarray(exclude, bool).ravel()
+    if len(ex) != len(P):
+        raise InputError(f"the exclusion mask has {len(ex)} entries for {len(P)} points")
+    return ex[fin]
+
+
 def _robust_sigma(r: F64) -> float:
     """Robust standard deviation (scaled median absolute deviation) of residuals."""
     return float(1.4826 * np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
@@ -136,19 +148,25 @@ def ransac_plane(
 
 
 def fit_planes(
-    points: npt.ArrayLike, count: int, threshold: float, min_points: int = 20, seed: int = 0
+    points: npt.ArrayLike,
+    count: int,
+    threshold: float,
+    min_points: int = 20,
+    seed: int = 0,
+    exclude: npt.ArrayLike | None = None,
 ) -> list[PlaneFit]:
     """Several planes by sequential RANSAC (largest first).
 
     Args:
         points: Nx3 points. count: planes to find. threshold: inlier distance (metres).
-        min_points: smallest plane kept.
+        min_points: smallest plane kept. exclude: N mask of points left out of the fits (e.g.
+            a scan's crease-flagged dots); they are never inliers.
 
     Returns:
         Up to `count` PlaneFits, inlier masks over the finite input points.
     """
     P = _check(points, 3 * count, f"{count} planes")
-    left = np.ones(len(P), bool)
+    left = ~_exclusion(points, exclude)
     out = []
     for k in range(count):
         if left.sum() < min_points:
@@ -189,6 +207,7 @@ def fit_cylinder(
     axis_guess: npt.ArrayLike | None = None,
     threshold: float | None = None,
     robust_k: float = 5.0,
+    exclude: npt.ArrayLike | None = None,
 ) -> CylinderFit:
     """Least-squares cylinder (axis and radius), optionally with outlier trimming.
 
@@ -197,11 +216,16 @@ def fit_cylinder(
             (default: the patch's direction of least curvature from its principal axes).
         threshold: if given, refit robustly on points within this distance (metres) of the
             fit and within robust_k robust sigmas of it.
+        exclude: N mask of points left out of the fit (e.g. a scan's crease-flagged dots,
+            whose spots are cut by an occluding edge); the inlier mask then covers the rest.
 
     Returns:
-        The CylinderFit.
+        The CylinderFit (inliers: mask over the finite, not excluded points).
     """
-    P = _check(points, 6, "a cylinder")
+    ex = _exclusion(points, exclude)
+    P = _check(points, 6, "a cylinder")[~ex]
+    if len(P) < 6:
+        raise InputError(f"a cylinder needs at least 6 points not excluded, got {len(P)}")
     c0 = P.mean(axis=0)
     _, _, Vt = np.linalg.svd(P - c0, full_matrices=False)
     a0 = np.asarray(axis_guess, float) if axis_guess is not None else Vt[0]

@@ -62,7 +62,12 @@ def dots(
             raise type(e)(e.message, path=image) from e
         out.mkdir(parents=True, exist_ok=True)
         ok = m.matched
-        write_ply(out / "points.ply", m.points[ok], comments=("unit metres", "frame camera"))
+        write_ply(
+            out / "points.ply",
+            m.points[ok],
+            comments=("unit metres", "frame camera"),
+            extra={"creased": m.creased[ok]},
+        )
         summary = m.summary()
         report = {
             "image": str(image),
@@ -104,7 +109,37 @@ def _read_points(path: Path) -> np.ndarray:
     return pts
 
 
+_PLY_TYPES = {"float": "<f4", "double": "<f8", "uchar": "u1", "int": "<i4", "uint": "<u4"}
+
+
+def _read_creased(path: Path, n: int) -> np.ndarray | None:
+    """The per-point `creased` flags of a binary PLY written by `scan dots` (None if absent)."""
+    with open(path, "rb") as fh:
+        head = []
+        while (line := fh.readline()) and line.strip() != b"end_header":
+            head.append(line.decode("ascii", "replace").split())
+        body = fh.read()
+    props = [h for h in head if h[:1] == ["property"]]
+    if ["format", "binary_little_endian", "1.0"] not in head or not any(
+        h[-1] == "creased" for h in props
+    ):
+        return None
+    if any(h[1] not in _PLY_TYPES for h in props):
+        return None  # a list property (faces) or an unknown type: not a scan's point cloud
+    dtype = np.dtype([(h[2], _PLY_TYPES[h[1]]) for h in props])
+    if len(body) < n * dtype.itemsize:
+        raise InputError("truncated PLY vertex data", path=path)
+    return np.frombuffer(body, dtype, count=n)["creased"] > 0
+
+
 ThreshOpt = Annotated[float, typer.Option(help="inlier distance, mm")]
+ExcludeOpt = Annotated[
+    bool,
+    typer.Option(
+        help="leave out points flagged `creased` by `scan dots` (spots cut by an edge or a "
+        "crease; used only when the PLY has the flag)"
+    ),
+]
 
 
 @fit_app.command()
@@ -127,11 +162,13 @@ def planes(
     points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")],
     count: Annotated[int, typer.Option(help="planes to find")] = 3,
     threshold: ThreshOpt = 0.3,
+    exclude_creased: ExcludeOpt = False,
 ) -> None:
     """Fit several planes; print their angles and the separation of parallel ones."""
     try:
         P = _read_points(points)
-        fits = fitting.fit_planes(P, count, threshold * 1e-3)
+        ex = _read_creased(points, len(P)) if exclude_creased else None
+        fits = fitting.fit_planes(P, count, threshold * 1e-3, exclude=ex)
         if len(fits) < 2:
             raise InputError(f"found {len(fits)} plane(s); need 2 or more", path=points)
     except EndofuseError as e:
@@ -153,11 +190,15 @@ def planes(
 
 @fit_app.command()
 def cylinder(
-    points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")], threshold: ThreshOpt = 0.3
+    points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")],
+    threshold: ThreshOpt = 0.3,
+    exclude_creased: ExcludeOpt = True,
 ) -> None:
     """Fit one cylinder (diameter and axis)."""
     try:
-        f = fitting.fit_cylinder(_read_points(points), threshold=threshold * 1e-3)
+        P = _read_points(points)
+        ex = _read_creased(points, len(P)) if exclude_creased else None
+        f = fitting.fit_cylinder(P, threshold=threshold * 1e-3, exclude=ex)
     except EndofuseError as e:
         _fail(e)
     typer.echo(

@@ -17,6 +17,7 @@ def write_ply(
     colors: np.ndarray | None = None,
     normals: np.ndarray | None = None,
     comments: tuple[str, ...] = ("unit metres",),
+    extra: dict[str, np.ndarray] | None = None,
 ) -> Path:
     """Write points or a triangle mesh as binary PLY, atomically.
 
@@ -25,6 +26,8 @@ def write_ply(
         faces: Mx3 vertex indices, or None for a point cloud.
         colors: Nx3 uint8 RGB per vertex. normals: Nx3 per vertex.
         comments: header comment lines (the unit goes here).
+        extra: further per-vertex uchar properties by name (e.g. {"creased": flags}), after
+            the standard ones (readers that do not know them ignore them).
 
     Returns:
         The written path.
@@ -35,7 +38,11 @@ def write_ply(
         fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     if colors is not None:
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    extra = extra or {}
+    fields += [(name, "u1") for name in extra]
     rec = np.empty(len(v), dtype=fields)
+    for name, val in extra.items():
+        rec[name] = np.asarray(val, dtype=np.uint8).ravel()
     rec["x"], rec["y"], rec["z"] = v.T
     if normals is not None:
         n = np.asarray(normals, dtype=np.float32).reshape(-1, 3)

@@ -293,6 +293,7 @@ class DotMatches:
     candidates: npt.NDArray[np.int64]
     cam_rays: F64
     epipolar_uv: F64
+    creased: npt.NDArray[np.bool_] | None = None
 
     @property
     def matched(self) -> npt.NDArray[np.bool_]:
@@ -539,6 +540,8 @@ def scan(
     cam_rays = m.cam_rays.copy()
     cam_rays[mk] = ref.cam_rays
     off = mk[ref.rejected]
+    crease = np.zeros(len(status), bool)
+    crease[mk[ref.creased & ~ref.rejected]] = True
     status[off], proj[off] = INCONSISTENT, -1
     points[off], gap[off] = np.nan, np.nan
     m = replace(
@@ -550,5 +553,6 @@ def scan(
         cam_rays=cam_rays,
         epipolar_px=np.where(proj >= 0, m.epipolar_px, np.nan),
         n_consistent=np.where(proj >= 0, m.n_consistent, 0),
+        creased=crease,
     )
     return det, m, irregular

@@ -32,6 +32,7 @@ from engine.camera import project_distorted, undistort_points
 from engine.types import F64
 
 log = logging.getLogger(__name__)
+_MAD_SCALE = 1.4826
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,8 @@ class RefineConfig:
     max_offset_px: float = 0.8
     rounds: int = 2
     crease_k: float = 3.0
+    trim_rounds: int = 3
+    trim_k: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -68,6 +71,7 @@ class LocalSurfaces:
 
     coef: Mx6 [1, x, y, x^2, xy, y^2] coefficients. rms: M fit rms (metres, inf if unfitted).
     residual: M distance of each point from its quadric (metres). clean: M usable quadrics.
+    trimmed: M neighbours left out by the robust fit (across a depth jump).
     """
 
     centre: F64
@@ -76,6 +80,7 @@ class LocalSurfaces:
     rms: F64
     residual: F64
     clean: npt.NDArray[np.bool_]
+    trimmed: npt.NDArray[np.int64]
 
 
 def grid_neighbours(
@@ -135,29 +140,45 @@ def local_quadrics(
 ) -> LocalSurfaces:
     """Fit each matched point's local quadric to its matched neighbours (not to itself).
 
+    With cfg.trim_rounds > 0 the fit is robust: neighbours farther than trim_k robust sigmas
+    from the quadric (another surface across a depth jump, e.g. an occluding edge) are dropped
+    and the quadric refitted, so a dot beside a jump gets the surface it lies on.
+
     Args:
         points: Mx3 matched points. proj_index: their projector dots. rows, cols: the matrix.
-        cfg: the reach, the fewest neighbours and the clean rms.
+        cfg: the reach, the fewest neighbours, the clean rms and the trimming.
 
     Returns:
         The LocalSurfaces.
     """
     P = np.asarray(points, float).reshape(-1, 3)
     nb = grid_neighbours(proj_index, rows, cols, _square(cfg.reach))
-    cen, E, _, cnt = _frames(P, nb)
-    have = nb >= 0
-    L = np.einsum("nij,nkj->nki", E, P[np.maximum(nb, 0)] - cen[:, None, :])
-    A = _monomials(L[..., 0], L[..., 1]) * have[..., None]
-    z = L[..., 2] * have
-    # Weighted normal equations (masked neighbours), lightly damped for thin neighbourhoods.
-    AtA = np.einsum("nki,nkj->nij", A, A) + 1e-18 * np.eye(6)
-    coef = np.linalg.solve(AtA, np.einsum("nki,nk->ni", A, z)[..., None])[..., 0]
-    res = np.einsum("nki,ni->nk", A, coef) - z
+    have0 = nb >= 0
+    have = have0.copy()
+    for it in range(cfg.trim_rounds + 1):
+        # Frame and quadric of the kept neighbours (weighted normal equations, masked
+        # neighbours, lightly damped for thin neighbourhoods).
+        cen, E, _, cnt = _frames(P, np.where(have, nb, -1))
+        L = np.einsum("nij,nkj->nki", E, P[np.maximum(nb, 0)] - cen[:, None, :])
+        A = _monomials(L[..., 0], L[..., 1]) * have[..., None]
+        z = L[..., 2] * have
+        AtA = np.einsum("nki,nkj->nij", A, A) + 1e-18 * np.eye(6)
+        coef = np.linalg.solve(AtA, np.einsum("nki,nk->ni", A, z)[..., None])[..., 0]
+        res = np.abs(np.einsum("nki,ni->nk", _monomials(L[..., 0], L[..., 1]), coef) - L[..., 2])
+        if it == cfg.trim_rounds:
+            break
+        # Trim: keep neighbours within trim_k robust sigmas (enough of them, else all).
+        med = np.nanmedian(np.where(have, res, np.nan), axis=1) if have.any() else 0.0
+        scale = _MAD_SCALE * np.nan_to_num(med, nan=np.inf)
+        keep = have0 & (res <= cfg.trim_k * scale[:, None])
+        have = np.where((keep.sum(axis=1) >= cfg.min_quadric)[:, None], keep, have0)
+    res = np.where(have, res, 0.0)
     dof = np.maximum(cnt - 6, 1)
     rms = np.sqrt(np.sum(res**2, axis=1) / dof)
     ok = cnt >= cfg.min_quadric
     rms = np.where(ok, rms, np.inf)
-    surf = LocalSurfaces(cen, E, coef, rms, np.zeros(len(P)), ok & (rms < cfg.clean_rms))
+    trimmed = (have0.sum(axis=1) - have.sum(axis=1)).astype(np.int64)
+    surf = LocalSurfaces(cen, E, coef, rms, np.zeros(len(P)), ok & (rms < cfg.clean_rms), trimmed)
     return replace(surf, residual=_surface_residual(surf, P))
 
 
@@ -219,8 +240,11 @@ def typical_rms(P: F64, surf: LocalSurfaces) -> F64:
 
 def creased(P: F64, surf: LocalSurfaces, cfg: RefineConfig) -> npt.NDArray[np.bool_]:
     """Points whose neighbourhood is not one smooth surface: its quadric rms exceeds crease_k
-    times the typical rms at the point's depth (M)."""
-    return np.isfinite(surf.rms) & (surf.rms > cfg.crease_k * typical_rms(P, surf))
+    times the typical rms at the point's depth, or neighbours were trimmed (a depth jump) and
+    the point itself lies off the kept surface by more than that (M)."""
+    lim = cfg.crease_k * typical_rms(P, surf)
+    off = (surf.trimmed > 0) & (surf.residual > lim)
+    return np.isfinite(surf.rms) & ((surf.rms > lim) | off)
 
 
 def _spot_samples(cfg: RefineConfig, sigma: float) -> tuple[F64, F64, float]:
@@ -343,6 +367,7 @@ class Refinement:
     rejected: npt.NDArray[np.bool_]
     corrected: npt.NDArray[np.bool_]
     spot_sigma_px: float
+    creased: npt.NDArray[np.bool_] | None = None
 
 
 def refine_points(
@@ -376,6 +401,7 @@ def refine_points(
     uv = uv0.copy()
     corrected = np.zeros(len(P), bool)
     rejected = np.zeros(len(P), bool)
+    crease = np.zeros(len(P), bool)
     sigma = float("nan")
     gap = np.full(len(P), np.nan)
     if len(P) and cfg.correct and blob_cov is not None:
@@ -391,7 +417,8 @@ def refine_points(
             sigma = estimate_spot_sigma(J, cov[sel])
             if not np.isfinite(sigma):
                 break
-            sel = np.flatnonzero(surf.clean & ~creased(P, surf, cfg))
+            crease = creased(P, surf, cfg)
+            sel = np.flatnonzero(surf.clean & ~crease)
             off = expected_offsets(rig, surf, sel, pi[sel], sigma, window_sigma, cfg)
             good = np.all(np.isfinite(off), axis=1) & (
                 np.linalg.norm(off, axis=1) < cfg.max_offset_px
@@ -423,6 +450,4 @@ def refine_points(
         sigma,
         rejected.sum(),
     )
-    return Refinement(
-        P, gap, uv, camera_rays(rig.camera, uv), rejected, corrected, spot_sigma_px=sigma
-    )
+    return Refinement(P, gap, uv, camera_rays(rig.camera, uv), rejected, corrected, sigma, crease)

@@ -194,3 +194,21 @@ def test_projector_rays_hit_dots(sim):
     X = o + 0.03 * d
     uv = project_distorted(rig.projector, X @ rig.R.T + rig.T)
     np.testing.assert_allclose(uv, rig.dots[[0, 500, 1023]], atol=1e-3)
+
+
+def test_creased_flag_marks_cut_spots_beside_the_occluding_edge(shots):
+    # On the cylinders, the spots cut by the small cylinder's silhouette land between the two
+    # surfaces: the points off their own true surface must carry the `creased` flag, and the
+    # flag must stay a small minority (a cylinder fit that leaves them out keeps its coverage).
+    target, shot, (_, m, _) = shots("cylinders")
+    ok = m.matched
+    P, cr = m.points[ok], m.creased[ok]
+    prim = shot.dot_prim[m.proj_index[ok]]
+    own = np.full(len(P), np.inf)
+    for k, p in enumerate(target.primitives):
+        own[prim == k] = ds.surface_distance(ds.Target("p", (p,)), P[prim == k])
+    far = own > 0.3 * MM
+    assert far.sum() >= 3
+    assert cr[far].mean() >= 0.8
+    assert np.all(own[~cr] < 0.5 * MM)
+    assert cr.mean() < 0.15

@@ -97,3 +97,29 @@ def test_point_distance_and_bad_input():
     np.testing.assert_allclose(fitting.point_distance([0, 0, 0], [0.003, 0.004, 0]), 0.005)
     with pytest.raises(InputError, match="at least 3 points"):
         fitting.fit_plane(np.zeros((2, 3)))
+
+
+def test_cylinder_and_planes_exclude_flagged_points():
+    # A band of flagged points along one edge sits 60-120 um inside the surface (spots cut by
+    # an occluding edge): trimming alone keeps them and biases the radius; excluded, it is exact.
+    rng = np.random.default_rng(7)
+    r, c, axis = 0.014385, np.array([0.003, 0.0, 0.050]), np.array([0.0, 1.0, 0.0])
+    th = rng.uniform(-0.7, 0.3, 600) - np.pi / 2
+    h = rng.uniform(-0.01, 0.01, 600)
+    P = c + np.outer(h, axis) + r * np.column_stack([np.cos(th), np.zeros(600), np.sin(th)])
+    P += rng.normal(0, 1e-5, P.shape)
+    flag = th < -np.pi / 2 - 0.55
+    P[flag] -= rng.uniform(6e-5, 1.2e-4, (flag.sum(), 1)) * (P[flag] - c) / r
+    biased = fitting.fit_cylinder(P, threshold=3e-4)
+    f = fitting.fit_cylinder(P, threshold=3e-4, exclude=flag)
+    assert abs(biased.diameter - 2 * r) > 5e-5
+    np.testing.assert_allclose(f.diameter, 2 * r, atol=2e-5)
+    assert len(f.inliers) == (~flag).sum()
+    with pytest.raises(InputError, match="exclusion mask"):
+        fitting.fit_cylinder(P, exclude=flag[:10])
+    # Planes: excluded points are never inliers.
+    Q = _plane_points([0, 0, -1], 0.03, rng)
+    ex = np.zeros(len(Q), bool)
+    ex[:50] = True
+    fits = fitting.fit_planes(Q, 1, 1e-4, exclude=ex)
+    assert not fits[0].inliers[:50].any() and fits[0].inliers[50:].mean() > 0.8
