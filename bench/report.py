@@ -185,7 +185,7 @@ def dots(d: dict) -> list[str]:
             f"{st['max_off_surface_mm']:.3f} mm |"
             for st in d.get("steps", [])
         ),
-        f"\nVisible: {d.get('visible_definition', '')}",
+        f"\nDot classes. {d.get('visible_definition', '')}",
         f"\nRig calibrated from rendered images by `calibrate camera --stage-z` and `calibrate "
         f"projector`. Simulation: dot spot sigma {n['spot_sigma_px']} px, blur {n['blur_px']} px, "
         f"read noise {n['read_noise']} DN, shot noise {n['shot']} sqrt(signal), dark field "
