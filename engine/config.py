@@ -214,6 +214,10 @@ class MonoConfig(_Stage):
     loop_cooldown_keyframes: int = Field(6, description="keyframes between two loop closures")
     loop_covisible: float = Field(0.3, description="share of landmarks making a keyframe local")
     reloc_min_inliers: int = 20
+    new_map_after_frames: int = Field(
+        10,
+        description="lost frames relocalisation cannot recover before a new map starts (0: never)",
+    )
     vocabulary_words: int = 256
     depth_neighbours: int = Field(3, description="keyframes a keyframe's dense depth uses")
     dense_depth: bool = Field(True, description="dense depth and TSDF fusion (off: poses only)")

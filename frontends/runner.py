@@ -208,6 +208,11 @@ class Runner:
         write_tum(self.out / "trajectory.tum", t, P, header="every frame; metres")
         tk, Pk = self.engine.keyframe_trajectory()
         write_tum(self.out / "keyframes.tum", tk, Pk, header="keyframes; metres")
+        # Mono maps never merged into the first one: their frames in their own world each.
+        for m in getattr(self.engine, "map_ids", list)()[1:]:
+            t, P = self.engine.trajectory(map_id=m)
+            header = f"every frame of map {m} (its own world, not merged); metres"
+            write_tum(self.out / f"trajectory_map{m}.tum", t, P, header=header)
 
     def _finish(self) -> None:
         s = self.summary

@@ -10,6 +10,12 @@ Frames: tracking runs in the working image (undistorted pinhole K = self.K, size
 undistortion does not rotate, so T_rect_cam = identity and poses are of the camera itself.
 World = the first keyframe's camera; lengths are in the first baseline's unit (|t| = 1) unless a
 known scale (the first baseline in metres) is given.
+
+Maps: when relocalisation fails for new_map_after_frames frames, a new map starts (two-view
+initialisation again; its first keyframe is its world, an unknown Sim(3) from the old one). The
+old keyframes, landmarks and place index stay; the windowed BA and relocalisation use the active
+map only, loop detection searches every map, and a loop into another map merges the active map
+into it (Sim(3) transform, landmark merge, global BA). kf_map holds each keyframe's map id.
 """
 
 from __future__ import annotations
@@ -132,6 +138,10 @@ class MonoEngine(Engine):
         self.loops: list[dict] = []
         self.relocalisations = 0
         self.lost = False
+        self._lost_frames = 0
+        self.kf_map: dict[int, int] = {}  # keyframe -> map id
+        self.active_map = 0
+        self.merges: list[dict] = []
         self._last_loop_kf = -(10**9)
         # Windowed BA beside tracking (a child process: gtsam holds the GIL while it solves).
         in_process = not (self.mcfg.ba_process and cfg.run.async_backend)
@@ -232,7 +242,7 @@ class MonoEngine(Engine):
             n_inl,
             timings,
             t0,
-            record=self.initialised,
+            record=self.initialised and tracked,  # lost frames have no pose
         )
 
     # ------------------------------------------------------------------ initialisation
@@ -250,7 +260,7 @@ class MonoEngine(Engine):
             uv0 = self._detect(grey, image, np.zeros((0, 2), np.float32), mc.max_features)
             if len(uv0) < 8:
                 self._black += 1
-                if self._black >= mc.max_black_frames:
+                if self._black >= mc.max_black_frames and not self.kf_times:
                     raise TrackingError(
                         f"no trackable features in {self._black} frames (black, blank or "
                         "textureless images; check the source and the mask)",
@@ -286,42 +296,68 @@ class MonoEngine(Engine):
 
     def _start_map(self, frame: Frame, image: np.ndarray, grey: np.ndarray, tv):
         st = self._init
-        # 1. Two keyframes (the reference with the identity pose) and the triangulated landmarks.
+        # 1. Two keyframes (the reference with the identity pose: the map's world) and the
+        # triangulated landmarks.
+        k0 = len(self.kf_times)
+        k1 = k0 + 1
         T0, T1 = np.eye(4), pose_inverse(tv.T_1_0)
         ids = self.map.add(tv.points0, st["uv"][tv.inliers])
-        for k, T, f, uvk in ((0, T0, st["frame"], st["uv0"]), (1, T1, frame, st["uv"])):
+        for k, T, f, uvk in ((k0, T0, st["frame"], st["uv0"]), (k1, T1, frame, st["uv"])):
+            self.kf_map[k] = self.active_map
             self.kf_rect_poses[k] = T
             self.kf_times[k] = f.timestamp
             self.kf_obs[k] = set()
             for j, (u, v) in zip(ids, uvk[tv.inliers], strict=True):
                 self._observe(k, int(j), float(u), float(v))
         # 2. Bundle-adjust the points (both poses held: they fix the gauge and the scale).
-        self._ba(1)
-        self.T_world_rect = self.kf_rect_poses[1].copy()
+        self._ba(k1, window=[k0, k1])
+        self.T_world_rect = self.kf_rect_poses[k1].copy()
         # 3. Poses of the frames between the two keyframes by PnP on the new landmarks.
-        self.frame_refs.append((st["frame"].timestamp, 0, np.eye(4)))
+        self.frame_refs.append((st["frame"].timestamp, k0, np.eye(4)))
         P = self.map.world_points(ids)
         for t, uv in st["frames"][1:-1]:
             T, _ = trk.solve_pnp(P, uv[tv.inliers], self.K, self.T_world_rect, self.cfg.tracking)
-            self.frame_refs.append((t, 0, T0 if T is None else T))
+            self.frame_refs.append((t, k0, T0 if T is None else T))
         self.initialised = True
-        self.last_kf = 1
+        self.last_kf = k1
         self._init = None
         # 4. Keyframe records: images, descriptors, dense depth; report KF 0 now and KF 1 next.
         ref_grey = self._track_image(trk.to_grey(st["image"]))
-        self._keyframe_record(0, ref_grey, st["image"], st["frame"], st["uv0"][tv.inliers], ids)
-        self._keyframe_record(1, grey, image, frame)
-        self.places.add(0, self.kf_data[0].desc)
-        self.places.add(1, self.kf_data[1].desc)
+        self._keyframe_record(k0, ref_grey, st["image"], st["frame"], st["uv0"][tv.inliers], ids)
+        self._keyframe_record(k1, grey, image, frame)
+        self.places.add(k0, self.kf_data[k0].desc)
+        self.places.add(k1, self.kf_data[k1].desc)
         self.n_at_kf = len(self.map.track_ids)
         self.frames_since_kf = 0
-        self._add_candidates(grey, image, 1)
-        self._emit = Keyframe(1, frame.index, frame.timestamp, self.kf_rect_poses[1], image)
+        self._add_candidates(grey, image, k1)
+        self._emit = Keyframe(k1, frame.index, frame.timestamp, self.kf_rect_poses[k1], image)
         kf0 = Keyframe(
-            0, st["frame"].index, st["frame"].timestamp, self.kf_rect_poses[0], st["image"]
+            k0, st["frame"].index, st["frame"].timestamp, self.kf_rect_poses[k0], st["image"]
         )
-        log.info("map initialised at frame %d with %d landmarks", frame.index, len(ids))
-        return kf0, {0: self.kf_rect_poses[0], 1: self.kf_rect_poses[1]}
+        log.info(
+            "map %d initialised at frame %d with %d landmarks",
+            self.active_map, frame.index, len(ids),
+        )  # fmt: skip
+        return kf0, {k0: self.kf_rect_poses[k0], k1: self.kf_rect_poses[k1]}
+
+    def _new_map(self, frame: Frame) -> None:
+        """Start a new map after a loss relocalisation could not recover: the BA in flight is
+        applied to the old map, the next frames initialise a new map (two-view), the old
+        keyframes, landmarks and place index are kept."""
+        while self._ba_job is not None:
+            self._ba_collect(wait=True)
+        self.active_map = max(self.kf_map.values(), default=0) + 1
+        self.initialised = False
+        self.lost = False
+        self._lost_frames = 0
+        self._black = 0
+        self._init = None
+        self.velocity = np.eye(4)
+        log.warning("frame %d: lost for good, map %d starts", frame.index, self.active_map)
+
+    def _map_keyframes(self, map_id: int) -> list[int]:
+        """The keyframes of a map, oldest first."""
+        return sorted(k for k, m in self.kf_map.items() if m == map_id)
 
     # ------------------------------------------------------------------ tracking
 
@@ -354,8 +390,12 @@ class MonoEngine(Engine):
                 self.cand_kf = np.zeros(0, np.int64)
                 self.cand_uv0 = np.zeros((0, 2), np.float32)
                 self.velocity = np.eye(4)
+                self._lost_frames += 1
+                if 0 < self.mcfg.new_map_after_frames <= self._lost_frames:
+                    self._new_map(frame)
                 return False, 0
             self.lost = False
+            self._lost_frames = 0
             self.velocity = np.eye(4)
             self.T_world_rect = T
             return True, len(self.map.track_ids)
@@ -375,9 +415,10 @@ class MonoEngine(Engine):
         uv = uv[got]
         if len(desc) < mc.reloc_min_inliers:
             return None
-        cands = self.places.query(desc)[:3]
+        mine = set(self._map_keyframes(self.active_map))
+        cands = [c for c in self.places.query(desc) if c[0] in mine][:3]
         if not cands:
-            cands = [(k, 0.0) for k in sorted(self.kf_data)[-3:]]
+            cands = [(k, 0.0) for k in sorted(mine & set(self.kf_data))[-3:]]
         for k, _ in cands:
             d = self.kf_data[k]
             m = place.match_descriptors(desc, d.desc)
@@ -435,6 +476,7 @@ class MonoEngine(Engine):
         mc = self.mcfg
         t0 = time.perf_counter()
         kf = len(self.kf_times)
+        self.kf_map[kf] = self.active_map
         self.kf_rect_poses[kf] = self.T_world_rect.copy()
         self.kf_times[kf] = frame.timestamp
         # 1. Observations of the tracked landmarks.
@@ -501,7 +543,7 @@ class MonoEngine(Engine):
     def _ba_problem(self, window: list[int] | None, iterations: int | None):
         """The windowed BA problem (windowed_ba's arguments) and what applying it needs."""
         mc = self.mcfg
-        window = window or sorted(self.kf_times)[-mc.window_keyframes :]
+        window = window or self._map_keyframes(self.active_map)[-mc.window_keyframes :]
         lms = set().union(*(self.kf_obs.get(k, set()) for k in window))
         lms &= set(self.map.positions)
         obs = [(k, j, u, v) for j in lms for k, (u, v) in self.obs[j].items()]
@@ -580,10 +622,12 @@ class MonoEngine(Engine):
             result = None
         if result is not None and len(self.loops) == job.n_loops:
             D = result[0][job.kf] @ pose_inverse(job.T_kf_before)
+            m = self.kf_map[job.kf]
             for k in self.kf_times:
-                if k > job.kf:
+                if k > job.kf and self.kf_map[k] == m:
                     self.kf_rect_poses[k] = D @ self.kf_rect_poses[k]
-            self.T_world_rect = D @ self.T_world_rect
+            if self.active_map == m:
+                self.T_world_rect = D @ self.T_world_rect
             self._ba_apply(job.kf, job.window, job.obs, job.lms, result)
             self.ba_solves += 1
         if self._ba_due and self.last_kf is not None:
@@ -604,7 +648,9 @@ class MonoEngine(Engine):
         covisible = {
             k for k, lms in self.kf_obs.items() if len(lms & mine) > mc.loop_covisible * len(mine)
         }
-        exclude = covisible | set(range(kf - mc.loop_min_gap_keyframes, kf + 1))
+        # Recent keyframes of the same map are too; those of other maps are all candidates.
+        recent = range(kf - mc.loop_min_gap_keyframes, kf + 1)
+        exclude = covisible | {k for k in recent if self.kf_map.get(k) == self.active_map}
         words = [
             (c, s) for c, s in self.places.query(cur.desc, exclude)[: mc.loop_candidates]
             if s >= mc.loop_min_score
@@ -616,10 +662,15 @@ class MonoEngine(Engine):
                 best = dict(found, candidate=cand, score=score)
         if best is None:
             return
-        self._apply_loop(kf, best["candidate"], best["S"], best["old"], best["new"])
+        other = self.kf_map[best["candidate"]]
+        merge = other != self.active_map
+        if merge:
+            self._merge_map(kf, best["candidate"], best["S"], best["old"], best["new"])
+        else:
+            self._apply_loop(kf, best["candidate"], best["S"], best["old"], best["new"])
         self.loops.append(
             {k: best[k] for k in ("candidate", "score", "inliers", "ransac_inliers", "S")}
-            | {"keyframe": kf}
+            | {"keyframe": kf, "merge": merge}
         )
         self._last_loop_kf = kf
         log.info(
@@ -639,7 +690,7 @@ class MonoEngine(Engine):
         T = self.kf_rect_poses[kf]
         near = []
         for k, Tk in self.kf_rect_poses.items():
-            if k in exclude:
+            if k in exclude or self.kf_map[k] != self.kf_map[kf]:  # other maps: other worlds
                 continue
             d = float(np.linalg.norm(Tk[:3, 3] - T[:3, 3]))
             cos = float(Tk[:3, 2] @ T[:3, 2])
@@ -772,7 +823,7 @@ class MonoEngine(Engine):
         landmarks become the old ones, its candidate features become tracks of old landmarks,
         so tracking continues on the old map), then a bundle adjustment over all keyframes."""
         mc = self.mcfg
-        ids = sorted(self.kf_times)
+        ids = self._map_keyframes(self.active_map)
         # 1. Essential graph: consecutive keyframes, covisible pairs, earlier loops, this loop.
         edges = [
             (a, b, relative_pose(self.kf_rect_poses[a], self.kf_rect_poses[b]))
@@ -793,6 +844,8 @@ class MonoEngine(Engine):
         for j in list(self.map.positions):
             ks = self.obs.get(j)
             k0 = min(ks) if ks else self.last_kf
+            if k0 not in old_poses:
+                continue  # a landmark of another map
             p_cam = pose_inverse(old_poses[k0]) @ np.r_[self.map.positions[j], 1.0]
             self.map.positions[j] = (S_world[k0] @ p_cam)[:3]
         scale = {}
@@ -807,6 +860,18 @@ class MonoEngine(Engine):
             (t, k, T if k not in scale else np.block([[T[:3, :3], scale[k] * T[:3, 3:]], [T[3:]]]))
             for t, k, T in self.frame_refs
         ]
+        self._merge_landmarks(kf, cand, old, new)
+        log.info("loop corrected at keyframe %d", kf)
+
+    def _merge_landmarks(
+        self,
+        kf: int,
+        cand: int,
+        old: tuple[np.ndarray, np.ndarray],
+        new: tuple[np.ndarray, np.ndarray],
+    ) -> None:
+        """Merge the guided matches of a loop (both keyframes in one world by now), then a
+        bundle adjustment over all keyframes of the map."""
         # 3. Merge: a landmark tracked here at an old landmark's pixel takes the old id; an old
         # landmark with no track here becomes one (tracking continues on the old map).
         remap: dict[int, int] = {}
@@ -853,6 +918,58 @@ class MonoEngine(Engine):
         self.T_world_rect = self.kf_rect_poses[kf].copy()
         log.info("loop merge: %d landmarks fused, %d new tracks", len(remap), len(add_uv))
 
+    def _merge_map(
+        self,
+        kf: int,
+        cand: int,
+        S_cand_kf: np.ndarray,
+        old: tuple[np.ndarray, np.ndarray],
+        new: tuple[np.ndarray, np.ndarray],
+    ) -> None:
+        """A loop from the active map's keyframe kf into another map's keyframe cand: the whole
+        active map (keyframe poses with their scale, landmarks, frames, the current pose) moves
+        into the other map's world by A = T_cand S_cand_kf T_kf^-1, takes its map id, then the
+        guided matches are merged and a bundle adjustment runs over the joined map."""
+        self._ba_discard()
+        m_new, m_old = self.active_map, self.kf_map[cand]
+        kfs = self._map_keyframes(m_new)
+        # 1. The Sim(3) from the active map's world into the other map's world.
+        A = self.kf_rect_poses[cand] @ S_cand_kf @ pose_inverse(self.kf_rect_poses[kf])
+        s = float(np.cbrt(np.linalg.det(A[:3, :3])))
+
+        def move(T: np.ndarray) -> np.ndarray:
+            M = A @ T
+            M[:3, :3] /= s
+            return M
+
+        # 2. Landmarks seen by the active map's keyframes or tracked now, then the poses.
+        lms = set().union(*(self.kf_obs.get(k, set()) for k in kfs)) | set(
+            self.map.track_ids.tolist()
+        )
+        for j in lms & set(self.map.positions):
+            self.map.positions[j] = A[:3, :3] @ self.map.positions[j] + A[:3, 3]
+        for k in kfs:
+            self.kf_rect_poses[k] = move(self.kf_rect_poses[k])
+            self.kf_map[k] = m_old
+        self.T_world_rect = move(self.T_world_rect)
+        self.velocity[:3, 3] *= s
+        self.scene_depth *= s
+        # 3. Frames keep their pose relative to their keyframe, scaled.
+        mine = set(kfs)
+        self.frame_refs = [
+            (t, k, T if k not in mine else np.block([[T[:3, :3], s * T[:3, 3:]], [T[3:]]]))
+            for t, k, T in self.frame_refs
+        ]
+        self.active_map = m_old
+        self.merges.append(
+            {"keyframe": kf, "candidate": cand, "maps": (m_new, m_old), "keyframes": kfs, "S": A}
+        )
+        log.info(
+            "map %d merged into map %d (keyframe %d -> %d, scale %.3f)", m_new, m_old, kf, cand, s
+        )
+        # 4. Landmark merge and the BA over the joined map.
+        self._merge_landmarks(kf, cand, old, new)
+
     def _global_ba(self) -> None:
         """Bundle adjustment over the newest loop_ba_keyframes keyframes (all, on small maps) and
         their landmarks after a loop. Only the first keyframe and those older than the span are
@@ -860,14 +977,18 @@ class MonoEngine(Engine):
         initial keyframes (a small-parallax two-view fit) is corrected only here. The scale is
         left to the damping of Levenberg-Marquardt; outliers are culled by the next windowed BA."""
         mc = self.mcfg
-        ids = sorted(self.kf_times)
+        ids = self._map_keyframes(self.active_map)
         fixed = {ids[0]} | set(ids[: -mc.loop_ba_keyframes])
+        mine = set(ids)
         obs = [
-            (k, j, u, v) for j in self.map.positions for k, (u, v) in self.obs.get(j, {}).items()
+            (k, j, u, v)
+            for j in self.map.positions
+            for k, (u, v) in self.obs.get(j, {}).items()
+            if k in mine
         ]
         problem = {
             "poses": {k: self.kf_rect_poses[k] for k in ids},
-            "points": dict(self.map.positions),
+            "points": {j: self.map.positions[j] for j in {j for _, j, _, _ in obs}},
             "obs": obs,
             "K": self.K,
             "fixed": fixed,
@@ -883,7 +1004,7 @@ class MonoEngine(Engine):
             kf = ids[-1]
             fut = self.ba_worker.submit(problem)
             T = self.kf_rect_poses[kf].copy()
-            lms = set(self.map.positions)
+            lms = {j for _, j, _, _ in obs}
             self._ba_job = _BAJob(fut, kf, window, obs, lms, T, len(self.loops) + 1)
             return
         poses, points, _ = windowed_ba(**problem)
@@ -898,7 +1019,9 @@ class MonoEngine(Engine):
         imgs = dict(self.kf_images)
         if kf not in imgs or kf in {p.keyframe.id for p in self.pending}:
             return
-        nbrs = sorted((k for k in imgs if k != kf), key=lambda k: abs(k - kf))
+        m = self.kf_map.get(kf)
+        nbrs = [k for k in imgs if k != kf and self.kf_map.get(k) == m]
+        nbrs = sorted(nbrs, key=lambda k: abs(k - kf))
         nbrs = nbrs[: self.mcfg.depth_neighbours]
         views = [(imgs[k], self.kf_rect_poses[k].copy()) for k in nbrs]
         T = self.kf_rect_poses[kf].copy()
@@ -924,8 +1047,8 @@ class MonoEngine(Engine):
             return None
 
     def _integrate(self, p: _Pending, T_world_cam: np.ndarray) -> None:
-        if p.depth.result() is None:
-            return
+        if p.depth.result() is None or self.kf_map.get(p.keyframe.id) != self.base_map():
+            return  # no depth, or a keyframe of a map not merged (yet) into the first one
         super()._integrate(p, T_world_cam)
 
     def _finished_depth(self):
@@ -947,6 +1070,51 @@ class MonoEngine(Engine):
         elif self._black or self._init is not None:
             log.warning("monocular map never initialised (no parallax or no features)")
         super().finish()
+
+    # ------------------------------------------------------------------ maps
+
+    def base_map(self) -> int:
+        """The map id of the first keyframe (maps merged into it share it)."""
+        return self.kf_map.get(0, 0)
+
+    def frame_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """Which map each recorded frame belongs to.
+
+        Returns:
+            (timestamps (N,) s, map ids (N,) int) of every recorded frame, in recording order.
+        """
+        ts = np.array([t for t, _, _ in self.frame_refs], dtype=np.float64)
+        ms = np.array([self.kf_map[k] for _, k, _ in self.frame_refs], dtype=np.int64)
+        return ts, ms
+
+    def map_ids(self) -> list[int]:
+        """The map ids with frames, the first keyframe's map first."""
+        other = sorted({self.kf_map[k] for _, k, _ in self.frame_refs} - {self.base_map()})
+        return [self.base_map()] + other if self.frame_refs else []
+
+    def trajectory(self, map_id: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The frames of one map with the latest keyframe estimates, in that map's world.
+
+        Args:
+            map_id: the map (default: the first keyframe's map, with the maps merged into it).
+
+        Returns:
+            (timestamps (N,) s, poses (N,4,4) T_world_cam).
+        """
+        m = self.base_map() if map_id is None else map_id
+        refs = [(t, k, T) for t, k, T in self.frame_refs if self.kf_map[k] == m]
+        ts = np.array([t for t, _, _ in refs], dtype=np.float64)
+        poses = np.array([self.T_world_cam(self.kf_rect_poses[k] @ T) for _, k, T in refs])
+        return ts, poses.reshape(-1, 4, 4)
+
+    def keyframe_trajectory(self, map_id: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Keyframe timestamps (s) and T_world_cam poses of one map (default: the first
+        keyframe's map), latest estimates."""
+        m = self.base_map() if map_id is None else map_id
+        ids = self._map_keyframes(m)
+        ts = np.array([self.kf_times[k] for k in ids], dtype=np.float64)
+        poses = np.array([self.T_world_cam(self.kf_rect_poses[k]) for k in ids]).reshape(-1, 4, 4)
+        return ts, poses
 
     def _prepare_mask(self, mask: np.ndarray | None) -> np.ndarray | None:
         return None if mask is None else self._warp(mask, nearest=True)

@@ -1,0 +1,104 @@
+"""A new map after a loss relocalisation cannot recover, merged once a loop joins it.
+
+The rendered out-and-back loop (last pose = first pose) has 20 black frames around its turn
+(frames 85-104): tracking is lost, relocalisation finds nothing, so after new_map_after_frames
+lost frames a second map initialises (its own world, an unknown Sim(3) from the first). On the
+way back the camera passes places of the first map: a loop across the maps merges the second
+one into the first. Checked against the renderer's ground truth: the merge's Sim(3) rotation,
+and the Sim(3)-aligned ATE of every frame after the merge. Without loop closure the maps stay
+apart: each map's frames are reported in their own world and the Runner writes them apart.
+Dense depth is off: only the poses are checked."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from bench.bench_mono import loop_sim3_error, loop_source
+from engine.config import Config
+from engine.eval.trajectory import ate, path_length
+from engine.mono.engine import MonoConfig, MonoEngine
+from frontends.runner import Runner
+from frontends.trajectory_io import read_tum
+
+GAP = (85, 105)  # black frames [start, end)
+
+
+def _run(src, frames, loop_closure: bool) -> MonoEngine:
+    cfg = Config.load(None, "mono")
+    cfg.run.async_backend = False
+    mono = MonoConfig(loop_closure=loop_closure, dense_depth=False, new_map_after_frames=10)
+    eng = MonoEngine(cfg, src.calibration, mono=mono)
+    for f in frames:
+        eng.step(f)
+    eng.finish()
+    return eng
+
+
+@pytest.fixture(scope="module")
+def gap_runs():
+    src = loop_source(seed=2, n_frames=200, advance=0.03)
+    frames = [
+        dataclasses.replace(f, image=np.zeros_like(f.image)) if GAP[0] <= f.index < GAP[1] else f
+        for f in src
+    ]
+    return src, frames, _run(src, frames, True), _run(src, frames, False)
+
+
+def _ate_percent(t, P, src) -> float:
+    t_ref, P_ref = src.ground_truth()
+    G = np.asarray(P_ref)[np.searchsorted(t_ref, t)]
+    return 100.0 * ate(P, G, align="sim3")["rmse"] / path_length(np.asarray(P_ref))
+
+
+def test_new_map_after_the_gap_is_merged_by_a_loop(gap_runs):
+    src, frames, eng, _ = gap_runs
+    t_gap = frames[GAP[1]].timestamp
+    # A second map was made after the gap and merged into the first one.
+    assert eng.tracking_losses == 1 and eng.relocalisations == 0
+    assert len(eng.merges) == 1, eng.merges
+    mg = eng.merges[0]
+    assert mg["maps"] == (1, 0)
+    assert min(eng.kf_times[k] for k in mg["keyframes"]) >= t_gap
+    first = min(mg["keyframes"])
+    assert max(eng.kf_times[k] for k in eng.kf_times if k < first) < frames[GAP[0]].timestamp
+    assert set(eng.kf_map.values()) == {0} and eng.map_ids() == [0]
+    # The loop's Sim(3) rotation agrees with the ground-truth relative rotation of the two
+    # keyframes (as in test_mono_loop).
+    lp = next(lp for lp in eng.loops if lp["merge"])
+    assert (lp["keyframe"], lp["candidate"]) == (mg["keyframe"], mg["candidate"])
+    err = loop_sim3_error(eng.kf_times, lp, *src.ground_truth(), 1.0)["rotation_deg"]
+    assert err < 1.5, f"merge Sim(3) rotation {err:.2f} deg off the ground truth"
+    # All frames in one world: before and after the gap, lost frames left out.
+    t, P = eng.trajectory()
+    _, maps = eng.frame_maps()
+    assert len(t) == len(maps) and np.all(maps == 0)
+    assert np.sum(t < frames[GAP[0]].timestamp) >= 60 and np.sum(t >= t_gap) >= 70
+    assert not np.any((t >= frames[GAP[0]].timestamp) & (t < t_gap))
+    pct = _ate_percent(t, P, src)
+    assert pct < 2.0, f"ATE after the merge {pct:.3f} % of the path"
+
+
+def test_unmerged_maps_are_reported_apart(gap_runs, tmp_path):
+    src, frames, _, eng = gap_runs
+    t_gap = frames[GAP[1]].timestamp
+    assert not eng.merges and eng.map_ids() == [0, 1]
+    ts, maps = eng.frame_maps()
+    np.testing.assert_array_equal(maps, (ts >= t_gap).astype(np.int64))
+    t0, P0 = eng.trajectory()
+    t1, P1 = eng.trajectory(map_id=1)
+    assert np.all(t0 < t_gap) and np.all(t1 >= t_gap) and len(t0) + len(t1) == len(ts)
+    # Each map alone fits the ground truth up to its own Sim(3).
+    assert _ate_percent(t0, P0, src) < 2.0
+    assert _ate_percent(t1, P1, src) < 2.0
+    # The second map's world is its own first keyframe's camera.
+    k1 = min(k for k, m in eng.kf_map.items() if m == 1)
+    np.testing.assert_allclose(eng.kf_rect_poses[k1], np.eye(4), atol=1e-6)
+    # The Runner writes the first map to trajectory.tum, the other to trajectory_map1.tum.
+    Runner(eng, None, tmp_path, Config.load(None, "mono"))._write_trajectories()
+    ta, _ = read_tum(tmp_path / "trajectory.tum")
+    tb, _ = read_tum(tmp_path / "trajectory_map1.tum")
+    np.testing.assert_allclose(ta, t0, atol=1e-6)
+    np.testing.assert_allclose(tb, t1, atol=1e-6)
