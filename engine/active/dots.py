@@ -280,7 +280,9 @@ class DotMatches:
     epipolar_px: N distance of the chosen projector dot from the epipolar segment (pixels).
     n_consistent: N consistent neighbours of the final assignment. candidates: NxK candidate
     projector dots (-1 padded). cam_rays: Nx3 unit camera rays. epipolar_uv: NxSx2 the epipolar
-    segment z_min..z_max sampled in projector pixels (distorted), for display.
+    segment z_min..z_max sampled in projector pixels (distorted), for display. creased: N
+    matched dots whose neighbourhood spans a crease. off_surface: N dots matched but rejected
+    by the second pass as off their neighbours' surface (their status is INCONSISTENT).
     """
 
     cam_uv: F64
@@ -294,6 +296,7 @@ class DotMatches:
     cam_rays: F64
     epipolar_uv: F64
     creased: npt.NDArray[np.bool_] | None = None
+    off_surface: npt.NDArray[np.bool_] | None = None
 
     @property
     def matched(self) -> npt.NDArray[np.bool_]:
@@ -301,9 +304,11 @@ class DotMatches:
         return self.status == MATCHED
 
     def summary(self) -> dict:
-        """Counts per status and ray-gap statistics (metres) of the matched dots."""
+        """Counts per status, of the off-surface rejections among the inconsistent ones, and
+        ray-gap statistics (metres) of the matched dots."""
         g = self.gap[self.matched]
         out = {STATUS_NAMES[k]: int(np.sum(self.status == k)) for k in STATUS_NAMES}
+        out["off surface"] = 0 if self.off_surface is None else int(self.off_surface.sum())
         out["found"] = int(len(self.status))
         out["rejected"] = out["found"] - out["matched"]
         stats = {
@@ -499,8 +504,8 @@ def scan(
     """Extract, match, triangulate and refine the dots of one image.
 
     After matching, each matched dot is corrected for its expected shape on its local surface and
-    re-triangulated, and points off every clean local surface are rejected as inconsistent
-    (engine.active.refine).
+    re-triangulated, and points off their neighbours' surface are rejected as inconsistent and
+    flagged off_surface (engine.active.refine).
 
     Args:
         image: the camera image (grey or BGR uint8) of the projected dots.
@@ -542,6 +547,8 @@ def scan(
     off = mk[ref.rejected]
     crease = np.zeros(len(status), bool)
     crease[mk[ref.creased & ~ref.rejected]] = True
+    off_surface = np.zeros(len(status), bool)
+    off_surface[off] = True
     status[off], proj[off] = INCONSISTENT, -1
     points[off], gap[off] = np.nan, np.nan
     m = replace(
@@ -554,5 +561,6 @@ def scan(
         epipolar_px=np.where(proj >= 0, m.epipolar_px, np.nan),
         n_consistent=np.where(proj >= 0, m.n_consistent, 0),
         creased=crease,
+        off_surface=off_surface,
     )
     return det, m, irregular

@@ -11,10 +11,10 @@ offset from the ray's own image is subtracted from the observed centre before re
 
 The correction is applied only where the neighbourhood is one smooth surface: a quadric whose
 rms exceeds a few times the scan's typical rms at that depth (triangulation noise grows with
-depth squared) spans a crease, its model would be wrong, and the dot is left as seen. Optionally
-(surface_tol) such a crease dot must also lie on one clean face beside it (one of four
-half-neighbourhood planes that stop at the crease) or it is rejected (a missing dot is better
-than a wrong one).
+depth squared) spans a crease, its model would be wrong, and the dot is left as seen. Finally
+(surface_tol) every dot must lie near its neighbours' surface: its own local quadric or one
+clean face beside it (one of four half-neighbourhood planes that stop at a crease; for a crease
+dot only these), or it is rejected (a missing dot is better than a wrong one).
 
 Metres; OpenCV camera frame; x_p = R x_c + T.
 """
@@ -40,8 +40,9 @@ class RefineConfig:
     """Second-pass parameters.
 
     reach: neighbourhood radius in dot-matrix steps. min_quadric: fewest neighbours of a local
-    quadric. clean_rms: largest rms (metres) of a clean local surface. surface_tol: a crease
-    dot farther (metres) from every clean face around it is rejected (0: no check).
+    quadric. clean_rms: largest rms (metres) of a clean local surface. surface_tol: a dot
+    farther (metres) from its own local quadric and from every clean face around it (a crease
+    dot: from every clean face) is rejected as off-surface (0: no check).
     correct: apply the expected-dot-shape correction. samples: spot samples per axis.
     spot_extent: spot half-width sampled (sigmas). max_offset_px: larger predicted offsets (a
     spot running off its local surface) are not applied. rounds: correction rounds.
@@ -438,12 +439,16 @@ def refine_points(
     else:
         _, gap, _, _ = triangulate(np.zeros(3), camera_rays(rig.camera, uv), o_p, d_p)
     if len(P) and cfg.surface_tol > 0:
-        # Crease check: a dot at a crease (its spot cut, its centre no dot's) must still lie on
-        # one clean face beside it (a half-neighbourhood plane); otherwise it is rejected.
+        # Surface check: every dot must lie within surface_tol of its neighbours' surface, its
+        # own local quadric or one clean face beside it (a half-neighbourhood plane); a crease
+        # dot (its spot cut, its centre no dot's, its quadric spanning two faces) only of a face.
         surf = local_quadrics(P, pi, rows, cols, cfg)
         clean = cfg.crease_k * typical_rms(P, surf)
         best = _half_plane_residual(P, pi, rows, cols, clean, cfg)
-        rejected = creased(P, surf, cfg) & np.isfinite(best) & (best > cfg.surface_tol)
+        cut = creased(P, surf, cfg)
+        own = np.where(cut | ~np.isfinite(surf.rms), np.inf, surf.residual)
+        near = np.minimum(own, best)
+        rejected = np.isfinite(near) & (near > cfg.surface_tol)
     log.debug(
         "refine_points: %d corrected (spot sigma %.2f px), %d off-surface",
         corrected.sum(),

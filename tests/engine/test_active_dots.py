@@ -6,6 +6,7 @@ from scipy.spatial import cKDTree
 
 from engine.active.dots import (
     DUPLICATE,
+    INCONSISTENT,
     MATCHED,
     extract_dots,
     irregular_blobs,
@@ -134,17 +135,19 @@ def test_correspondence_missing_and_spurious(sim):
 
 
 # Known gap (issue 5): at this seed, step 20 deg keeps a face-A dot at the wide-angle image
-# corner 0.52 mm off (its centre is within 0.15 px; the corner's compressed scale magnifies it)
-# and step 60 deg a crease dot 0.55 mm off; strict, so the test reports when it is fixed.
-_CREASE_GAP = pytest.mark.xfail(strict=True, reason="one dot 0.52-0.55 mm off the surface")
+# corner (the edge of the dot matrix) 0.52 mm off: its observed centre is within 0.15 px, but the
+# shape correction on its extrapolated quadric moves it 0.47 px; step 60 deg keeps crease dots
+# 0.55 mm off (the surface check, surface_tol, rejects them but is off by default: it costs the
+# step's riser). Strict, so the test reports when it is fixed.
+_OFF_GAP = pytest.mark.xfail(strict=True, reason="a dot 0.52-0.55 mm off the surface")
 
 
 @pytest.mark.parametrize(
     "name",
     [
         "plane",
-        pytest.param("step", marks=_CREASE_GAP),
-        pytest.param("step60", marks=_CREASE_GAP),
+        pytest.param("step", marks=_OFF_GAP),
+        pytest.param("step60", marks=_OFF_GAP),
         "cylinders",
     ],
 )
@@ -159,6 +162,24 @@ def test_targets_end_to_end(shots, name):
     assert (rec & bright).sum() / bright.sum() > 0.98
     visible = shot.dot_visible & (shot.dot_signal >= 10)  # 5 read-noise sigmas (the bench's)
     assert (rec & visible).sum() / visible.sum() > 0.95  # weak dots too
+
+
+def test_surface_check_rejects_off_surface_dots_and_reports_them(sim, shots):
+    # With the surface check on (surface_tol 0.45 mm), step 60 deg's crease dots 0.55 mm off are
+    # rejected: every kept point within 0.5 mm of the true surface, the visible and bright dots
+    # still covered, and the rejected ones reported as off-surface (status inconsistent).
+    rig, ar = sim
+    target, shot, _ = shots("step60")
+    _, m, _ = scan(shot.image, ar, refine=RefineConfig(surface_tol=0.45 * MM))
+    ok = m.matched
+    assert ds.surface_distance(target, m.points[ok]).max() < 0.5 * MM
+    rec = np.zeros(len(shot.dot_xyz), bool)
+    rec[m.proj_index[ok]] = True
+    visible = shot.dot_visible & (shot.dot_signal >= 10)
+    assert (rec & visible).sum() / visible.sum() > 0.95
+    rej = m.off_surface
+    assert 0 < m.summary()["off surface"] == rej.sum() <= 0.05 * ok.sum()
+    assert np.all(m.status[rej] == INCONSISTENT) and np.all(m.proj_index[rej] == -1)
 
 
 def test_shape_correction_moves_centres_to_the_rays(sim, shots):
@@ -196,11 +217,13 @@ def test_projector_rays_hit_dots(sim):
     np.testing.assert_allclose(uv, rig.dots[[0, 500, 1023]], atol=1e-3)
 
 
-def test_creased_flag_marks_cut_spots_beside_the_occluding_edge(shots):
+def test_creased_flag_marks_cut_spots_beside_the_occluding_edge(sim, shots):
     # On the cylinders, the spots cut by the small cylinder's silhouette land between the two
     # surfaces: the points off their own true surface must carry the `creased` flag, and the
     # flag must stay a small minority (a cylinder fit that leaves them out keeps its coverage).
-    target, shot, (_, m, _) = shots("cylinders")
+    rig, ar = sim
+    target, shot, _ = shots("cylinders")
+    _, m, _ = scan(shot.image, ar, refine=RefineConfig(surface_tol=0.0))  # the flag alone
     ok = m.matched
     P, cr = m.points[ok], m.creased[ok]
     prim = shot.dot_prim[m.proj_index[ok]]
