@@ -78,7 +78,7 @@ def dots(
             "matched": summary["matched"],
             "rejected": summary["rejected"] + int(irregular.sum()),
             "rejected_by_reason": {
-                k: summary[k] for k in ("no candidate", "inconsistent", "duplicate")
+                k: summary[k] for k in ("no candidate", "inconsistent", "duplicate", "off surface")
             },
             "ray_gap_m": summary["gap_m"],
         }
