@@ -24,8 +24,14 @@ from scipy.spatial.transform import Rotation
 
 from engine.camera import pose_inverse
 from engine.config import LoopConfig
-from engine.mono.place import PlaceIndex, Vocabulary, orb_at
-from engine.mono.place import umeyama as _umeyama
+from engine.mono.place import (
+    PlaceIndex,
+    Vocabulary,
+    orb_at,
+    project_points,
+    ransac_sim3,
+    sim3_reprojection_errors,
+)
 from engine.pose_graph import optimise_pose_graph, relative_pose
 from engine.types import F64
 
@@ -50,23 +56,6 @@ def _rigid(R: F64, t: F64) -> F64:
     return T
 
 
-def _project(T: F64, P: F64, K: F64) -> tuple[F64, npt.NDArray[np.bool_]]:
-    """Pixels of points P moved by T into a pinhole camera K, and which are in front."""
-    Q = P @ T[:3, :3].T + T[:3, 3]
-    front = Q[:, 2] > 1e-9
-    q = (Q @ K.T)[:, :2] / np.where(front, Q[:, 2], 1.0)[:, None]
-    return q, front
-
-
-def _pixel_error(Q: np.ndarray, uv: F64, K: F64) -> np.ndarray:
-    """Distances (px) between the projections of camera points Q (...x3) and pixels uv (inf
-    behind the camera)."""
-    z = Q[..., 2]
-    front = z > 1e-9
-    q = (Q @ K.T)[..., :2] / np.where(front, z, 1.0)[..., None]
-    return np.where(front, np.linalg.norm(q - uv, axis=-1), np.inf)
-
-
 def reprojection_errors(
     T_b_a: F64, Pa: F64, uva: F64, Pb: F64, uvb: F64, K: F64
 ) -> tuple[F64, F64]:
@@ -79,11 +68,7 @@ def reprojection_errors(
     Returns:
         (errors (px) of Pa projected into b against uvb, of Pb into a against uva; inf behind).
     """
-    qb, fb = _project(T_b_a, Pa, K)
-    qa, fa = _project(pose_inverse(T_b_a), Pb, K)
-    eb = np.where(fb, np.linalg.norm(qb - uvb, axis=1), np.inf)
-    ea = np.where(fa, np.linalg.norm(qa - uva, axis=1), np.inf)
-    return eb, ea
+    return sim3_reprojection_errors(T_b_a, Pa, uvb, Pb, uva, K)
 
 
 def ransac_se3(
@@ -108,36 +93,18 @@ def ransac_se3(
     Returns:
         (4x4 T_b_a refit on the inliers, or None below 3 inliers; N bool inliers).
     """
-    n = len(Pa)
-    best = np.zeros(n, bool)
-    if n < 3:
-        return None, best
-    rng = np.random.default_rng(seed)
-    # 1. All hypotheses at once: Kabsch on random 3-point samples (batched SVD).
-    idx = np.argsort(rng.random((iterations, n)), axis=1)[:, :3]
-    A, B = Pa[idx], Pb[idx]
-    ma, mb = A.mean(1), B.mean(1)
-    H = np.einsum("sij,sik->sjk", B - mb[:, None], A - ma[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
-    U[:, :, 2] *= d[:, None]
-    R = U @ Vt
-    t = mb - np.einsum("sij,sj->si", R, ma)
-    # 2. Score every hypothesis by reprojection in both images; keep the best.
-    Qb = np.einsum("sij,nj->sni", R, Pa) + t[:, None]
-    Qa = np.einsum("sji,snj->sni", R, Pb[None] - t[:, None])
-    inl = (_pixel_error(Qb, uvb, K) < gate_px) & (_pixel_error(Qa, uva, K) < gate_px)
-    best = inl[np.argmax(inl.sum(1))]
-    if best.sum() < 3:
+    # 1. Hypotheses from 3-point samples scored by reprojection in both images, refit on the
+    # best one's inliers (the Sim(3) RANSAC of the monocular loop, without scale).
+    T, best = ransac_sim3(Pa, Pb, uva, uvb, K, gate_px, iterations, seed, with_scale=False)
+    if T is None or best.sum() < 3:
         return None, best
 
     def score(T: F64) -> npt.NDArray[np.bool_]:
         eb, ea = reprojection_errors(T, Pa, uva, Pb, uvb, K)
         return (eb < gate_px) & (ea < gate_px)
 
-    # 3. Refit on the inliers (Kabsch, then robust reprojection) and re-score.
-    _, R, t = _umeyama(Pa[best], Pb[best], with_scale=False)
-    T = refine_se3(_rigid(R, t), Pa[best], uva[best], Pb[best], uvb[best], K, gate_px)
+    # 2. Robust reprojection refit on the inliers, re-scored.
+    T = refine_se3(T, Pa[best], uva[best], Pb[best], uvb[best], K, gate_px)
     return T, score(T)
 
 
@@ -159,8 +126,8 @@ def refine_se3(
 
     def residuals(x: np.ndarray) -> np.ndarray:
         T = matrix(x)
-        qb, _ = _project(T, Pa, K)
-        qa, _ = _project(pose_inverse(T), Pb, K)
+        qb, _ = project_points(T, Pa, K)
+        qa, _ = project_points(pose_inverse(T), Pb, K)
         return np.concatenate([(qb - uvb).ravel(), (qa - uva).ravel()])
 
     x0 = np.r_[Rotation.from_matrix(T_b_a[:3, :3]).as_rotvec(), T_b_a[:3, 3]]
@@ -177,7 +144,7 @@ def guided_matches(
     Returns:
         Mx2 int (index in a, index in b).
     """
-    q, front = _project(T_b_a, a.P, K)
+    q, front = project_points(T_b_a, a.P, K)
     if len(a.P) == 0 or len(b.P) < 2:
         return np.zeros((0, 2), int)
     near = np.linalg.norm(q[:, None, :] - b.uv[None, :, :], axis=2) < radius_px

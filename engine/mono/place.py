@@ -289,8 +289,11 @@ def sim3_reprojection_errors(
     return ea, eb
 
 
-def _umeyama_batch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Umeyama similarities of a batch of point samples (B,n,3) -> (B,4,4) [sR t], valid (B,)."""
+def _umeyama_batch(
+    P: np.ndarray, Q: np.ndarray, with_scale: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """Umeyama similarities (rigid motions without scale) of a batch of point samples (B,n,3)
+    -> (B,4,4) [sR t], valid (B,)."""
     mp, mq = P.mean(1, keepdims=True), Q.mean(1, keepdims=True)
     Pc, Qc = P - mp, Q - mq
     U, S, Vt = np.linalg.svd(np.einsum("bni,bnj->bij", Qc, Pc) / P.shape[1])
@@ -299,7 +302,7 @@ def _umeyama_batch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray
     D[:, 2] = d
     R = np.einsum("bij,bj,bjk->bik", U, D, Vt)
     var = (Pc**2).sum((1, 2)) / P.shape[1]
-    s = (S * D).sum(1) / np.maximum(var, 1e-300)
+    s = (S * D).sum(1) / np.maximum(var, 1e-300) if with_scale else np.ones(len(P))
     M = np.tile(np.eye(4), (len(P), 1, 1))
     M[:, :3, :3] = s[:, None, None] * R
     M[:, :3, 3] = mq[:, 0] - np.einsum("bij,bj->bi", M[:, :3, :3], mp[:, 0])
@@ -315,8 +318,10 @@ def ransac_sim3(
     gate_px: float = 4.0,
     iterations: int = 300,
     seed: int = 0,
+    with_scale: bool = True,
 ) -> tuple[F64 | None, npt.NDArray[np.bool_]]:
-    """RANSAC Sim(3) S_b_a from 3-D/3-D pairs scored by reprojection in both images (ORB-SLAM).
+    """RANSAC Sim(3) S_b_a from 3-D/3-D pairs scored by reprojection in both images (ORB-SLAM);
+    with_scale=False: a rigid SE(3) motion (stereo, metric).
 
     A pair is an inlier when a's point reprojects within gate_px of its pixel in b and b's point
     within gate_px of its pixel in a.
@@ -334,7 +339,7 @@ def ransac_sim3(
     rng = np.random.default_rng(seed)
     # All minimal samples at once: three distinct pairs each.
     idx = np.argsort(rng.random((iterations, n)), axis=1)[:, :3]
-    M, valid = _umeyama_batch(Pa[idx], Pb[idx])
+    M, valid = _umeyama_batch(Pa[idx], Pb[idx], with_scale)
     M, Mi = M[valid], np.linalg.inv(M[valid])
 
     def errors(M: np.ndarray, P: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -347,7 +352,7 @@ def ransac_sim3(
     if not len(inl) or inl.sum(1).max() < 3:
         return None, np.zeros(n, bool)
     best = inl[np.argmax(inl.sum(1))]
-    s, R, t = umeyama(Pa[best], Pb[best])
+    s, R, t = umeyama(Pa[best], Pb[best], with_scale)
     S = np.eye(4)
     S[:3, :3], S[:3, 3] = s * R, t
     ea, eb = sim3_reprojection_errors(S, Pa, uvb, Pb, uva, K)
