@@ -239,23 +239,30 @@ class Engine:
         self.frames_since_kf += 1
         keyframe = None
         kf_poses = None
+        due, T_kf_curr = self._keyframe_due()
+        if due:
+            keyframe, kf_poses = self._make_keyframe(frame, left, right, grey, T_kf_curr, timings)
+        return self._end_step(
+            frame, grey, left, tracked, keyframe, kf_poses, n_inliers, timings, t0
+        )
+
+    def _keyframe_due(self) -> tuple[bool, np.ndarray]:
+        """Whether the current frame becomes a keyframe (overlap, parallax relative to the scene
+        depth, interval), and its pose relative to the last keyframe (shared with MonoEngine)."""
         T_kf_curr = (
             relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)
             if self.last_kf is not None
             else np.eye(4)
         )
-        if trk.need_keyframe(
+        due = trk.need_keyframe(
             T_kf_curr,
             len(self.map.track_ids),
             self.n_at_kf,
             self.frames_since_kf,
             self.cfg.keyframes,
             self.scene_depth,
-        ):
-            keyframe, kf_poses = self._make_keyframe(frame, left, right, grey, T_kf_curr, timings)
-        return self._end_step(
-            frame, grey, left, tracked, keyframe, kf_poses, n_inliers, timings, t0
         )
+        return due, T_kf_curr
 
     def _end_step(
         self,

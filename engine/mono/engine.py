@@ -217,15 +217,7 @@ class MonoEngine(Engine):
             elif tracked:
                 # 3. Keyframe decision by overlap, parallax and interval.
                 self.frames_since_kf += 1
-                T_kf_curr = relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)
-                if trk.need_keyframe(
-                    T_kf_curr,
-                    len(self.map.track_ids),
-                    self.n_at_kf,
-                    self.frames_since_kf,
-                    self.cfg.keyframes,
-                    self.scene_depth,
-                ):
+                if self._keyframe_due()[0]:
                     keyframe, kf_poses = self._make_keyframe(frame, image, grey, timings)
         t2 = time.perf_counter()
         timings["track"] = 1e3 * (t2 - t1) - sum(
