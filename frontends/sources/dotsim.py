@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from engine.active.rays import ActiveRig
 from engine.camera import undistort_points
 from engine.types import F64, CameraModel
 
@@ -64,30 +65,16 @@ def _focal_for_view(half_width_px: float, k1: float, k2: float) -> float:
 
 
 @dataclass(frozen=True)
-class DotRig:
-    """The simulator's true rig.
-
-    camera/projector: CameraModel (projector: its virtual image plane). R, T: projector-from-camera
-    (x_p = R x_c + T, metres). dots: (rows*cols)x2 dot centres in projector pixels, row-major.
-    T_stage_cam: the camera's pose in the stage frame. dot_gain: per-dot brightness factor.
+class DotRig(ActiveRig):
+    """The simulator's true rig: an ActiveRig (camera, projector, R, T, dots) plus what only the
+    simulation knows. T_stage_cam: the camera's pose in the stage frame. dot_gain: per-dot
+    brightness factor. grid_angle_deg, grid_pitch_px: the true dot grid in the projector image.
     """
 
-    camera: CameraModel
-    projector: CameraModel
-    R: F64
-    T: F64
-    dots: F64
-    dot_rows: int
-    dot_cols: int
     T_stage_cam: F64
     dot_gain: F64
     grid_angle_deg: float
     grid_pitch_px: float
-
-    @property
-    def projector_centre(self) -> F64:
-        """The projector's centre in the camera frame (metres)."""
-        return -self.R.T @ self.T
 
 
 def default_rig(seed: int = 0) -> DotRig:
