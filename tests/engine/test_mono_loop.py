@@ -17,10 +17,12 @@ from engine.config import Config
 from engine.mono.engine import MonoConfig, MonoEngine
 
 
-def _run(src, frames, loop_closure: bool) -> MonoEngine:
+def run_poses_only(src, frames, loop_closure: bool, **mono_cfg) -> MonoEngine:
+    """MonoEngine over the frames, deterministic (synchronous back-end, BA in process), poses
+    only (no dense depth); mono_cfg: further MonoConfig fields."""
     cfg = Config.load(None, "mono")
     cfg.run.async_backend = False
-    mono = MonoConfig(loop_closure=loop_closure, dense_depth=False)
+    mono = MonoConfig(loop_closure=loop_closure, dense_depth=False, **mono_cfg)
     eng = MonoEngine(cfg, src.calibration, mono=mono)
     for f in frames:
         eng.step(f)
@@ -32,7 +34,7 @@ def _run(src, frames, loop_closure: bool) -> MonoEngine:
 def loop_runs():
     src = loop_source(seed=2, n_frames=200, advance=0.03)
     frames = list(src)
-    return src, _run(src, frames, False), _run(src, frames, True)
+    return src, run_poses_only(src, frames, False), run_poses_only(src, frames, True)
 
 
 def _rotation_error_deg(eng: MonoEngine, src, kf: int, cand: int, S: np.ndarray) -> float:

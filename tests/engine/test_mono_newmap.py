@@ -19,22 +19,16 @@ import pytest
 from bench.bench_mono import loop_sim3_error, loop_source
 from engine.config import Config
 from engine.eval.trajectory import ate, path_length
-from engine.mono.engine import MonoConfig, MonoEngine
+from engine.mono.engine import MonoEngine
 from frontends.runner import Runner
 from frontends.trajectory_io import read_tum
+from tests.engine.test_mono_loop import run_poses_only
 
 GAP = (85, 105)  # black frames [start, end)
 
 
 def _run(src, frames, loop_closure: bool) -> MonoEngine:
-    cfg = Config.load(None, "mono")
-    cfg.run.async_backend = False
-    mono = MonoConfig(loop_closure=loop_closure, dense_depth=False, new_map_after_frames=10)
-    eng = MonoEngine(cfg, src.calibration, mono=mono)
-    for f in frames:
-        eng.step(f)
-    eng.finish()
-    return eng
+    return run_poses_only(src, frames, loop_closure, new_map_after_frames=10)
 
 
 @pytest.fixture(scope="module")
