@@ -99,8 +99,8 @@ def windowed_ba(
         kk, jj = o[:, 0].astype(np.int64), o[:, 1].astype(np.int64)
         kf_ids = np.array(list(out_poses))
         Ts = np.array([out_poses[k] for k in kf_ids])
-        row = np.searchsorted(kf_ids, kk, sorter=np.argsort(kf_ids))
-        row = np.argsort(kf_ids)[row]
+        order = np.argsort(kf_ids)
+        row = order[np.searchsorted(kf_ids, kk, sorter=order)]
         P = np.array([out_pts[j] for j in jj])
         R, t = Ts[row, :3, :3], Ts[row, :3, 3]
         c = np.einsum("nji,nj->ni", R, P - t)  # R^T (P - t)
