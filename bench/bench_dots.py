@@ -149,46 +149,85 @@ def plane_case(rig_true, rig, z, noise, seed) -> dict:
     return out
 
 
-def step_case(rig_true, rig, rot, noise, seed) -> dict:
-    target = ds.step_target(rot)
-    shot = ds.render_dots(rig_true, target, noise, seed=seed)
-    _, m, irr = scan(shot.image, rig)
-    P = m.points[m.matched]
+def _step_fit(P: np.ndarray) -> dict:
+    """The step's three planes from one scan's points: the angles of the riser to the two
+    parallel faces and their separation, each face fitted alone (as published) and the parallel
+    pair with one common normal (fitting.fit_parallel_planes)."""
     fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15)
-    vis = shot.dot_visible & (shot.dot_signal >= VISIBLE_DN)
-    out = {
-        "rotation_deg": rot,
-        "planes_found": len(fits),
-        "visible_dots_per_plane_ABC": [int((vis & (shot.dot_prim == k)).sum()) for k in range(3)],
-    }
+    out: dict = {"planes_found": len(fits)}
+    if len(fits) != 3:
+        return out
     # Identify the two parallel planes and the riser among the fits.
-    best = None
-    for i in range(len(fits)):
-        for j in range(i + 1, len(fits)):
-            a = fitting.plane_angle(fits[i], fits[j])
-            par = min(a, 180 - a)
-            if best is None or par < best[0]:
-                best = (par, i, j)
-    if best is not None and len(fits) == 3:
-        _, i, j = best
-        k = 3 - i - j
-        A, B, C = fits[i], fits[j], fits[k]
-        angles = [fitting.plane_angle(C, A), fitting.plane_angle(C, B)]
-        angles = [a if a >= 90 else 180 - a for a in angles]  # the obtuse reading, as published
-        sep = 0.5 * (
-            fitting.plane_separation(A, B, P[B.inliers])
-            + fitting.plane_separation(B, A, P[A.inliers])
+    par = {
+        (i, j): min(
+            fitting.plane_angle(fits[i], fits[j]), 180 - fitting.plane_angle(fits[i], fits[j])
         )
-        out.update(
+        for i in range(3)
+        for j in range(i + 1, 3)
+    }
+    i, j = min(par, key=par.get)
+    A, B, C = fits[i], fits[j], fits[3 - i - j]
+    obtuse = [fitting.plane_angle(C, A), fitting.plane_angle(C, B)]
+    obtuse = [a if a >= 90 else 180 - a for a in obtuse]  # the obtuse reading, as published
+    sep = 0.5 * (
+        fitting.plane_separation(A, B, P[B.inliers]) + fitting.plane_separation(B, A, P[A.inliers])
+    )
+    An, _, sep_c = fitting.fit_parallel_planes(P[A.inliers], P[B.inliers])
+    a_c = fitting.plane_angle(C, An)
+    out.update(
+        {
+            "angles_deg": [round(a, 4) for a in obtuse],
+            "max_angle_error_deg": round(max(abs(a - 90) for a in obtuse), 4),
+            "separation_mm": round(sep / MM, 4),
+            "separation_error_mm": round(abs(sep - 9.2 * MM) / MM, 4),
+            "common_normal_angle_deg": round(a_c if a_c >= 90 else 180 - a_c, 4),
+            "common_normal_separation_mm": round(sep_c / MM, 4),
+            "points_per_plane": [int(A.inliers.sum()), int(B.inliers.sum()), int(C.inliers.sum())],
+            "riser_points": int(C.inliers.sum()),
+        }
+    )
+    return out
+
+
+def step_case(rig_true, rig, rot, noise, seed, shots: int = 5) -> dict:
+    """One shot's full figures (seed), plus the plane figures of `shots` noise seeds (seed,
+    seed + 10, ...): per shot, and the worst angle and separation errors over them."""
+    target = ds.step_target(rot)
+    out: dict = {"rotation_deg": rot}
+    per_shot = []
+    for s in range(seed, seed + 10 * shots, 10):
+        shot = ds.render_dots(rig_true, target, noise, seed=s)
+        _, m, irr = scan(shot.image, rig)
+        fit = _step_fit(m.points[m.matched])
+        per_shot.append({"seed": s} | fit)
+        if s == seed:
+            vis = shot.dot_visible & (shot.dot_signal >= VISIBLE_DN)
+            out["visible_dots_per_plane_ABC"] = [
+                int((vis & (shot.dot_prim == k)).sum()) for k in range(3)
+            ]
+            out.update(fit)
+            out.update(dot_stats(rig_true, target, shot, m, irr))
+    ok = [f for f in per_shot if f["planes_found"] == 3]
+    worst = {"shots": shots, "shots_with_3_planes": len(ok)}
+    if ok:
+        ang = [a for f in ok for a in f["angles_deg"]]
+        ang_c = [f["common_normal_angle_deg"] for f in ok]
+        sep = [f["separation_mm"] for f in ok]
+        sep_c = [f["common_normal_separation_mm"] for f in ok]
+        worst.update(
             {
-                "angles_deg": [round(a, 4) for a in angles],
-                "max_angle_error_deg": round(max(abs(a - 90) for a in angles), 4),
-                "separation_mm": round(sep / MM, 4),
-                "separation_error_mm": round(abs(sep - 9.2 * MM) / MM, 4),
-                "riser_points": int(C.inliers.sum()),
+                "angle_range_deg": [min(ang), max(ang)],
+                "max_angle_error_deg": round(max(abs(a - 90) for a in ang), 4),
+                "separation_range_mm": [min(sep), max(sep)],
+                "max_separation_error_mm": round(max(abs(x - 9.2) for x in sep), 4),
+                "common_normal_angle_range_deg": [min(ang_c), max(ang_c)],
+                "common_normal_max_angle_error_deg": round(max(abs(a - 90) for a in ang_c), 4),
+                "common_normal_separation_range_mm": [min(sep_c), max(sep_c)],
+                "common_normal_max_separation_error_mm": round(max(abs(x - 9.2) for x in sep_c), 4),
             }
         )
-    out.update(dot_stats(rig_true, target, shot, m, irr))
+    out["over_shots"] = worst
+    out["per_shot"] = per_shot
     return out
 
 
@@ -302,6 +341,12 @@ def peers(rig_true, rig, noise) -> dict:
     }
 
 
+def _span(steps: list[dict], key: str) -> list[float]:
+    """The [min, max] of a step range figure over all rotations' shots."""
+    got = [s["over_shots"][key] for s in steps if key in s["over_shots"]]
+    return [min(g[0] for g in got), max(g[1] for g in got)] if got else [np.nan, np.nan]
+
+
 def main(out_dir: Path | None = None) -> dict:
     """Run the benchmark; write bench/results/bench_dots.json and print the table."""
     out_dir = Path(out_dir) if out_dir else Path(__file__).resolve().parent / "results"
@@ -321,13 +366,15 @@ def main(out_dir: Path | None = None) -> dict:
         "plane_distance_error_pct_max": max(p["distance_error_pct"] for p in planes),
         "plane_normal_error_deg_max": max(p["normal_error_deg"] for p in planes),
         "plane_depth_error_pct_mean_per_point_max": max(p["mean_depth_error_pct"] for p in planes),
-        "step_angle_deg_range": [
-            min(min(s.get("angles_deg", [np.nan])) for s in steps),
-            max(max(s.get("angles_deg", [np.nan])) for s in steps),
-        ],
-        "step_separation_mm_range": [
-            min(s.get("separation_mm", np.nan) for s in steps),
-            max(s.get("separation_mm", np.nan) for s in steps),
+        # Over every shot of every rotation (5 noise seeds each): each face fitted alone, and
+        # the parallel faces with one common normal.
+        "step_angle_deg_range": _span(steps, "angle_range_deg"),
+        "step_separation_mm_range": _span(steps, "separation_range_mm"),
+        "step_common_normal_angle_deg_range": _span(steps, "common_normal_angle_range_deg"),
+        "step_common_normal_separation_mm_range": _span(steps, "common_normal_separation_range_mm"),
+        "step_shots_with_3_planes": [
+            sum(s["over_shots"]["shots_with_3_planes"] for s in steps),
+            sum(s["over_shots"]["shots"] for s in steps),
         ],
         "cylinder_small_mm": cyl["small"]["diameter_mm"],
         "cylinder_large_mm": cyl["large"]["diameter_mm"],

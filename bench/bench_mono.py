@@ -315,7 +315,15 @@ def bench_depth(width: int = 640) -> dict:
 # Synthetic loop: drift between start and return with and without loop closure
 # ----------------------------------------------------------------------------------------------
 
-LOOP_SCENES = {"seed2_200f_30mm": (2, 200, 0.03), "seed1_300f_40mm": (1, 300, 0.04)}
+# name: (seed, frames, advance m, width px). The same two loops at 320x240 and at 640x480 (the
+# tracking target's size), and a longer one (more drift to remove).
+LOOP_SCENES = {
+    "seed2_200f_30mm": (2, 200, 0.03, 320),
+    "seed1_300f_40mm": (1, 300, 0.04, 320),
+    "seed2_200f_30mm_640": (2, 200, 0.03, 640),
+    "seed1_300f_40mm_640": (1, 300, 0.04, 640),
+    "seed3_400f_60mm": (3, 400, 0.06, 320),
+}
 
 
 def loop_source(seed: int, n_frames: int, advance: float, width: int = 320):
@@ -387,11 +395,11 @@ def bench_loop() -> dict:
     """MonoEngine on the synthetic loops with loop closure off and on."""
     from engine.mono.engine import MonoConfig, MonoEngine
 
-    out: dict = {"size": [320, 240], "scenes": {}}
-    for name, (seed, n, adv) in LOOP_SCENES.items():
-        src = loop_source(seed, n, adv)
+    out: dict = {"scenes": {}}
+    for name, (seed, n, adv, width) in LOOP_SCENES.items():
+        src = loop_source(seed, n, adv, width)
         frames = list(src)
-        r: dict = {"frames": n, "advance_m": adv}
+        r: dict = {"frames": n, "advance_m": adv, "size": [width, width * 3 // 4]}
         for key, lc in (("without_loop_closure", False), ("with_loop_closure", True)):
             cfg = Config.load(None, "mono")
             cfg.run.async_backend = False
@@ -421,6 +429,9 @@ def bench_loop() -> dict:
         r["gap_reduction"] = off["gap_m"] / max(on["gap_m"], 1e-12)
         r["gap_rotation_reduction"] = off["gap_deg"] / max(on["gap_deg"], 1e-12)
         out["scenes"][name] = r
+    red = [r["gap_reduction"] for r in out["scenes"].values()]
+    out["gap_reduction_min"] = min(red)
+    out["scenes_with_5x"] = [sum(x >= 5.0 for x in red), len(red)]
     return out
 
 

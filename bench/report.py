@@ -302,13 +302,15 @@ def mono_loop(d: dict) -> list[str]:
     if not sl:
         return []
     out = [
-        f"Synthetic mono loops ({sl['size'][0]}x{sl['size'][1]}, out and back, last pose = first): "
-        "start-return drift = error of the estimated first-to-last relative pose (Sim(3) scale only).",
+        "Synthetic mono loops (out and back, last pose = first): start-return drift = error of the "
+        "estimated first-to-last relative pose (Sim(3) scale only).",
         "",
-        "| loop | loop closure | drift mm / deg | ATE % of path | loops | reduction (trans / rot) |",
-        "|---|---|---|---|---|---|",
+        "| loop | size | loop closure | drift mm / deg | ATE % of path | loops "
+        "| reduction (trans / rot) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, sc in sl["scenes"].items():
+        size = "x".join(str(v) for v in sc.get("size", sl.get("size", ["?", "?"])))
         for key, label in (("without_loop_closure", "off"), ("with_loop_closure", "on")):
             r = sc[key]
             red = (
@@ -317,10 +319,14 @@ def mono_loop(d: dict) -> list[str]:
                 else ""
             )
             out.append(
-                f"| {name} | {label} | {1e3 * r['gap_m']:.3f} / {r['gap_deg']:.2f} | "
+                f"| {name} | {size} | {label} | {1e3 * r['gap_m']:.3f} / {r['gap_deg']:.2f} | "
                 f"{r['ate_percent_of_path']:.2f} | {len(r['loops'])} | {red} |"
             )
-    out.append("\nTarget: ATE <= 1 %, drift reduced >= 5x.")
+    if "scenes_with_5x" in sl:
+        k, n = sl["scenes_with_5x"]
+        out.append(f"\nTarget: ATE <= 1 %, drift reduced >= 5x (met on {k} of {n} loops).")
+    else:
+        out.append("\nTarget: ATE <= 1 %, drift reduced >= 5x.")
     return out
 
 

@@ -205,6 +205,10 @@ class MonoConfig(_Stage):
     loop_gate_px: float = Field(4.0, description="reprojection inlier gate of the loop Sim(3)")
     loop_search_radius_px: float = Field(12.0, description="projection-guided search radius")
     loop_local_keyframes: int = Field(3, description="candidate's covisible keyframes searched")
+    loop_tie_keyframes: int = Field(
+        3, description="after a loop, both sides' covisible keyframes searched for each other's"
+        " landmarks (0: off)"
+    )
     loop_max_hamming: int = Field(80, description="ORB distance of a guided match at most")
     loop_min_inlier_ratio: float = Field(0.6, description="share of guided matches that fit")
     loop_sigma: float = Field(1e-3, description="loop edge std in the pose graph (odometry 1e-2)")

@@ -202,6 +202,38 @@ def plane_separation(a: PlaneFit, b: PlaneFit, points_b: npt.ArrayLike | None = 
     return float(abs(a.d - s * b.d))
 
 
+def fit_parallel_planes(
+    points_a: npt.ArrayLike, points_b: npt.ArrayLike
+) -> tuple[PlaneFit, PlaneFit, float]:
+    """Two parallel planes with one common normal (total least squares on both point sets, each
+    about its own centroid): the distance between parallel faces as a coordinate measuring
+    machine reports it. A face seen by few points borrows its orientation from the other.
+
+    Args:
+        points_a, points_b: the two faces' Nx3 points (metres; at least 3 each, non-finite rows
+            ignored).
+
+    Returns:
+        (plane a, plane b, separation |d_a - d_b| in metres); both planes share the normal
+        (oriented away from the origin for a).
+    """
+    A, B = _check(points_a, 3, "a plane"), _check(points_b, 3, "a plane")
+    ca, cb = A.mean(axis=0), B.mean(axis=0)
+    n = np.linalg.svd(np.vstack([A - ca, B - cb]), full_matrices=False)[2][-1]
+    if n @ ca < 0:
+        n = -n
+    out = []
+    for P, c in ((A, ca), (B, cb)):
+        d = float(n @ c)
+        r = P @ n - d
+        out.append(
+            PlaneFit(
+                n, d, float(np.sqrt(np.mean(r**2))), float(np.max(np.abs(r))), np.ones(len(P), bool)
+            )
+        )
+    return out[0], out[1], abs(out[0].d - out[1].d)
+
+
 def fit_cylinder(
     points: npt.ArrayLike,
     axis_guess: npt.ArrayLike | None = None,

@@ -185,6 +185,10 @@ def planes(
             if min(a, 180 - a) < 10:
                 sep = fitting.plane_separation(fits[i], fits[j], P[fits[j].inliers])
                 line += f", separation {sep * 1e3:.4f} mm"
+                pi, _, sep_c = fitting.fit_parallel_planes(P[fits[i].inliers], P[fits[j].inliers])
+                line += f"; common normal: separation {sep_c * 1e3:.4f} mm"
+                for k in set(range(len(fits))) - {i, j}:
+                    line += f", angle to plane {k} {fitting.plane_angle(pi, fits[k]):.3f} deg"
             typer.echo(line)
 
 

@@ -905,10 +905,46 @@ class MonoEngine(Engine):
         self.map.keep_tracks(self.map.track_uv, keep)
         a = self.kf_data[kf]
         a.ids = np.array([remap.get(int(j), int(j)) for j in a.ids], np.int64)
+        n_ties = self._loop_ties(kf, cand)
         # 5. Bundle adjustment over all keyframes, only the first one held.
         self._global_ba()
         self.T_world_rect = self.kf_rect_poses[kf].copy()
-        log.info("loop merge: %d landmarks fused, %d new tracks", len(remap), len(add_uv))
+        log.info(
+            "loop merge: %d landmarks fused, %d new tracks, %d cross observations",
+            len(remap),
+            len(add_uv),
+            n_ties,
+        )
+
+    def _loop_ties(self, kf: int, cand: int) -> int:
+        """Tie the two sides of a closed loop for the BA (ORB-SLAM's loop fusion, by guided KLT):
+        the landmarks of the candidate's covisible keyframes are searched in this keyframe's
+        covisible keyframes and the other way round, through the corrected poses (one world by
+        now), and each one found becomes an observation there. kf and cand themselves were
+        searched by the loop verification.
+
+        Returns:
+            The observations added.
+        """
+        n = self.mcfg.loop_tie_keyframes
+        if n <= 0:
+            return 0
+        old_side = self._local_keyframes(cand, n)
+        new_side = [k for k in self._local_keyframes(kf, n) if k not in old_side]
+        added = 0
+        for src_side, dst_side in ((old_side, new_side), (new_side, old_side)):
+            for dst in dst_side:
+                seen = set(self.kf_obs.get(dst, set()))
+                for src in src_side:
+                    if (src, dst) == (cand, kf) or (src, dst) == (kf, cand):
+                        continue
+                    S = pose_inverse(self.kf_rect_poses[dst]) @ self.kf_rect_poses[src]
+                    ids, uv, _ = self._guided(src, dst, S, seen)
+                    for j, q in zip(ids.tolist(), uv, strict=True):
+                        self._observe(dst, j, float(q[0]), float(q[1]))
+                    seen |= set(ids.tolist())
+                    added += len(ids)
+        return added
 
     def _merge_map(
         self,

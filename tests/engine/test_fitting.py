@@ -123,3 +123,49 @@ def test_cylinder_and_planes_exclude_flagged_points():
     ex[:50] = True
     fits = fitting.fit_planes(Q, 1, 1e-4, exclude=ex)
     assert not fits[0].inliers[:50].any() and fits[0].inliers[50:].mean() > 0.8
+
+
+def test_parallel_planes_share_the_normal_of_the_well_seen_face():
+    # A large face and a small one 9.2 mm behind it, seen by 15 points over 1.5 mm: alone, the
+    # small face's tilt is noise-bound; with the common normal its distance is exact to noise.
+    rng = np.random.default_rng(5)
+    n = np.array([0.2, 0.1, 1.0])
+    n /= np.linalg.norm(n)
+    A = _plane_points(n, 0.03, rng, count=400, noise=4e-5)
+    small = _plane_points(n, 0.0392, rng, count=15, noise=4e-5)
+    B = n * 0.0392 + (small - n * 0.0392) * 0.075  # shrink the 20 mm patch to 1.5 mm
+    B += rng.normal(0, 4e-5, (len(B), 1)) * n
+    fa, fb, sep = fitting.fit_parallel_planes(A, B)
+    np.testing.assert_allclose(fa.normal, n, atol=1e-3)
+    np.testing.assert_allclose(fb.normal, fa.normal)
+    np.testing.assert_allclose(sep, 0.0092, atol=3e-5)
+    np.testing.assert_allclose([fa.d, fb.d], [0.03, 0.0392], atol=3e-5)
+    alone = fitting.fit_plane(B)
+    a = fitting.plane_angle(alone, fa)
+    assert min(a, 180 - a) > 0.5  # what the common normal saves the small face from
+    with pytest.raises(InputError, match="at least 3"):
+        fitting.fit_parallel_planes(A, B[:2])
+
+
+def test_fit_planes_cli_prints_the_common_normal_separation(tmp_path):
+    from typer.testing import CliRunner
+
+    from frontends.cli_scan import fit_app
+    from frontends.ply import write_ply
+
+    rng = np.random.default_rng(6)
+    n = np.array([0.0, 0.1, 1.0]) / np.linalg.norm([0.0, 0.1, 1.0])
+    u = np.cross(n, [1.0, 0, 0])
+    pts = [
+        _plane_points(n, 0.03, rng, noise=2e-5),
+        _plane_points(n, 0.0392, rng, noise=2e-5),
+        _plane_points(u / np.linalg.norm(u), 0.001, rng, count=200, noise=2e-5),
+    ]
+    write_ply(tmp_path / "p.ply", np.vstack(pts).astype(np.float32))
+    r = CliRunner().invoke(fit_app, ["planes", str(tmp_path / "p.ply"), "--threshold", "0.1"])
+    assert r.exit_code == 0, r.output
+    line = next(s for s in r.output.splitlines() if "common normal" in s)
+    sep = float(line.split("common normal: separation ")[1].split(" mm")[0])
+    np.testing.assert_allclose(sep, 9.2, atol=0.01)
+    ang = float(line.split("angle to plane ")[1].split(" ")[1])
+    np.testing.assert_allclose(min(ang, 180 - ang), 90.0, atol=0.1)
