@@ -37,7 +37,13 @@ class PlaneFit:
 
 @dataclass(frozen=True)
 class CylinderFit:
-    """A cylinder: a point on the axis, unit axis direction, radius (metres), residuals."""
+    """A cylinder: a point on the axis, unit axis direction, radius (metres), residuals.
+
+    centre: the axis point nearest the inliers' mean. rms/max_abs: radial residual distances
+    (metres) of the inliers. inliers: mask over the finite, not excluded points.
+    diameter_std: the fit's own 1-sigma diameter uncertainty (metres), from its Jacobian with
+    the residuals' own spread as the noise level (NaN with fewer than 7 inliers).
+    """
 
     centre: F64
     axis: F64
@@ -45,6 +51,7 @@ class CylinderFit:
     rms: float
     max_abs: float
     inliers: npt.NDArray[np.bool_]
+    diameter_std: float = float("nan")
 
     @property
     def diameter(self) -> float:
@@ -202,22 +209,48 @@ def plane_separation(a: PlaneFit, b: PlaneFit, points_b: npt.ArrayLike | None = 
     return float(abs(a.d - s * b.d))
 
 
+_MIN_COS = 0.2  # along-ray residuals: rays more grazing than this count as this steep
+
+
+def _per_point(
+    values: npt.ArrayLike, points: npt.ArrayLike, keep: npt.NDArray[np.bool_], what: str
+) -> F64:
+    """Rows of a per-point array (N or Nx3, or one broadcast row) for the kept points."""
+    P = np.asarray(points, float).reshape(-1, 3)
+    v = np.asarray(values, float)
+    if v.ndim <= 1 and v.size in (1, 3) and what == "origin":
+        v = np.broadcast_to(v.reshape(1, -1), (len(P), v.size))
+    if len(v) != len(P):
+        raise InputError(f"{what} has {len(v)} entries for {len(P)} points")
+    return v[np.all(np.isfinite(P), axis=1)][keep]
+
+
 def fit_cylinder(
     points: npt.ArrayLike,
     axis_guess: npt.ArrayLike | None = None,
     threshold: float | None = None,
     robust_k: float = 5.0,
     exclude: npt.ArrayLike | None = None,
+    origin: npt.ArrayLike | None = None,
+    sigma: npt.ArrayLike | None = None,
 ) -> CylinderFit:
-    """Least-squares cylinder (axis and radius), optionally with outlier trimming.
+    """Least-squares cylinder (axis and radius), optionally weighted, along rays, and trimmed.
 
     Args:
         points: Nx3 points of one cylinder patch. axis_guess: an approximate axis direction
             (default: the patch's direction of least curvature from its principal axes).
-        threshold: if given, refit robustly on points within this distance (metres) of the
-            fit and within robust_k robust sigmas of it.
+        threshold: if given, refit robustly on points within this radial distance (metres) of
+            the fit and within robust_k robust sigmas of it.
         exclude: N mask of points left out of the fit (e.g. a scan's crease-flagged dots,
             whose spots are cut by an occluding edge); the inlier mask then covers the rest.
+        origin: the viewpoint the points were measured from (3 values, or Nx3: one per point),
+            e.g. a triangulating scanner's camera centre. Residuals are then measured along each
+            point's viewing ray (its radial distance over the cosine between the ray and the
+            surface normal), where a triangulation's error lies, instead of radially.
+        sigma: N per-point standard deviations (metres) of those residuals (e.g. a scan's
+            depth_sigma along the rays); each point is weighted by 1/sigma, the maximum-
+            likelihood fit for Gaussian errors. Only their ratios matter: diameter_std takes
+            its noise level from the residuals. Default: equal weights.
 
     Returns:
         The CylinderFit (inliers: mask over the finite, not excluded points).
@@ -226,6 +259,13 @@ def fit_cylinder(
     P = _check(points, 6, "a cylinder")[~ex]
     if len(P) < 6:
         raise InputError(f"a cylinder needs at least 6 points not excluded, got {len(P)}")
+    U = None
+    if origin is not None:
+        U = P - _per_point(origin, points, ~ex, "origin")
+        U /= np.maximum(np.linalg.norm(U, axis=1, keepdims=True), 1e-300)
+    s = np.ones(len(P)) if sigma is None else _per_point(sigma, points, ~ex, "sigma")
+    if not np.all(np.isfinite(s) & (s > 0)):
+        raise InputError("sigma must be finite and positive for every point used")
     c0 = P.mean(axis=0)
     _, _, Vt = np.linalg.svd(P - c0, full_matrices=False)
     a0 = np.asarray(axis_guess, float) if axis_guess is not None else Vt[0]
@@ -241,33 +281,77 @@ def fit_cylinder(
     centre0 = c0 + sol[0] * e1 + sol[1] * e2
 
     def unpack(x: F64) -> tuple[F64, F64, float]:
-        ax = a0 + x[3] * e1 + x[4] * e2
-        return centre0 + x[0] * e1 + x[1] * e2 + x[2] * a0, ax / np.linalg.norm(ax), x[5]
+        # Five parameters: the axis's crossing of the plane through centre0 across a0, its two
+        # tilts, the radius (no sliding along the axis: the minimum is then unique).
+        ax = a0 + x[2] * e1 + x[3] * e2
+        return centre0 + x[0] * e1 + x[1] * e2, ax / np.linalg.norm(ax), x[4]
 
-    def resid(x: F64, pts: F64) -> F64:
+    def radial(x: F64, sel: npt.NDArray[np.bool_]) -> tuple[F64, F64]:
         c, ax, r = unpack(x)
-        w = pts - c
-        return np.linalg.norm(w - np.outer(w @ ax, ax), axis=1) - r
+        w = P[sel] - c
+        w -= np.outer(w @ ax, ax)
+        rho = np.linalg.norm(w, axis=1)
+        return rho - r, w / np.maximum(rho, 1e-300)[:, None]
+
+    def resid(x: F64, sel: npt.NDArray[np.bool_]) -> F64:
+        d, n = radial(x, sel)
+        if U is not None:
+            d = d / np.maximum(np.abs(np.einsum("ij,ij->i", n, U[sel])), _MIN_COS)
+        return d / s[sel]
 
     keep = np.ones(len(P), bool)
-    x = np.array([0, 0, 0, 0, 0, r0])
-    # Geometric (radial) distances, axis and radius free; then a robust (soft L1) refit scaled to
-    # the residuals' robust spread, keeping points within robust_k sigmas (and threshold).
-    x = least_squares(resid, x, args=(P,), method="lm", **_TOL).x
+    x = np.array([0, 0, 0, 0, r0])
+    # All points first; then a robust (soft L1) refit scaled to the residuals' robust spread,
+    # keeping points within robust_k sigmas of it (and within threshold radially).
+    x = least_squares(resid, x, args=(keep,), method="lm", **_TOL).x
     for _ in range(3 if threshold is not None else 0):
-        r = np.abs(resid(x, P))
-        scale = max(_robust_sigma(r[keep]), 1e-9)
-        keep = r < min(threshold, robust_k * scale)
+        every = np.ones(len(P), bool)
+        r = np.abs(resid(x, every))
+        scale = max(_robust_sigma(r[keep]), 1e-300)
+        keep = (r < robust_k * scale) & (np.abs(radial(x, every)[0]) < threshold)
         if keep.sum() < 6:
             raise InputError(f"a cylinder needs at least 6 inliers, got {keep.sum()}")
         x = least_squares(
-            resid, x, args=(P[keep],), loss="soft_l1", f_scale=scale, x_scale="jac", **_TOL
+            resid, x, args=(keep,), loss="soft_l1", f_scale=scale, x_scale="jac", **_TOL
         ).x
     c, ax, r = unpack(x)
-    res = resid(x, P[keep])
+    res = radial(x, keep)[0]
+    c = c + ax * ((P[keep].mean(axis=0) - c) @ ax)
     return CylinderFit(
-        c, ax, float(abs(r)), float(np.sqrt(np.mean(res**2))), float(np.max(np.abs(res))), keep
+        c,
+        ax,
+        float(abs(r)),
+        float(np.sqrt(np.mean(res**2))),
+        float(np.max(np.abs(res))),
+        keep,
+        _diameter_std(resid, x, keep),
     )
+
+
+def _diameter_std(resid, x: F64, keep: npt.NDArray[np.bool_]) -> float:
+    """1-sigma diameter uncertainty of a fit: (J^T J)^-1 scaled by the residual variance.
+
+    Args:
+        resid: the fit's residual function resid(x, keep); x[-1] is the radius.
+        x: the fitted parameters. keep: the points fitted.
+
+    Returns:
+        The diameter's standard deviation (metres), NaN if undetermined.
+    """
+    dof = int(keep.sum()) - len(x)
+    if dof < 1:
+        return float("nan")
+    # Central-difference Jacobian, steps relative to the radius.
+    h = 1e-6 * max(abs(x[-1]), 1e-9)
+    J = np.column_stack(
+        [(resid(x + h * e, keep) - resid(x - h * e, keep)) / (2 * h) for e in np.eye(len(x))]
+    )
+    s2 = float(np.sum(resid(x, keep) ** 2)) / dof
+    try:
+        cov = s2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return float("nan")
+    return float(2.0 * np.sqrt(cov[-1, -1])) if cov[-1, -1] >= 0 else float("nan")
 
 
 def point_distance(p: npt.ArrayLike, q: npt.ArrayLike) -> float:

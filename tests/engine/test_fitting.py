@@ -123,3 +123,52 @@ def test_cylinder_and_planes_exclude_flagged_points():
     ex[:50] = True
     fits = fitting.fit_planes(Q, 1, 1e-4, exclude=ex)
     assert not fits[0].inliers[:50].any() and fits[0].inliers[50:].mean() > 0.8
+
+
+def _scanned_cylinder(rng, r, c, count=340, sigma0=4e-5):
+    """Points of a vertical cylinder seen from the origin, each displaced along its viewing
+    ray by Gaussian noise of its own sigma (growing with range squared, times a per-point
+    brightness factor of 1-4, as a triangulating scanner's): (points, sigma)."""
+    th = rng.uniform(-0.6, 0.12, count) - np.pi / 2  # the arc facing the viewer
+    h = rng.uniform(-0.011, 0.012, count)
+    X = c + np.column_stack([r * np.cos(th), h, r * np.sin(th)])
+    rng_ = np.linalg.norm(X, axis=1)
+    sigma = sigma0 * (rng_ / 0.036) ** 2 * rng.uniform(1.0, 4.0, count)
+    return X + (rng.normal(0, 1, count) * sigma / rng_)[:, None] * X, sigma
+
+
+def test_cylinder_ml_fit_along_rays_beats_the_radial_fit_and_knows_its_uncertainty():
+    # Truth: the 28.77 mm cylinder 50 mm away. Over noise draws, the maximum-likelihood fit
+    # (residuals along the viewing rays, weighted by 1/sigma) has a smaller diameter error than
+    # the equal-weight radial fit, and its diameter_std predicts its own spread.
+    rng = np.random.default_rng(11)
+    r, c = 0.014385, np.array([0.011, 0.0, 0.0504])
+    plain, ml, ml_std = [], [], []
+    for _ in range(60):
+        P, s = _scanned_cylinder(rng, r, c)
+        plain.append(fitting.fit_cylinder(P).diameter - 2 * r)
+        f = fitting.fit_cylinder(P, origin=np.zeros(3), sigma=s)
+        ml.append(f.diameter - 2 * r)
+        ml_std.append(f.diameter_std)
+        np.testing.assert_allclose(abs(f.axis[1]), 1.0, atol=2e-3)
+    rms_plain, rms_ml = np.sqrt(np.mean(np.square(plain))), np.sqrt(np.mean(np.square(ml)))
+    assert rms_ml < 0.85 * rms_plain, (rms_ml, rms_plain)  # theory: 0.73 (sigma 1-4x)
+    assert abs(np.mean(ml)) < 3 * rms_ml / np.sqrt(60)  # unbiased
+    np.testing.assert_allclose(np.median(ml_std), np.std(ml), rtol=0.3)
+
+
+def test_cylinder_fit_options_are_checked():
+    rng = np.random.default_rng(3)
+    r, c = 0.006, np.array([0.0, 0.0, 0.04])
+    P, s = _scanned_cylinder(rng, r, c, count=60, sigma0=0.0)
+    with pytest.raises(InputError, match="sigma has 5 entries"):
+        fitting.fit_cylinder(P, origin=np.zeros(3), sigma=s[:5] + 1)
+    with pytest.raises(InputError, match="positive"):
+        fitting.fit_cylinder(P, sigma=np.zeros(len(P)))
+    with pytest.raises(InputError, match="origin has 2 entries"):
+        fitting.fit_cylinder(P, origin=np.zeros((2, 3)))
+    # Noise-free points: the fit along rays from per-point origins is exact and certain.
+    f = fitting.fit_cylinder(P, origin=np.zeros((60, 3)), sigma=np.full(60, 1e-5))
+    np.testing.assert_allclose(f.diameter, 2 * r, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(np.cross(f.centre - c, [0, 1.0, 0])), 0, atol=1e-9)
+    assert f.diameter_std < 1e-9
