@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import cv2
@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from engine import fitting
 from engine.active.dots import extract_dots, scan
 from engine.active.projector import calibrate_projector, error_3d, stage_plane
-from engine.active.rays import camera_rays, intersect_plane
+from engine.active.rays import camera_rays, intersect_plane, projector_rays, triangulate
 from engine.calibration import Board, calibrate_camera, detect_board
 from frontends.sources import dotsim as ds
 
@@ -194,22 +194,26 @@ def step_case(rig_true, rig, rot, noise, seed) -> dict:
 
 def cylinder_case(rig_true, rig, noise, seed, shots: int = 5) -> dict:
     """One shot's full figures (seed), plus each diameter's mean +- std over `shots` noise
-    seeds (seed, seed + 1, ...), as the published +- figures are."""
-    out = _cylinder_shot(rig_true, rig, noise, seed)
+    seeds (seed, seed + 1, ...), as the published +- figures are, the mean of the fits' own
+    1-sigma diameter uncertainty, and the Cramer-Rao bound of the first shot's diameter."""
+    out = _cylinder_shot(rig_true, rig, noise, seed, bound=True)
     diam = {"small": [out["small"]["diameter_mm"]], "large": [out["large"]["diameter_mm"]]}
+    fit_std = {name: [out[name]["diameter_std_fit_mm"]] for name in diam}
     for s in range(seed + 1, seed + shots):
         o = _cylinder_shot(rig_true, rig, noise, s)
         for name in diam:
             diam[name].append(o[name]["diameter_mm"])
+            fit_std[name].append(o[name]["diameter_std_fit_mm"])
     for name, vals in diam.items():
         out[name]["shots"] = shots
         out[name]["diameter_mean_mm"] = round(float(np.mean(vals)), 4)
         out[name]["diameter_std_mm"] = round(float(np.std(vals, ddof=1)), 4)
+        out[name]["diameter_std_fit_mean_mm"] = round(float(np.mean(fit_std[name])), 4)
         out[name]["mean_error_mm"] = round(abs(float(np.mean(vals)) - out[name]["true_mm"]), 4)
     return out
 
 
-def _cylinder_shot(rig_true, rig, noise, seed) -> dict:
+def _cylinder_shot(rig_true, rig, noise, seed, bound: bool = False) -> dict:
     target = ds.cylinders_target()
     shot = ds.render_dots(rig_true, target, noise, seed=seed)
     _, m, irr = scan(shot.image, rig)
@@ -221,15 +225,20 @@ def _cylinder_shot(rig_true, rig, noise, seed) -> dict:
     out = {}
     for k, name, true_d in ((0, "small", 12.34), (1, "large", 28.77)):
         # Crease-flagged dots (spots cut by the small cylinder's occluding edge) are left out,
-        # as `endofuse fit cylinder` does by default.
+        # as `endofuse fit cylinder` does by default. The maximum-likelihood fit: residuals along
+        # the camera rays, whose triangulation error grows with range squared.
         Q, ex = P[lab == k], creased[lab == k]
-        f = fitting.fit_cylinder(Q, threshold=0.3 * MM, exclude=ex)
+        f = fitting.fit_cylinder(
+            Q, threshold=0.3 * MM, exclude=ex, origin=np.zeros(3), sigma=np.sum(Q**2, axis=1)
+        )
+        pi = m.proj_index[m.matched][lab == k][~ex]
         Q = Q[~ex]
         r = np.abs(f.distance(Q))
         out[name] = {
             "diameter_mm": round(f.diameter / MM, 4),
             "true_mm": true_d,
             "error_mm": round(abs(f.diameter / MM - true_d), 4),
+            "diameter_std_fit_mm": round(f.diameter_std / MM, 4),
             "points": int(len(Q)),
             "creased_excluded": int(ex.sum()),
             "point_to_surface_mean_mm": round(float(np.mean(r)) / MM, 4),
@@ -238,8 +247,56 @@ def _cylinder_shot(rig_true, rig, noise, seed) -> dict:
                 float(np.degrees(np.arccos(min(1.0, abs(f.axis @ np.array([0, 1.0, 0])))))), 4
             ),
         }
+        if bound:
+            b = _diameter_bound(rig_true, noise, target, k, shot.dot_uv[pi], pi)
+            out[name]["diameter_cramer_rao_std_mm"] = round(b / MM, 4)
     out.update(dot_stats(rig_true, target, shot, m, irr))
     return out
+
+
+def _diameter_bound(rig_true, noise, target, k, uv, pi) -> float:
+    """Cramer-Rao bound (1 sigma, metres) of cylinder k's diameter from these dots' centres.
+
+    Each dot centre's Fisher information comes from the noise-free image (its gradients over
+    the read + shot + quantisation noise variance), its depth error along the camera ray through
+    the true rig's triangulation; the cylinder's five parameters (axis position across, two
+    tilts, radius) enter through the depths at which the rays meet it.
+    """
+    clean = replace(noise, read_noise=0.0, shot=0.0, glints=0)
+    img = ds.render_dots(rig_true, target, clean, seed=0).image.astype(float)
+    gu, gv = np.gradient(img, axis=1), np.gradient(img, axis=0)
+    var = noise.read_noise**2 + noise.shot**2 * img + 1.0 / 12
+    cov_uv = []
+    for u, v in np.rint(uv).astype(int):
+        win = (slice(v - 6, v + 7), slice(u - 6, u + 7))
+        g = np.stack([gu[win].ravel(), gv[win].ravel()], 1)
+        cov_uv.append(np.linalg.inv(g.T @ (g / var[win].ravel()[:, None])))
+    # Depth along the camera ray per camera pixel (central differences).
+    o_p, d_p = projector_rays(rig_true, pi)
+
+    def depth(x):
+        X, _, _, _ = triangulate(np.zeros(3), camera_rays(rig_true.camera, x), o_p, d_p)
+        return np.linalg.norm(X, axis=1)
+
+    h = 0.01
+    Jd = np.stack([(depth(uv + e) - depth(uv - e)) / (2 * h) for e in np.eye(2) * h], 1)
+    sig = np.sqrt(np.einsum("ni,nij,nj->n", Jd, np.array(cov_uv), Jd))
+    # The ray-cylinder depths' derivatives with respect to the cylinder's parameters.
+    cyl = target.primitives[k]
+    rays = camera_rays(rig_true.camera, uv)
+    e1 = np.cross(cyl.axis, [1.0, 0, 0] if abs(cyl.axis[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(cyl.axis, e1)
+
+    def hits(x):
+        ax = cyl.axis + x[2] * e1 + x[3] * e2
+        c = ds.Cylinder(cyl.centre + x[0] * e1 + x[1] * e2, ax / np.linalg.norm(ax), x[4], 1.0)
+        return ds.intersect((c,), np.zeros(3), rays)[0]
+
+    x0, h = np.array([0, 0, 0, 0, cyl.radius]), 1e-7
+    J = np.stack([(hits(x0 + e) - hits(x0 - e)) / (2 * h) for e in np.eye(5) * h], 1)
+    W = J / sig[:, None]
+    return float(2 * np.sqrt(np.linalg.inv(W.T @ W)[4, 4]))
 
 
 def peers(rig_true, rig, noise) -> dict:

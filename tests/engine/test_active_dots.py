@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from engine import fitting
 from engine.active.dots import (
     DUPLICATE,
     INCONSISTENT,
@@ -235,3 +236,28 @@ def test_creased_flag_marks_cut_spots_beside_the_occluding_edge(sim, shots):
     assert cr[far].mean() >= 0.8
     assert np.all(own[~cr] < 0.5 * MM)
     assert cr.mean() < 0.15
+
+
+def test_cylinder_fits_on_a_scan_agree_with_the_truth_within_their_own_uncertainty(shots):
+    # The maximum-likelihood cylinder fit (residuals along the camera rays, sigma growing with
+    # range squared) of each true cylinder's points. Its own sigma is what the centroid noise
+    # allows (Cramer-Rao, the bench: 0.013 mm for the small, 0.27 mm for the large one, whose
+    # narrow arc leaves it noise-limited). The small one is within the 0.1 mm (its
+    # error is mostly systematic: several of its sigmas), the large one within 3 sigmas.
+    target, _, (_, m, _) = shots("cylinders")
+    ok = m.matched
+    P, cr = m.points[ok], m.creased[ok]
+    dist = np.stack([ds.surface_distance(ds.Target("c", (p,)), P) for p in target.primitives])
+    lab = np.argmin(dist, axis=0)
+    fits = []
+    for k in (0, 1):
+        Q, ex = P[lab == k], cr[lab == k]
+        fits.append(
+            fitting.fit_cylinder(
+                Q, threshold=0.3 * MM, exclude=ex, origin=np.zeros(3), sigma=np.sum(Q**2, axis=1)
+            )
+        )
+    small, large = fits
+    assert 0 < small.diameter_std < 0.03 * MM and 0.15 * MM < large.diameter_std < 0.45 * MM
+    assert abs(small.diameter - 12.34 * MM) < 0.1 * MM
+    assert abs(large.diameter - 28.77 * MM) < 3 * large.diameter_std
