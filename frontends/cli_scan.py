@@ -197,16 +197,25 @@ def cylinder(
     points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")],
     threshold: ThreshOpt = 0.3,
     exclude_creased: ExcludeOpt = True,
+    along_rays: Annotated[
+        bool,
+        typer.Option(
+            help="the points are a scan in its camera frame (as `scan dots` writes): residuals "
+            "along the viewing rays from the origin, weighted by range^2 (the triangulation "
+            "noise; maximum likelihood); --no-along-rays: radial distances, for any point cloud"
+        ),
+    ] = True,
 ) -> None:
-    """Fit one cylinder (diameter and axis)."""
+    """Fit one cylinder (diameter with its 1-sigma uncertainty, and axis)."""
     try:
         P = _read_points(points)
         ex = _read_creased(points, len(P)) if exclude_creased else None
-        f = fitting.fit_cylinder(P, threshold=threshold * 1e-3, exclude=ex)
+        ml = {"origin": np.zeros(3), "sigma": np.sum(P**2, axis=1)} if along_rays else {}
+        f = fitting.fit_cylinder(P, threshold=threshold * 1e-3, exclude=ex, **ml)
     except EndofuseError as e:
         _fail(e)
     typer.echo(
-        f"cylinder: diameter {f.diameter * 1e3:.4f} mm axis "
+        f"cylinder: diameter {f.diameter * 1e3:.4f} +- {f.diameter_std * 1e3:.4f} mm axis "
         f"{np.round(f.axis, 5).tolist()} through {np.round(f.centre * 1e3, 4).tolist()} mm "
         f"rms {f.rms * 1e3:.4f} mm"
     )

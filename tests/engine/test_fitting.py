@@ -218,3 +218,26 @@ def test_cylinder_fit_options_are_checked():
     np.testing.assert_allclose(f.diameter, 2 * r, atol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(np.cross(f.centre - c, [0, 1.0, 0])), 0, atol=1e-9)
     assert f.diameter_std < 1e-9
+
+
+def test_fit_cylinder_cli_prints_diameter_with_its_uncertainty(tmp_path):
+    from typer.testing import CliRunner
+
+    from frontends.cli_scan import fit_app
+    from frontends.ply import write_ply
+
+    # A 20 mm cylinder (axis along y, 45 mm away) seen from the origin over +-40 deg of its arc;
+    # noise along the viewing rays growing with range^2, as a dot scan's.
+    rng = np.random.default_rng(8)
+    r, c = 0.010, np.array([0.0, 0.0, 0.045])
+    a, y = rng.uniform(-0.7, 0.7, 600), rng.uniform(-0.008, 0.008, 600)
+    P = c + np.column_stack([r * np.sin(a), y, -r * np.cos(a)])
+    rng_ = np.linalg.norm(P, axis=1)
+    P += (P / rng_[:, None]) * rng.normal(0, 3e-5, (600, 1)) * (rng_[:, None] / 0.035) ** 2
+    write_ply(tmp_path / "c.ply", P.astype(np.float64))
+    for flag in ("--along-rays", "--no-along-rays"):
+        out = CliRunner().invoke(fit_app, ["cylinder", str(tmp_path / "c.ply"), flag])
+        assert out.exit_code == 0, out.output
+        d, sd = (float(v) for v in out.output.split("diameter ")[1].split(" mm")[0].split(" +- "))
+        assert 0 < sd < 0.2
+        assert abs(d - 20.0) < 3 * sd + 0.005, (flag, d, sd)
