@@ -18,7 +18,7 @@ import threading
 import time
 from collections import defaultdict
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -48,6 +48,7 @@ class _Pending:
     color: np.ndarray
     reported: bool = False
     fused: Future | None = None
+    units: float = 1.0  # the keyframe's map scale when its depth was posed (see Engine._units)
 
 
 @dataclass
@@ -479,8 +480,18 @@ class Engine:
         conf = np.isfinite(d).astype(np.float32)
         return DepthMap(depth=d, confidence=conf, K=self.K)
 
+    def _units(self, kf: int) -> float:
+        """The scale of keyframe kf's map now relative to when it was made (MonoEngine: loop
+        corrections and map merges rescale a monocular map; stereo is metric: 1)."""
+        return 1.0
+
+    def _in_units(self, depth: DepthMap, units: float, kf: int) -> DepthMap:
+        """A depth map of keyframe kf computed when its map's scale was `units`, in today's."""
+        f = self._units(kf) / units
+        return depth if f == 1.0 else replace(depth, depth=depth.depth * np.float32(f))
+
     def _integrate(self, p: _Pending, T_world_cam: np.ndarray) -> None:
-        depth = p.depth.result()
+        depth = self._in_units(p.depth.result(), p.units, p.keyframe.id)
         if self.tsdf is None:
             self.tsdf = TsdfVolume(resolve_fusion_scale(self.cfg.fusion, depth))
         self.tsdf.integrate(depth, T_world_cam, p.color)
@@ -497,6 +508,7 @@ class Engine:
             color,
             depth.K,
             depth.R_cam_depth,
+            self._units(kf_id),
         )
         self._kept_bytes += sum(a.nbytes for a in item[:3])
         if self._kept_bytes > 2**20 * self.cfg.loop.reintegrate_max_mb:
@@ -508,21 +520,31 @@ class Engine:
             return
         self._kept[kf_id] = item
 
+    def _refusable(self, kf: int) -> bool:
+        """Whether a kept keyframe belongs in the volume (MonoEngine: its map merged)."""
+        return True
+
     def _refuse(self) -> None:
         """Fuse every kept keyframe again, from an empty volume, with its corrected pose."""
         t0 = time.perf_counter()
-        self.tsdf.reset()
+        if self.tsdf is not None:
+            self.tsdf.reset()
         self.fused_keyframes = 0
         for k in sorted(self._kept):
-            d, c, color, K, R = self._kept[k]
+            if not self._refusable(k):
+                continue
+            d, c, color, K, R, units = self._kept[k]
             dm = DepthMap(depth=d.astype(np.float32), confidence=c / np.float32(255), K=K,
                           R_cam_depth=R)  # fmt: skip
+            dm = self._in_units(dm, units, k)
+            if self.tsdf is None:
+                self.tsdf = TsdfVolume(resolve_fusion_scale(self.cfg.fusion, dm))
             self.tsdf.integrate(dm, self.T_world_cam(self.kf_rect_poses[k]), color)
             self.fused_keyframes += 1
         self.backend.ms["refusion"].append(1e3 * (time.perf_counter() - t0))
         log.info(
             "re-fused %d keyframes with loop-corrected poses (%.1f MB kept)",
-            len(self._kept), self._kept_bytes / 2**20,
+            self.fused_keyframes, self._kept_bytes / 2**20,
         )  # fmt: skip
 
     def _fuse_settled(self, window: set[int], everything: bool = False) -> None:
@@ -545,7 +567,7 @@ class Engine:
         self._fuse_settled(set(), everything=True)
         self.backend.drain()
         # 2. After a loop closure the keyframes fused earlier are stale: fuse all again.
-        if self.loops and self._kept and self.tsdf is not None:
+        if self.loops and self._kept:
             self._refuse()
 
     def extract_mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:

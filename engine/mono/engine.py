@@ -143,6 +143,11 @@ class MonoEngine(Engine):
         self.active_map = 0
         self.merges: list[dict] = []
         self._last_loop_kf = -(10**9)
+        # Compact keyframe depth for re-fusion with the corrected poses after a loop, and for the
+        # keyframes of a new map, fused once it merges into the first one.
+        mc = self.mcfg
+        self._kept = {} if mc.loop_closure and mc.dense_depth and cfg.loop.reintegrate else None
+        self._kf_scale: dict[int, float] = {}  # keyframe -> product of the Sim(3) scales applied
         # Windowed BA beside tracking (a child process: gtsam holds the GIL while it solves).
         in_process = not (self.mcfg.ba_process and cfg.run.async_backend)
         self.ba_worker = BAWorker(in_process=in_process)
@@ -844,6 +849,7 @@ class MonoEngine(Engine):
         for k in ids:
             S = S_world[k]
             scale[k] = float(np.cbrt(np.linalg.det(S[:3, :3])))
+            self._rescale(k, scale[k])
             T = np.eye(4)
             T[:3, :3] = S[:3, :3] / scale[k]
             T[:3, 3] = S[:3, 3]
@@ -979,6 +985,7 @@ class MonoEngine(Engine):
         for k in kfs:
             self.kf_rect_poses[k] = move(self.kf_rect_poses[k])
             self.kf_map[k] = m_old
+            self._rescale(k, s)
         self.T_world_rect = move(self.T_world_rect)
         self.velocity[:3, 3] *= s
         self.scene_depth *= s
@@ -1056,7 +1063,7 @@ class MonoEngine(Engine):
         f = self.kf_frames.pop(kf, None)
         keyframe = Keyframe(kf, f.index if f else -1, self.kf_times[kf], T, imgs[kf])
         depth = self.backend.submit("depth", self._mono_depth, imgs[kf], T, views)
-        self.pending.append(_Pending(keyframe, depth, imgs[kf]))
+        self.pending.append(_Pending(keyframe, depth, imgs[kf], units=self._units(kf)))
 
     def _mono_depth(self, image: np.ndarray, T: np.ndarray, views: list) -> DepthMap | None:
         if not views:
@@ -1075,9 +1082,26 @@ class MonoEngine(Engine):
             return None
 
     def _integrate(self, p: _Pending, T_world_cam: np.ndarray) -> None:
-        if p.depth.result() is None or self.kf_map.get(p.keyframe.id) != self.base_map():
-            return  # no depth, or a keyframe of a map not merged (yet) into the first one
+        if p.depth.result() is None:
+            return
+        if self.kf_map.get(p.keyframe.id) != self.base_map():
+            # A keyframe of a map not merged (yet) into the first one: kept, fused at the end
+            # if its map merges.
+            if self._kept is not None:
+                k = p.keyframe.id
+                self._keep(k, self._in_units(p.depth.result(), p.units, k), p.color)
+            return
         super()._integrate(p, T_world_cam)
+
+    def _refusable(self, kf: int) -> bool:
+        return self.kf_map.get(kf) == self.base_map()
+
+    def _units(self, kf: int) -> float:
+        return self._kf_scale.get(kf, 1.0)
+
+    def _rescale(self, kf: int, s: float) -> None:
+        """A Sim(3) correction scaled keyframe kf's neighbourhood by s (its depth follows)."""
+        self._kf_scale[kf] = self._kf_scale.get(kf, 1.0) * s
 
     def _finished_depth(self):
         for p in self.pending + self._fused_unreported:

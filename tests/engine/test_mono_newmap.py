@@ -96,3 +96,67 @@ def test_unmerged_maps_are_reported_apart(gap_runs, tmp_path):
     tb, _ = read_tum(tmp_path / "trajectory_map1.tum")
     np.testing.assert_allclose(ta, t0, atol=1e-6)
     np.testing.assert_allclose(tb, t1, atol=1e-6)
+
+
+def test_merged_maps_keyframes_are_fused_on_the_true_surface():
+    # With dense depth on: the second map's keyframes are kept while their map is apart, and
+    # after the merge every keyframe is fused with its corrected pose and its depth in the
+    # joined map's scale. Carried into the ground-truth frame by the trajectory's Sim(3), the
+    # second map's keyframe depths lie on the rendered scene about as well as the first map's,
+    # and so does the fused surface. (With SLAM poses a keyframe's depth is off the surface by
+    # a few % of the 52 mm scene depth: this checks the merge, not the depth's accuracy.)
+    import open3d as o3d
+
+    from engine.mono.engine import MonoConfig
+    from engine.types import DepthMap
+    from frontends.sources.synthetic import make_scene
+
+    src = loop_source(seed=2, n_frames=200, advance=0.03)
+    frames = [
+        dataclasses.replace(f, image=np.zeros_like(f.image)) if GAP[0] <= f.index < GAP[1] else f
+        for f in src
+    ]
+    cfg = Config.load(None, "mono")
+    cfg.run.async_backend = False
+    eng = MonoEngine(cfg, src.calibration, mono=MonoConfig(new_map_after_frames=10))
+    for f in frames:
+        eng.step(f)
+    eng.finish()
+    assert len(eng.merges) == 1
+    second = set(eng.merges[0]["keyframes"])
+    # (a keyframe without neighbours of its own map when its depth is due has none)
+    kept = second & set(eng._kept)
+    assert len(kept) >= 0.8 * len(second), (sorted(second), sorted(eng._kept))
+    assert eng.fused_keyframes == len(eng._kept)
+    # The trajectory's Sim(3) into the ground truth; the true surface.
+    t, P = eng.trajectory()
+    t_ref, P_ref = src.ground_truth()
+    a = ate(P, np.asarray(P_ref)[np.searchsorted(t_ref, t)], align="sim3")
+    R, tt = np.asarray(a["R"]), np.asarray(a["t"])
+    scene = make_scene("tube", 2, 1024)
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.core.Tensor(scene.vertices, o3d.core.float32),
+                     o3d.core.Tensor(scene.triangles, o3d.core.uint32))  # fmt: skip
+
+    def off_surface(Xw: np.ndarray) -> np.ndarray:
+        Xg = a["scale"] * Xw @ R.T + tt
+        return rc.compute_distance(o3d.core.Tensor(Xg.astype(np.float32))).numpy()
+
+    def keyframe_median(k: int) -> float:
+        d16, c, _, K, Rcd, units = eng._kept[k]
+        dm = DepthMap(depth=d16.astype(np.float32), confidence=c / 255.0, K=K, R_cam_depth=Rcd)
+        D = eng._in_units(dm, units, k).depth
+        v, u = np.nonzero(np.isfinite(D) & (D > 0))
+        z = D[v, u]
+        Pc = np.column_stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+        T = eng.T_world_cam(eng.kf_rect_poses[k])
+        return float(np.median(off_surface(Pc @ np.asarray(Rcd).T @ T[:3, :3].T + T[:3, 3])))
+
+    first = [k for k in eng._kept if eng.kf_times[k] < frames[GAP[0]].timestamp]
+    d_first = np.median([keyframe_median(k) for k in first])
+    d_second = np.median([keyframe_median(k) for k in kept])
+    assert d_second < 2.5 * d_first, (d_first, d_second)
+    X, _ = eng.extract_points()
+    assert len(X) > 2000
+    depth = 0.052  # the median true depth at the keyframes
+    assert np.median(off_surface(X)) < 0.1 * depth
