@@ -13,8 +13,9 @@ equals its first, run with loop closure off and on: Sim(3)-aligned ATE and the s
 (the error of the estimated relative pose between the first and the last frame, translation scaled
 by the ATE's Sim(3) scale; no alignment can hide it since ground truth has them equal).
 
-Run alone: python -m bench.bench_mono [--skip-colmap] [--skip-ours] [--only synthetic_loop]
-(--only runs one section and merges it into the existing bench_mono.json).
+Run alone: python -m bench.bench_mono [--skip-colmap] [--skip-ours]
+[--only synthetic_loop|mono_depth] (--only runs one section and merges it into the existing
+bench_mono.json).
 """
 
 from __future__ import annotations
@@ -311,6 +312,52 @@ def bench_depth(width: int = 640) -> dict:
     return out
 
 
+def bench_depth_pipeline(width: int = 640) -> dict:
+    """Mono dense depth as the pipeline makes it: MonoEngine (its own poses, dense depth on) over
+    the synthetic sequence of bench_depth; each keyframe's depth against the rendered depth,
+    scale-aligned per keyframe (the target's measure) and by the trajectory's one Sim(3) scale."""
+    from engine.eval.trajectory import ate
+    from engine.mono.engine import MonoConfig, MonoEngine
+    from frontends.sources.synthetic import SyntheticStereoSource
+
+    src = SyntheticStereoSource(seed=0, n_frames=250, mono=True, width=width, height=width * 3 // 4)
+    und = Undistorter(src.calibration)
+    cfg = Config.load(None, "mono")
+    cfg.run.async_backend = False
+    eng = MonoEngine(cfg, src.calibration, mono=MonoConfig())
+    depths = {}
+    t0 = time.perf_counter()
+    for f in src:
+        r = eng.step(f)
+        if r.depth is not None and r.depth_keyframe is not None:
+            depths[r.depth_keyframe.frame_index] = r.depth.depth
+    eng.finish()
+    sec = time.perf_counter() - t0
+    t, P = eng.trajectory()
+    t_ref, P_ref = src.ground_truth()
+    scale = ate(P, np.asarray(P_ref)[np.searchsorted(t_ref, t)], align="sim3")["scale"]
+    per, glob = [], []
+    for fi, d in sorted(depths.items()):
+        gt = und(src.depth(fi), nearest=True)
+        if gt.shape != d.shape:
+            continue
+        per.append(depth_errors(d, gt))
+        ok = np.isfinite(d) & np.isfinite(gt)
+        glob.append(100.0 * float(np.mean(np.abs(scale * d[ok] - gt[ok])) / gt[ok].mean()))
+    keys = ("density_percent", "mae_aligned_percent_of_depth", "absrel_aligned_percent",
+            "p95_rel_aligned_percent")  # fmt: skip
+    out = {key: float(np.mean([p[key] for p in per])) for key in keys} if per else {}
+    out |= {
+        "keyframes": len(per),
+        "mae_aligned_percent_of_depth_max": max(p["mae_aligned_percent_of_depth"] for p in per),
+        "mae_trajectory_scale_percent_of_depth": float(np.mean(glob)),
+        "size": [width, width * 3 // 4],
+        "poses": "the pipeline's own (MonoEngine, loop closure on)",
+        "seconds": round(sec, 1),
+    }
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # Synthetic loop: drift between start and return with and without loop closure
 # ----------------------------------------------------------------------------------------------
@@ -486,24 +533,31 @@ def main(
 
     Args:
         out_dir: results folder. colmap, ours: run either side on the real sets.
-        only: "synthetic_loop" runs that section alone and merges it into the existing file.
+        only: "synthetic_loop" or "mono_depth" runs that section alone and merges it into the
+            existing file.
     """
     out_dir = Path(out_dir or ROOT / "bench" / "results")
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    if only == "synthetic_loop":
+    if only is not None:
         path = out_dir / "bench_mono.json"
         res = json.loads(path.read_text()) if path.exists() else {}
-        res["synthetic_loop"] = bench_loop()
-        res["synthetic_loop"]["seconds"] = round(time.perf_counter() - t0, 1)
+        if only == "synthetic_loop":
+            res["synthetic_loop"] = bench_loop()
+            res["synthetic_loop"]["seconds"] = round(time.perf_counter() - t0, 1)
+            print_loop(res["synthetic_loop"])
+        else:
+            res["mono_depth_synthetic"] = bench_depth()
+            res["mono_depth_synthetic"]["in_pipeline"] = bench_depth_pipeline()
+            print(json.dumps(res["mono_depth_synthetic"]["in_pipeline"], indent=1))
         path.write_text(json.dumps(res, indent=2))
-        print_loop(res["synthetic_loop"])
         return res
     res: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in SETS:
             res[name] = bench_real(name, Path(tmp), colmap=colmap, ours=ours)
     res["mono_depth_synthetic"] = bench_depth()
+    res["mono_depth_synthetic"]["in_pipeline"] = bench_depth_pipeline()
     res["synthetic_loop"] = bench_loop()
     res["targets"] = {
         "sinus_ate_percent_max": 2.0,
@@ -543,7 +597,7 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--skip-colmap", action="store_true")
     ap.add_argument("--skip-ours", action="store_true")
-    ap.add_argument("--only", choices=["synthetic_loop"], default=None)
+    ap.add_argument("--only", choices=["synthetic_loop", "mono_depth"], default=None)
     a = ap.parse_args(sys.argv[1:])
     logging.basicConfig(level=logging.WARNING)
     main(colmap=not a.skip_colmap, ours=not a.skip_ours, only=a.only)

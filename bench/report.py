@@ -149,6 +149,42 @@ def _ms(x) -> str:
     return f"{x[0]:.3f} +- {x[1]:.3f} mm" if x else "-"
 
 
+def _common_normal_rows(o: dict) -> list[str]:
+    if "step_common_normal_angle_deg_range" not in o:
+        return []
+    a, s = o["step_common_normal_angle_deg_range"], o["step_common_normal_separation_mm_range"]
+    return [
+        f"| step target: riser to the parallel faces fitted with one common normal | | "
+        f"{a[0]:.2f}-{a[1]:.2f} deg | 90 +- 0.5 deg |",
+        f"| step target: separation, common normal | | {s[0]:.3f}-{s[1]:.3f} mm | +- 0.1 mm |",
+    ]
+
+
+def _cylinder_bound_row(d: dict) -> list[str]:
+    c = d.get("cylinders", {})
+    if "diameter_cramer_rao_std_mm" not in c.get("large", {}):
+        return []
+    s, g = c["small"], c["large"]
+    return [
+        "| cylinder diameter 1-sigma, small / large: the fit's own; Cramer-Rao bound of the "
+        f"simulated noise | | {s['diameter_std_fit_mm']:.3f} / {g['diameter_std_fit_mm']:.3f} mm; "
+        f"{s['diameter_cramer_rao_std_mm']:.3f} / {g['diameter_cramer_rao_std_mm']:.3f} mm | |"
+    ]
+
+
+def _step_row(st: dict) -> str:
+    w = st.get("over_shots", {})
+    if "angle_range_deg" not in w:
+        return f"| {st['rotation_deg']} deg | {st.get('planes_found', 0)} planes found | | | |"
+    a, ac = w["angle_range_deg"], w["common_normal_angle_range_deg"]
+    sp, sc = w["separation_range_mm"], w["common_normal_separation_range_mm"]
+    return (
+        f"| {st['rotation_deg']} deg | {a[0]:.2f}-{a[1]:.2f} / {ac[0]:.2f}-{ac[1]:.2f} deg | "
+        f"{sp[0]:.3f}-{sp[1]:.3f} / {sc[0]:.3f}-{sc[1]:.3f} mm | "
+        f"{st['reconstructed_visible_pct']:.1f} % | {st['max_off_surface_mm']:.3f} mm |"
+    )
+
+
 def dots(d: dict) -> list[str]:
     o, p = d["ours"], d["published"]
     n = d["simulation"]["noise"]
@@ -159,14 +195,16 @@ def dots(d: dict) -> list[str]:
         f"| plane 15-45 mm: distance error (worst) | < 2 % depth | "
         f"{o['plane_distance_error_pct_max']:.3f} %, normal {o['plane_normal_error_deg_max']:.2f} deg"
         " | < 1 %, < 0.5 deg |",
-        f"| step target: angles between planes | {p['step_angle_deg_range']} deg | "
-        f"{sa[0]:.2f}-{sa[1]:.2f} deg | 90 +- 0.5 deg |",
-        f"| step target: separation (9.2 mm) | {p['step_separation_mm_range']} mm | "
-        f"{ss[0]:.3f}-{ss[1]:.3f} mm | +- 0.1 mm |",
+        f"| step target (4 rotations x 5 shots): angles between planes, each fitted alone | "
+        f"{p['step_angle_deg_range']} deg | {sa[0]:.2f}-{sa[1]:.2f} deg | 90 +- 0.5 deg |",
+        f"| step target: separation (9.2 mm), each fitted alone | "
+        f"{p['step_separation_mm_range']} mm | {ss[0]:.3f}-{ss[1]:.3f} mm | +- 0.1 mm |",
+        *_common_normal_rows(o),
         f"| cylinder 12.34 mm: one shot; mean +- std of 5 | {p['cylinder_small_mm']} | "
         f"{o['cylinder_small_mm']:.3f} mm; {_ms(o.get('cylinder_small_mm_mean_std_5shots'))} | +- 0.1 |",
         f"| cylinder 28.77 mm: one shot; mean +- std of 5 | {p['cylinder_large_mm']} | "
         f"{o['cylinder_large_mm']:.3f} mm; {_ms(o.get('cylinder_large_mm_mean_std_5shots'))} | +- 0.1 |",
+        *_cylinder_bound_row(d),
         f"| cylinder point-to-surface | {p['cylinder_point_to_surface_pct']} % | "
         f"{o['cylinder_point_to_surface_pct']:.3f} % | |",
         f"| calibration 3-D error camera / projector | {p['calib_3d_error_camera_pct']} / "
@@ -176,15 +214,10 @@ def dots(d: dict) -> list[str]:
         "| >= 95 % |",
         f"| largest off-surface error | | {o['max_off_surface_mm']:.3f} mm | <= 0.5 mm |",
         "",
-        "| step target rotation | angles between planes | separation | visible dots "
-        "reconstructed | largest off-surface |",
+        "| step target rotation | angles, 5 shots (alone / common normal) | separation, 5 shots "
+        "(alone / common normal) | visible dots reconstructed (1st shot) | largest off-surface |",
         "|---|---|---|---|---|",
-        *(
-            f"| {st['rotation_deg']} deg | {st['angles_deg'][0]:.2f} / {st['angles_deg'][1]:.2f} deg"
-            f" | {st['separation_mm']:.3f} mm | {st['reconstructed_visible_pct']:.1f} % | "
-            f"{st['max_off_surface_mm']:.3f} mm |"
-            for st in d.get("steps", [])
-        ),
+        *(_step_row(st) for st in d.get("steps", [])),
         f"\nDot classes. {d.get('visible_definition', '')}",
         f"\nRig calibrated from rendered images by `calibrate camera --stage-z` and `calibrate "
         f"projector`. Simulation: dot spot sigma {n['spot_sigma_px']} px, blur {n['blur_px']} px, "
@@ -265,6 +298,16 @@ def mono(d: dict) -> list[str]:
             f"\nMono dense depth (synthetic, GT poses): MAE {md['mae_aligned_percent_of_depth']:.2f} % of "
             f"depth after scale alignment, density {md['density_percent']:.1f} %, "
             f"{md['seconds_per_keyframe']:.2f} s per keyframe."
+        )
+    ip = d.get("mono_depth_synthetic", {}).get("in_pipeline")
+    if ip:
+        out.append(
+            f"In the pipeline (its own poses, {ip['size'][0]}x{ip['size'][1]}, "
+            f"{ip['keyframes']} keyframes): MAE {ip['mae_aligned_percent_of_depth']:.2f} % of "
+            f"depth after per-keyframe scale alignment (worst keyframe "
+            f"{ip['mae_aligned_percent_of_depth_max']:.2f} %), "
+            f"{ip['mae_trajectory_scale_percent_of_depth']:.2f} % with the trajectory's one "
+            f"Sim(3) scale, density {ip['density_percent']:.1f} %."
         )
     return out
 
