@@ -133,6 +133,34 @@ def _read_creased(path: Path, n: int) -> np.ndarray | None:
 
 
 ThreshOpt = Annotated[float, typer.Option(help="inlier distance, mm")]
+BoxOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="fit only the points inside this box: 'XMIN XMAX YMIN YMAX ZMIN ZMAX' in mm, in the "
+        "points' frame (a scan's camera frame), e.g. to pick one of two touching cylinders"
+    ),
+]
+
+
+def _points(path: Path, box: str | None, creased: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """The points of a PLY (metres) and their `creased` flags (if asked and present), cut to the
+    box (mm) when given."""
+    P = _read_points(path)
+    ex = _read_creased(path, len(P)) if creased else None
+    if box is None:
+        return P, ex
+    try:
+        b = np.array([float(v) for v in box.replace(",", " ").split()]).reshape(3, 2) * 1e-3
+    except ValueError as e:
+        raise InputError(
+            f"--box {box!r}: expected six numbers XMIN XMAX YMIN YMAX ZMIN ZMAX (mm)"
+        ) from e
+    inside = np.all((P >= b[:, 0]) & (P <= b[:, 1]), axis=1)
+    if not inside.any():
+        raise InputError(f"no points inside the box {box} mm", path=path)
+    return P[inside], None if ex is None else ex[inside]
+
+
 ExcludeOpt = Annotated[
     bool,
     typer.Option(
@@ -144,11 +172,13 @@ ExcludeOpt = Annotated[
 
 @fit_app.command()
 def plane(
-    points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")], threshold: ThreshOpt = 0.3
+    points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")],
+    threshold: ThreshOpt = 0.3,
+    box: BoxOpt = None,
 ) -> None:
     """Fit one plane (RANSAC, then least squares)."""
     try:
-        f = fitting.ransac_plane(_read_points(points), threshold * 1e-3)
+        f = fitting.ransac_plane(_points(points, box, False)[0], threshold * 1e-3)
     except EndofuseError as e:
         _fail(e)
     typer.echo(
@@ -163,12 +193,13 @@ def planes(
     count: Annotated[int, typer.Option(help="planes to find")] = 3,
     threshold: ThreshOpt = 0.3,
     exclude_creased: ExcludeOpt = False,
+    min_points: Annotated[int, typer.Option(help="smallest plane kept (points)")] = 15,
+    box: BoxOpt = None,
 ) -> None:
     """Fit several planes; print their angles and the separation of parallel ones."""
     try:
-        P = _read_points(points)
-        ex = _read_creased(points, len(P)) if exclude_creased else None
-        fits = fitting.fit_planes(P, count, threshold * 1e-3, exclude=ex)
+        P, ex = _points(points, box, exclude_creased)
+        fits = fitting.fit_planes(P, count, threshold * 1e-3, min_points=min_points, exclude=ex)
         if len(fits) < 2:
             raise InputError(f"found {len(fits)} plane(s); need 2 or more", path=points)
     except EndofuseError as e:
@@ -205,11 +236,11 @@ def cylinder(
             "noise; maximum likelihood); --no-along-rays: radial distances, for any point cloud"
         ),
     ] = True,
+    box: BoxOpt = None,
 ) -> None:
     """Fit one cylinder (diameter with its 1-sigma uncertainty, and axis)."""
     try:
-        P = _read_points(points)
-        ex = _read_creased(points, len(P)) if exclude_creased else None
+        P, ex = _points(points, box, exclude_creased)
         ml = {"origin": np.zeros(3), "sigma": np.sum(P**2, axis=1)} if along_rays else {}
         f = fitting.fit_cylinder(P, threshold=threshold * 1e-3, exclude=ex, **ml)
     except EndofuseError as e:

@@ -234,10 +234,17 @@ def test_fit_cylinder_cli_prints_diameter_with_its_uncertainty(tmp_path):
     P = c + np.column_stack([r * np.sin(a), y, -r * np.cos(a)])
     rng_ = np.linalg.norm(P, axis=1)
     P += (P / rng_[:, None]) * rng.normal(0, 3e-5, (600, 1)) * (rng_[:, None] / 0.035) ** 2
-    write_ply(tmp_path / "c.ply", P.astype(np.float64))
+    # Beside it, a second object (a plane 20 mm to the side) that the box leaves out.
+    Q = np.column_stack([rng.uniform(0.03, 0.05, 300), rng.uniform(-0.01, 0.01, 300),
+                         np.full(300, 0.04)])  # fmt: skip
+    write_ply(tmp_path / "c.ply", np.vstack([P, Q]).astype(np.float64))
+    box = ["--box", "-15 15 -10 10 0 60"]
     for flag in ("--along-rays", "--no-along-rays"):
-        out = CliRunner().invoke(fit_app, ["cylinder", str(tmp_path / "c.ply"), flag])
+        out = CliRunner().invoke(fit_app, ["cylinder", str(tmp_path / "c.ply"), flag, *box])
         assert out.exit_code == 0, out.output
         d, sd = (float(v) for v in out.output.split("diameter ")[1].split(" mm")[0].split(" +- "))
         assert 0 < sd < 0.2
         assert abs(d - 20.0) < 3 * sd + 0.005, (flag, d, sd)
+    for bad, msg in (("1 2 3", "expected six numbers"), ("0 1 0 1 0 1", "no points inside")):
+        out = CliRunner().invoke(fit_app, ["cylinder", str(tmp_path / "c.ply"), "--box", bad])
+        assert out.exit_code == 2 and msg in out.output, out.output
