@@ -31,6 +31,25 @@ from engine.types import F64
 log = logging.getLogger(__name__)
 
 
+def levenberg_marquardt(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    params: gtsam.LevenbergMarquardtParams,
+    what: str,
+) -> tuple[gtsam.Values, bool]:
+    """Levenberg-Marquardt from the current estimates; a failure (an indeterminant system) is
+    logged with `what` and keeps them.
+
+    Returns:
+        (the estimate, whether the optimisation succeeded).
+    """
+    try:
+        return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize(), True
+    except RuntimeError as e:
+        log.warning("%s failed: %s", what, str(e).strip().splitlines()[0])
+        return values, False
+
+
 @dataclass(frozen=True)
 class StereoObservation:
     """Stereo observations of landmarks in one keyframe (rectified pixels)."""
@@ -139,16 +158,10 @@ class PoseGraph:
         graph, values = self._build()
         self._last = (graph, values)
         # 4. Levenberg-Marquardt from the current estimates; a failure keeps them.
-        try:
-            est = gtsam.LevenbergMarquardtOptimizer(graph, values, self.lm_params).optimize()
-        except RuntimeError as e:
-            self.failures += 1
-            log.warning(
-                "pose graph optimisation failed at keyframe %d: %s",
-                kf_id,
-                str(e).strip().splitlines()[0],
-            )
-            est = values
+        est, ok = levenberg_marquardt(
+            graph, values, self.lm_params, f"pose graph optimisation at keyframe {kf_id}"
+        )
+        self.failures += not ok
         # 5. Optimised poses and landmarks flow back.
         for k in self.order:
             self.poses[k] = est.atPose3(X(k)).matrix()
@@ -277,9 +290,5 @@ def optimise_pose_graph(
         graph.add(gtsam.BetweenFactorPose3(X(a), X(b), gtsam.Pose3(T), model))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(iterations)
-    try:
-        est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-    except RuntimeError as e:
-        log.warning("SE(3) pose graph failed: %s", str(e).strip().splitlines()[0])
-        return {k: T.copy() for k, T in poses.items()}
+    est, _ = levenberg_marquardt(graph, values, params, "SE(3) pose graph")
     return {k: est.atPose3(X(k)).matrix() for k in poses}

@@ -9,16 +9,14 @@ tight priors. Poses leave as 4x4 float64 arrays.
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
+from engine.pose_graph import levenberg_marquardt
 from engine.types import F64
-
-log = logging.getLogger(__name__)
 
 Observation = tuple[int, int, float, float]  # (keyframe id, landmark id, u, v) in pixels
 
@@ -83,11 +81,7 @@ def windowed_ba(
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(iterations)
     params.setRelativeErrorTol(1e-5)
-    try:
-        est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-    except RuntimeError as e:
-        log.warning("bundle adjustment failed: %s", str(e).strip().splitlines()[0])
-        est = values
+    est, _ = levenberg_marquardt(graph, values, params, "bundle adjustment")
     out_poses = {k: est.atPose3(X(k)).matrix() for k in poses}
     out_pts = dict(points)
     for j in used_pts:
@@ -168,11 +162,7 @@ def optimise_sim3_graph(
         graph.add(gtsam.BetweenFactorSimilarity3(X(a), X(b), _from_matrix(S), lp))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(iterations)
-    try:
-        est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-    except RuntimeError as e:
-        log.warning("Sim(3) pose graph failed: %s", str(e).strip().splitlines()[0])
-        est = values
+    est, _ = levenberg_marquardt(graph, values, params, "Sim(3) pose graph")
     return {k: sim3_matrix(est.atSimilarity3(X(k))) for k in poses}
 
 
