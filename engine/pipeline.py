@@ -491,16 +491,25 @@ class Engine:
         return depth if f == 1.0 else replace(depth, depth=depth.depth * np.float32(f))
 
     def _integrate(self, p: _Pending, T_world_cam: np.ndarray) -> None:
-        depth = self._in_units(p.depth.result(), p.units, p.keyframe.id)
+        """Fuse a settled keyframe (if it belongs in the volume now) and keep its depth for
+        re-fusion."""
+        if p.depth.result() is None:
+            return
+        k = p.keyframe.id
+        depth = self._in_units(p.depth.result(), p.units, k)
+        if self._fusable(k):
+            self._fuse(depth, T_world_cam, p.color)
+        if self._kept is not None:
+            self._keep(k, depth, p.color)
+
+    def _fuse(self, depth: DepthMap, T_world_cam: np.ndarray, color: np.ndarray) -> None:
         if self.tsdf is None:
             self.tsdf = TsdfVolume(resolve_fusion_scale(self.cfg.fusion, depth))
-        self.tsdf.integrate(depth, T_world_cam, p.color)
+        self.tsdf.integrate(depth, T_world_cam, color)
         self.fused_keyframes += 1
-        if self._kept is not None:
-            self._keep(p.keyframe.id, depth, p.color)
 
     def _keep(self, kf_id: int, depth: DepthMap, color: np.ndarray) -> None:
-        """Keep a compact copy of a fused keyframe (float16 depth, uint8 confidence and colour)
+        """Keep a compact copy of a keyframe's depth (float16 depth, uint8 confidence, colour)
         within the memory budget; beyond it re-fusion is given up (warned once)."""
         item = (
             depth.depth.astype(np.float16),
@@ -520,8 +529,9 @@ class Engine:
             return
         self._kept[kf_id] = item
 
-    def _refusable(self, kf: int) -> bool:
-        """Whether a kept keyframe belongs in the volume (MonoEngine: its map merged)."""
+    def _fusable(self, kf: int) -> bool:
+        """Whether keyframe kf belongs in the volume now (MonoEngine: its map is the first one,
+        or merged into it; the others' depth is only kept)."""
         return True
 
     def _refuse(self) -> None:
@@ -531,16 +541,12 @@ class Engine:
             self.tsdf.reset()
         self.fused_keyframes = 0
         for k in sorted(self._kept):
-            if not self._refusable(k):
+            if not self._fusable(k):
                 continue
             d, c, color, K, R, units = self._kept[k]
             dm = DepthMap(depth=d.astype(np.float32), confidence=c / np.float32(255), K=K,
                           R_cam_depth=R)  # fmt: skip
-            dm = self._in_units(dm, units, k)
-            if self.tsdf is None:
-                self.tsdf = TsdfVolume(resolve_fusion_scale(self.cfg.fusion, dm))
-            self.tsdf.integrate(dm, self.T_world_cam(self.kf_rect_poses[k]), color)
-            self.fused_keyframes += 1
+            self._fuse(self._in_units(dm, units, k), self.T_world_cam(self.kf_rect_poses[k]), color)
         self.backend.ms["refusion"].append(1e3 * (time.perf_counter() - t0))
         log.info(
             "re-fused %d keyframes with loop-corrected poses (%.1f MB kept)",

@@ -942,7 +942,7 @@ class MonoEngine(Engine):
             for dst in dst_side:
                 seen = set(self.kf_obs.get(dst, set()))
                 for src in src_side:
-                    if (src, dst) == (cand, kf) or (src, dst) == (kf, cand):
+                    if {src, dst} == {kf, cand}:
                         continue
                     S = pose_inverse(self.kf_rect_poses[dst]) @ self.kf_rect_poses[src]
                     ids, uv, _ = self._guided(src, dst, S, seen)
@@ -1081,19 +1081,9 @@ class MonoEngine(Engine):
             log.warning("mono dense depth failed: %s", e)
             return None
 
-    def _integrate(self, p: _Pending, T_world_cam: np.ndarray) -> None:
-        if p.depth.result() is None:
-            return
-        if self.kf_map.get(p.keyframe.id) != self.base_map():
-            # A keyframe of a map not merged (yet) into the first one: kept, fused at the end
-            # if its map merges.
-            if self._kept is not None:
-                k = p.keyframe.id
-                self._keep(k, self._in_units(p.depth.result(), p.units, k), p.color)
-            return
-        super()._integrate(p, T_world_cam)
-
-    def _refusable(self, kf: int) -> bool:
+    def _fusable(self, kf: int) -> bool:
+        # A keyframe of a map not merged (yet) into the first one is only kept: fused at the
+        # end if its map merges.
         return self.kf_map.get(kf) == self.base_map()
 
     def _units(self, kf: int) -> float:
