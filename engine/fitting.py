@@ -83,9 +83,12 @@ def fit_plane(points: npt.ArrayLike) -> PlaneFit:
     P = _check(points, 3, "a plane")
     c = P.mean(axis=0)
     n = np.linalg.svd(P - c, full_matrices=False)[2][-1]
+    return _plane_through(P, -n if n @ c < 0 else n, c)
+
+
+def _plane_through(P: F64, n: F64, c: F64) -> PlaneFit:
+    """The plane of unit normal n through point c, its residuals over all of P."""
     d = float(n @ c)
-    if d < 0:
-        n, d = -n, -d
     r = P @ n - d
     return PlaneFit(
         n, d, float(np.sqrt(np.mean(r**2))), float(np.max(np.abs(r))), np.ones(len(P), bool)
@@ -229,16 +232,8 @@ def fit_parallel_planes(
     n = np.linalg.svd(np.vstack([A - ca, B - cb]), full_matrices=False)[2][-1]
     if n @ ca < 0:
         n = -n
-    out = []
-    for P, c in ((A, ca), (B, cb)):
-        d = float(n @ c)
-        r = P @ n - d
-        out.append(
-            PlaneFit(
-                n, d, float(np.sqrt(np.mean(r**2))), float(np.max(np.abs(r))), np.ones(len(P), bool)
-            )
-        )
-    return out[0], out[1], abs(out[0].d - out[1].d)
+    fa, fb = _plane_through(A, n, ca), _plane_through(B, n, cb)
+    return fa, fb, abs(fa.d - fb.d)
 
 
 _MIN_COS = 0.2  # along-ray residuals: rays more grazing than this count as this steep
