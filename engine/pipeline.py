@@ -534,6 +534,13 @@ class Engine:
         or merged into it; the others' depth is only kept)."""
         return True
 
+    def kept_depth(self, kf: int) -> DepthMap:
+        """A kept keyframe's depth (see _keep), in its map's scale now."""
+        d, c, _, K, R, units = self._kept[kf]
+        dm = DepthMap(depth=d.astype(np.float32), confidence=c / np.float32(255), K=K,
+                      R_cam_depth=R)  # fmt: skip
+        return self._in_units(dm, units, kf)
+
     def _refuse(self) -> None:
         """Fuse every kept keyframe again, from an empty volume, with its corrected pose."""
         t0 = time.perf_counter()
@@ -541,12 +548,9 @@ class Engine:
             self.tsdf.reset()
         self.fused_keyframes = 0
         for k in sorted(self._kept):
-            if not self._fusable(k):
-                continue
-            d, c, color, K, R, units = self._kept[k]
-            dm = DepthMap(depth=d.astype(np.float32), confidence=c / np.float32(255), K=K,
-                          R_cam_depth=R)  # fmt: skip
-            self._fuse(self._in_units(dm, units, k), self.T_world_cam(self.kf_rect_poses[k]), color)
+            if self._fusable(k):
+                self._fuse(self.kept_depth(k), self.T_world_cam(self.kf_rect_poses[k]),
+                           self._kept[k][2])  # fmt: skip
         self.backend.ms["refusion"].append(1e3 * (time.perf_counter() - t0))
         log.info(
             "re-fused %d keyframes with loop-corrected poses (%.1f MB kept)",

@@ -544,6 +544,11 @@ class StereoRenderer:
             rho2 = ((u - cam.cx) ** 2 + (v - cam.cy) ** 2) / (0.25 * (cam.width**2 + cam.height**2))
             self._vignette.append((1.0 - 0.45 * rho2).astype(np.float32)[..., None])
 
+    def surface_distance(self, points: npt.ArrayLike) -> F32:
+        """Distance (metres) of Nx3 world points to the scene's surface (for evaluation)."""
+        P = self._o3d.core.Tensor(np.asarray(points, np.float32).reshape(-1, 3))
+        return self._rc.compute_distance(P).numpy()
+
     def render(self, T_world_left: F64, index: int = 0, right: bool = True) -> tuple[U8, U8, F32]:
         """Render the stereo pair at one pose.
 

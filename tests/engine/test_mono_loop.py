@@ -17,17 +17,21 @@ from engine.config import Config
 from engine.mono.engine import MonoConfig, MonoEngine
 
 
-def run_poses_only(src, frames, loop_closure: bool, **mono_cfg) -> MonoEngine:
-    """MonoEngine over the frames, deterministic (synchronous back-end, BA in process), poses
-    only (no dense depth); mono_cfg: further MonoConfig fields."""
+def run_mono(src, frames, **mono_cfg) -> MonoEngine:
+    """MonoEngine over the frames, deterministic (synchronous back-end, BA in process);
+    mono_cfg: MonoConfig fields."""
     cfg = Config.load(None, "mono")
     cfg.run.async_backend = False
-    mono = MonoConfig(loop_closure=loop_closure, dense_depth=False, **mono_cfg)
-    eng = MonoEngine(cfg, src.calibration, mono=mono)
+    eng = MonoEngine(cfg, src.calibration, mono=MonoConfig(**mono_cfg))
     for f in frames:
         eng.step(f)
     eng.finish()
     return eng
+
+
+def run_poses_only(src, frames, loop_closure: bool, **mono_cfg) -> MonoEngine:
+    """run_mono with poses only (no dense depth)."""
+    return run_mono(src, frames, loop_closure=loop_closure, dense_depth=False, **mono_cfg)
 
 
 @pytest.fixture(scope="module")

@@ -17,12 +17,13 @@ import numpy as np
 import pytest
 
 from bench.bench_mono import loop_sim3_error, loop_source
+from engine.camera import depth_to_points
 from engine.config import Config
 from engine.eval.trajectory import ate, path_length
 from engine.mono.engine import MonoEngine
 from frontends.runner import Runner
 from frontends.trajectory_io import read_tum
-from tests.engine.test_mono_loop import run_poses_only
+from tests.engine.test_mono_loop import run_mono, run_poses_only
 
 GAP = (85, 105)  # black frames [start, end)
 
@@ -31,13 +32,18 @@ def _run(src, frames, loop_closure: bool) -> MonoEngine:
     return run_poses_only(src, frames, loop_closure, new_map_after_frames=10)
 
 
-@pytest.fixture(scope="module")
-def gap_runs():
-    src = loop_source(seed=2, n_frames=200, advance=0.03)
-    frames = [
+def _gap_frames(src) -> list:
+    """The source's frames with the frames of GAP black."""
+    return [
         dataclasses.replace(f, image=np.zeros_like(f.image)) if GAP[0] <= f.index < GAP[1] else f
         for f in src
     ]
+
+
+@pytest.fixture(scope="module")
+def gap_runs():
+    src = loop_source(seed=2, n_frames=200, advance=0.03)
+    frames = _gap_frames(src)
     return src, frames, _run(src, frames, True), _run(src, frames, False)
 
 
@@ -105,52 +111,29 @@ def test_merged_maps_keyframes_are_fused_on_the_true_surface():
     # second map's keyframe depths lie on the rendered scene about as well as the first map's,
     # and so does the fused surface. (With SLAM poses a keyframe's depth is off the surface by
     # a few % of the 52 mm scene depth: this checks the merge, not the depth's accuracy.)
-    import open3d as o3d
-
-    from engine.mono.engine import MonoConfig
-    from engine.types import DepthMap
-    from frontends.sources.synthetic import make_scene
-
     src = loop_source(seed=2, n_frames=200, advance=0.03)
-    frames = [
-        dataclasses.replace(f, image=np.zeros_like(f.image)) if GAP[0] <= f.index < GAP[1] else f
-        for f in src
-    ]
-    cfg = Config.load(None, "mono")
-    cfg.run.async_backend = False
-    eng = MonoEngine(cfg, src.calibration, mono=MonoConfig(new_map_after_frames=10))
-    for f in frames:
-        eng.step(f)
-    eng.finish()
+    frames = _gap_frames(src)
+    eng = run_mono(src, frames, new_map_after_frames=10)
     assert len(eng.merges) == 1
     second = set(eng.merges[0]["keyframes"])
     # (a keyframe without neighbours of its own map when its depth is due has none)
     kept = second & set(eng._kept)
     assert len(kept) >= 0.8 * len(second), (sorted(second), sorted(eng._kept))
     assert eng.fused_keyframes == len(eng._kept)
-    # The trajectory's Sim(3) into the ground truth; the true surface.
+    # The trajectory's Sim(3) into the ground truth; the rendered surface.
     t, P = eng.trajectory()
     t_ref, P_ref = src.ground_truth()
     a = ate(P, np.asarray(P_ref)[np.searchsorted(t_ref, t)], align="sim3")
     R, tt = np.asarray(a["R"]), np.asarray(a["t"])
-    scene = make_scene("tube", 2, 1024)
-    rc = o3d.t.geometry.RaycastingScene()
-    rc.add_triangles(o3d.core.Tensor(scene.vertices, o3d.core.float32),
-                     o3d.core.Tensor(scene.triangles, o3d.core.uint32))  # fmt: skip
 
     def off_surface(Xw: np.ndarray) -> np.ndarray:
-        Xg = a["scale"] * Xw @ R.T + tt
-        return rc.compute_distance(o3d.core.Tensor(Xg.astype(np.float32))).numpy()
+        return src.renderer.surface_distance(a["scale"] * Xw @ R.T + tt)
 
     def keyframe_median(k: int) -> float:
-        d16, c, _, K, Rcd, units = eng._kept[k]
-        dm = DepthMap(depth=d16.astype(np.float32), confidence=c / 255.0, K=K, R_cam_depth=Rcd)
-        D = eng._in_units(dm, units, k).depth
-        v, u = np.nonzero(np.isfinite(D) & (D > 0))
-        z = D[v, u]
-        Pc = np.column_stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+        dm = eng.kept_depth(k)
+        Pc = depth_to_points(dm.depth, dm.K) @ dm.R_cam_depth.T
         T = eng.T_world_cam(eng.kf_rect_poses[k])
-        return float(np.median(off_surface(Pc @ np.asarray(Rcd).T @ T[:3, :3].T + T[:3, 3])))
+        return float(np.median(off_surface(Pc @ T[:3, :3].T + T[:3, 3])))
 
     first = [k for k in eng._kept if eng.kf_times[k] < frames[GAP[0]].timestamp]
     d_first = np.median([keyframe_median(k) for k in first])
