@@ -279,12 +279,17 @@ def depth_errors(depth: np.ndarray, gt: np.ndarray) -> dict:
     }
 
 
-def bench_depth(width: int = 640) -> dict:
-    """Mono dense depth of synthetic keyframes from GT-posed neighbours, per flow setting."""
+def _depth_source(width: int):
+    """The synthetic mono sequence of the depth benches (250 frames, 4:3) and its undistorter."""
     from frontends.sources.synthetic import SyntheticStereoSource
 
     src = SyntheticStereoSource(seed=0, n_frames=250, mono=True, width=width, height=width * 3 // 4)
-    und = Undistorter(src.calibration)
+    return src, Undistorter(src.calibration)
+
+
+def bench_depth(width: int = 640) -> dict:
+    """Mono dense depth of synthetic keyframes from GT-posed neighbours, per flow setting."""
+    src, und = _depth_source(width)
     _, poses = src.ground_truth()
     frames = sorted({k + o for k in DEPTH_KEYFRAMES for o in (0, *DEPTH_OFFSETS)})
     images = {i: und(src.render(i)[0]) for i in frames}
@@ -318,10 +323,8 @@ def bench_depth_pipeline(width: int = 640) -> dict:
     scale-aligned per keyframe (the target's measure) and by the trajectory's one Sim(3) scale."""
     from engine.eval.trajectory import ate
     from engine.mono.engine import MonoConfig, MonoEngine
-    from frontends.sources.synthetic import SyntheticStereoSource
 
-    src = SyntheticStereoSource(seed=0, n_frames=250, mono=True, width=width, height=width * 3 // 4)
-    und = Undistorter(src.calibration)
+    src, und = _depth_source(width)
     cfg = Config.load(None, "mono")
     cfg.run.async_backend = False
     eng = MonoEngine(cfg, src.calibration, mono=MonoConfig())
