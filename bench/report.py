@@ -223,6 +223,22 @@ def dots(d: dict) -> list[str]:
         f"projector`. Simulation: dot spot sigma {n['spot_sigma_px']} px, blur {n['blur_px']} px, "
         f"read noise {n['read_noise']} DN, shot noise {n['shot']} sqrt(signal), dark field "
         f"{n['dark']} DN, {n['glints']} glints, {d['simulation']['dot_gain']} dot gain.",
+        *_dot_peers(d.get("peers")),
+    ]
+
+
+def _dot_peers(pe: dict | None) -> list[str]:
+    if not pe:
+        return []
+    co, cb = pe["centres_ours"], pe["centres_opencv_simpleblob"]
+    po, p3 = pe["plane_ours"], pe["plane_open3d_segment_plane"]
+    return [
+        f"\nPeers in the same run (plane at 30 mm): dot centres, ours {co['median_px']:.4f} px "
+        f"median error ({co['found']} found) in {co['ms']:.0f} ms against OpenCV "
+        f"SimpleBlobDetector {cb['median_px']:.4f} px ({cb['found']}) in {cb['ms']:.0f} ms; plane "
+        f"fit, ours {po['distance_error_pct']:.3f} % / {po['normal_error_deg']:.2f} deg in "
+        f"{po['ms']:.0f} ms against Open3D segment_plane {p3['distance_error_pct']:.3f} % / "
+        f"{p3['normal_error_deg']:.2f} deg in {p3['ms']:.1f} ms."
     ]
 
 
