@@ -24,7 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from engine import fitting
-from engine.active.dots import extract_dots, scan
+from engine.active.dots import extract_dots, scan, spots
 from engine.active.projector import calibrate_projector, error_3d, stage_plane
 from engine.active.rays import camera_rays, intersect_plane, projector_rays, triangulate
 from engine.calibration import Board, calibrate_camera, detect_board
@@ -149,11 +149,12 @@ def plane_case(rig_true, rig, z, noise, seed) -> dict:
     return out
 
 
-def _step_fit(P: np.ndarray) -> dict:
+def _step_fit(P: np.ndarray, sp: fitting.Spots | None) -> dict:
     """The step's three planes from one scan's points: the angles of the riser to the two
     parallel faces and their separation, each face fitted alone (as published) and the parallel
-    pair with one common normal (fitting.fit_parallel_planes)."""
-    fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15)
+    pair with one common normal (fitting.fit_parallel_planes). sp: the points' projector spots,
+    whose spots cut by the faces' creases are left out (None: all points kept)."""
+    fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15, spots=sp)
     out: dict = {"planes_found": len(fits)}
     if len(fits) != 3:
         return out
@@ -191,15 +192,18 @@ def _step_fit(P: np.ndarray) -> dict:
 
 def step_case(rig_true, rig, rot, noise, seed, shots: int = 5) -> dict:
     """One shot's full figures (seed), plus the plane figures of `shots` noise seeds (seed,
-    seed + 10, ...): per shot, and the worst angle and separation errors over them."""
+    seed + 10, ...): per shot, and the worst angle and separation errors over them; the same
+    without leaving out the spots cut by a crease (`without_spot_test`)."""
     target = ds.step_target(rot)
     out: dict = {"rotation_deg": rot}
-    per_shot = []
+    per_shot, per_shot_all = [], []
     for s in range(seed, seed + 10 * shots, 10):
         shot = ds.render_dots(rig_true, target, noise, seed=s)
         _, m, irr = scan(shot.image, rig)
-        fit = _step_fit(m.points[m.matched])
+        P = m.points[m.matched]
+        fit = _step_fit(P, spots(rig, m))
         per_shot.append({"seed": s} | fit)
+        per_shot_all.append({"seed": s} | _step_fit(P, None))
         if s == seed:
             vis = shot.dot_visible & (shot.dot_signal >= VISIBLE_DN)
             out["visible_dots_per_plane_ABC"] = [
@@ -207,8 +211,16 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = 5) -> dict:
             ]
             out.update(fit)
             out.update(dot_stats(rig_true, target, shot, m, irr))
+    out["over_shots"] = _worst(per_shot)
+    out["over_shots"]["without_spot_test"] = _worst(per_shot_all)
+    out["per_shot"] = per_shot
+    return out
+
+
+def _worst(per_shot: list[dict]) -> dict:
+    """The ranges and worst errors of the step figures over shots."""
     ok = [f for f in per_shot if f["planes_found"] == 3]
-    worst = {"shots": shots, "shots_with_3_planes": len(ok)}
+    worst = {"shots": len(per_shot), "shots_with_3_planes": len(ok)}
     if ok:
         ang = [a for f in ok for a in f["angles_deg"]]
         ang_c = [f["common_normal_angle_deg"] for f in ok]
@@ -226,9 +238,7 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = 5) -> dict:
                 "common_normal_max_separation_error_mm": round(max(abs(x - 9.2) for x in sep_c), 4),
             }
         )
-    out["over_shots"] = worst
-    out["per_shot"] = per_shot
-    return out
+    return worst
 
 
 def cylinder_case(rig_true, rig, noise, seed, shots: int = 5) -> dict:

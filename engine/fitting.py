@@ -164,6 +164,7 @@ def fit_planes(
     min_points: int = 20,
     seed: int = 0,
     exclude: npt.ArrayLike | None = None,
+    spots: Spots | None = None,
 ) -> list[PlaneFit]:
     """Several planes by sequential RANSAC (largest first).
 
@@ -171,6 +172,9 @@ def fit_planes(
         points: Nx3 points. count: planes to find. threshold: inlier distance (metres).
         min_points: smallest plane kept. exclude: N mask of points left out of the fits (e.g.
             a scan's crease-flagged dots); they are never inliers.
+        spots: the points' projector spots (an active scan's); when given, the points whose spot
+            reaches across the line where its plane meets another found plane are left out and
+            every plane is refitted (`spots_across_creases`, SPOT_ROUNDS rounds).
 
     Returns:
         Up to `count` PlaneFits, inlier masks over the finite input points.
@@ -188,7 +192,91 @@ def fit_planes(
         mask[np.flatnonzero(left)[f.inliers]] = True
         out.append(PlaneFit(f.normal, f.d, f.rms, f.max_abs, mask))
         left &= ~mask & (np.abs(f.distance(P)) >= threshold)  # its whole band, not only inliers
-    return out
+    if spots is None or len(out) < 2:
+        return out
+    keep = np.all(np.isfinite(np.asarray(points, float).reshape(-1, 3)), axis=1)
+    spots = Spots(spots.origin, _per_point(spots.directions, points, keep, "spots"), spots.cone)
+    clear = out
+    for _ in range(SPOT_ROUNDS):
+        cut = spots_across_creases(clear, spots, [f.inliers for f in out])
+        clear = [
+            _refit(P, f.inliers & ~cut) if (f.inliers & ~cut).sum() >= _MIN_CLEAR else f
+            for f in out
+        ]
+    return clear
+
+
+SPOT_ROUNDS = 2  # cut, refit, cut again with the refitted planes, refit
+_MIN_CLEAR = 10  # a plane left with fewer points clear of creases keeps all its inliers
+_PARALLEL_DEG = 20.0  # planes closer than this to parallel do not meet in a crease
+
+
+@dataclass(frozen=True)
+class Spots:
+    """The projector spots that lit the points of an active scan (camera frame, metres).
+
+    origin: the projector's centre (3,). directions: Nx3 unit rays of each point's dot.
+    cone: the spot's half-angle (radians) that counts as its reach, e.g. 2.5 spot sigmas.
+    """
+
+    origin: F64
+    directions: F64
+    cone: float
+
+
+def _refit(P: F64, inliers: npt.NDArray[np.bool_]) -> PlaneFit:
+    f = fit_plane(P[inliers])
+    return PlaneFit(f.normal, f.d, f.rms, f.max_abs, inliers)
+
+
+def spots_across_creases(
+    planes: list[PlaneFit],
+    spots: Spots,
+    members: list[npt.NDArray[np.bool_]] | None = None,
+    samples: int = 16,
+) -> npt.NDArray[np.bool_]:
+    """Points whose projector spot reaches across a crease or an edge between fitted planes.
+
+    A spot cut by the line where two faces meet falls on both, and the camera sees the two parts
+    through different perspectives: its centre is biased along the epipolar line, which puts the
+    point millimetres off along its ray when a face is seen obliquely. The spot's cone (cone
+    half-angle about its projector ray, `samples` rays on its rim) is cast onto the point's own
+    plane; it is cut if its rim reaches the other side of another plane that is not parallel.
+
+    Args:
+        planes: the fitted planes (their inlier masks tell each point's plane).
+        spots: the points' spots (directions: one row per point of the inlier masks).
+        members: per plane, the points tested against it (default: its inliers).
+
+    Returns:
+        Mask over the points: True where the spot crosses a crease.
+    """
+    o, d = np.asarray(spots.origin, float), np.asarray(spots.directions, float)
+    a = np.where(np.abs(d[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(d, a)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(d, u)
+    th = np.linspace(0.0, 2.0 * np.pi, samples, endpoint=False)
+    rim = d[:, None, :] + np.tan(spots.cone) * (
+        np.cos(th)[None, :, None] * u[:, None, :] + np.sin(th)[None, :, None] * v[:, None, :]
+    )
+    cut = np.zeros(len(d), bool)
+    members = members or [f.inliers for f in planes]
+    for i, f in enumerate(planes):
+        sel = np.flatnonzero(members[i])
+        if not len(sel):
+            continue
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            t0 = (f.d - o @ f.normal) / (d[sel] @ f.normal)
+            t = (f.d - o @ f.normal) / (rim[sel] @ f.normal)
+            for j, g in enumerate(planes):
+                if j == i or min(plane_angle(f, g), 180.0 - plane_angle(f, g)) < _PARALLEL_DEG:
+                    continue
+                side0 = np.sign((o + t0[:, None] * d[sel]) @ g.normal - g.d)
+                side = np.sign((o + t[..., None] * rim[sel]) @ g.normal - g.d)
+                # A rim ray that misses the plane (behind the projector, parallel) counts as cut.
+                cut[sel] |= np.any((side != side0[:, None]) | ~np.isfinite(t) | (t <= 0), axis=1)
+    return cut
 
 
 def plane_angle(a: PlaneFit, b: PlaneFit) -> float:

@@ -16,6 +16,7 @@ import typer
 
 from engine import fitting
 from engine.active.dots import scan as scan_image
+from engine.active.dots import spots
 from engine.errors import EndofuseError, InputError
 from frontends.atomic import write_text
 from frontends.ply import write_ply
@@ -62,12 +63,16 @@ def dots(
             raise type(e)(e.message, path=image) from e
         out.mkdir(parents=True, exist_ok=True)
         ok = m.matched
-        write_ply(
-            out / "points.ply",
-            m.points[ok],
-            comments=("unit metres", "frame camera"),
-            extra={"creased": m.creased[ok]},
-        )
+        sp = spots(r, m)
+        comments = ["unit metres", "frame camera"]
+        extra = {"creased": m.creased[ok]}
+        if sp is not None:  # the spots, for `fit planes` to leave out those cut by a crease
+            comments += [
+                "projector_centre_m " + " ".join(f"{v:.9g}" for v in sp.origin),
+                f"spot_cone_rad {sp.cone:.9g}",
+            ]
+            extra |= {f"spot_d{a}": sp.directions[:, k] for k, a in enumerate("xyz")}
+        write_ply(out / "points.ply", m.points[ok], comments=tuple(comments), extra=extra)
         summary = m.summary()
         report = {
             "image": str(image),
@@ -81,6 +86,7 @@ def dots(
                 k: summary[k] for k in ("no candidate", "inconsistent", "duplicate", "off surface")
             },
             "ray_gap_m": summary["gap_m"],
+            "spot_sigma_px": m.spot_sigma_px,
         }
         write_text(out / "report.json", json.dumps(report, indent=2))
     except EndofuseError as e:
@@ -112,24 +118,42 @@ def _read_points(path: Path) -> np.ndarray:
 _PLY_TYPES = {"float": "<f4", "double": "<f8", "uchar": "u1", "int": "<i4", "uint": "<u4"}
 
 
-def _read_creased(path: Path, n: int) -> np.ndarray | None:
-    """The per-point `creased` flags of a binary PLY written by `scan dots` (None if absent)."""
+def _read_props(path: Path, n: int) -> tuple[dict[str, np.ndarray], list[str]]:
+    """The per-vertex properties and the header comments of a binary PLY point cloud (as
+    `scan dots` writes); no properties for another kind of PLY."""
     with open(path, "rb") as fh:
         head = []
         while (line := fh.readline()) and line.strip() != b"end_header":
             head.append(line.decode("ascii", "replace").split())
         body = fh.read()
+    comments = [" ".join(h[1:]) for h in head if h[:1] == ["comment"]]
     props = [h for h in head if h[:1] == ["property"]]
-    if ["format", "binary_little_endian", "1.0"] not in head or not any(
-        h[-1] == "creased" for h in props
+    if ["format", "binary_little_endian", "1.0"] not in head or any(
+        h[1] not in _PLY_TYPES for h in props
     ):
-        return None
-    if any(h[1] not in _PLY_TYPES for h in props):
-        return None  # a list property (faces) or an unknown type: not a scan's point cloud
+        return {}, comments  # ascii, a list property (faces) or an unknown type
     dtype = np.dtype([(h[2], _PLY_TYPES[h[1]]) for h in props])
     if len(body) < n * dtype.itemsize:
         raise InputError("truncated PLY vertex data", path=path)
-    return np.frombuffer(body, dtype, count=n)["creased"] > 0
+    rec = np.frombuffer(body, dtype, count=n)
+    return {name: rec[name] for name in dtype.names}, comments
+
+
+def _spots(props: dict[str, np.ndarray], comments: list[str]) -> fitting.Spots | None:
+    """The projector spots a scan's PLY carries (None if it has none)."""
+    head = dict(c.split(" ", 1) for c in comments if " " in c)
+    if (
+        not {"spot_dx", "spot_dy", "spot_dz"} <= props.keys()
+        or not {
+            "projector_centre_m",
+            "spot_cone_rad",
+        }
+        <= head.keys()
+    ):
+        return None
+    d = np.stack([props[f"spot_d{a}"] for a in "xyz"], axis=1).astype(float)
+    o = np.array(head["projector_centre_m"].split(), float)
+    return fitting.Spots(o, d, float(head["spot_cone_rad"]))
 
 
 ThreshOpt = Annotated[float, typer.Option(help="inlier distance, mm")]
@@ -142,13 +166,17 @@ BoxOpt = Annotated[
 ]
 
 
-def _points(path: Path, box: str | None, creased: bool) -> tuple[np.ndarray, np.ndarray | None]:
-    """The points of a PLY (metres) and their `creased` flags (if asked and present), cut to the
-    box (mm) when given."""
+def _points(
+    path: Path, box: str | None, creased: bool
+) -> tuple[np.ndarray, np.ndarray | None, fitting.Spots | None]:
+    """The points of a PLY (metres), their `creased` flags (if asked and present) and their
+    projector spots (if present), cut to the box (mm) when given."""
     P = _read_points(path)
-    ex = _read_creased(path, len(P)) if creased else None
+    props, comments = _read_props(path, len(P))
+    ex = props["creased"] > 0 if creased and "creased" in props else None
+    sp = _spots(props, comments)
     if box is None:
-        return P, ex
+        return P, ex, sp
     try:
         b = np.array([float(v) for v in box.replace(",", " ").split()]).reshape(3, 2) * 1e-3
     except ValueError as e:
@@ -158,7 +186,9 @@ def _points(path: Path, box: str | None, creased: bool) -> tuple[np.ndarray, np.
     inside = np.all((P >= b[:, 0]) & (P <= b[:, 1]), axis=1)
     if not inside.any():
         raise InputError(f"no points inside the box {box} mm", path=path)
-    return P[inside], None if ex is None else ex[inside]
+    if sp is not None:
+        sp = fitting.Spots(sp.origin, sp.directions[inside], sp.cone)
+    return P[inside], None if ex is None else ex[inside], sp
 
 
 ExcludeOpt = Annotated[
@@ -195,15 +225,36 @@ def planes(
     exclude_creased: ExcludeOpt = False,
     min_points: Annotated[int, typer.Option(help="smallest plane kept (points)")] = 15,
     box: BoxOpt = None,
+    spot_test: Annotated[
+        bool,
+        typer.Option(
+            help="leave out the points whose projector spot reaches across the line where two "
+            "found planes meet (their centres are biased), then refit; needs a PLY from "
+            "`scan dots`, which records the spots"
+        ),
+    ] = True,
 ) -> None:
     """Fit several planes; print their angles and the separation of parallel ones."""
     try:
-        P, ex = _points(points, box, exclude_creased)
-        fits = fitting.fit_planes(P, count, threshold * 1e-3, min_points=min_points, exclude=ex)
+        P, ex, sp = _points(points, box, exclude_creased)
+        fits = fitting.fit_planes(
+            P,
+            count,
+            threshold * 1e-3,
+            min_points=min_points,
+            exclude=ex,
+            spots=sp if spot_test else None,
+        )
         if len(fits) < 2:
             raise InputError(f"found {len(fits)} plane(s); need 2 or more", path=points)
     except EndofuseError as e:
         _fail(e)
+    if spot_test:
+        typer.echo(
+            "spot test: points whose spot crosses a crease left out"
+            if sp is not None
+            else "spot test: off (the PLY records no projector spots; `scan dots` writes them)"
+        )
     for i, f in enumerate(fits):
         typer.echo(
             f"plane {i}: normal {np.round(f.normal, 5).tolist()} distance "
@@ -240,7 +291,7 @@ def cylinder(
 ) -> None:
     """Fit one cylinder (diameter with its 1-sigma uncertainty, and axis)."""
     try:
-        P, ex = _points(points, box, exclude_creased)
+        P, ex, _ = _points(points, box, exclude_creased)
         ml = {"origin": np.zeros(3), "sigma": np.sum(P**2, axis=1)} if along_rays else {}
         f = fitting.fit_cylinder(P, threshold=threshold * 1e-3, exclude=ex, **ml)
     except EndofuseError as e:

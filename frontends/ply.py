@@ -10,6 +10,12 @@ import numpy as np
 from frontends.atomic import atomic_open
 
 
+def _extra_type(val: np.ndarray) -> str:
+    if val.dtype == bool or val.dtype == np.uint8:
+        return "u1"
+    return "<i4" if np.issubdtype(val.dtype, np.integer) else "<f4"
+
+
 def write_ply(
     path: str | os.PathLike,
     vertices: np.ndarray,
@@ -26,8 +32,9 @@ def write_ply(
         faces: Mx3 vertex indices, or None for a point cloud.
         colors: Nx3 uint8 RGB per vertex. normals: Nx3 per vertex.
         comments: header comment lines (the unit goes here).
-        extra: further per-vertex uchar properties by name (e.g. {"creased": flags}), after
-            the standard ones (readers that do not know them ignore them).
+        extra: further per-vertex properties by name (e.g. {"creased": flags}), after the
+            standard ones (readers that do not know them ignore them): uchar for booleans and
+            uint8, int for other integers, float for the rest.
 
     Returns:
         The written path.
@@ -39,10 +46,11 @@ def write_ply(
     if colors is not None:
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     extra = extra or {}
-    fields += [(name, "u1") for name in extra]
+    extra = {name: np.asarray(val).ravel() for name, val in extra.items()}
+    fields += [(name, _extra_type(val)) for name, val in extra.items()]
     rec = np.empty(len(v), dtype=fields)
     for name, val in extra.items():
-        rec[name] = np.asarray(val, dtype=np.uint8).ravel()
+        rec[name] = val
     rec["x"], rec["y"], rec["z"] = v.T
     if normals is not None:
         n = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
@@ -50,7 +58,7 @@ def write_ply(
     if colors is not None:
         c = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
         rec["red"], rec["green"], rec["blue"] = c.T
-    names = {"<f4": "float", "u1": "uchar"}
+    names = {"<f4": "float", "u1": "uchar", "<i4": "int"}
     header = ["ply", "format binary_little_endian 1.0"]
     header += [f"comment {c}" for c in comments]
     header.append(f"element vertex {len(v)}")

@@ -31,6 +31,7 @@ from engine.active.rays import ActiveRig, normalised_to_rays, projector_rays, tr
 from engine.active.refine import RefineConfig, refine_points
 from engine.camera import undistort_points
 from engine.errors import FrameError
+from engine.fitting import Spots
 from engine.types import F64
 
 log = logging.getLogger(__name__)
@@ -283,6 +284,8 @@ class DotMatches:
     segment z_min..z_max sampled in projector pixels (distorted), for display. creased: N
     matched dots whose neighbourhood spans a crease. off_surface: N dots matched but rejected
     by the second pass as off their neighbours' surface (their status is INCONSISTENT).
+    spot_sigma_px: the projector spot's Gaussian sigma (projector pixels) the second pass
+    estimated from the blobs.
     """
 
     cam_uv: F64
@@ -297,6 +300,7 @@ class DotMatches:
     epipolar_uv: F64
     creased: npt.NDArray[np.bool_] | None = None
     off_surface: npt.NDArray[np.bool_] | None = None
+    spot_sigma_px: float | None = None
 
     @property
     def matched(self) -> npt.NDArray[np.bool_]:
@@ -562,5 +566,21 @@ def scan(
         n_consistent=np.where(proj >= 0, m.n_consistent, 0),
         creased=crease,
         off_surface=off_surface,
+        spot_sigma_px=float(ref.spot_sigma_px),
     )
     return det, m, irregular
+
+
+SPOT_REACH = 2.5  # spot sigmas: the reach of a spot, for the crease test of the plane fits
+
+
+def spots(rig: ActiveRig, m: DotMatches, reach: float = SPOT_REACH) -> Spots | None:
+    """The projector spots of a scan's matched points (their rows in m.points[m.matched]), for
+    fitting.fit_planes: the projector centre, each dot's ray, and the cone of `reach` spot
+    sigmas (the sigma the scan estimated, over the projector's focal length). None when the
+    scan could not estimate the spot size (too few dots on smooth surfaces)."""
+    sigma = m.spot_sigma_px
+    if sigma is None or not np.isfinite(sigma):
+        return None
+    o, d = projector_rays(rig, m.proj_index[m.matched])
+    return Spots(o, d, float(np.arctan(reach * sigma / rig.projector.K[0, 0])))

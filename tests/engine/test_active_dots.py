@@ -1,5 +1,6 @@
 """Dot extraction, correspondence and triangulation on the simulated rig (true parameters)."""
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -13,6 +14,7 @@ from engine.active.dots import (
     irregular_blobs,
     match_dots,
     scan,
+    spots,
 )
 from engine.active.rays import ActiveRig, projector_rays, triangulate
 from engine.active.refine import RefineConfig
@@ -34,6 +36,7 @@ _TARGETS = {
     "plane": lambda: ds.plane_target(20 * MM),
     "step": lambda: ds.step_target(20.0),
     "step60": lambda: ds.step_target(60.0),
+    "step0": lambda: ds.step_target(0.0),
     "cylinders": ds.cylinders_target,
 }
 
@@ -261,3 +264,50 @@ def test_cylinder_fits_on_a_scan_agree_with_the_truth_within_their_own_uncertain
     assert 0 < small.diameter_std < 0.03 * MM and 0.15 * MM < large.diameter_std < 0.45 * MM
     assert abs(small.diameter - 12.34 * MM) < 0.1 * MM
     assert abs(large.diameter - 28.77 * MM) < 3 * large.diameter_std
+
+
+def test_step_riser_seen_edge_on_is_fitted_without_the_spots_cut_by_its_creases(
+    sim, shots, tmp_path
+):
+    # Step 0 deg: the riser is seen almost edge-on, and the spots cut by its two creases put
+    # their points up to 0.7 mm along their rays. The spot test of the plane fits leaves them
+    # out; through the CLI, the PLY of `scan dots` carries the spots to `fit planes`.
+    from typer.testing import CliRunner
+
+    from frontends.cli_scan import app as scan_app
+    from frontends.cli_scan import fit_app
+    from frontends.rig_io import save_rig
+
+    rig, ar = sim
+    target, shot, (_, m, _) = shots("step0")
+    P, pi = m.points[m.matched], m.proj_index[m.matched]
+    nC = np.asarray(target.truth["planes"][2][0])
+
+    def riser(sp):
+        fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15, spots=sp)
+        C = min(fits, key=lambda f: abs(abs(f.normal @ nC) - 1))
+        err = np.linalg.norm(P[C.inliers] - shot.dot_xyz[pi[C.inliers]], axis=1)
+        return np.degrees(np.arccos(min(1.0, abs(C.normal @ nC)))), err.max()
+
+    sp = spots(ar, m)
+    assert sp is not None and len(sp.directions) == len(P)
+    (a_all, e_all), (a_clear, e_clear) = riser(None), riser(sp)
+    assert e_all > 0.5 * MM and e_clear < 0.5 * MM  # the cut spots' points are left out
+    assert a_clear < 0.3 and a_clear < a_all
+    cv2.imwrite(str(tmp_path / "step.png"), shot.image)
+    rig_file = save_rig(tmp_path / "rig.yaml", ar)
+    r = CliRunner().invoke(
+        scan_app,
+        ["dots", str(tmp_path / "step.png"), "--rig", str(rig_file), "--out", str(tmp_path)],
+    )
+    assert r.exit_code == 0, r.output
+    errs = {}
+    for opt in ([], ["--no-spot-test"]):
+        r = CliRunner().invoke(fit_app, ["planes", str(tmp_path / "points.ply"), *opt])
+        assert r.exit_code == 0, r.output
+        assert ("spot test: points whose spot crosses a crease left out" in r.output) == (not opt)
+        # The riser's angle to the parallel faces' common normal, against the true 90 deg.
+        line = next(s for s in r.output.splitlines() if "common normal" in s)
+        ang = float(line.split("angle to plane ")[1].split(" ")[1])
+        errs[bool(opt)] = abs(min(ang, 180 - ang) - 90)
+    assert errs[False] < 0.3 and errs[False] < errs[True]

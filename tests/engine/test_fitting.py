@@ -248,3 +248,67 @@ def test_fit_cylinder_cli_prints_diameter_with_its_uncertainty(tmp_path):
     for bad, msg in (("1 2 3", "expected six numbers"), ("0 1 0 1 0 1", "no points inside")):
         out = CliRunner().invoke(fit_app, ["cylinder", str(tmp_path / "c.ply"), "--box", bad])
         assert out.exit_code == 2 and msg in out.output, out.output
+
+
+def _crease_scene(rng, bias=1.5e-3):
+    """A floor z = 40 mm and a 10 mm wall x = -3 mm standing on it, its face towards the camera
+    (at the origin; seen obliquely, as the step's riser is), lit by a dot grid from a projector
+    2 mm beside the camera: (points, spots, true cut mask, each ray's angle to the crease over
+    the cone, floor, wall, mask of the points on the wall). A dot whose ray passes the crease
+    line (seen from the projector) closer than the cone is cut; its point is pushed `bias` along
+    its camera ray, as a cut spot's biased centre does."""
+    o = np.array([0.002, 0.0, 0.0])
+    floor, wall = (np.array([0.0, 0, 1]), 0.04), (np.array([-1.0, 0, 0]), 0.003)
+    ax, ay = np.meshgrid(np.radians(np.linspace(-12, 12, 121)), np.radians(np.linspace(-8, 8, 17)))
+    d = np.column_stack([np.tan(ax.ravel()), np.tan(ay.ravel()), np.ones(ax.size)])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t_f = (floor[1] - o @ floor[0]) / (d @ floor[0])
+    with np.errstate(divide="ignore"):
+        t_w = (wall[1] - o @ wall[0]) / (d @ wall[0])
+    on_wall = (d[:, 0] < 0) & (t_w < t_f)
+    X = o + np.where(on_wall, t_w, t_f)[:, None] * d
+    keep = np.where(on_wall, X[:, 2] > 0.03, X[:, 0] > -0.003)  # not over the wall's top
+    X, d, on_wall = X[keep], d[keep], on_wall[keep]
+    cone = np.radians(0.8)
+    m = np.cross(np.array([-0.003, 0, 0.04]) - o, [0.0, 1, 0])  # the plane (projector, crease)
+    rel = np.arcsin(np.abs(d @ (m / np.linalg.norm(m)))) / cone
+    cut = rel < 1
+    ray = X / np.linalg.norm(X, axis=1, keepdims=True)
+    # A scan's noise: 0.15 mm along the rays (triangulation), 0.05 mm across.
+    shift = bias * cut * np.where(on_wall, 1.0, -1.0) + rng.normal(0, 1.5e-4, len(X))
+    return (
+        X + shift[:, None] * ray + rng.normal(0, 5e-5, X.shape),
+        fitting.Spots(o, d, cone),
+        cut,
+        rel,
+        floor,
+        wall,
+        on_wall,
+    )
+
+
+def test_spots_cut_by_a_crease_are_found_and_left_out_of_the_plane_fits():
+    P, spots, cut, rel, floor, wall, on_wall = _crease_scene(np.random.default_rng(11))
+    assert 20 <= cut.sum() <= 0.2 * len(P)
+    true = [
+        fitting.PlaneFit(floor[0], floor[1], 0, 0, ~on_wall),
+        fitting.PlaneFit(wall[0], wall[1], 0, 0, on_wall),
+    ]
+    flag = fitting.spots_across_creases(true, spots)
+    # The rim is sampled at 16 rays: exact away from a 2 % band at the cone's edge.
+    assert flag[rel < 0.97].all() and not flag[rel > 1.01].any()
+
+    def wall_angle(fits):
+        w = max(fits, key=lambda f: abs(f.normal @ wall[0]))
+        f = max(fits, key=lambda f: abs(f.normal @ floor[0]))
+        return abs(fitting.plane_angle(w, f) - 90), w
+
+    plain = fitting.fit_planes(P, 2, 3e-4, min_points=15)
+    clear = fitting.fit_planes(P, 2, 3e-4, min_points=15, spots=spots)
+    a_plain, w_plain = wall_angle(plain)
+    a_clear, w = wall_angle(clear)
+    assert (w_plain.inliers & cut).sum() >= 20  # the biased cut spots pass the plain fit's band
+    assert not any((f.inliers & cut).any() for f in clear)  # and none is left with the test
+    assert a_clear < 0.6 * a_plain  # they tilted the wall
+    with pytest.raises(InputError, match="spots has"):
+        fitting.fit_planes(P, 2, 3e-4, spots=fitting.Spots(spots.origin, spots.directions[:5], 0.1))
