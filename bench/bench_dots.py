@@ -408,9 +408,11 @@ def peers(rig_true, rig, noise) -> dict:
     }
 
 
-def _span(steps: list[dict], key: str) -> list[float]:
-    """The [min, max] of a step range figure over all rotations' shots."""
-    got = [s["over_shots"][key] for s in steps if key in s["over_shots"]]
+def _span(steps: list[dict], key: str, spot_test: bool = True) -> list[float]:
+    """The [min, max] of a step range figure over all rotations' shots (with the plane fits'
+    spot test, or without it)."""
+    w = [s["over_shots"] if spot_test else s["over_shots"]["without_spot_test"] for s in steps]
+    got = [o[key] for o in w if key in o]
     return [min(g[0] for g in got), max(g[1] for g in got)] if got else [np.nan, np.nan]
 
 
@@ -434,11 +436,21 @@ def main(out_dir: Path | None = None) -> dict:
         "plane_normal_error_deg_max": max(p["normal_error_deg"] for p in planes),
         "plane_depth_error_pct_mean_per_point_max": max(p["mean_depth_error_pct"] for p in planes),
         # Over every shot of every rotation (5 noise seeds each): each face fitted alone, and
-        # the parallel faces with one common normal.
+        # the parallel faces with one common normal; the dots whose spot crosses a crease
+        # between the found planes left out of the fits (and the same without that test).
         "step_angle_deg_range": _span(steps, "angle_range_deg"),
         "step_separation_mm_range": _span(steps, "separation_range_mm"),
         "step_common_normal_angle_deg_range": _span(steps, "common_normal_angle_range_deg"),
         "step_common_normal_separation_mm_range": _span(steps, "common_normal_separation_range_mm"),
+        "step_without_spot_test": {
+            k: _span(steps, k, spot_test=False)
+            for k in (
+                "angle_range_deg",
+                "separation_range_mm",
+                "common_normal_angle_range_deg",
+                "common_normal_separation_range_mm",
+            )
+        },
         "step_shots_with_3_planes": [
             sum(s["over_shots"]["shots_with_3_planes"] for s in steps),
             sum(s["over_shots"]["shots"] for s in steps),

@@ -157,6 +157,18 @@ def _common_normal_rows(o: dict) -> list[str]:
         f"| step target: riser to the parallel faces fitted with one common normal | | "
         f"{a[0]:.2f}-{a[1]:.2f} deg | 90 +- 0.5 deg |",
         f"| step target: separation, common normal | | {s[0]:.3f}-{s[1]:.3f} mm | +- 0.1 mm |",
+        *_no_spot_test_row(o),
+    ]
+
+
+def _no_spot_test_row(o: dict) -> list[str]:
+    w = o.get("step_without_spot_test")
+    if not w:
+        return []
+    a, s = w["common_normal_angle_range_deg"], w["common_normal_separation_range_mm"]
+    return [
+        "| step target, common normal, without the spot test (all dots, also those whose spot "
+        f"crosses a crease) | | {a[0]:.2f}-{a[1]:.2f} deg; {s[0]:.3f}-{s[1]:.3f} mm | |"
     ]
 
 
