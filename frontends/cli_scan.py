@@ -303,5 +303,53 @@ def cylinder(
     )
 
 
+def _pick(P: np.ndarray, at: str, radius_mm: float, what: str) -> tuple[np.ndarray, float, int]:
+    """The point picked at 'X Y Z' (mm): the nearest point of the cloud, or the centroid of the
+    points within radius_mm of it; (point in metres, distance of the nearest point in mm, points
+    used)."""
+    try:
+        q = np.array([float(v) for v in at.replace(",", " ").split()]) * 1e-3
+        if q.shape != (3,):
+            raise ValueError
+    except ValueError as e:
+        raise InputError(f"--{what} {at!r}: expected three numbers X Y Z (mm)") from e
+    d = np.linalg.norm(P - q, axis=1)
+    near = d <= radius_mm * 1e-3 if radius_mm > 0 else d == d.min()
+    if not near.any():
+        raise InputError(
+            f"--{what} {at}: no point within {radius_mm} mm (the nearest is {d.min() * 1e3:.3f} mm "
+            "away)"
+        )
+    return P[near].mean(axis=0), float(d.min() * 1e3), int(near.sum())
+
+
+@fit_app.command()
+def distance(
+    points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")],
+    a: Annotated[str, typer.Option(help="first pick 'X Y Z' in mm (the points' frame)")],
+    b: Annotated[str, typer.Option(help="second pick 'X Y Z' in mm")],
+    radius: Annotated[
+        float,
+        typer.Option(
+            help="mm: each pick is the centroid of the points within this radius (less noise); "
+            "0: the nearest point"
+        ),
+    ] = 0.0,
+) -> None:
+    """The distance between two picked points (each snapped to the cloud)."""
+    try:
+        P = _read_points(points)
+        pa, sa, na = _pick(P, a, radius, "a")
+        pb, sb, nb = _pick(P, b, radius, "b")
+    except EndofuseError as e:
+        _fail(e)
+    for name, p, snap, n in (("a", pa, sa, na), ("b", pb, sb, nb)):
+        typer.echo(
+            f"{name}: {np.round(p * 1e3, 4).tolist()} mm ({n} point(s); nearest point "
+            f"{snap:.4f} mm from the pick)"
+        )
+    typer.echo(f"distance {fitting.point_distance(pa, pb) * 1e3:.4f} mm")
+
+
 if __name__ == "__main__":
     app()

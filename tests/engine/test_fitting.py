@@ -312,3 +312,38 @@ def test_spots_cut_by_a_crease_are_found_and_left_out_of_the_plane_fits():
     assert a_clear < 0.6 * a_plain  # they tilted the wall
     with pytest.raises(InputError, match="spots has"):
         fitting.fit_planes(P, 2, 3e-4, spots=fitting.Spots(spots.origin, spots.directions[:5], 0.1))
+
+
+def test_fit_distance_cli_snaps_the_picks_to_the_cloud(tmp_path):
+    from typer.testing import CliRunner
+
+    from frontends.cli_scan import fit_app
+    from frontends.ply import write_ply
+
+    # A 0.5 mm grid on the plane z = 30 mm; picks 0.1 mm off two grid points 7 and 4 steps apart.
+    g = np.arange(-10, 11) * 0.5e-3
+    x, y = np.meshgrid(g, g)
+    P = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, 0.03)])
+    write_ply(tmp_path / "g.ply", P)
+    run = CliRunner().invoke
+    r = run(fit_app, ["distance", str(tmp_path / "g.ply"), "--a", "-1.6 0 30.1", "--b", "1.9 2 30"])
+    assert r.exit_code == 0, r.output
+    d = float(r.output.split("distance ")[1].split(" mm")[0])
+    np.testing.assert_allclose(d, np.hypot(3.5, 2.0), atol=1e-4)  # (-1.5, 0) to (2, 2) mm
+    # With a radius, each pick is the centroid of a symmetric patch: the grid point itself.
+    r = run(
+        fit_app,
+        ["distance", str(tmp_path / "g.ply"), "--a", "0 0 30", "--b", "3 0 30", "--radius", "0.6"],
+    )
+    assert r.exit_code == 0, r.output
+    assert "(5 point(s);" in r.output  # the point and its 4 neighbours at 0.5 mm
+    np.testing.assert_allclose(
+        float(r.output.split("distance ")[1].split(" mm")[0]), 3.0, atol=1e-4
+    )
+    r = run(fit_app, ["distance", str(tmp_path / "g.ply"), "--a", "0 0", "--b", "3 0 30"])
+    assert r.exit_code == 2 and "expected three numbers" in r.output
+    r = run(
+        fit_app,
+        ["distance", str(tmp_path / "g.ply"), "--a", "0 0 40", "--b", "3 0 30", "--radius", "1"],
+    )
+    assert r.exit_code == 2 and "no point within 1.0 mm" in r.output
