@@ -44,13 +44,16 @@ class BAWorker:
         self._pending: Future | None = None
         self._lock = threading.Lock()
         self._reader: threading.Thread | None = None
+        self._ended: subprocess.Popen | None = None  # the child whose output the reader saw end
 
     def _start(self) -> bool:
         if self._proc is not None:
-            if self._proc.poll() is None:
+            # A child whose output has ended is dead even while the OS has not reaped it yet.
+            if self._ended is not self._proc and self._proc.poll() is None:
                 return True
+            self._proc.kill()
             log.warning(
-                "BA worker process ended (code %s): starting a new one", self._proc.returncode
+                "BA worker process ended (code %s): starting a new one", self._proc.wait(timeout=10)
             )
         try:
             self._proc = subprocess.Popen(
@@ -75,6 +78,7 @@ class BAWorker:
                 ok, payload = pickle.load(proc.stdout)
             except (EOFError, pickle.UnpicklingError, OSError):
                 with self._lock:
+                    self._ended = proc
                     fut, self._pending = self._pending, None
                 if fut is not None and not fut.done():
                     fut.set_exception(RuntimeError("BA worker process ended"))

@@ -95,7 +95,9 @@ def test_worker_death_is_reported_and_the_next_problem_solved():
         # The pending problem fails loudly (the engine keeps its estimates) ...
         with pytest.raises(RuntimeError, match="BA worker process ended"):
             fut.result(timeout=60)
-        # ... and the next one is solved by a new child.
+        # ... and the next one is solved by a new child, even when the OS has not reaped the
+        # dead one yet (its poll() still says running: a race seen under load).
+        worker._proc.poll = lambda: None
         poses, _, _ = worker.submit(problem).result(timeout=120)
     finally:
         worker.close()
