@@ -143,13 +143,25 @@ def ransac_plane(
             best = inl
     if best is None or best.sum() < 3:
         raise InputError("no plane found (degenerate points)")
-    # Refine: least squares on the inliers, the band narrowed to the inliers' own robust spread.
-    band = threshold
+    return _refine(P, best, threshold, robust_k)
+
+
+def _refine(
+    P: F64,
+    best: npt.NDArray[np.bool_],
+    threshold: float,
+    robust_k: float = 3.0,
+    allowed: npt.NDArray[np.bool_] | None = None,
+) -> PlaneFit:
+    """Least squares on the inliers, the band narrowed to the inliers' own robust spread (never
+    wider than threshold), until the inliers settle; only `allowed` points may join (all when
+    None)."""
+    allowed = np.ones(len(P), bool) if allowed is None else allowed
     for _ in range(5):
         f = fit_plane(P[best])
         r = np.abs(P @ f.normal - f.d)
         band = min(threshold, max(robust_k * _robust_sigma(r[best]), 1e-9))
-        new = r < band
+        new = allowed & (r < band)
         if new.sum() < 3 or np.array_equal(new, best):
             break
         best = new
@@ -196,17 +208,23 @@ def fit_planes(
         return out
     keep = np.all(np.isfinite(np.asarray(points, float).reshape(-1, 3)), axis=1)
     spots = Spots(spots.origin, _per_point(spots.directions, points, keep, "spots"), spots.cone)
-    clear = out
+    clear, cut = out, np.zeros(len(P), bool)
     for _ in range(SPOT_ROUNDS):
-        cut = spots_across_creases(clear, spots, [f.inliers for f in out])
+        new = spots_across_creases(clear, spots, [f.inliers for f in out])
+        if np.array_equal(new, cut):
+            break
+        cut = new
         clear = [
-            _refit(P, f.inliers & ~cut) if (f.inliers & ~cut).sum() >= _MIN_CLEAR else f
+            _refine(P, f.inliers & ~cut, threshold, _SPOT_ROBUST_K, allowed=f.inliers & ~cut)
+            if (f.inliers & ~cut).sum() >= _MIN_CLEAR
+            else f
             for f in out
         ]
     return clear
 
 
-SPOT_ROUNDS = 2  # cut, refit, cut again with the refitted planes, refit
+SPOT_ROUNDS = 10  # cut, refit, cut again with the refitted planes ... until the cut settles
+_SPOT_ROBUST_K = 5.0  # the refits' band: this many robust sigmas of their inliers' residuals
 _MIN_CLEAR = 10  # a plane left with fewer points clear of creases keeps all its inliers
 _PARALLEL_DEG = 20.0  # planes closer than this to parallel do not meet in a crease
 
@@ -222,11 +240,6 @@ class Spots:
     origin: F64
     directions: F64
     cone: float
-
-
-def _refit(P: F64, inliers: npt.NDArray[np.bool_]) -> PlaneFit:
-    f = fit_plane(P[inliers])
-    return PlaneFit(f.normal, f.d, f.rms, f.max_abs, inliers)
 
 
 def spots_across_creases(

@@ -23,6 +23,7 @@ import logging
 from dataclasses import dataclass, replace
 
 import cv2
+import numba
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
@@ -44,6 +45,14 @@ STATUS_NAMES = {
     DUPLICATE: "duplicate",
 }
 _MAD_SCALE = 1.4826
+_STRIDE = 3  # the image statistics are taken on every 3rd pixel of every 3rd row
+
+
+def _mad(a: np.ndarray) -> float:
+    """Robust standard deviation (scaled median absolute deviation) of an image's pixels,
+    estimated on a regular subsample of them."""
+    x = a[::_STRIDE, ::_STRIDE]
+    return float(_MAD_SCALE * np.median(np.abs(x - np.median(x))))
 
 
 @dataclass(frozen=True)
@@ -89,6 +98,56 @@ class ExtractConfig:
     window_sigma: float = 2.0
 
 
+@numba.njit(cache=True)
+def _window_iterations(
+    res: np.ndarray,
+    labels: np.ndarray,
+    ids: np.ndarray,
+    uv: np.ndarray,
+    sigma: float,
+    r: int,
+    iterations: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The windowed centroid iterations of every blob (numba: one small loop per blob).
+
+    Returns:
+        (Nx2 centres, Nx2 int rounded centres of the last window, N x (2r+1) x (2r+1) weights of
+        the last window).
+    """
+    h, w = res.shape
+    n = len(ids)
+    k = 2 * r + 1
+    c = uv.copy()
+    ci = np.empty((n, 2), np.int64)
+    wt = np.zeros((n, k, k))
+    for b in range(n):
+        for _ in range(iterations):
+            cu, cv = int(np.rint(c[b, 0])), int(np.rint(c[b, 1]))
+            ci[b, 0], ci[b, 1] = cu, cv
+            sw = su = sv = 0.0
+            for a in range(k):
+                y = cv - r + a
+                for e in range(k):
+                    x = cu - r + e
+                    wt[b, a, e] = 0.0
+                    if x < 0 or x >= w or y < 0 or y >= h:
+                        continue
+                    lab = labels[y, x]
+                    if lab != ids[b] and lab != 0:
+                        continue
+                    g = np.exp(-((x - c[b, 0]) ** 2 + (y - c[b, 1]) ** 2) / (2 * sigma**2))
+                    v = g * res[y, x]
+                    wt[b, a, e] = v
+                    sw += v
+                    su += v * x
+                    sv += v * y
+            if sw > 0 and abs(su / sw - uv[b, 0]) < r and abs(sv / sw - uv[b, 1]) < r:
+                c[b, 0], c[b, 1] = su / sw, sv / sw
+            else:
+                c[b, 0], c[b, 1] = uv[b, 0], uv[b, 1]
+    return c, ci, wt
+
+
 def _windowed_centroid(
     res: np.ndarray, labels: np.ndarray, ids: np.ndarray, uv: F64, sigma: float, iterations: int = 5
 ) -> tuple[F64, F64]:
@@ -102,30 +161,20 @@ def _windowed_centroid(
         (Nx2 centres, Nx2x2 blob covariances: the windowed second moments about the centre with
         the Gaussian window divided out, NaN where they are not positive definite).
     """
-    h, w = res.shape
     r = int(np.ceil(3 * sigma))
     off = np.arange(-r, r + 1)
-    c = uv.copy()
-    for _ in range(iterations):
-        ci = np.rint(c).astype(int)
-        U = ci[:, 0, None, None] + off[None, None, :]
-        V = ci[:, 1, None, None] + off[None, :, None]
-        U, V = np.broadcast_arrays(U, V)
-        ok = (U >= 0) & (U < w) & (V >= 0) & (V < h)
-        Uc, Vc = np.clip(U, 0, w - 1), np.clip(V, 0, h - 1)
-        lab = labels[Vc, Uc]
-        own = ok & ((lab == ids[:, None, None]) | (lab == 0))
-        g = np.exp(
-            -((U - c[:, 0, None, None]) ** 2 + (V - c[:, 1, None, None]) ** 2) / (2 * sigma**2)
-        )
-        wt = g * res[Vc, Uc] * own
-        sw = wt.sum(axis=(1, 2))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            c_new = np.column_stack(
-                [(wt * U).sum(axis=(1, 2)) / sw, (wt * V).sum(axis=(1, 2)) / sw]
-            )
-        good = (sw > 0) & np.all(np.isfinite(c_new), axis=1) & (np.abs(c_new - uv).max(axis=1) < r)
-        c = np.where(good[:, None], c_new, uv)
+    c, ci, wt = _window_iterations(
+        np.ascontiguousarray(res, np.float64),
+        np.ascontiguousarray(labels, np.int32),
+        np.asarray(ids, np.int32),
+        np.ascontiguousarray(uv, np.float64),
+        float(sigma),
+        r,
+        iterations,
+    )
+    U = ci[:, 0, None, None] + off[None, None, :]
+    V = ci[:, 1, None, None] + off[None, :, None]
+    U, V = np.broadcast_arrays(U, V)
     # Second moments of the last window about the centre; a Gaussian blob's covariance S seen
     # through the window W = sigma^2 I has moments (S^-1 + W^-1)^-1.
     du = (U - c[:, 0, None, None]).reshape(len(c), -1)
@@ -205,14 +254,19 @@ def extract_dots(image: npt.ArrayLike, cfg: ExtractConfig | None = None) -> DotD
     grey = img.astype(np.float32)
     # Background (dark field plus stray light) and its noise.
     kern = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.background_px, cfg.background_px))
-    bg = cv2.blur(cv2.morphologyEx(grey, cv2.MORPH_OPEN, kern), (cfg.background_px,) * 2)
+    # (The opening of a uint8 image is exact in uint8, and four times faster than in float.)
+    src = img if img.dtype == np.uint8 else grey
+    bg = cv2.blur(
+        cv2.morphologyEx(src, cv2.MORPH_OPEN, kern).astype(np.float32), (cfg.background_px,) * 2
+    )
     res = grey - bg
-    res -= np.median(res)  # the opening sits at the noise minima: re-centre on the dark field
-    noise = float(_MAD_SCALE * np.median(np.abs(res - np.median(res)))) or 1.0
+    res -= np.median(res[::_STRIDE, ::_STRIDE])  # the opening sits at the noise minima:
+    # re-centre on the dark field
+    noise = _mad(res) or 1.0
     # Binarise the dot-matched smoothed image against its own noise and the local peak (weak
     # far or grazing dots and saturated near ones alike).
     smooth = cv2.GaussianBlur(res, (0, 0), cfg.detect_sigma)
-    noise_s = float(_MAD_SCALE * np.median(np.abs(smooth - np.median(smooth)))) or noise
+    noise_s = _mad(smooth) or noise
     peak = cv2.dilate(smooth, np.ones((cfg.window, cfg.window), np.uint8))
     thr = np.maximum(cfg.snr * noise_s, cfg.rel_threshold * peak)
     binary = (smooth > thr).astype(np.uint8)
@@ -225,7 +279,8 @@ def extract_dots(image: npt.ArrayLike, cfg: ExtractConfig | None = None) -> DotD
     su = np.bincount(lab, w * u, n)
     sv = np.bincount(lab, w * v, n)
     pk = np.zeros(n)
-    np.maximum.at(pk, lab, np.where(lab > 0, res.ravel(), 0))
+    inb = np.flatnonzero(lab)
+    np.maximum.at(pk, lab[inb], np.maximum(res.ravel()[inb], 0))
     area = stats[:, cv2.CC_STAT_AREA]
     x0, y0 = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_TOP]
     x1, y1 = x0 + stats[:, cv2.CC_STAT_WIDTH], y0 + stats[:, cv2.CC_STAT_HEIGHT]

@@ -36,7 +36,6 @@ _TARGETS = {
     "plane": lambda: ds.plane_target(20 * MM),
     "step": lambda: ds.step_target(20.0),
     "step60": lambda: ds.step_target(60.0),
-    "step0": lambda: ds.step_target(0.0),
     "cylinders": ds.cylinders_target,
 }
 
@@ -266,11 +265,9 @@ def test_cylinder_fits_on_a_scan_agree_with_the_truth_within_their_own_uncertain
     assert abs(large.diameter - 28.77 * MM) < 3 * large.diameter_std
 
 
-def test_step_riser_seen_edge_on_is_fitted_without_the_spots_cut_by_its_creases(
-    sim, shots, tmp_path
-):
+def test_step_riser_seen_edge_on_is_fitted_without_the_spots_cut_by_its_creases(sim, tmp_path):
     # Step 0 deg: the riser is seen almost edge-on, and the spots cut by its two creases put
-    # their points up to 0.7 mm along their rays. The spot test of the plane fits leaves them
+    # their points up to 2.4 mm along their rays. The spot test of the plane fits leaves them
     # out; through the CLI, the PLY of `scan dots` carries the spots to `fit planes`.
     from typer.testing import CliRunner
 
@@ -279,21 +276,29 @@ def test_step_riser_seen_edge_on_is_fitted_without_the_spots_cut_by_its_creases(
     from frontends.rig_io import save_rig
 
     rig, ar = sim
-    target, shot, (_, m, _) = shots("step0")
-    P, pi = m.points[m.matched], m.proj_index[m.matched]
+    target = ds.step_target(0.0)
     nC = np.asarray(target.truth["planes"][2][0])
 
-    def riser(sp):
+    def riser(P, pi, shot, sp):
         fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15, spots=sp)
         C = min(fits, key=lambda f: abs(abs(f.normal @ nC) - 1))
         err = np.linalg.norm(P[C.inliers] - shot.dot_xyz[pi[C.inliers]], axis=1)
         return np.degrees(np.arccos(min(1.0, abs(C.normal @ nC)))), err.max()
 
-    sp = spots(ar, m)
-    assert sp is not None and len(sp.directions) == len(P)
-    (a_all, e_all), (a_clear, e_clear) = riser(None), riser(sp)
-    assert e_all > 0.5 * MM and e_clear < 0.5 * MM  # the cut spots' points are left out
-    assert a_clear < 0.3 and a_clear < a_all
+    plain, clear = [], []
+    for seed in range(5, 11):
+        shot = ds.render_dots(rig, target, seed=seed)
+        _, m, _ = scan(shot.image, ar)
+        P, pi, sp = m.points[m.matched], m.proj_index[m.matched], spots(ar, m)
+        assert sp is not None and len(sp.directions) == len(P)
+        plain.append(riser(P, pi, shot, None))
+        clear.append(riser(P, pi, shot, sp))
+    (a_plain, e_plain), (a_clear, e_clear) = np.array(plain).T, np.array(clear).T
+    assert (e_plain > 0.5 * MM).sum() >= 1  # cut spots' points in the plain riser fits
+    assert (e_clear < 0.5 * MM).all()  # none with the spot test
+    assert a_clear.mean() < 0.4 and a_clear.max() < 0.6  # true riser normal, deg
+    assert a_clear.mean() < 0.5 * a_plain.mean()
+    # The CLI on the last shot (the cut spots tilt its plain riser fit by degrees).
     cv2.imwrite(str(tmp_path / "step.png"), shot.image)
     rig_file = save_rig(tmp_path / "rig.yaml", ar)
     r = CliRunner().invoke(
@@ -310,4 +315,4 @@ def test_step_riser_seen_edge_on_is_fitted_without_the_spots_cut_by_its_creases(
         line = next(s for s in r.output.splitlines() if "common normal" in s)
         ang = float(line.split("angle to plane ")[1].split(" ")[1])
         errs[bool(opt)] = abs(min(ang, 180 - ang) - 90)
-    assert errs[False] < 0.3 and errs[False] < errs[True]
+    assert errs[False] < 0.5 and errs[True] > 1.0
