@@ -131,16 +131,25 @@ def ransac_plane(
     """
     P = _check(points, 3, "a plane")
     rng = np.random.default_rng(seed)
-    best = None
-    for _ in range(iterations):
-        s = P[rng.choice(len(P), 3, replace=False)]
-        n = np.cross(s[1] - s[0], s[2] - s[0])
-        if np.linalg.norm(n) < 1e-15:
-            continue
-        n /= np.linalg.norm(n)
-        inl = np.abs((P - s[0]) @ n) < threshold
-        if best is None or inl.sum() > best.sum():
-            best = inl
+    # All samples at once: three distinct points each, their planes scored in chunks (memory).
+    idx = rng.integers(0, len(P), (iterations, 3))
+    idx = idx[(idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])]
+    s0, s1, s2 = P[idx[:, 0]], P[idx[:, 1]], P[idx[:, 2]]
+    n = np.cross(s1 - s0, s2 - s0)
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-15
+    n, s0 = n[ok] / norm[ok, None], s0[ok]
+    best, count = None, -1
+    step = max(1, 4_000_000 // len(P))
+    for a in range(0, len(n), step):
+        inl = (
+            np.abs(P @ n[a : a + step].T - np.sum(s0[a : a + step] * n[a : a + step], 1))
+            < threshold
+        )
+        c = inl.sum(axis=0)
+        k = int(np.argmax(c))
+        if c[k] > count:
+            best, count = inl[:, k], int(c[k])
     if best is None or best.sum() < 3:
         raise InputError("no plane found (degenerate points)")
     return _refine(P, best, threshold, robust_k)

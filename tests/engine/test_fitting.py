@@ -303,12 +303,17 @@ def test_spots_cut_by_a_crease_are_found_and_left_out_of_the_plane_fits():
         f = max(fits, key=lambda f: abs(f.normal @ floor[0]))
         return abs(fitting.plane_angle(w, f) - 90), w
 
-    plain = fitting.fit_planes(P, 2, 3e-4, min_points=15)
-    clear = fitting.fit_planes(P, 2, 3e-4, min_points=15, spots=spots)
-    a_plain, w_plain = wall_angle(plain)
-    a_clear, w = wall_angle(clear)
-    assert (w_plain.inliers & cut).sum() >= 20  # the biased cut spots pass the plain fit's band
-    assert not any((f.inliers & cut).any() for f in clear)  # and none is left with the test
+    angles = []
+    for seed in range(11, 15):  # four scans of the scene
+        P, spots, cut, *_ = _crease_scene(np.random.default_rng(seed))
+        plain = fitting.fit_planes(P, 2, 3e-4, min_points=15)
+        clear = fitting.fit_planes(P, 2, 3e-4, min_points=15, spots=spots)
+        a_plain, w_plain = wall_angle(plain)
+        a_clear, _ = wall_angle(clear)
+        assert (w_plain.inliers & cut).sum() >= 20  # the biased cut spots pass the plain band
+        assert not any((f.inliers & cut).any() for f in clear)  # and none is left with the test
+        angles.append((a_plain, a_clear))
+    a_plain, a_clear = np.mean(angles, axis=0)
     assert a_clear < 0.6 * a_plain  # they tilted the wall
     with pytest.raises(InputError, match="spots has"):
         fitting.fit_planes(P, 2, 3e-4, spots=fitting.Spots(spots.origin, spots.directions[:5], 0.1))
