@@ -185,6 +185,15 @@ class MonoConfig(_Stage):
     init_min_inliers: int = 60
     max_black_frames: int = Field(25, description="frames without features before refusing")
     tri_min_parallax_deg: float = Field(1.0, description="candidate becomes a landmark above")
+    align_first_view: bool = Field(
+        True, description="keyframe observations: affine patch alignment with the first view"
+    )
+    align_half_px: int = Field(10, description="aligned patch: (2 half + 1)^2 pixels")
+    align_max_move_px: float = Field(1.5, description="alignment moves a track at most this")
+    align_max_rms: float = Field(0.5, description="aligned residual rms / template std at most")
+    align_drop_share: float = Field(
+        0.6, description="tracks that do not align stop when at least this share did (>1: never)"
+    )
     window_keyframes: int = 10
     fixed_keyframes: int = Field(2, description="oldest keyframes of the window held (gauge)")
     ba_iterations: int = 8
@@ -194,6 +203,7 @@ class MonoConfig(_Stage):
     )
     pixel_sigma: float = 1.0
     huber_k: float = 1.345
+    outlier_px: float = Field(4.0, description="BA: observations reprojecting farther are removed")
     loop_closure: bool = True
     loop_min_score: float = Field(0.12, description="bag-of-words L1 score of a loop candidate")
     loop_candidates: int = Field(8, description="best bag-of-words candidates verified")
@@ -206,8 +216,9 @@ class MonoConfig(_Stage):
     loop_search_radius_px: float = Field(12.0, description="projection-guided search radius")
     loop_local_keyframes: int = Field(3, description="candidate's covisible keyframes searched")
     loop_tie_keyframes: int = Field(
-        3, description="after a loop, both sides' covisible keyframes searched for each other's"
-        " landmarks (0: off)"
+        3,
+        description="after a loop, both sides' covisible keyframes searched for each other's"
+        " landmarks (0: off)",
     )
     loop_max_hamming: int = Field(80, description="ORB distance of a guided match at most")
     loop_min_inlier_ratio: float = Field(0.6, description="share of guided matches that fit")

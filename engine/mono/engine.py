@@ -2,7 +2,8 @@
 
 Per frame: prepare (undistort + resize to the working image, normalise the light) -> KLT tracks ->
 (until initialised: two-view initialisation against a reference frame) -> PnP against the map ->
-relocalisation when lost -> keyframe? -> triangulate candidate tracks -> windowed BA (gtsam) ->
+relocalisation when lost -> keyframe? -> the keyframe's tracks aligned with their landmarks' first
+views (engine.mono.refine) -> triangulate candidate tracks -> windowed BA (gtsam) ->
 place recognition, Sim(3) loop closure -> dense depth of the previous keyframe and TSDF fusion on
 the Engine's back-end worker.
 
@@ -38,6 +39,7 @@ from engine.mono import place
 from engine.mono.ba import optimise_sim3_graph, windowed_ba
 from engine.mono.ba_worker import BAWorker
 from engine.mono.init import initialise_two_view, triangulate
+from engine.mono.refine import align_to_first_view
 from engine.pipeline import Engine, _Pending
 from engine.pose_graph import relative_pose
 from engine.types import CameraModel, DepthMap, Frame, Keyframe, StepResult, StereoRig
@@ -269,6 +271,7 @@ class MonoEngine(Engine):
             self._init = {
                 "frame": frame,
                 "image": image,
+                "grey": grey,
                 "uv0": uv0,
                 "uv": uv0.copy(),
                 "frames": [(frame.timestamp, uv0.copy())],
@@ -277,10 +280,18 @@ class MonoEngine(Engine):
         flow = float(np.median(np.linalg.norm(st["uv"] - st["uv0"], axis=1)))
         if flow < mc.init_min_flow_px:
             return None, None
+        uv = st["uv"]
+        if mc.align_first_view:
+            # The two views measured against the reference patches (the tracks restart there).
+            first = [(-1, q) for q in st["uv0"]]
+            uv, good = self._align(first, uv, grey, {-1: st["grey"]})
+            if self._drop_unaligned(good, first):
+                st["uv"], st["uv0"], uv = st["uv"][good], st["uv0"][good], uv[good]
+                st["frames"] = [(t, u[good]) for t, u in st["frames"]]
         try:
             tv = initialise_two_view(
                 st["uv0"],
-                st["uv"],
+                uv,
                 self.K,
                 mc.init_min_parallax_deg,
                 mc.init_min_inliers,
@@ -289,6 +300,8 @@ class MonoEngine(Engine):
         except TrackingError as e:
             log.debug("frame %d: %s", frame.index, e)
             return None, None
+        st["uv"] = uv
+        st["frames"][-1] = (frame.timestamp, uv.copy())
         return self._start_map(frame, image, grey, tv)
 
     def _start_map(self, frame: Frame, image: np.ndarray, grey: np.ndarray, tv):
@@ -319,8 +332,7 @@ class MonoEngine(Engine):
         self.last_kf = k1
         self._init = None
         # 4. Keyframe records: images, descriptors, dense depth; report KF 0 now and KF 1 next.
-        ref_grey = self._track_image(trk.to_grey(st["image"]))
-        self._keyframe_record(k0, ref_grey, st["image"], st["frame"], st["uv0"][tv.inliers], ids)
+        self._keyframe_record(k0, st["grey"], st["image"], st["frame"], st["uv0"][tv.inliers], ids)
         self._keyframe_record(k1, grey, image, frame)
         self.places.add(k0, self.kf_data[k0].desc)
         self.places.add(k1, self.kf_data[k1].desc)
@@ -476,10 +488,22 @@ class MonoEngine(Engine):
         self.kf_map[kf] = self.active_map
         self.kf_rect_poses[kf] = self.T_world_rect.copy()
         self.kf_times[kf] = frame.timestamp
-        # 1. Observations of the tracked landmarks.
+        # 1. Observations of the tracked landmarks, aligned with their first view (the tracks
+        # restart there).
+        if mc.align_first_view:
+            first = [self._first_view(int(j), kf) for j in self.map.track_ids]
+            self.map.track_uv, good = self._align(first, self.map.track_uv, grey)
+            if self._drop_unaligned(good, first):
+                self.map.keep_tracks(self.map.track_uv, good | np.array([f is None for f in first]))
         for j, (u, v) in zip(self.map.track_ids, self.map.track_uv, strict=True):
             self._observe(kf, int(j), float(u), float(v))
-        # 2. Candidates with enough parallax become landmarks.
+        # 2. Candidates with enough parallax become landmarks (aligned with their first view).
+        if mc.align_first_view and len(self.cand_uv):
+            first = list(zip(self.cand_kf.tolist(), self.cand_uv0, strict=True))
+            self.cand_uv, good = self._align(first, self.cand_uv, grey)
+            if self._drop_unaligned(good, first):
+                self.cand_uv, self.cand_uv0 = self.cand_uv[good], self.cand_uv0[good]
+                self.cand_kf = self.cand_kf[good]
         self._triangulate_candidates(kf)
         # 3. Windowed bundle adjustment, solved beside tracking (or now when in process).
         t1 = time.perf_counter()
@@ -505,6 +529,53 @@ class MonoEngine(Engine):
         log.debug("keyframe %d: %.1f ms", kf, 1e3 * (time.perf_counter() - t0))
         keyframe = Keyframe(kf, frame.index, frame.timestamp, self.T_world_rect.copy(), image)
         return keyframe, {k: self.kf_rect_poses[k] for k in sorted(window)}
+
+    def _first_view(self, j: int, kf: int) -> tuple[int, tuple[float, float]] | None:
+        """Landmark j's first observation before keyframe kf: (keyframe, pixel), or None."""
+        ks = [k for k in self.obs.get(j, {}) if k < kf and k in self.kf_data]
+        if not ks:
+            return None
+        k = min(ks)
+        return k, self.obs[j][k]
+
+    def _align(
+        self, first: list, uv: np.ndarray, grey: np.ndarray, images: dict | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Tracked pixels aligned with their first views (affine patch alignment, see
+        engine.mono.refine); a point that does not converge, moves too far or matches badly keeps
+        its tracked pixel and is flagged (see _drop_unaligned).
+
+        Args:
+            first: per point (first keyframe, its pixel there) or None. uv: Nx2 tracked pixels.
+            grey: the current tracking image. images: the first views' tracking images by key
+                (default: the keyframes').
+
+        Returns:
+            (Nx2 float32 pixels, N bool: aligned).
+        """
+        mc = self.mcfg
+        out = np.asarray(uv, np.float32).copy()
+        aligned = np.zeros(len(out), bool)
+        groups: dict[int, list[int]] = {}
+        for i, f in enumerate(first):
+            if f is not None:
+                groups.setdefault(f[0], []).append(i)
+        for k, idx in groups.items():
+            src = np.array([first[i][1] for i in idx], np.float64)
+            ref = images[k] if images is not None else self.kf_data[k].grey
+            got, ok, rms = align_to_first_view(ref, grey, src, out[idx], half=mc.align_half_px)
+            move = np.linalg.norm(got - out[idx], axis=1)
+            good = ok & (move < mc.align_max_move_px) & (rms < mc.align_max_rms)
+            out[np.asarray(idx)[good]] = got[good]
+            aligned[np.asarray(idx)[good]] = True
+        return out, aligned
+
+    def _drop_unaligned(self, aligned: np.ndarray, first: list) -> bool:
+        """Whether the points that did not align are dropped: when most of those with a first
+        view did (the images follow the patch model, so a failure marks a bad track; on images
+        that mostly do not, e.g. moving highlights, every track stays)."""
+        n = sum(f is not None for f in first)
+        return n > 0 and aligned.sum() >= self.mcfg.align_drop_share * n
 
     def _triangulate_candidates(self, kf: int) -> None:
         mc = self.mcfg
@@ -554,6 +625,7 @@ class MonoEngine(Engine):
             "iterations": iterations or mc.ba_iterations,
             "pixel_sigma": mc.pixel_sigma,
             "huber_k": mc.huber_k,
+            "outlier_px": mc.outlier_px,
         }
         return problem, window, obs, lms
 
@@ -743,7 +815,14 @@ class MonoEngine(Engine):
         idx = np.flatnonzero(ok)[has]
         ham = np.unpackbits(dd ^ desc[idx], axis=1).sum(1)
         idx = idx[ham <= mc.loop_max_hamming]
-        return ids[idx], got[idx].astype(np.float64), self.map.world_points(ids[idx])
+        ids, got = ids[idx], got[idx]
+        if mc.align_first_view:
+            # The matches measured against the landmarks' first views, like keyframe tracks.
+            first = [self._first_view(int(j), 10**9) for j in ids]
+            got, good = self._align(first, got, g)
+            if self._drop_unaligned(good, first):
+                ids, got = ids[good], got[good]
+        return ids, got.astype(np.float64), self.map.world_points(ids)
 
     def _verify_loop(self, kf: int, cand: int) -> dict | None:
         """Geometric verification of a loop candidate (after ORB-SLAM's scheme).
@@ -1030,6 +1109,7 @@ class MonoEngine(Engine):
             "iterations": mc.loop_ba_iterations,
             "pixel_sigma": mc.pixel_sigma,
             "huber_k": mc.huber_k,
+            "outlier_px": mc.outlier_px,
         }
         if not self.ba_worker.in_process:
             # Beside tracking, like the windowed BA (seconds on a long map): a BA posed before
