@@ -441,47 +441,59 @@ def loop_sim3_error(kf_times: dict, lp: dict, t_ref, P_ref, scale: float) -> dic
     }
 
 
-def bench_loop() -> dict:
-    """MonoEngine on the synthetic loops with loop closure off and on."""
+def _loop_runs(src, frames, **mono) -> dict:
+    """One loop scene with loop closure off and on (MonoConfig overrides in mono): the gaps,
+    their reduction, loops and their Sim(3) errors."""
     from engine.mono.engine import MonoConfig, MonoEngine
 
-    out: dict = {"scenes": {}}
+    r: dict = {}
+    for key, lc in (("without_loop_closure", False), ("with_loop_closure", True)):
+        cfg = Config.load(None, "mono")
+        cfg.run.async_backend = False
+        eng = MonoEngine(
+            cfg, src.calibration, mono=MonoConfig(loop_closure=lc, dense_depth=False, **mono)
+        )
+        t0 = time.perf_counter()
+        for f in frames:
+            eng.step(f)
+        eng.finish()
+        sec = time.perf_counter() - t0
+        gap = start_return_gap(*eng.trajectory(), *src.ground_truth())
+        r[key] = gap | {
+            "seconds": round(sec, 2),
+            "keyframes": len(eng.kf_times),
+            "loops": [
+                {k: v for k, v in lp.items() if k != "S"}
+                | {
+                    "sim3_vs_gt": loop_sim3_error(
+                        eng.kf_times, lp, *src.ground_truth(), gap["scale"]
+                    )
+                }
+                for lp in eng.loops
+            ],
+            "tracking_losses": eng.tracking_losses,
+        }
+    off, on = r["without_loop_closure"], r["with_loop_closure"]
+    r["gap_reduction"] = off["gap_m"] / max(on["gap_m"], 1e-12)
+    r["gap_rotation_reduction"] = off["gap_deg"] / max(on["gap_deg"], 1e-12)
+    return r
+
+
+def bench_loop() -> dict:
+    """MonoEngine on the synthetic loops with loop closure off and on: the default settings,
+    and with the keyframe observations aligned with their first views (`aligned`,
+    MonoConfig.align_first_view)."""
+    out: dict = {"scenes": {}, "aligned": {"scenes": {}}}
     for name, (seed, n, adv, width) in LOOP_SCENES.items():
         src = loop_source(seed, n, adv, width)
         frames = list(src)
-        r: dict = {"frames": n, "advance_m": adv, "size": [width, width * 3 // 4]}
-        for key, lc in (("without_loop_closure", False), ("with_loop_closure", True)):
-            cfg = Config.load(None, "mono")
-            cfg.run.async_backend = False
-            mono = MonoConfig(loop_closure=lc, dense_depth=False)  # poses only
-            eng = MonoEngine(cfg, src.calibration, mono=mono)
-            t0 = time.perf_counter()
-            for f in frames:
-                eng.step(f)
-            eng.finish()
-            sec = time.perf_counter() - t0
-            gap = start_return_gap(*eng.trajectory(), *src.ground_truth())
-            r[key] = gap | {
-                "seconds": round(sec, 2),
-                "keyframes": len(eng.kf_times),
-                "loops": [
-                    {k: v for k, v in lp.items() if k != "S"}
-                    | {
-                        "sim3_vs_gt": loop_sim3_error(
-                            eng.kf_times, lp, *src.ground_truth(), gap["scale"]
-                        )
-                    }
-                    for lp in eng.loops
-                ],
-                "tracking_losses": eng.tracking_losses,
-            }
-        off, on = r["without_loop_closure"], r["with_loop_closure"]
-        r["gap_reduction"] = off["gap_m"] / max(on["gap_m"], 1e-12)
-        r["gap_rotation_reduction"] = off["gap_deg"] / max(on["gap_deg"], 1e-12)
-        out["scenes"][name] = r
-    red = [r["gap_reduction"] for r in out["scenes"].values()]
-    out["gap_reduction_min"] = min(red)
-    out["scenes_with_5x"] = [sum(x >= 5.0 for x in red), len(red)]
+        head = {"frames": n, "advance_m": adv, "size": [width, width * 3 // 4]}
+        out["scenes"][name] = head | _loop_runs(src, frames)
+        out["aligned"]["scenes"][name] = head | _loop_runs(src, frames, align_first_view=True)
+    for o in (out, out["aligned"]):
+        red = [r["gap_reduction"] for r in o["scenes"].values()]
+        o["gap_reduction_min"] = min(red)
+        o["scenes_with_5x"] = [sum(x >= 5.0 for x in red), len(red)]
     return out
 
 
@@ -523,9 +535,10 @@ def print_table(res: dict) -> None:
     for v, f in d.items():
         if isinstance(f, dict) and "density_percent" in f:
             print(
-                f"mono depth {v:26} MAE(aligned) {f['mae_aligned_percent_of_depth']:.2f} % "
-                f"AbsRel(unaligned) {f['absrel_unaligned_percent']:.2f} % density "
-                f"{f['density_percent']:.1f} % {f['seconds_per_keyframe']:.2f} s/kf"
+                f"mono depth {v:26} MAE(aligned) {_fmt(f, 'mae_aligned_percent_of_depth')} % "
+                f"AbsRel(unaligned) {_fmt(f, 'absrel_unaligned_percent')} % density "
+                f"{_fmt(f, 'density_percent', spec='.1f')} % "
+                f"{_fmt(f, 'seconds_per_keyframe', spec='.2f')} s/kf"
             )
 
 
@@ -576,9 +589,10 @@ def main(
     return res
 
 
-def print_loop(loop: dict) -> None:
-    """The synthetic-loop figures as text."""
+def print_loop(loop: dict, label: str = "") -> None:
+    """The synthetic-loop figures as text (then those of the aligned variant)."""
     for name, r in loop["scenes"].items():
+        name = label + name
         for key in ("without_loop_closure", "with_loop_closure"):
             f = r[key]
             print(
@@ -594,6 +608,8 @@ def print_loop(loop: dict) -> None:
                     f" {1e3 * e['translation_m']:.3f} mm (of {1e3 * e['gt_distance_m']:.2f} mm)"
                 )
         print(f"loop {name:16} gap reduction x{r['gap_reduction']:.2f}")
+    if "aligned" in loop:
+        print_loop(loop["aligned"], "aligned ")
 
 
 if __name__ == "__main__":

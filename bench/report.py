@@ -368,14 +368,8 @@ def _total(x) -> str:
     return f"{x:.1f}" if isinstance(x, (int, float)) else "-"
 
 
-def mono_loop(d: dict) -> list[str]:
-    sl = d.get("synthetic_loop")
-    if not sl:
-        return []
+def _loop_rows(sl: dict) -> list[str]:
     out = [
-        "Synthetic mono loops (out and back, last pose = first): start-return drift = error of the "
-        "estimated first-to-last relative pose (Sim(3) scale only).",
-        "",
         "| loop | size | loop closure | drift mm / deg | ATE % of path | loops "
         "| reduction (trans / rot) |",
         "|---|---|---|---|---|---|---|",
@@ -396,8 +390,29 @@ def mono_loop(d: dict) -> list[str]:
     if "scenes_with_5x" in sl:
         k, n = sl["scenes_with_5x"]
         out.append(f"\nTarget: ATE <= 1 %, drift reduced >= 5x (met on {k} of {n} loops).")
-    else:
-        out.append("\nTarget: ATE <= 1 %, drift reduced >= 5x.")
+    return out
+
+
+def mono_loop(d: dict) -> list[str]:
+    sl = d.get("synthetic_loop")
+    if not sl:
+        return []
+    out = [
+        "Synthetic mono loops (out and back, last pose = first): start-return drift = error of the "
+        "estimated first-to-last relative pose (Sim(3) scale only).",
+        "",
+        "Default settings:",
+        "",
+        *_loop_rows(sl),
+    ]
+    if "aligned" in sl:
+        out += [
+            "",
+            "With `align_first_view = true` under `[mono]` (each keyframe observation aligned with its "
+            "landmark's first view by an affine patch warp):",
+            "",
+            *_loop_rows(sl["aligned"]),
+        ]
     return out
 
 

@@ -186,7 +186,9 @@ class MonoConfig(_Stage):
     max_black_frames: int = Field(25, description="frames without features before refusing")
     tri_min_parallax_deg: float = Field(1.0, description="candidate becomes a landmark above")
     align_first_view: bool = Field(
-        True, description="keyframe observations: affine patch alignment with the first view"
+        False,
+        description="keyframe observations: affine patch alignment with the first view (5x less "
+        "loop drift on the synthetic loops, but slower tracking; off by default, see README)",
     )
     align_half_px: int = Field(10, description="aligned patch: (2 half + 1)^2 pixels")
     align_max_move_px: float = Field(1.5, description="alignment moves a track at most this")

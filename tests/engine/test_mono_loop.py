@@ -2,9 +2,9 @@
 detected where the ground truth revisits a place, false pairs are refused by the geometric
 verification, and closing the loop shrinks the start-return drift (error of the estimated
 relative pose between the first and the last frame against the ground truth, which is identity).
-The issue's 5x figure is measured by `python -m bench.bench_mono --only synthetic_loop` on two
-loops (x3.9 on this short 200-frame loop, whose drift without loop closure is already only
-0.8 mm; x9.8 on the 300-frame loop); this test holds the short loop to at least 3x.
+The issue's 5x figure is measured by `python -m bench.bench_mono --only synthetic_loop` on five
+loops, with the default settings and with the observations aligned with their first views; this
+test holds the short loop to at least 3x with the defaults and 5x aligned.
 Dense depth is off in these runs: only the poses are checked."""
 
 from __future__ import annotations
@@ -78,3 +78,17 @@ def test_loop_closure_reduces_start_return_drift(loop_runs):
     # The start-return drift (translation and rotation) at least 3x smaller.
     assert g_on["gap_m"] * 3.0 <= g_off["gap_m"], (g_off, g_on)
     assert g_on["gap_deg"] * 3.0 <= g_off["gap_deg"], (g_off, g_on)
+
+
+def test_observations_aligned_with_their_first_view_meet_the_5x_drift_target():
+    # mono.align_first_view: each keyframe observation is measured against its landmark's first
+    # view by an affine patch warp (frame-to-frame KLT drifts with the patch's deformation); the
+    # same short loop then closes to well within the issue's 5x.
+    src = loop_source(seed=2, n_frames=200, advance=0.03)
+    frames = list(src)
+    off, on = (run_poses_only(src, frames, lc, align_first_view=True) for lc in (False, True))
+    g_off = start_return_gap(*off.trajectory(), *src.ground_truth())
+    g_on = start_return_gap(*on.trajectory(), *src.ground_truth())
+    assert on.tracking_losses == 0 and on.loops
+    assert g_on["ate_percent_of_path"] < 1.0, g_on
+    assert g_on["gap_m"] * 5.0 <= g_off["gap_m"], (g_off, g_on)
