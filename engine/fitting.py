@@ -215,8 +215,8 @@ def fit_planes(
         left &= ~mask & (np.abs(f.distance(P)) >= threshold)  # its whole band, not only inliers
     if spots is None or len(out) < 2:
         return out
-    keep = np.all(np.isfinite(np.asarray(points, float).reshape(-1, 3)), axis=1)
-    spots = Spots(spots.origin, _per_point(spots.directions, points, keep, "spots"), spots.cone)
+    every = np.ones(len(P), bool)  # the spots' rows of the finite points
+    spots = Spots(spots.origin, _per_point(spots.directions, points, every, "spots"), spots.cone)
     clear, cut = out, np.zeros(len(P), bool)
     for _ in range(SPOT_ROUNDS):
         new = spots_across_creases(clear, spots, [f.inliers for f in out])

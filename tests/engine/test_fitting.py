@@ -315,6 +315,11 @@ def test_spots_cut_by_a_crease_are_found_and_left_out_of_the_plane_fits():
         angles.append((a_plain, a_clear))
     a_plain, a_clear = np.mean(angles, axis=0)
     assert a_clear < 0.6 * a_plain  # they tilted the wall
+    # A non-finite point is ignored with its spot, as every fit ignores it.
+    Q = P.copy()
+    Q[5] = np.nan
+    with_nan = fitting.fit_planes(Q, 2, 3e-4, min_points=15, spots=spots)
+    assert len(with_nan) == 2 and not any((f.inliers & np.delete(cut, 5)).any() for f in with_nan)
     with pytest.raises(InputError, match="spots has"):
         fitting.fit_planes(P, 2, 3e-4, spots=fitting.Spots(spots.origin, spots.directions[:5], 0.1))
 
