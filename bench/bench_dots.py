@@ -159,13 +159,7 @@ def _step_fit(P: np.ndarray, sp: fitting.Spots | None) -> dict:
     if len(fits) != 3:
         return out
     # Identify the two parallel planes and the riser among the fits.
-    par = {
-        (i, j): min(
-            fitting.plane_angle(fits[i], fits[j]), 180 - fitting.plane_angle(fits[i], fits[j])
-        )
-        for i in range(3)
-        for j in range(i + 1, 3)
-    }
+    par = {(i, j): fitting.plane_tilt(fits[i], fits[j]) for i in range(3) for j in range(i + 1, 3)}
     i, j = min(par, key=par.get)
     A, B, C = fits[i], fits[j], fits[3 - i - j]
     obtuse = [fitting.plane_angle(C, A), fitting.plane_angle(C, B)]

@@ -292,7 +292,7 @@ def spots_across_creases(
             t0 = (f.d - o @ f.normal) / (d[sel] @ f.normal)
             t = (f.d - o @ f.normal) / (rim[sel] @ f.normal)
             for j, g in enumerate(planes):
-                if j == i or min(plane_angle(f, g), 180.0 - plane_angle(f, g)) < _PARALLEL_DEG:
+                if j == i or plane_tilt(f, g) < _PARALLEL_DEG:
                     continue
                 side0 = np.sign((o + t0[:, None] * d[sel]) @ g.normal - g.d)
                 side = np.sign((o + t[..., None] * rim[sel]) @ g.normal - g.d)
@@ -304,6 +304,13 @@ def spots_across_creases(
 def plane_angle(a: PlaneFit, b: PlaneFit) -> float:
     """Angle between two planes' normals in degrees (0..180, as oriented)."""
     return float(np.degrees(np.arccos(np.clip(a.normal @ b.normal, -1.0, 1.0))))
+
+
+def plane_tilt(a: PlaneFit, b: PlaneFit) -> float:
+    """Angle between two planes whatever their normals' orientation (0..90 degrees): 0 for
+    parallel planes."""
+    ang = plane_angle(a, b)
+    return min(ang, 180.0 - ang)
 
 
 def plane_separation(a: PlaneFit, b: PlaneFit, points_b: npt.ArrayLike | None = None) -> float:

@@ -264,7 +264,7 @@ def planes(
         for j in range(i + 1, len(fits)):
             a = fitting.plane_angle(fits[i], fits[j])
             line = f"planes {i}-{j}: angle {a:.3f} deg"
-            if min(a, 180 - a) < 10:
+            if fitting.plane_tilt(fits[i], fits[j]) < 10:
                 sep = fitting.plane_separation(fits[i], fits[j], P[fits[j].inliers])
                 line += f", separation {sep * 1e3:.4f} mm"
                 pi, _, sep_c = fitting.fit_parallel_planes(P[fits[i].inliers], P[fits[j].inliers])
