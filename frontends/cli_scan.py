@@ -104,21 +104,27 @@ def dots(
     )
 
 
-def _read_points(path: Path) -> np.ndarray:
+def _read_points(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray], list[str]]:
+    """A PLY point cloud: its points (metres), its per-vertex properties and header comments
+    (a binary cloud as `scan dots` writes is read directly, any other through open3d)."""
     if not path.is_file():
         raise InputError("point cloud not found", path=path)
-    import open3d as o3d  # heavy import, only for reading
+    props, comments = _read_props(path)
+    if {"x", "y", "z"} <= props.keys():
+        pts = np.column_stack([props[a] for a in "xyz"]).astype(np.float64)
+    else:
+        import open3d as o3d  # heavy import, only for other kinds of PLY
 
-    pts = np.asarray(o3d.io.read_point_cloud(str(path)).points)
+        pts = np.asarray(o3d.io.read_point_cloud(str(path)).points)
     if len(pts) == 0:
         raise InputError("no points in the file (expected a PLY point cloud)", path=path)
-    return pts
+    return pts, props, comments
 
 
 _PLY_TYPES = {"float": "<f4", "double": "<f8", "uchar": "u1", "int": "<i4", "uint": "<u4"}
 
 
-def _read_props(path: Path, n: int) -> tuple[dict[str, np.ndarray], list[str]]:
+def _read_props(path: Path) -> tuple[dict[str, np.ndarray], list[str]]:
     """The per-vertex properties and the header comments of a binary PLY point cloud (as
     `scan dots` writes); no properties for another kind of PLY."""
     with open(path, "rb") as fh:
@@ -128,10 +134,14 @@ def _read_props(path: Path, n: int) -> tuple[dict[str, np.ndarray], list[str]]:
         body = fh.read()
     comments = [" ".join(h[1:]) for h in head if h[:1] == ["comment"]]
     props = [h for h in head if h[:1] == ["property"]]
-    if ["format", "binary_little_endian", "1.0"] not in head or any(
-        h[1] not in _PLY_TYPES for h in props
+    counts = [h for h in head if h[:2] == ["element", "vertex"] and len(h) == 3]
+    if (
+        ["format", "binary_little_endian", "1.0"] not in head
+        or any(h[1] not in _PLY_TYPES for h in props)
+        or len(counts) != 1
     ):
         return {}, comments  # ascii, a list property (faces) or an unknown type
+    n = int(counts[0][2])
     dtype = np.dtype([(h[2], _PLY_TYPES[h[1]]) for h in props])
     if len(body) < n * dtype.itemsize:
         raise InputError("truncated PLY vertex data", path=path)
@@ -156,6 +166,18 @@ def _spots(props: dict[str, np.ndarray], comments: list[str]) -> fitting.Spots |
     return fitting.Spots(o, d, float(head["spot_cone_rad"]))
 
 
+def _mm(text: str, want: int, option: str, expected: str) -> np.ndarray:
+    """The `want` numbers of an option given in mm ('X Y Z', commas allowed), in metres;
+    `expected` describes them in the error."""
+    try:
+        v = np.array([float(x) for x in text.replace(",", " ").split()])
+    except ValueError:
+        v = np.zeros(0)
+    if v.size != want:
+        raise InputError(f"{option} {text!r}: expected {expected} (mm)")
+    return v * 1e-3
+
+
 ThreshOpt = Annotated[float, typer.Option(help="inlier distance, mm")]
 BoxOpt = Annotated[
     str | None,
@@ -171,18 +193,12 @@ def _points(
 ) -> tuple[np.ndarray, np.ndarray | None, fitting.Spots | None]:
     """The points of a PLY (metres), their `creased` flags (if asked and present) and their
     projector spots (if present), cut to the box (mm) when given."""
-    P = _read_points(path)
-    props, comments = _read_props(path, len(P))
+    P, props, comments = _read_points(path)
     ex = props["creased"] > 0 if creased and "creased" in props else None
     sp = _spots(props, comments)
     if box is None:
         return P, ex, sp
-    try:
-        b = np.array([float(v) for v in box.replace(",", " ").split()]).reshape(3, 2) * 1e-3
-    except ValueError as e:
-        raise InputError(
-            f"--box {box!r}: expected six numbers XMIN XMAX YMIN YMAX ZMIN ZMAX (mm)"
-        ) from e
+    b = _mm(box, 6, "--box", "six numbers XMIN XMAX YMIN YMAX ZMIN ZMAX").reshape(3, 2)
     inside = np.all((P >= b[:, 0]) & (P <= b[:, 1]), axis=1)
     if not inside.any():
         raise InputError(f"no points inside the box {box} mm", path=path)
@@ -307,12 +323,7 @@ def _pick(P: np.ndarray, at: str, radius_mm: float, what: str) -> tuple[np.ndarr
     """The point picked at 'X Y Z' (mm): the nearest point of the cloud, or the centroid of the
     points within radius_mm of it; (point in metres, distance of the nearest point in mm, points
     used)."""
-    try:
-        q = np.array([float(v) for v in at.replace(",", " ").split()]) * 1e-3
-        if q.shape != (3,):
-            raise ValueError
-    except ValueError as e:
-        raise InputError(f"--{what} {at!r}: expected three numbers X Y Z (mm)") from e
+    q = _mm(at, 3, f"--{what}", "three numbers X Y Z")
     d = np.linalg.norm(P - q, axis=1)
     near = d <= radius_mm * 1e-3 if radius_mm > 0 else d == d.min()
     if not near.any():
@@ -338,7 +349,7 @@ def distance(
 ) -> None:
     """The distance between two picked points (each snapped to the cloud)."""
     try:
-        P = _read_points(points)
+        P = _points(points, None, False)[0]
         pa, sa, na = _pick(P, a, radius, "a")
         pb, sb, nb = _pick(P, b, radius, "b")
     except EndofuseError as e:
