@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from scipy.spatial import cKDTree
 
 from engine.types import F64
 
@@ -176,10 +177,9 @@ def neighbour_affine(uv_a: F64, uv_b: F64, k: int = 8, radius_px: float = 60.0) 
     if n < 5:
         return A
     # 1. The k nearest neighbours within the radius (the point itself included).
-    d2 = ((uv_a[:, None] - uv_a[None]) ** 2).sum(-1)
     kk = min(k + 1, n)
-    nn = np.argpartition(d2, kk - 1, axis=1)[:, :kk]
-    w = (np.take_along_axis(d2, nn, 1) < radius_px**2).astype(np.float64)
+    dist, nn = cKDTree(uv_a).query(uv_a, kk)
+    w = (dist**2 < radius_px**2).astype(np.float64)
     # 2. Weighted least squares of [A t] per point, batched through the normal equations.
     M = np.concatenate([uv_a[nn] - uv_a[:, None], np.ones((n, kk, 1))], axis=2)
     Y = uv_b[nn] - uv_b[:, None]
