@@ -260,8 +260,8 @@ def extract_dots(image: npt.ArrayLike, cfg: ExtractConfig | None = None) -> DotD
         cv2.morphologyEx(src, cv2.MORPH_OPEN, kern).astype(np.float32), (cfg.background_px,) * 2
     )
     res = grey - bg
-    res -= np.median(res[::_STRIDE, ::_STRIDE])  # the opening sits at the noise minima:
-    # re-centre on the dark field
+    # The opening sits at the noise minima: re-centre on the dark field.
+    res -= np.median(res[::_STRIDE, ::_STRIDE])
     noise = _mad(res) or 1.0
     # Binarise the dot-matched smoothed image against its own noise and the local peak (weak
     # far or grazing dots and saturated near ones alike).
