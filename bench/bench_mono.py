@@ -441,22 +441,33 @@ def loop_sim3_error(kf_times: dict, lp: dict, t_ref, P_ref, scale: float) -> dic
     }
 
 
+def run_mono(src, frames, **mono):
+    """MonoEngine over in-memory frames, deterministic (synchronous back end, BA in process).
+
+    Args:
+        src: the source (its calibration). frames: its frames. mono: MonoConfig fields.
+
+    Returns:
+        The finished MonoEngine.
+    """
+    from engine.mono.engine import MonoConfig, MonoEngine
+
+    cfg = Config.load(None, "mono")
+    cfg.run.async_backend = False
+    eng = MonoEngine(cfg, src.calibration, mono=MonoConfig(**mono))
+    for f in frames:
+        eng.step(f)
+    eng.finish()
+    return eng
+
+
 def _loop_runs(src, frames, **mono) -> dict:
     """One loop scene with loop closure off and on (MonoConfig overrides in mono): the gaps,
     their reduction, loops and their Sim(3) errors."""
-    from engine.mono.engine import MonoConfig, MonoEngine
-
     r: dict = {}
     for key, lc in (("without_loop_closure", False), ("with_loop_closure", True)):
-        cfg = Config.load(None, "mono")
-        cfg.run.async_backend = False
-        eng = MonoEngine(
-            cfg, src.calibration, mono=MonoConfig(loop_closure=lc, dense_depth=False, **mono)
-        )
         t0 = time.perf_counter()
-        for f in frames:
-            eng.step(f)
-        eng.finish()
+        eng = run_mono(src, frames, loop_closure=lc, dense_depth=False, **mono)
         sec = time.perf_counter() - t0
         gap = start_return_gap(*eng.trajectory(), *src.ground_truth())
         r[key] = gap | {

@@ -12,21 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.bench_mono import loop_sim3_error, loop_source, start_return_gap
-from engine.config import Config
-from engine.mono.engine import MonoConfig, MonoEngine
-
-
-def run_mono(src, frames, **mono_cfg) -> MonoEngine:
-    """MonoEngine over the frames, deterministic (synchronous back-end, BA in process);
-    mono_cfg: MonoConfig fields."""
-    cfg = Config.load(None, "mono")
-    cfg.run.async_backend = False
-    eng = MonoEngine(cfg, src.calibration, mono=MonoConfig(**mono_cfg))
-    for f in frames:
-        eng.step(f)
-    eng.finish()
-    return eng
+from bench.bench_mono import loop_sim3_error, loop_source, run_mono, start_return_gap
+from engine.mono.engine import MonoEngine
 
 
 def run_poses_only(src, frames, loop_closure: bool, **mono_cfg) -> MonoEngine:
