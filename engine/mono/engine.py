@@ -68,6 +68,7 @@ class _BAJob:
     lms: set[int]
     T_kf_before: np.ndarray  # that keyframe's pose when the problem was posed
     n_loops: int  # loops closed by then (a later loop makes the result stale)
+    next_id: int = -1  # the map's next landmark id then (later ones were made since)
 
 
 class MonoEngine(Engine):
@@ -145,6 +146,10 @@ class MonoEngine(Engine):
         self.active_map = 0
         self.merges: list[dict] = []
         self._last_loop_kf = -(10**9)
+        # Per recorded frame (parallel to frame_refs): a neighbouring keyframe of its keyframe and
+        # their distance then. The windowed BA and loops rescale the map after frames are
+        # recorded; a frame's translation from its keyframe follows that keyframe's baseline.
+        self._frame_base: list[tuple[int, float]] = []
         # Compact keyframe depth for re-fusion with the corrected poses after a loop, and for the
         # keyframes of a new map, fused once it merges into the first one.
         mc = self.mcfg
@@ -231,17 +236,11 @@ class MonoEngine(Engine):
             timings.get(k, 0.0) for k in ("ba", "loop", "backend_submit")
         )
         # 4. Frame bookkeeping, finished depth and the StepResult (shared with Engine).
+        record = self.initialised and tracked  # lost frames have no pose
+        if record:
+            self._frame_base.append(self._baseline(self.last_kf))
         return self._end_step(
-            frame,
-            grey,
-            image,
-            tracked,
-            keyframe,
-            kf_poses,
-            n_inl,
-            timings,
-            t0,
-            record=self.initialised and tracked,  # lost frames have no pose
+            frame, grey, image, tracked, keyframe, kf_poses, n_inl, timings, t0, record=record
         )
 
     # ------------------------------------------------------------------ initialisation
@@ -328,6 +327,7 @@ class MonoEngine(Engine):
         for t, uv in st["frames"][1:-1]:
             T, _ = trk.solve_pnp(P, uv[tv.inliers], self.K, self.T_world_rect, self.cfg.tracking)
             self.frame_refs.append((t, k0, T0 if T is None else T))
+        self._frame_base += [self._baseline(k0)] * (len(st["frames"]) - 1)
         self.initialised = True
         self.last_kf = k1
         self._init = None
@@ -664,7 +664,7 @@ class MonoEngine(Engine):
         problem, window, obs, lms = self._ba_problem(None, None)
         fut = self.ba_worker.submit(problem)
         T = self.kf_rect_poses[kf].copy()
-        self._ba_job = _BAJob(fut, kf, window, obs, lms, T, len(self.loops))
+        self._ba_job = _BAJob(fut, kf, window, obs, lms, T, len(self.loops), self.map.next_id)
         self._ba_collect(wait=False)  # solved already when in process
 
     def _ba_discard(self) -> None:
@@ -697,6 +697,13 @@ class MonoEngine(Engine):
                     self.kf_rect_poses[k] = D @ self.kf_rect_poses[k]
             if self.active_map == m:
                 self.T_world_rect = D @ self.T_world_rect
+            # Landmarks triangulated since (from those keyframes) move with them: left behind,
+            # the next frames' PnP would mix the two worlds and their poses relative to the
+            # newest keyframe would be off by the correction (mm when an early map rescales).
+            for j in range(job.next_id, self.map.next_id):
+                X = self.map.positions.get(j)
+                if X is not None and self.kf_map.get(min(self.obs.get(j, {self.last_kf: 0}))) == m:
+                    self.map.positions[j] = D[:3, :3] @ X + D[:3, 3]
             self._ba_apply(job.kf, job.window, job.obs, job.lms, result)
             self.ba_solves += 1
         if self._ba_due and self.last_kf is not None:
@@ -933,10 +940,7 @@ class MonoEngine(Engine):
             T[:3, :3] = S[:3, :3] / scale[k]
             T[:3, 3] = S[:3, 3]
             self.kf_rect_poses[k] = T
-        self.frame_refs = [
-            (t, k, T if k not in scale else np.block([[T[:3, :3], scale[k] * T[:3, 3:]], [T[3:]]]))
-            for t, k, T in self.frame_refs
-        ]
+        # (frames follow their keyframe's baseline, see _frame_base)
         self._merge_landmarks(kf, cand, old, new)
         log.info("loop corrected at keyframe %d", kf)
 
@@ -1068,12 +1072,7 @@ class MonoEngine(Engine):
         self.T_world_rect = move(self.T_world_rect)
         self.velocity[:3, 3] *= s
         self.scene_depth *= s
-        # 3. Frames keep their pose relative to their keyframe, scaled.
-        mine = set(kfs)
-        self.frame_refs = [
-            (t, k, T if k not in mine else np.block([[T[:3, :3], s * T[:3, 3:]], [T[3:]]]))
-            for t, k, T in self.frame_refs
-        ]
+        # 3. Frames keep their pose relative to their keyframe, scaled (see _frame_base).
         self.active_map = m_old
         self.merges.append(
             {"keyframe": kf, "candidate": cand, "maps": (m_new, m_old), "keyframes": kfs, "S": A}
@@ -1120,7 +1119,9 @@ class MonoEngine(Engine):
             fut = self.ba_worker.submit(problem)
             T = self.kf_rect_poses[kf].copy()
             lms = {j for _, j, _, _ in obs}
-            self._ba_job = _BAJob(fut, kf, window, obs, lms, T, len(self.loops) + 1)
+            self._ba_job = _BAJob(
+                fut, kf, window, obs, lms, T, len(self.loops) + 1, self.map.next_id
+            )
             return
         poses, points, _ = windowed_ba(**problem)
         self.kf_rect_poses.update(poses)
@@ -1224,10 +1225,40 @@ class MonoEngine(Engine):
             (timestamps (N,) s, poses (N,4,4) T_world_cam).
         """
         m = self.base_map() if map_id is None else map_id
-        refs = [(t, k, T) for t, k, T in self.frame_refs if self.kf_map[k] == m]
-        ts = np.array([t for t, _, _ in refs], dtype=np.float64)
-        poses = np.array([self.T_world_cam(self.kf_rect_poses[k] @ T) for _, k, T in refs])
+        refs = [
+            (t, k, T, b)
+            for (t, k, T), b in zip(self.frame_refs, self._frame_base, strict=True)
+            if self.kf_map[k] == m
+        ]
+        ts = np.array([t for t, _, _, _ in refs], dtype=np.float64)
+        kp = self.kf_rect_poses
+        poses = np.array([self.T_world_cam(kp[k] @ self._rescaled(k, T, b)) for _, k, T, b in refs])
         return ts, poses.reshape(-1, 4, 4)
+
+    def _baseline(self, k: int) -> tuple[int, float]:
+        """Keyframe k's reference baseline: its previous keyframe in the same map (the next one
+        for a map's first keyframe) and their distance now; (-1, 0) when it has neither."""
+        m = self.kf_map[k]
+        if self.kf_map.get(k - 1) == m:
+            nb = k - 1
+        else:
+            same = [i for i in self.kf_times if i != k and self.kf_map[i] == m]
+            before = [i for i in same if i < k]
+            nb = max(before) if before else min(same, default=-1)
+        return (nb, self._distance(k, nb)) if nb >= 0 else (-1, 0.0)
+
+    def _distance(self, a: int, b: int) -> float:
+        return float(np.linalg.norm(self.kf_rect_poses[a][:3, 3] - self.kf_rect_poses[b][:3, 3]))
+
+    def _rescaled(self, k: int, T: np.ndarray, base: tuple[int, float]) -> np.ndarray:
+        """A frame's pose relative to keyframe k, its translation scaled by how much k's
+        reference baseline grew since the frame was recorded (a BA or a loop rescaling the map)."""
+        nb, d0 = base
+        if nb < 0 or d0 <= 1e-12 or self.kf_map[nb] != self.kf_map[k]:
+            return T
+        out = T.copy()
+        out[:3, 3] *= float(np.clip(self._distance(k, nb) / d0, 1 / 3, 3))
+        return out
 
     def keyframe_trajectory(self, map_id: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Keyframe timestamps (s) and T_world_cam poses of one map (default: the first

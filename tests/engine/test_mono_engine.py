@@ -50,6 +50,56 @@ def test_synthetic_mono_trajectory_within_one_percent(synthetic):
     assert pct < 1.0, f"Sim(3)-aligned ATE {pct:.3f} % of the path"
 
 
+def test_frames_follow_their_keyframe_when_the_map_is_rescaled(synthetic):
+    """A BA or a loop that rescales the map after frames were recorded: each frame's offset from
+    its keyframe scales with that keyframe's baseline (a mono map has no fixed scale)."""
+    src, frames = synthetic
+    eng = MonoEngine(_cfg(), src.calibration, mono=MonoConfig(loop_closure=False))
+    for f in frames[:50]:
+        eng.step(f)
+    _, P1 = eng.trajectory()
+    assert len(P1) > 20 and len(eng.kf_times) >= 4
+    for k in eng.kf_rect_poses:  # the whole map twice as large (the world origin stays)
+        eng.kf_rect_poses[k] = eng.kf_rect_poses[k].copy()
+        eng.kf_rect_poses[k][:3, 3] *= 2.0
+    _, P2 = eng.trajectory()
+    np.testing.assert_allclose(P2[:, :3, 3], 2.0 * P1[:, :3, 3], atol=1e-9)
+    np.testing.assert_allclose(P2[:, :3, :3], P1[:, :3, :3], atol=1e-12)
+
+
+def test_a_late_ba_result_moves_the_landmarks_made_since(synthetic):
+    """A windowed BA solved beside tracking lands after new keyframes and landmarks were made:
+    those keyframes, the current pose and the landmarks triangulated since all take the newest
+    window keyframe's correction (left behind, the next PnP would mix two worlds)."""
+    from concurrent.futures import Future
+
+    from engine.mono.engine import _BAJob
+
+    src, frames = synthetic
+    eng = MonoEngine(_cfg(), src.calibration, mono=MonoConfig(loop_closure=False))
+    for f in frames[:50]:
+        eng.step(f)
+    kf = eng.last_kf
+    since = sorted(eng.map.positions)[-30]  # the 30 newest landmarks: made after the BA posed
+    before = {j: eng.map.positions[j].copy() for j in eng.map.positions}
+    T_now, T_kf = eng.T_world_rect.copy(), eng.kf_rect_poses[kf].copy()
+    # The BA of the previous keyframe moved it by D (nothing else in its window).
+    D = np.eye(4)
+    c, s_ = np.cos(0.02), np.sin(0.02)
+    D[:3, :3] = [[c, -s_, 0], [s_, c, 0], [0, 0, 1]]
+    D[:3, 3] = [1e-3, -2e-3, 5e-4]
+    prev = kf - 1
+    fut: Future = Future()
+    fut.set_result(({prev: D @ eng.kf_rect_poses[prev]}, {}, []))
+    eng._ba_job = _BAJob(fut, prev, [prev], [], set(), eng.kf_rect_poses[prev].copy(), 0, since)
+    eng._ba_collect(wait=False)
+    np.testing.assert_allclose(eng.kf_rect_poses[kf], D @ T_kf, atol=1e-12)
+    np.testing.assert_allclose(eng.T_world_rect, D @ T_now, atol=1e-12)
+    for j, X in before.items():
+        want = D[:3, :3] @ X + D[:3, 3] if j >= since else X
+        np.testing.assert_allclose(eng.map.positions[j], want, atol=1e-12)
+
+
 def test_relocalisation_after_withheld_frames(synthetic):
     src, frames = synthetic
     eng = MonoEngine(_cfg(), src.calibration, mono=MonoConfig(loop_closure=False))
