@@ -492,16 +492,16 @@ def _loop_runs(src, frames, **mono) -> dict:
 
 def bench_loop() -> dict:
     """MonoEngine on the synthetic loops with loop closure off and on: the default settings,
-    and with the keyframe observations aligned with their first views (`aligned`,
-    MonoConfig.align_first_view)."""
-    out: dict = {"scenes": {}, "aligned": {"scenes": {}}}
+    and with the keyframe observations left as frame-to-frame KLT tracked them (`klt_only`,
+    MonoConfig.align_first_view = False)."""
+    out: dict = {"scenes": {}, "klt_only": {"scenes": {}}}
     for name, (seed, n, adv, width) in LOOP_SCENES.items():
         src = loop_source(seed, n, adv, width)
         frames = list(src)
         head = {"frames": n, "advance_m": adv, "size": [width, width * 3 // 4]}
         out["scenes"][name] = head | _loop_runs(src, frames)
-        out["aligned"]["scenes"][name] = head | _loop_runs(src, frames, align_first_view=True)
-    for o in (out, out["aligned"]):
+        out["klt_only"]["scenes"][name] = head | _loop_runs(src, frames, align_first_view=False)
+    for o in (out, out["klt_only"]):
         red = [r["gap_reduction"] for r in o["scenes"].values()]
         o["gap_reduction_min"] = min(red)
         o["scenes_with_5x"] = [sum(x >= 5.0 for x in red), len(red)]
@@ -601,7 +601,7 @@ def main(
 
 
 def print_loop(loop: dict, label: str = "") -> None:
-    """The synthetic-loop figures as text (then those of the aligned variant)."""
+    """The synthetic-loop figures as text (then those of the klt_only variant)."""
     for name, r in loop["scenes"].items():
         name = label + name
         for key in ("without_loop_closure", "with_loop_closure"):
@@ -619,8 +619,8 @@ def print_loop(loop: dict, label: str = "") -> None:
                     f" {1e3 * e['translation_m']:.3f} mm (of {1e3 * e['gt_distance_m']:.2f} mm)"
                 )
         print(f"loop {name:16} gap reduction x{r['gap_reduction']:.2f}")
-    if "aligned" in loop:
-        print_loop(loop["aligned"], "aligned ")
+    if "klt_only" in loop:
+        print_loop(loop["klt_only"], "klt_only ")
 
 
 if __name__ == "__main__":

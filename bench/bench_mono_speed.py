@@ -97,8 +97,8 @@ def main(out_dir: Path | None = None) -> dict:
     gt = src.ground_truth()
     res["synthetic_640x480"] = {
         "tracking_only": time_run(src.calibration, frames, gt, dense_depth=False),
-        "tracking_only_align_first_view": time_run(
-            src.calibration, frames, gt, dense_depth=False, align_first_view=True
+        "tracking_only_without_first_view_alignment": time_run(
+            src.calibration, frames, gt, dense_depth=False, align_first_view=False
         ),
         "tracking_only_ba_on_tracking_thread": time_run(
             src.calibration, frames, gt, ba_process=False, dense_depth=False

@@ -405,13 +405,13 @@ def mono_loop(d: dict) -> list[str]:
         "",
         *_loop_rows(sl),
     ]
-    if "aligned" in sl:
+    if "klt_only" in sl:
         out += [
             "",
-            "With `align_first_view = true` under `[mono]` (each keyframe observation aligned with its "
-            "landmark's first view by an affine patch warp):",
+            "With `align_first_view = false` under `[mono]` (keyframe observations as frame-to-frame "
+            "KLT tracked them, no alignment with the landmark's first view):",
             "",
-            *_loop_rows(sl["aligned"]),
+            *_loop_rows(sl["klt_only"]),
         ]
     return out
 

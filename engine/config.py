@@ -186,9 +186,9 @@ class MonoConfig(_Stage):
     max_black_frames: int = Field(25, description="frames without features before refusing")
     tri_min_parallax_deg: float = Field(1.0, description="candidate becomes a landmark above")
     align_first_view: bool = Field(
-        False,
-        description="keyframe observations: affine patch alignment with the first view (5x less "
-        "loop drift on the synthetic loops, but slower tracking; off by default, see README)",
+        True,
+        description="keyframe observations: affine patch alignment with the first view (false: "
+        "the translation-only KLT tracks as they are, faster, more drift; see README)",
     )
     align_half_px: int = Field(10, description="aligned patch: (2 half + 1)^2 pixels")
     align_max_move_px: float = Field(1.5, description="alignment moves a track at most this")
@@ -217,6 +217,9 @@ class MonoConfig(_Stage):
     loop_gate_px: float = Field(4.0, description="reprojection inlier gate of the loop Sim(3)")
     loop_search_radius_px: float = Field(12.0, description="projection-guided search radius")
     loop_local_keyframes: int = Field(3, description="candidate's covisible keyframes searched")
+    loop_guided_tries: int = Field(
+        3, description="candidates (most RANSAC inliers first) given the guided search"
+    )
     loop_tie_keyframes: int = Field(
         3,
         description="after a loop, both sides' covisible keyframes searched for each other's"

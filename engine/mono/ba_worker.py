@@ -30,6 +30,37 @@ def _solve(problem: dict[str, Any]):
     return windowed_ba(**problem)
 
 
+def _pack_dict(d: dict) -> tuple[np.ndarray, np.ndarray]:
+    """{int id: array} -> (ids, stacked arrays): one array pickles in a fraction of the time
+    of thousands of small ones (the pickling runs on the tracking thread)."""
+    ids = np.fromiter(d, np.int64, len(d))
+    vals = np.array(list(d.values()), np.float64)
+    return ids, vals
+
+
+def _unpack_dict(packed: tuple[np.ndarray, np.ndarray]) -> dict:
+    ids, vals = packed
+    return dict(zip(ids.tolist(), vals, strict=True))
+
+
+def pack_problem(problem: dict[str, Any]) -> dict[str, Any]:
+    """A windowed_ba problem with its poses, points and observations as a few arrays."""
+    out = dict(problem)
+    out["poses"], out["points"] = _pack_dict(problem["poses"]), _pack_dict(problem["points"])
+    obs = np.array(problem["obs"], np.float64).reshape(-1, 4)
+    out["obs"] = (obs[:, :2].astype(np.int64), obs[:, 2:])
+    return out
+
+
+def unpack_problem(packed: dict[str, Any]) -> dict[str, Any]:
+    """The inverse of pack_problem."""
+    out = dict(packed)
+    out["poses"], out["points"] = _unpack_dict(packed["poses"]), _unpack_dict(packed["points"])
+    kj, uv = packed["obs"]
+    out["obs"] = list(zip(*kj.T.tolist(), *uv.T.tolist(), strict=True)) if len(kj) else []
+    return out
+
+
 class BAWorker:
     """Runs `windowed_ba(**problem)` in a child process; `submit` returns a Future of its result.
 
@@ -88,7 +119,8 @@ class BAWorker:
             if fut is None:
                 continue
             if ok:
-                fut.set_result(payload)
+                poses, points, inlier = payload
+                fut.set_result((_unpack_dict(poses), _unpack_dict(points), inlier))
             else:
                 fut.set_exception(RuntimeError(payload))
 
@@ -115,7 +147,7 @@ class BAWorker:
             self._pending = fut
         assert self._proc is not None and self._proc.stdin is not None
         try:
-            pickle.dump(problem, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+            pickle.dump(pack_problem(problem), self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
             self._proc.stdin.flush()
         except OSError as e:
             log.warning("BA worker process is gone (%s): BA runs on the tracking thread", e)
@@ -160,8 +192,8 @@ def _serve() -> None:
         except EOFError:
             return
         try:
-            poses, points, inlier = _solve(problem)
-            reply = (True, (poses, points, np.asarray(inlier)))
+            poses, points, inlier = _solve(unpack_problem(problem))
+            reply = (True, (_pack_dict(poses), _pack_dict(points), np.asarray(inlier)))
         except Exception as e:  # reported to the parent, which keeps its estimates
             reply = (False, f"{type(e).__name__}: {e}")
         pickle.dump(reply, out, protocol=pickle.HIGHEST_PROTOCOL)

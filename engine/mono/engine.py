@@ -279,25 +279,33 @@ class MonoEngine(Engine):
         flow = float(np.median(np.linalg.norm(st["uv"] - st["uv0"], axis=1)))
         if flow < mc.init_min_flow_px:
             return None, None
+
+        def two_view(uv: np.ndarray):
+            try:
+                return initialise_two_view(
+                    st["uv0"],
+                    uv,
+                    self.K,
+                    mc.init_min_parallax_deg,
+                    mc.init_min_inliers,
+                    scale=self.known_scale or 1.0,
+                )
+            except TrackingError as e:
+                log.debug("frame %d: %s", frame.index, e)
+                return None
+
         uv = st["uv"]
-        if mc.align_first_view:
-            # The two views measured against the reference patches (the tracks restart there).
+        tv = two_view(uv)
+        if tv is not None and mc.align_first_view:
+            # The two views measured against the reference patches (the tracks restart there),
+            # once the tracked pixels pass (most attempts fail on parallax: no alignment spent).
             first = [(-1, q) for q in st["uv0"]]
             uv, good = self._align(first, uv, grey, {-1: st["grey"]})
             if self._drop_unaligned(good, first):
                 st["uv"], st["uv0"], uv = st["uv"][good], st["uv0"][good], uv[good]
                 st["frames"] = [(t, u[good]) for t, u in st["frames"]]
-        try:
-            tv = initialise_two_view(
-                st["uv0"],
-                uv,
-                self.K,
-                mc.init_min_parallax_deg,
-                mc.init_min_inliers,
-                scale=self.known_scale or 1.0,
-            )
-        except TrackingError as e:
-            log.debug("frame %d: %s", frame.index, e)
+            tv = two_view(uv)
+        if tv is None:
             return None, None
         st["uv"] = uv
         st["frames"][-1] = (frame.timestamp, uv.copy())
@@ -731,11 +739,19 @@ class MonoEngine(Engine):
             (c, s) for c, s in self.places.query(cur.desc, exclude)[: mc.loop_candidates]
             if s >= mc.loop_min_score
         ]  # fmt: skip
-        best = None
+        # Every candidate's Sim(3) from descriptor matches (cheap), then the guided search (the
+        # expensive part) on the best of them by RANSAC inliers until one is accepted.
+        fits = []
         for cand, score in words + self._nearby_keyframes(kf, exclude - {c for c, _ in words}):
-            found = self._verify_loop(kf, cand)
-            if found is not None and (best is None or found["inliers"] > best["inliers"]):
+            fit = self._loop_sim3(kf, cand)
+            if fit is not None:
+                fits.append((fit[1], cand, score, fit[0]))
+        best = None
+        for n_ransac, cand, score, S in sorted(fits, key=lambda f: -f[0])[: mc.loop_guided_tries]:
+            found = self._verify_loop(kf, cand, S, n_ransac)
+            if found is not None:
                 best = dict(found, candidate=cand, score=score)
+                break
         if best is None:
             return
         other = self.kf_map[best["candidate"]]
@@ -831,18 +847,13 @@ class MonoEngine(Engine):
                 ids, got = ids[good], got[good]
         return ids, got.astype(np.float64), self.map.world_points(ids)
 
-    def _verify_loop(self, kf: int, cand: int) -> dict | None:
-        """Geometric verification of a loop candidate (after ORB-SLAM's scheme).
-
-        1. Descriptor matches between the two keyframes' landmarks, RANSAC Sim(3) S_cand_kf
-           scored by reprojection in both images. 2. Guided search through the Sim(3): the
-        landmarks of the candidate and its most covisible keyframes are tracked into this
-        keyframe, this keyframe's into the candidate (see _guided). 3. Robust refit on the
-        reprojection errors in both images. Accept with enough inliers.
+    def _loop_sim3(self, kf: int, cand: int) -> tuple[np.ndarray, int] | None:
+        """First step of a loop's verification (after ORB-SLAM's scheme): descriptor matches
+        between the two keyframes' landmarks, RANSAC Sim(3) S_cand_kf scored by reprojection in
+        both images.
 
         Returns:
-            None, or {"S": S_cand_kf, "inliers", "ransac_inliers", "old": (old landmark ids,
-            their pixels here), "new": (this keyframe's landmark ids, their pixels in cand)}.
+            None, or (S_cand_kf, RANSAC inliers).
         """
         mc = self.mcfg
         a, b = self.kf_data[kf], self.kf_data[cand]
@@ -856,12 +867,28 @@ class MonoEngine(Engine):
         T_kw, T_cw = pose_inverse(self.kf_rect_poses[kf]), pose_inverse(self.kf_rect_poses[cand])
         Pa = self.map.world_points(a.ids[m[:, 0]]) @ T_kw[:3, :3].T + T_kw[:3, 3]
         Pb = self.map.world_points(b.ids[m[:, 1]]) @ T_cw[:3, :3].T + T_cw[:3, 3]
-        gate = mc.loop_gate_px
-        S, inl = place.ransac_sim3(Pa, Pb, a.uv[m[:, 0]], b.uv[m[:, 1]], self.K, gate)
+        S, inl = place.ransac_sim3(Pa, Pb, a.uv[m[:, 0]], b.uv[m[:, 1]], self.K, mc.loop_gate_px)
         n_ransac = int(inl.sum())
         if S is None or n_ransac < mc.loop_min_ransac_inliers:
             log.debug("loop %d-%d: %d of %d RANSAC inliers", kf, cand, n_ransac, len(m))
             return None
+        return S, n_ransac
+
+    def _verify_loop(self, kf: int, cand: int, S: np.ndarray, n_ransac: int) -> dict | None:
+        """The rest of a loop's verification, from the Sim(3) S_cand_kf of _loop_sim3.
+
+        2. Guided search through the Sim(3): the landmarks of the candidate and its most
+        covisible keyframes are tracked into this keyframe, this keyframe's into the candidate
+        (see _guided). 3. Robust refit on the reprojection errors in both images. Accept with
+        enough inliers.
+
+        Returns:
+            None, or {"S": S_cand_kf, "inliers", "ransac_inliers", "old": (old landmark ids,
+            their pixels here), "new": (this keyframe's landmark ids, their pixels in cand)}.
+        """
+        mc = self.mcfg
+        gate = mc.loop_gate_px
+        T_kw, T_cw = pose_inverse(self.kf_rect_poses[kf]), pose_inverse(self.kf_rect_poses[cand])
         # 2. Guided search both ways; the old side from the candidate's covisible keyframes too.
         seen = set(self.kf_obs.get(kf, set()))
         old_ids, old_uv, old_X = [], [], []

@@ -86,6 +86,20 @@ def test_worker_process_returns_the_same_solution():
     np.testing.assert_array_equal(inlier, local[2])
 
 
+def test_problem_packing_for_the_pipe_is_exact():
+    from engine.mono.ba_worker import pack_problem, unpack_problem
+
+    problem, _, _ = _problem(seed=4)
+    back = unpack_problem(pack_problem(problem))
+    assert back.keys() == problem.keys()
+    assert back["obs"] == list(problem["obs"])  # same ids (int) and pixels, same order
+    assert all(type(k) is int and type(j) is int for k, j, _, _ in back["obs"])
+    for key in ("poses", "points"):
+        assert list(back[key]) == list(problem[key])
+        for i, v in problem[key].items():
+            np.testing.assert_array_equal(back[key][i], v)
+
+
 def test_worker_death_is_reported_and_the_next_problem_solved():
     problem, truth, _ = _problem(seed=5, n_kf=4, n_pts=100)
     worker = BAWorker()

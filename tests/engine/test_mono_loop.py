@@ -3,8 +3,9 @@ detected where the ground truth revisits a place, false pairs are refused by the
 verification, and closing the loop shrinks the start-return drift (error of the estimated
 relative pose between the first and the last frame against the ground truth, which is identity).
 The issue's 5x figure is measured by `python -m bench.bench_mono --only synthetic_loop` on five
-loops, with the default settings and with the observations aligned with their first views; this
-test holds the short loop to at least 3x with the defaults and 5x aligned.
+loops, with the default settings (keyframe observations aligned with their landmarks' first views)
+and with translation-only KLT observations; this test holds the short loop to 5x with the defaults
+and 3x without the alignment.
 Dense depth is off in these runs: only the poses are checked."""
 
 from __future__ import annotations
@@ -49,7 +50,8 @@ def test_geometric_verification_accepts_no_false_pair(loop_runs):
     assert len(pairs) >= 50
     wrong = []
     for k, j in pairs:
-        found = eng._verify_loop(k, j)
+        fit = eng._loop_sim3(k, j)
+        found = None if fit is None else eng._verify_loop(k, j, *fit)
         if found is not None and _rotation_error_deg(eng, src, k, j, found["S"]) > 3.0:
             wrong.append((k, j))
     assert not wrong, f"pairs accepted with a Sim(3) that disagrees with ground truth: {wrong}"
@@ -62,20 +64,20 @@ def test_loop_closure_reduces_start_return_drift(loop_runs):
     assert off.tracking_losses == 0 and on.tracking_losses == 0
     assert g_on["ate_percent_of_path"] < 1.0, g_on
     assert g_on["ate_percent_of_path"] < g_off["ate_percent_of_path"], (g_off, g_on)
-    # The start-return drift (translation and rotation) at least 3x smaller.
-    assert g_on["gap_m"] * 3.0 <= g_off["gap_m"], (g_off, g_on)
-    assert g_on["gap_deg"] * 3.0 <= g_off["gap_deg"], (g_off, g_on)
+    # The start-return drift (translation and rotation) at least 5x smaller (the issue's target).
+    assert g_on["gap_m"] * 5.0 <= g_off["gap_m"], (g_off, g_on)
+    assert g_on["gap_deg"] * 5.0 <= g_off["gap_deg"], (g_off, g_on)
 
 
-def test_observations_aligned_with_their_first_view_meet_the_5x_drift_target():
-    # mono.align_first_view: each keyframe observation is measured against its landmark's first
-    # view by an affine patch warp (frame-to-frame KLT drifts with the patch's deformation); the
-    # same short loop then closes to well within the issue's 5x.
+def test_translation_only_klt_observations_still_close_the_loop():
+    # mono.align_first_view = false: keyframe observations as frame-to-frame KLT tracked them
+    # (faster; each track drifts with its patch's deformation, which the BA cannot tell from
+    # geometry); the same short loop still closes, to 3x.
     src = loop_source(seed=2, n_frames=200, advance=0.03)
     frames = list(src)
-    off, on = (run_poses_only(src, frames, lc, align_first_view=True) for lc in (False, True))
+    off, on = (run_poses_only(src, frames, lc, align_first_view=False) for lc in (False, True))
     g_off = start_return_gap(*off.trajectory(), *src.ground_truth())
     g_on = start_return_gap(*on.trajectory(), *src.ground_truth())
     assert on.tracking_losses == 0 and on.loops
     assert g_on["ate_percent_of_path"] < 1.0, g_on
-    assert g_on["gap_m"] * 5.0 <= g_off["gap_m"], (g_off, g_on)
+    assert g_on["gap_m"] * 3.0 <= g_off["gap_m"], (g_off, g_on)
