@@ -709,8 +709,8 @@ class MonoEngine(Engine):
             # the next frames' PnP would mix the two worlds and their poses relative to the
             # newest keyframe would be off by the correction (mm when an early map rescales).
             for j in range(job.next_id, self.map.next_id):
-                X = self.map.positions.get(j)
-                if X is not None and self.kf_map.get(min(self.obs.get(j, {self.last_kf: 0}))) == m:
+                X, ks = self.map.positions.get(j), self.obs.get(j)
+                if X is not None and self.kf_map.get(min(ks) if ks else self.last_kf) == m:
                     self.map.positions[j] = D[:3, :3] @ X + D[:3, 3]
             self._ba_apply(job.kf, job.window, job.obs, job.lms, result)
             self.ba_solves += 1
