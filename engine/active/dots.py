@@ -26,6 +26,8 @@ import cv2
 import numba
 import numpy as np
 import numpy.typing as npt
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from engine.active.rays import ActiveRig, normalised_to_rays, projector_rays, triangulate
@@ -312,7 +314,10 @@ class MatchConfig:
     (and at least as many as inconsistent ones). neighbours: nearest camera dots checked.
     neighbour_reach: neighbours farther than this times the dot's nearest-neighbour distance are
     ignored. grid_tol: largest deviation (grid steps) of a neighbour from its predicted offset.
-    iterations: most relabelling rounds.
+    iterations: most relabelling rounds. min_island: matches are linked where one finds the
+    other a consistent neighbour; a group of fewer linked matches than this is rejected (a
+    small patch that agrees only with itself: a few dots shifted together to an alias along
+    the epipolar line, e.g. a surface beyond z_max); 0 or 1 keeps every group.
     """
 
     z_min: float = 0.012
@@ -324,6 +329,7 @@ class MatchConfig:
     neighbour_reach: float = 2.5
     grid_tol: float = 0.5
     iterations: int = 20
+    min_island: int = 6
 
 
 @dataclass(frozen=True)
@@ -406,6 +412,22 @@ def _grid_basis(rig: ActiveRig) -> F64:
     return np.linalg.inv(B)
 
 
+def _islands(
+    nb: npt.NDArray[np.int64], link: npt.NDArray[np.bool_], ok: npt.NDArray[np.bool_], least: int
+) -> npt.NDArray[np.bool_]:
+    """Accepted matches in groups of fewer than `least` (N mask). Two accepted matches are
+    joined where one finds the other a consistent neighbour (link[i, j]: dot i's neighbour
+    nb[i, j] sits at the grid offset i's depth predicts); groups are the connected components."""
+    n = len(ok)
+    i, j = np.nonzero(link & (nb >= 0) & ok[:, None])
+    b = nb[i, j]
+    keep = ok[b]
+    A = coo_matrix((np.ones(int(keep.sum())), (i[keep], b[keep])), shape=(n, n)).tocsr()
+    _, lab = connected_components(A, directed=False)
+    size = np.bincount(lab, weights=ok.astype(float))
+    return ok & (size[lab] < least)
+
+
 def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = None) -> DotMatches:
     """Match camera dots to projector dots and triangulate them.
 
@@ -479,7 +501,7 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
         nonzero = np.any(dg != 0, axis=3)
         good = has[:, None, :] & nonzero & (err <= cfg.grid_tol)
         bad = has[:, None, :] & ~good
-        return good.sum(axis=2) * valid, bad.sum(axis=2) * valid
+        return good.sum(axis=2) * valid, bad.sum(axis=2) * valid, good
 
     def accepted(good: np.ndarray, bad: np.ndarray) -> np.ndarray:
         return valid & (good >= cfg.min_consistent) & (good >= bad)
@@ -488,7 +510,7 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
     rows = np.arange(n)
     rounds = 0
     for rounds in range(1, cfg.iterations + 1):  # noqa: B007 (logged below)
-        good, bad = consistency(choice)
+        good, bad, _ = consistency(choice)
         acc = accepted(good, bad)
         cur_ok = (choice >= 0) & acc[rows, np.maximum(choice, 0)]
         first = np.where(acc.any(axis=1), np.argmax(acc, axis=1), -1)
@@ -497,12 +519,14 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
             break
         choice = np.where(change, first, choice)
     log.debug("match_dots: relabelling stopped after %d rounds", rounds)
-    good, bad = consistency(choice)
+    good, bad, links = consistency(choice)
     acc = accepted(good, bad)
     ch = np.maximum(choice, 0)
     status = np.full(n, INCONSISTENT, np.int64)
     status[~valid[:, 0]] = NO_CANDIDATE
     ok = (choice >= 0) & acc[rows, ch]
+    if cfg.min_island > 1 and ok.any():
+        ok &= ~_islands(nb, links[rows, ch], ok, cfg.min_island)
     status[ok] = MATCHED
     proj = np.where(ok, cand[rows, ch], -1)
     n_good = good[rows, ch]

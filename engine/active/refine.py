@@ -22,6 +22,7 @@ Metres; OpenCV camera frame; x_p = R x_c + T.
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -169,7 +170,9 @@ def local_quadrics(
         if it == cfg.trim_rounds:
             break
         # Trim: keep neighbours within trim_k robust sigmas (enough of them, else all).
-        med = np.nanmedian(np.where(have, res, np.nan), axis=1) if have.any() else 0.0
+        with warnings.catch_warnings():  # a dot with no neighbour left: NaN, handled below
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(np.where(have, res, np.nan), axis=1) if have.any() else 0.0
         scale = _MAD_SCALE * np.nan_to_num(med, nan=np.inf)
         keep = have0 & (res <= cfg.trim_k * scale[:, None])
         have = np.where((keep.sum(axis=1) >= cfg.min_quadric)[:, None], keep, have0)

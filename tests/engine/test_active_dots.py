@@ -1,5 +1,7 @@
 """Dot extraction, correspondence and triangulation on the simulated rig (true parameters)."""
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -10,6 +12,7 @@ from engine.active.dots import (
     DUPLICATE,
     INCONSISTENT,
     MATCHED,
+    MatchConfig,
     extract_dots,
     irregular_blobs,
     match_dots,
@@ -143,6 +146,31 @@ def test_correspondence_missing_and_spurious(sim):
 # 0.55 mm off (the surface check, surface_tol, rejects them but is off by default: it costs the
 # step's riser). Strict, so the test reports when it is fixed.
 _OFF_GAP = pytest.mark.xfail(strict=True, reason="a dot 0.52-0.55 mm off the surface")
+
+
+@pytest.mark.parametrize(
+    ("rotation", "seed", "noise_scale"),
+    [
+        (40.0, 1002, 1.0),  # a crease dot and two neighbours taken by the alias 1 row, 5 cols off
+        (60.0, 200, 0.25),  # face A beyond z_max, its far dots aliased inside the working range
+    ],
+)
+def test_a_small_patch_that_agrees_only_with_itself_is_not_matched(rotation, seed, noise_scale):
+    # The dot grid turned against the baseline repeats along the epipolar line (1 row and 5
+    # columns over, within 0.05 px): a few neighbouring dots can all take that alias and confirm
+    # each other. Found in renders (the step target, these seeds): points 8-16 mm off. Matches
+    # form groups through consistent neighbours; a group of fewer than min_island is rejected.
+    rig = ds.default_rig()
+    base = ds.DotNoise()
+    noise = replace(base, read_noise=base.read_noise * noise_scale, shot=base.shot * noise_scale)
+    target = ds.step_target(rotation)
+    shot = ds.render_dots(rig, target, noise, seed=seed)
+    worst = {}
+    for least in (0, MatchConfig().min_island):
+        _, m, _ = scan(shot.image, rig, match=MatchConfig(min_island=least))
+        worst[least] = ds.surface_distance(target, m.points[m.matched]).max()
+    assert worst[0] > 2 * MM  # the alias is there without the group test
+    assert worst[MatchConfig().min_island] < 0.6 * MM
 
 
 @pytest.mark.parametrize(
