@@ -130,6 +130,29 @@ def dot_stats(rig_true: ds.DotRig, target: ds.Target, shot: ds.DotShot, m, irreg
     }
 
 
+def off_surface(target: ds.Target, m) -> dict:
+    """One scan's matched points against the true surface: how many, the largest distance, how
+    many lie over 0.5 mm (the goal's bound) and over 2 mm (a mismatch, not a biased centre)."""
+    off = ds.surface_distance(target, m.points[m.matched])
+    return {
+        "points": int(len(off)),
+        "max_mm": round(float(off.max()) / MM, 4) if len(off) else 0.0,
+        "over_0.5mm": int(np.sum(off > 0.5 * MM)),
+        "over_2mm": int(np.sum(off > 2 * MM)),
+    }
+
+
+def _pool(shots: list[dict]) -> dict:
+    """off_surface figures pooled over shots."""
+    return {
+        "shots": len(shots),
+        "points": sum(o["points"] for o in shots),
+        "max_mm": max(o["max_mm"] for o in shots),
+        "over_0.5mm": sum(o["over_0.5mm"] for o in shots),
+        "over_2mm": sum(o["over_2mm"] for o in shots),
+    }
+
+
 def plane_case(rig_true, rig, z, noise, seed) -> dict:
     target = ds.plane_target(z)
     shot = ds.render_dots(rig_true, target, noise, seed=seed)
@@ -146,6 +169,7 @@ def plane_case(rig_true, rig, z, noise, seed) -> dict:
         "rms_mm": round(f.rms / MM, 4),
     }
     out.update(dot_stats(rig_true, target, shot, m, irr))
+    out["off_surface_shots"] = [off_surface(target, m)]
     return out
 
 
@@ -190,11 +214,12 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = 5) -> dict:
     without leaving out the spots cut by a crease (`without_spot_test`)."""
     target = ds.step_target(rot)
     out: dict = {"rotation_deg": rot}
-    per_shot, per_shot_all = [], []
+    per_shot, per_shot_all, offs = [], [], []
     for s in range(seed, seed + 10 * shots, 10):
         shot = ds.render_dots(rig_true, target, noise, seed=s)
         _, m, irr = scan(shot.image, rig)
         P = m.points[m.matched]
+        offs.append(off_surface(target, m))
         fit = _step_fit(P, spots(rig, m))
         per_shot.append({"seed": s} | fit)
         per_shot_all.append({"seed": s} | _step_fit(P, None))
@@ -208,6 +233,7 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = 5) -> dict:
     out["over_shots"] = _worst(per_shot)
     out["over_shots"]["without_spot_test"] = _worst(per_shot_all)
     out["per_shot"] = per_shot
+    out["off_surface_shots"] = offs
     return out
 
 
@@ -242,8 +268,10 @@ def cylinder_case(rig_true, rig, noise, seed, shots: int = 5) -> dict:
     out = _cylinder_shot(rig_true, rig, noise, seed, bound=True)
     diam = {"small": [out["small"]["diameter_mm"]], "large": [out["large"]["diameter_mm"]]}
     fit_std = {name: [out[name]["diameter_std_fit_mm"]] for name in diam}
+    offs = [out.pop("off_surface")]
     for s in range(seed + 1, seed + shots):
         o = _cylinder_shot(rig_true, rig, noise, s)
+        offs.append(o["off_surface"])
         for name in diam:
             diam[name].append(o[name]["diameter_mm"])
             fit_std[name].append(o[name]["diameter_std_fit_mm"])
@@ -253,6 +281,7 @@ def cylinder_case(rig_true, rig, noise, seed, shots: int = 5) -> dict:
         out[name]["diameter_std_mm"] = round(float(np.std(vals, ddof=1)), 4)
         out[name]["diameter_std_fit_mean_mm"] = round(float(np.mean(fit_std[name])), 4)
         out[name]["mean_error_mm"] = round(abs(float(np.mean(vals)) - out[name]["true_mm"]), 4)
+    out["off_surface_shots"] = offs
     return out
 
 
@@ -294,6 +323,7 @@ def _cylinder_shot(rig_true, rig, noise, seed, bound: bool = False) -> dict:
             b = _diameter_bound(rig_true, noise, target, k, shot.dot_uv[pi], pi)
             out[name]["diameter_cramer_rao_std_mm"] = round(b / MM, 4)
     out.update(dot_stats(rig_true, target, shot, m, irr))
+    out["off_surface"] = off_surface(target, m)
     return out
 
 
@@ -468,6 +498,8 @@ def main(out_dir: Path | None = None) -> dict:
         "reconstructed_bright_pct_min": min(s["reconstructed_bright_pct"] for s in scans),
         "max_off_surface_mm": max(s["max_off_surface_mm"] for s in scans),
         "points_over_0.5mm": sum(s["over_0.5mm"] for s in scans),
+        # Every shot of every target (planes 1, step 4 x 5, cylinders 5).
+        "off_surface_all_shots": _pool([o for s in scans for o in s["off_surface_shots"]]),
     }
     result = {
         "simulation": {

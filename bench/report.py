@@ -184,6 +184,16 @@ def _cylinder_bound_row(d: dict) -> list[str]:
     ]
 
 
+def _off_all_row(a: dict | None) -> list[str]:
+    if not a:
+        return []
+    return [
+        f"| every shot ({a['shots']} scans, {a['points']} points): largest off-surface; points "
+        f"over 0.5 mm; over 2 mm (mismatches) | | {a['max_mm']:.3f} mm; {a['over_0.5mm']}; "
+        f"{a['over_2mm']} | none over 0.5 mm |"
+    ]
+
+
 def _step_row(st: dict) -> str:
     w = st.get("over_shots", {})
     if "angle_range_deg" not in w:
@@ -193,8 +203,15 @@ def _step_row(st: dict) -> str:
     return (
         f"| {st['rotation_deg']} deg | {a[0]:.2f}-{a[1]:.2f} / {ac[0]:.2f}-{ac[1]:.2f} deg | "
         f"{sp[0]:.3f}-{sp[1]:.3f} / {sc[0]:.3f}-{sc[1]:.3f} mm | "
-        f"{st['reconstructed_visible_pct']:.1f} % | {st['max_off_surface_mm']:.3f} mm |"
+        f"{st['reconstructed_visible_pct']:.1f} % | {_off_max(st):.3f} mm |"
     )
+
+
+def _off_max(st: dict) -> float:
+    """The largest off-surface distance over a target's shots (the first shot's before the
+    bench kept every shot's)."""
+    shots = st.get("off_surface_shots")
+    return max(o["max_mm"] for o in shots) if shots else st["max_off_surface_mm"]
 
 
 def dots(d: dict) -> list[str]:
@@ -224,10 +241,13 @@ def dots(d: dict) -> list[str]:
         f"{o['calib_3d_error_projector_pct']:.4f} % | |",
         f"| visible dots reconstructed (worst target) | | {o['reconstructed_visible_pct_min']:.1f} % "
         "| >= 95 % |",
-        f"| largest off-surface error | | {o['max_off_surface_mm']:.3f} mm | <= 0.5 mm |",
+        f"| largest off-surface error (first shot of each target) | | "
+        f"{o['max_off_surface_mm']:.3f} mm | <= 0.5 mm |",
+        *_off_all_row(o.get("off_surface_all_shots")),
         "",
         "| step target rotation | angles, 5 shots (alone / common normal) | separation, 5 shots "
-        "(alone / common normal) | visible dots reconstructed (1st shot) | largest off-surface |",
+        "(alone / common normal) | visible dots reconstructed (1st shot) | largest off-surface "
+        "(5 shots) |",
         "|---|---|---|---|---|",
         *(_step_row(st) for st in d.get("steps", [])),
         f"\nDot classes. {d.get('visible_definition', '')}",
