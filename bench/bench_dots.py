@@ -230,10 +230,31 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = 5) -> dict:
             ]
             out.update(fit)
             out.update(dot_stats(rig_true, target, shot, m, irr))
+            out["riser_tilt_cramer_rao_deg"] = _riser_bounds(rig_true, noise, target, P, m, rig)
     out["over_shots"] = _worst(per_shot)
     out["over_shots"]["without_spot_test"] = _worst(per_shot_all)
     out["per_shot"] = per_shot
     out["off_surface_shots"] = offs
+    return out
+
+
+def _riser_bounds(rig_true, noise, target, P, m, rig) -> dict:
+    """The riser tilt's Cramer-Rao bound (degrees) from the riser dots the spot-tested fit keeps
+    in this shot, and from every visible riser dot (what a model of the spots cut by a crease
+    could use)."""
+    fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15, spots=spots(rig, m))
+    n0 = target.truth["planes"][2][0]
+    out = {}
+    if len(fits) == 3:
+        riser = max(fits, key=lambda f: abs(f.normal @ n0))
+        out["kept_dots"] = round(
+            _riser_bound(rig_true, noise, target, m.proj_index[m.matched][riser.inliers]), 4
+        )
+    clean = ds.render_dots(rig_true, target, replace(noise, glints=0), seed=0)
+    every = np.flatnonzero(
+        clean.dot_visible & (clean.dot_prim == 2) & (clean.dot_signal >= VISIBLE_DN)
+    )
+    out["all_visible_dots"] = round(_riser_bound(rig_true, noise, target, every), 4)
     return out
 
 
@@ -327,14 +348,11 @@ def _cylinder_shot(rig_true, rig, noise, seed, bound: bool = False) -> dict:
     return out
 
 
-def _diameter_bound(rig_true, noise, target, k, uv, pi) -> float:
-    """Cramer-Rao bound (1 sigma, metres) of cylinder k's diameter from these dots' centres.
-
-    Each dot centre's Fisher information comes from the noise-free image (its gradients over
-    the read + shot + quantisation noise variance), its depth error along the camera ray through
-    the true rig's triangulation; the cylinder's five parameters (axis position across, two
-    tilts, radius) enter through the depths at which the rays meet it.
-    """
+def _depth_sigmas(rig_true, noise, target, uv, pi) -> np.ndarray:
+    """The smallest 1-sigma error (metres) of each dot's depth along its camera ray that any
+    unbiased centre estimator reaches (Cramer-Rao): each centre's Fisher information from the
+    noise-free image (its gradients over the read + shot + quantisation noise variance), carried
+    to depth through the true rig's triangulation with the dot's projector ray."""
     clean = replace(noise, read_noise=0.0, shot=0.0, glints=0)
     img = ds.render_dots(rig_true, target, clean, seed=0).image.astype(float)
     gu, gv = np.gradient(img, axis=1), np.gradient(img, axis=0)
@@ -353,7 +371,38 @@ def _diameter_bound(rig_true, noise, target, k, uv, pi) -> float:
 
     h = 0.01
     Jd = np.stack([(depth(uv + e) - depth(uv - e)) / (2 * h) for e in np.eye(2) * h], 1)
-    sig = np.sqrt(np.einsum("ni,nij,nj->n", Jd, np.array(cov_uv), Jd))
+    return np.sqrt(np.einsum("ni,nij,nj->n", Jd, np.array(cov_uv), Jd))
+
+
+def _riser_bound(rig_true, noise, target, pi) -> float:
+    """Cramer-Rao bound (1 sigma, degrees) of the step riser's tilt about the vertical rotation
+    axis from these dots (projector indices pi) on it: the plane's two tilts and offset enter
+    through the depths at which the dots' camera rays meet it."""
+    uv = ds.dot_truth(rig_true, target)[2][pi]
+    sig = _depth_sigmas(rig_true, noise, target, uv, pi)
+    n0, d0 = target.truth["planes"][2]
+    y = np.array([0.0, 1.0, 0.0])
+    t1 = np.cross(y, n0)
+    t1 /= np.linalg.norm(t1)
+    rays = camera_rays(rig_true.camera, uv)
+
+    def depths(x):
+        n = n0 + x[0] * t1 + x[1] * y
+        n /= np.linalg.norm(n)
+        return (d0 + x[2]) / (rays @ n)
+
+    h = 1e-7
+    J = np.stack([(depths(e) - depths(-e)) / (2 * h) for e in np.eye(3) * h], 1)
+    W = J / sig[:, None]
+    return float(np.degrees(np.sqrt(np.linalg.inv(W.T @ W)[0, 0])))
+
+
+def _diameter_bound(rig_true, noise, target, k, uv, pi) -> float:
+    """Cramer-Rao bound (1 sigma, metres) of cylinder k's diameter from these dots' centres
+    (`_depth_sigmas`); the cylinder's five parameters (axis position across, two tilts, radius)
+    enter through the depths at which the rays meet it.
+    """
+    sig = _depth_sigmas(rig_true, noise, target, uv, pi)
     # The ray-cylinder depths' derivatives with respect to the cylinder's parameters.
     cyl = target.primitives[k]
     rays = camera_rays(rig_true.camera, uv)

@@ -194,6 +194,22 @@ def _off_all_row(a: dict | None) -> list[str]:
     ]
 
 
+def _riser_bound_row(d: dict) -> list[str]:
+    b = [(st["rotation_deg"], st.get("riser_tilt_cramer_rao_deg")) for st in d.get("steps", [])]
+    if not b or any(x is None for _, x in b):
+        return []
+
+    def fmt(key: str) -> str:
+        return " / ".join(f"{x[key]:.2f}" if key in x else "-" for _, x in b)
+
+    rot = "/".join(str(r) for r, _ in b)
+    return [
+        f"| step riser tilt, Cramer-Rao bound (1 sigma) at {rot} deg, first shot: from the dots "
+        "the spot test keeps; from every visible riser dot (those cut by a crease too) | | "
+        f"{fmt('kept_dots')} deg; {fmt('all_visible_dots')} deg | |"
+    ]
+
+
 def _step_row(st: dict) -> str:
     w = st.get("over_shots", {})
     if "angle_range_deg" not in w:
@@ -234,6 +250,7 @@ def dots(d: dict) -> list[str]:
         f"| cylinder 28.77 mm: one shot; mean +- std of 5 | {p['cylinder_large_mm']} | "
         f"{o['cylinder_large_mm']:.3f} mm; {_ms(o.get('cylinder_large_mm_mean_std_5shots'))} | +- 0.1 |",
         *_cylinder_bound_row(d),
+        *_riser_bound_row(d),
         f"| cylinder point-to-surface | {p['cylinder_point_to_surface_pct']} % | "
         f"{o['cylinder_point_to_surface_pct']:.3f} % | |",
         f"| calibration 3-D error camera / projector | {p['calib_3d_error_camera_pct']} / "
