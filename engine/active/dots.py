@@ -491,8 +491,9 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
         pred[ia, ik, j] = np.einsum("nij,nj->ni", Binv[c], off)
     choice = np.where(valid[:, 0], 0, -1)
 
-    def consistency(ch: npt.NDArray[np.int64]) -> tuple[np.ndarray, np.ndarray]:
-        """Consistent and inconsistent neighbour counts of every candidate, given choices ch."""
+    def consistency(ch: npt.NDArray[np.int64]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Consistent and inconsistent neighbour counts of every candidate, given choices ch,
+        and which neighbours agree (NxKxNB)."""
         assigned = np.where(ch >= 0, cand[np.arange(n), np.maximum(ch, 0)], -1)
         g_nb = np.where((nb >= 0)[..., None], grid[np.maximum(assigned[np.maximum(nb, 0)], 0)], 0)
         has = (nb >= 0) & (assigned[np.maximum(nb, 0)] >= 0)
