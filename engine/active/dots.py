@@ -309,6 +309,10 @@ class MatchConfig:
     """Correspondence parameters.
 
     z_min/z_max: working depths (metres along the camera z axis) bounding the epipolar segment.
+    z_max reaches well beyond the targets (0.2 m): a surface farther than z_max has no true
+    candidate, and a patch of it takes an alias inside the range (at 60 mm, 90 mm surfaces behind
+    a 30 mm plane did), while the segment grows only from 7.4 to 8.6 dot pitches at this rig's
+    2 mm baseline.
     epipolar_tol_px: largest distance (projector pixels) of a candidate from the segment.
     max_candidates: candidates kept per camera dot. min_consistent: consistent neighbours needed
     (and at least as many as inconsistent ones). neighbours: nearest camera dots checked.
@@ -321,7 +325,7 @@ class MatchConfig:
     """
 
     z_min: float = 0.012
-    z_max: float = 0.060
+    z_max: float = 0.200
     epipolar_tol_px: float = 1.0
     max_candidates: int = 6
     min_consistent: int = 2

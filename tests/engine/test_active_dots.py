@@ -148,14 +148,47 @@ def test_correspondence_missing_and_spurious(sim):
 _OFF_GAP = pytest.mark.xfail(strict=True, reason="a dot 0.52-0.55 mm off the surface")
 
 
+def test_a_patch_beyond_the_targets_is_matched_to_its_own_dots(sim):
+    # A 5x5 patch of the matrix falls through a hole in a 30 mm plane onto a surface at 90 mm.
+    # With the epipolar segment cut at 60 mm, those dots have no true candidate and several take
+    # the grid's alias inside the range, consistently enough to pass every neighbour test.
+    rig, ar = sim
+    X, vis, uv = _true_uv(rig, ar, ds.plane_target(30 * MM))
+    o, d = projector_rays(ar)
+    rows, cols = np.divmod(np.arange(len(X)), rig.dot_cols)
+    patch = (rows >= 14) & (rows < 19) & (cols >= 14) & (cols < 19)
+    far = o + ((0.09 - o[2]) / d[patch, 2])[:, None] * d[patch]
+    idx = np.flatnonzero(vis)
+    cam = uv[idx].copy()
+    cam[patch[idx]] = project_distorted(rig.camera, far)
+    cam += np.random.default_rng(0).normal(0, 0.05, cam.shape)
+    wrong = {}
+    for z_max in (0.06, MatchConfig().z_max):
+        m = match_dots(ar, cam, MatchConfig(z_max=z_max))
+        wrong[z_max] = int(((m.status == MATCHED) & (m.proj_index != idx)).sum())
+        if z_max == MatchConfig().z_max:  # the far patch itself is reconstructed, at 90 mm
+            inside = patch[idx]  # its rows of cam, in the order of `far`
+            got = m.status[inside] == MATCHED
+            # Parallax moves the far dots about 2 dot spacings sideways in the camera: the columns
+            # that land among the plane's dots are left out (a real plane would hide them).
+            assert got.sum() >= 15
+            np.testing.assert_allclose(m.points[inside][got], far[got], atol=0.6 * MM)
+    assert wrong[0.06] > 0  # the scene does provoke the alias
+    assert wrong[MatchConfig().z_max] == 0
+
+
 @pytest.mark.parametrize(
-    ("rotation", "seed", "noise_scale"),
+    ("rotation", "seed", "noise_scale", "z_max"),
     [
-        (40.0, 1002, 1.0),  # a crease dot and two neighbours taken by the alias 1 row, 5 cols off
-        (60.0, 200, 0.25),  # face A beyond z_max, its far dots aliased inside the working range
+        # A crease dot and two neighbours taken by the alias 1 row and 5 columns off (43 mm).
+        (40.0, 1002, 1.0, MatchConfig().z_max),
+        # Face A's far end (60-67 mm) beyond a segment cut at 60 mm: aliased inside the range.
+        (60.0, 200, 0.25, 0.06),
     ],
 )
-def test_a_small_patch_that_agrees_only_with_itself_is_not_matched(rotation, seed, noise_scale):
+def test_a_small_patch_that_agrees_only_with_itself_is_not_matched(
+    rotation, seed, noise_scale, z_max
+):
     # The dot grid turned against the baseline repeats along the epipolar line (1 row and 5
     # columns over, within 0.05 px): a few neighbouring dots can all take that alias and confirm
     # each other. Found in renders (the step target, these seeds): points 8-16 mm off. Matches
@@ -167,7 +200,7 @@ def test_a_small_patch_that_agrees_only_with_itself_is_not_matched(rotation, see
     shot = ds.render_dots(rig, target, noise, seed=seed)
     worst = {}
     for least in (0, MatchConfig().min_island):
-        _, m, _ = scan(shot.image, rig, match=MatchConfig(min_island=least))
+        _, m, _ = scan(shot.image, rig, match=MatchConfig(z_max=z_max, min_island=least))
         worst[least] = ds.surface_distance(target, m.points[m.matched]).max()
     assert worst[0] > 2 * MM  # the alias is there without the group test
     assert worst[MatchConfig().min_island] < 0.6 * MM
