@@ -83,7 +83,8 @@ def dots(
             "matched": summary["matched"],
             "rejected": summary["rejected"] + int(irregular.sum()),
             "rejected_by_reason": {
-                k: summary[k] for k in ("no candidate", "inconsistent", "duplicate", "off surface")
+                k: summary[k]
+                for k in ("no candidate", "inconsistent", "duplicate", "off surface", "small group")
             },
             "ray_gap_m": summary["gap_m"],
             "spot_sigma_px": m.spot_sigma_px,

@@ -350,7 +350,8 @@ class DotMatches:
     matched dots whose neighbourhood spans a crease. off_surface: N dots matched but rejected
     by the second pass as off their neighbours' surface (their status is INCONSISTENT).
     spot_sigma_px: the projector spot's Gaussian sigma (projector pixels) the second pass
-    estimated from the blobs.
+    estimated from the blobs. small_group: N dots whose match was consistent with its neighbours
+    but in a group of fewer than MatchConfig.min_island (status INCONSISTENT).
     """
 
     cam_uv: F64
@@ -366,6 +367,7 @@ class DotMatches:
     creased: npt.NDArray[np.bool_] | None = None
     off_surface: npt.NDArray[np.bool_] | None = None
     spot_sigma_px: float | None = None
+    small_group: npt.NDArray[np.bool_] | None = None
 
     @property
     def matched(self) -> npt.NDArray[np.bool_]:
@@ -373,11 +375,12 @@ class DotMatches:
         return self.status == MATCHED
 
     def summary(self) -> dict:
-        """Counts per status, of the off-surface rejections among the inconsistent ones, and
-        ray-gap statistics (metres) of the matched dots."""
+        """Counts per status, of the off-surface and small-group rejections among the
+        inconsistent ones, and ray-gap statistics (metres) of the matched dots."""
         g = self.gap[self.matched]
         out = {STATUS_NAMES[k]: int(np.sum(self.status == k)) for k in STATUS_NAMES}
         out["off surface"] = 0 if self.off_surface is None else int(self.off_surface.sum())
+        out["small group"] = 0 if self.small_group is None else int(self.small_group.sum())
         out["found"] = int(len(self.status))
         out["rejected"] = out["found"] - out["matched"]
         stats = {
@@ -530,8 +533,10 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
     status = np.full(n, INCONSISTENT, np.int64)
     status[~valid[:, 0]] = NO_CANDIDATE
     ok = (choice >= 0) & acc[rows, ch]
+    small = np.zeros(n, bool)
     if cfg.min_island > 1 and ok.any():
-        ok &= ~_islands(nb, links[rows, ch], ok, cfg.min_island)
+        small = _islands(nb, links[rows, ch], ok, cfg.min_island)
+        ok &= ~small
     status[ok] = MATCHED
     proj = np.where(ok, cand[rows, ch], -1)
     n_good = good[rows, ch]
@@ -565,6 +570,7 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
         candidates=cand,
         cam_rays=d_c,
         epipolar_uv=epi_uv,
+        small_group=small,
     )
 
 

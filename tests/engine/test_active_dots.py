@@ -204,6 +204,7 @@ def test_a_small_patch_that_agrees_only_with_itself_is_not_matched(
         worst[least] = ds.surface_distance(target, m.points[m.matched]).max()
     assert worst[0] > 2 * MM  # the alias is there without the group test
     assert worst[MatchConfig().min_island] < 0.6 * MM
+    assert m.summary()["small group"] >= 1  # and the scan reports what it rejected
 
 
 @pytest.mark.parametrize(
