@@ -84,7 +84,14 @@ def dots(
             "rejected": summary["rejected"] + int(irregular.sum()),
             "rejected_by_reason": {
                 k: summary[k]
-                for k in ("no candidate", "inconsistent", "duplicate", "off surface", "small group")
+                for k in (
+                    "no candidate",
+                    "inconsistent",
+                    "duplicate",
+                    "off surface",
+                    "small group",
+                    "off epipolar line",
+                )
             },
             "ray_gap_m": summary["gap_m"],
             "spot_sigma_px": m.spot_sigma_px,

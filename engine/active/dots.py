@@ -321,7 +321,10 @@ class MatchConfig:
     iterations: most relabelling rounds. min_island: matches are linked where one finds the
     other a consistent neighbour; a group of fewer linked matches than this is rejected (a
     small patch that agrees only with itself: a few dots shifted together to an alias along
-    the epipolar line, e.g. a surface beyond z_max); 0 or 1 keeps every group.
+    the epipolar line, e.g. a surface beyond z_max); 0 or 1 keeps every group. line_k: a match
+    whose centre lies farther from its epipolar segment than the matched dots' median distance
+    plus line_k robust sigmas of it is rejected: its centre is biased across the line (a glint
+    on the dot, a merged or cut blob), and so along it, which is its depth; 0 keeps all.
     """
 
     z_min: float = 0.012
@@ -334,6 +337,7 @@ class MatchConfig:
     grid_tol: float = 0.5
     iterations: int = 20
     min_island: int = 6
+    line_k: float = 15.0
 
 
 @dataclass(frozen=True)
@@ -351,7 +355,8 @@ class DotMatches:
     by the second pass as off their neighbours' surface (their status is INCONSISTENT).
     spot_sigma_px: the projector spot's Gaussian sigma (projector pixels) the second pass
     estimated from the blobs. small_group: N dots whose match was consistent with its neighbours
-    but in a group of fewer than MatchConfig.min_island (status INCONSISTENT).
+    but in a group of fewer than MatchConfig.min_island (status INCONSISTENT). off_line: N dots
+    whose centre lay too far from its epipolar segment (MatchConfig.line_k; INCONSISTENT).
     """
 
     cam_uv: F64
@@ -368,6 +373,7 @@ class DotMatches:
     off_surface: npt.NDArray[np.bool_] | None = None
     spot_sigma_px: float | None = None
     small_group: npt.NDArray[np.bool_] | None = None
+    off_line: npt.NDArray[np.bool_] | None = None
 
     @property
     def matched(self) -> npt.NDArray[np.bool_]:
@@ -375,12 +381,13 @@ class DotMatches:
         return self.status == MATCHED
 
     def summary(self) -> dict:
-        """Counts per status, of the off-surface and small-group rejections among the
-        inconsistent ones, and ray-gap statistics (metres) of the matched dots."""
+        """Counts per status, of the off-surface, small-group and off-line rejections among
+        the inconsistent ones, and ray-gap statistics (metres) of the matched dots."""
         g = self.gap[self.matched]
         out = {STATUS_NAMES[k]: int(np.sum(self.status == k)) for k in STATUS_NAMES}
         out["off surface"] = 0 if self.off_surface is None else int(self.off_surface.sum())
         out["small group"] = 0 if self.small_group is None else int(self.small_group.sum())
+        out["off epipolar line"] = 0 if self.off_line is None else int(self.off_line.sum())
         out["found"] = int(len(self.status))
         out["rejected"] = out["found"] - out["matched"]
         stats = {
@@ -537,6 +544,13 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
     if cfg.min_island > 1 and ok.any():
         small = _islands(nb, links[rows, ch], ok, cfg.min_island)
         ok &= ~small
+    off_line = np.zeros(n, bool)
+    if cfg.line_k > 0 and ok.sum() >= 10:
+        e = cdist[rows, ch]
+        med = float(np.median(e[ok]))
+        spread = _MAD_SCALE * float(np.median(np.abs(e[ok] - med)))
+        off_line = ok & (e > med + cfg.line_k * spread)
+        ok &= ~off_line
     status[ok] = MATCHED
     proj = np.where(ok, cand[rows, ch], -1)
     n_good = good[rows, ch]
@@ -571,6 +585,7 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
         cam_rays=d_c,
         epipolar_uv=epi_uv,
         small_group=small,
+        off_line=off_line,
     )
 
 

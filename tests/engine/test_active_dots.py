@@ -148,6 +148,23 @@ def test_correspondence_missing_and_spurious(sim):
 _OFF_GAP = pytest.mark.xfail(strict=True, reason="a dot 0.52-0.55 mm off the surface")
 
 
+def test_a_dot_under_a_glint_is_rejected_by_its_distance_from_the_epipolar_line():
+    # At this seed a stray glint lands 2.4 px from a dot of the 15 mm plane: the merged blob is
+    # neither brighter (both saturate) nor much larger than its neighbours, but its centre moves
+    # about 2 px, 0.29 mm in depth where the noise is 0.01 mm. Across the epipolar line that is
+    # 0.74 px, against a 99th percentile of 0.04 px for the scan's other dots.
+    rig = ds.default_rig()
+    target = ds.plane_target(15 * MM)
+    shot = ds.render_dots(rig, target, ds.DotNoise(), seed=1008)
+    worst = {}
+    for k in (0.0, MatchConfig().line_k):
+        _, m, _ = scan(shot.image, rig, match=MatchConfig(line_k=k))
+        worst[k] = ds.surface_distance(target, m.points[m.matched]).max()
+    assert worst[0.0] > 0.2 * MM
+    assert worst[MatchConfig().line_k] < 0.1 * MM
+    assert 1 <= m.summary()["off epipolar line"] <= 5
+
+
 def test_a_patch_beyond_the_targets_is_matched_to_its_own_dots(sim):
     # A 5x5 patch of the matrix falls through a hole in a 30 mm plane onto a surface at 90 mm.
     # With the epipolar segment cut at 60 mm, those dots have no true candidate and several take
@@ -164,7 +181,8 @@ def test_a_patch_beyond_the_targets_is_matched_to_its_own_dots(sim):
     cam += np.random.default_rng(0).normal(0, 0.05, cam.shape)
     wrong = {}
     for z_max in (0.06, MatchConfig().z_max):
-        m = match_dots(ar, cam, MatchConfig(z_max=z_max))
+        # (line_k=0: the epipolar-line test, which also catches some of these aliases, is off.)
+        m = match_dots(ar, cam, MatchConfig(z_max=z_max, line_k=0.0))
         wrong[z_max] = int(((m.status == MATCHED) & (m.proj_index != idx)).sum())
         if z_max == MatchConfig().z_max:  # the far patch itself is reconstructed, at 90 mm
             inside = patch[idx]  # its rows of cam, in the order of `far`
@@ -200,11 +218,15 @@ def test_a_small_patch_that_agrees_only_with_itself_is_not_matched(
     shot = ds.render_dots(rig, target, noise, seed=seed)
     worst = {}
     for least in (0, MatchConfig().min_island):
-        _, m, _ = scan(shot.image, rig, match=MatchConfig(z_max=z_max, min_island=least))
+        # line_k=0: without the epipolar-line test, which catches some of these aliases too.
+        cfg = MatchConfig(z_max=z_max, min_island=least, line_k=0.0)
+        _, m, _ = scan(shot.image, rig, match=cfg)
         worst[least] = ds.surface_distance(target, m.points[m.matched]).max()
     assert worst[0] > 2 * MM  # the alias is there without the group test
     assert worst[MatchConfig().min_island] < 0.6 * MM
     assert m.summary()["small group"] >= 1  # and the scan reports what it rejected
+    _, m, _ = scan(shot.image, rig, match=MatchConfig(z_max=z_max))  # both tests on
+    assert ds.surface_distance(target, m.points[m.matched]).max() < 0.6 * MM
 
 
 @pytest.mark.parametrize(
