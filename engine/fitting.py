@@ -107,8 +107,8 @@ def _exclusion(points: npt.ArrayLike, exclude: npt.ArrayLike | None) -> npt.NDAr
     return ex[fin]
 
 
-def _robust_sigma(r: F64) -> float:
-    """Robust standard deviation (scaled median absolute deviation) of residuals."""
+def robust_sigma(r: F64) -> float:
+    """Robust standard deviation (scaled median absolute deviation) of residuals (0 for none)."""
     return float(1.4826 * np.median(np.abs(r - np.median(r)))) if len(r) else 0.0
 
 
@@ -169,7 +169,7 @@ def _refine(
     for _ in range(5):
         f = fit_plane(P[best])
         r = np.abs(P @ f.normal - f.d)
-        band = min(threshold, max(robust_k * _robust_sigma(r[best]), 1e-9))
+        band = min(threshold, max(robust_k * robust_sigma(r[best]), 1e-9))
         new = allowed & (r < band)
         if new.sum() < 3 or np.array_equal(new, best):
             break
@@ -451,7 +451,7 @@ def fit_cylinder(
     for _ in range(3 if threshold is not None else 0):
         every = np.ones(len(P), bool)
         r = np.abs(resid(x, every))
-        scale = max(_robust_sigma(r[keep]), 1e-300)
+        scale = max(robust_sigma(r[keep]), 1e-300)
         keep = (r < robust_k * scale) & (np.abs(radial(x, every)[0]) < threshold)
         if keep.sum() < 6:
             raise InputError(f"a cylinder needs at least 6 inliers, got {keep.sum()}")

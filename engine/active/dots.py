@@ -34,7 +34,7 @@ from engine.active.rays import ActiveRig, normalised_to_rays, projector_rays, tr
 from engine.active.refine import RefineConfig, refine_points
 from engine.camera import undistort_points
 from engine.errors import FrameError
-from engine.fitting import Spots
+from engine.fitting import Spots, robust_sigma
 from engine.types import F64
 
 log = logging.getLogger(__name__)
@@ -46,15 +46,13 @@ STATUS_NAMES = {
     INCONSISTENT: "inconsistent",
     DUPLICATE: "duplicate",
 }
-_MAD_SCALE = 1.4826
 _STRIDE = 3  # the image statistics are taken on every 3rd pixel of every 3rd row
 
 
 def _mad(a: np.ndarray) -> float:
     """Robust standard deviation (scaled median absolute deviation) of an image's pixels,
     estimated on a regular subsample of them."""
-    x = a[::_STRIDE, ::_STRIDE]
-    return float(_MAD_SCALE * np.median(np.abs(x - np.median(x))))
+    return robust_sigma(a[::_STRIDE, ::_STRIDE].ravel())
 
 
 @dataclass(frozen=True)
@@ -547,9 +545,7 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
     off_line = np.zeros(n, bool)
     if cfg.line_k > 0 and ok.sum() >= 10:
         e = cdist[rows, ch]
-        med = float(np.median(e[ok]))
-        spread = _MAD_SCALE * float(np.median(np.abs(e[ok] - med)))
-        off_line = ok & (e > med + cfg.line_k * spread)
+        off_line = ok & (e > float(np.median(e[ok])) + cfg.line_k * robust_sigma(e[ok]))
         ok &= ~off_line
     status[ok] = MATCHED
     proj = np.where(ok, cand[rows, ch], -1)
