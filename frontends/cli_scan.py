@@ -15,8 +15,8 @@ import numpy as np
 import typer
 
 from engine import fitting
+from engine.active.dots import REJECTION_REASONS, spots
 from engine.active.dots import scan as scan_image
-from engine.active.dots import spots
 from engine.errors import EndofuseError, InputError
 from frontends.atomic import write_text
 from frontends.ply import write_ply
@@ -82,17 +82,7 @@ def dots(
             "irregular_blobs": int(irregular.sum()),
             "matched": summary["matched"],
             "rejected": summary["rejected"] + int(irregular.sum()),
-            "rejected_by_reason": {
-                k: summary[k]
-                for k in (
-                    "no candidate",
-                    "inconsistent",
-                    "duplicate",
-                    "off surface",
-                    "small group",
-                    "off epipolar line",
-                )
-            },
+            "rejected_by_reason": {k: summary[k] for k in REJECTION_REASONS},
             "ray_gap_m": summary["gap_m"],
             "spot_sigma_px": m.spot_sigma_px,
         }

@@ -338,6 +338,18 @@ class MatchConfig:
     line_k: float = 15.0
 
 
+# The reasons a found dot is not matched, as DotMatches.summary counts them: its status, and
+# the second looks that leave it inconsistent (counted among the inconsistent too).
+REJECTION_REASONS = (
+    "no candidate",
+    "inconsistent",
+    "duplicate",
+    "off surface",
+    "small group",
+    "off epipolar line",
+)
+
+
 @dataclass(frozen=True)
 class DotMatches:
     """Correspondences and 3-D points of every camera dot (index i over the detections).
