@@ -244,17 +244,16 @@ def _riser_bounds(rig_true, noise, target, P, m, rig) -> dict:
     could use)."""
     fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15, spots=spots(rig, m))
     n0 = target.truth["planes"][2][0]
+    clean = _noise_free(rig_true, noise, target)
     out = {}
     if len(fits) == 3:
         riser = max(fits, key=lambda f: abs(f.normal @ n0))
-        out["kept_dots"] = round(
-            _riser_bound(rig_true, noise, target, m.proj_index[m.matched][riser.inliers]), 4
-        )
-    clean = ds.render_dots(rig_true, target, replace(noise, glints=0), seed=0)
+        kept = m.proj_index[m.matched][riser.inliers]
+        out["kept_dots"] = round(_riser_bound(rig_true, noise, target, clean, kept), 4)
     every = np.flatnonzero(
         clean.dot_visible & (clean.dot_prim == 2) & (clean.dot_signal >= VISIBLE_DN)
     )
-    out["all_visible_dots"] = round(_riser_bound(rig_true, noise, target, every), 4)
+    out["all_visible_dots"] = round(_riser_bound(rig_true, noise, target, clean, every), 4)
     return out
 
 
@@ -315,6 +314,7 @@ def _cylinder_shot(rig_true, rig, noise, seed, bound: bool = False) -> dict:
     # Split the points by the nearer true cylinder (the user's selection of each patch).
     dist = np.stack([ds.surface_distance(ds.Target("c", (p,)), P) for p in target.primitives])
     lab = np.argmin(dist, axis=0)
+    clean = _noise_free(rig_true, noise, target) if bound else None
     out = {}
     for k, name, true_d in ((0, "small", 12.34), (1, "large", 28.77)):
         # Crease-flagged dots (spots cut by the small cylinder's occluding edge) are left out,
@@ -341,20 +341,28 @@ def _cylinder_shot(rig_true, rig, noise, seed, bound: bool = False) -> dict:
             ),
         }
         if bound:
-            b = _diameter_bound(rig_true, noise, target, k, shot.dot_uv[pi], pi)
+            b = _diameter_bound(rig_true, noise, target, clean, k, shot.dot_uv[pi], pi)
             out[name]["diameter_cramer_rao_std_mm"] = round(b / MM, 4)
     out.update(dot_stats(rig_true, target, shot, m, irr))
     out["off_surface"] = off_surface(target, m)
     return out
 
 
-def _depth_sigmas(rig_true, noise, target, uv, pi) -> np.ndarray:
+def _noise_free(rig_true, noise, target) -> ds.DotShot:
+    """The target's dot image without read noise, shot noise or glints (the Cramer-Rao bounds'
+    expected image; its dot truth is any shot's)."""
+    return ds.render_dots(
+        rig_true, target, replace(noise, read_noise=0.0, shot=0.0, glints=0), seed=0
+    )
+
+
+def _depth_sigmas(rig_true, noise, clean: ds.DotShot, uv, pi) -> np.ndarray:
     """The smallest 1-sigma error (metres) of each dot's depth along its camera ray that any
     unbiased centre estimator reaches (Cramer-Rao): each centre's Fisher information from the
-    noise-free image (its gradients over the read + shot + quantisation noise variance), carried
-    to depth through the true rig's triangulation with the dot's projector ray."""
-    clean = replace(noise, read_noise=0.0, shot=0.0, glints=0)
-    img = ds.render_dots(rig_true, target, clean, seed=0).image.astype(float)
+    noise-free image `clean` (`_noise_free`: its gradients over the read + shot + quantisation
+    noise variance), carried to depth through the true rig's triangulation with the dot's
+    projector ray."""
+    img = clean.image.astype(float)
     gu, gv = np.gradient(img, axis=1), np.gradient(img, axis=0)
     var = noise.read_noise**2 + noise.shot**2 * img + 1.0 / 12
     cov_uv = []
@@ -374,12 +382,12 @@ def _depth_sigmas(rig_true, noise, target, uv, pi) -> np.ndarray:
     return np.sqrt(np.einsum("ni,nij,nj->n", Jd, np.array(cov_uv), Jd))
 
 
-def _riser_bound(rig_true, noise, target, pi) -> float:
+def _riser_bound(rig_true, noise, target, clean: ds.DotShot, pi) -> float:
     """Cramer-Rao bound (1 sigma, degrees) of the step riser's tilt about the vertical rotation
     axis from these dots (projector indices pi) on it: the plane's two tilts and offset enter
     through the depths at which the dots' camera rays meet it."""
-    uv = ds.dot_truth(rig_true, target)[2][pi]
-    sig = _depth_sigmas(rig_true, noise, target, uv, pi)
+    uv = clean.dot_uv[pi]
+    sig = _depth_sigmas(rig_true, noise, clean, uv, pi)
     n0, d0 = target.truth["planes"][2]
     y = np.array([0.0, 1.0, 0.0])
     t1 = np.cross(y, n0)
@@ -397,12 +405,12 @@ def _riser_bound(rig_true, noise, target, pi) -> float:
     return float(np.degrees(np.sqrt(np.linalg.inv(W.T @ W)[0, 0])))
 
 
-def _diameter_bound(rig_true, noise, target, k, uv, pi) -> float:
+def _diameter_bound(rig_true, noise, target, clean: ds.DotShot, k, uv, pi) -> float:
     """Cramer-Rao bound (1 sigma, metres) of cylinder k's diameter from these dots' centres
     (`_depth_sigmas`); the cylinder's five parameters (axis position across, two tilts, radius)
     enter through the depths at which the rays meet it.
     """
-    sig = _depth_sigmas(rig_true, noise, target, uv, pi)
+    sig = _depth_sigmas(rig_true, noise, clean, uv, pi)
     # The ray-cylinder depths' derivatives with respect to the cylinder's parameters.
     cyl = target.primitives[k]
     rays = camera_rays(rig_true.camera, uv)
