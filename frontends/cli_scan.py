@@ -1,4 +1,5 @@
-"""`endofuse scan dots` (points from one dot image) and `endofuse fit plane|planes|cylinder`.
+"""`endofuse scan dots` (points from one dot image, or a burst of a still scene) and
+`endofuse fit plane|planes|cylinder`.
 
 scan dots writes DIR/points.ply (metres, camera frame) and DIR/report.json (dots found, matched,
 rejected by reason, ray-gap statistics in metres).
@@ -15,7 +16,7 @@ import numpy as np
 import typer
 
 from engine import fitting
-from engine.active.dots import REJECTION_REASONS, spots
+from engine.active.dots import REJECTION_REASONS, average_frames, spots
 from engine.active.dots import scan as scan_image
 from engine.errors import EndofuseError, InputError
 from frontends.atomic import write_text
@@ -43,7 +44,13 @@ def _fit() -> None:
 
 @app.command()
 def dots(
-    image: Annotated[Path, typer.Argument(help="camera image of the projected dots")],
+    images: Annotated[
+        list[Path],
+        typer.Argument(
+            help="camera image of the projected dots; several: a burst of one still scene, "
+            "averaged before the dots are found (noise falls as 1/sqrt(frames))"
+        ),
+    ],
     rig: Annotated[Path, typer.Option(help="RIG.yaml from `calibrate projector`")],
     out: Annotated[Path, typer.Option(help="output folder")],
     rerun: Annotated[
@@ -51,12 +58,23 @@ def dots(
         typer.Option(help="also log dots, epipolar lines, matches, rays, points to FILE.rrd"),
     ] = None,
 ) -> None:
-    """Reconstruct the dots of one image: DIR/points.ply and DIR/report.json."""
+    """Reconstruct the dots of one image or burst: DIR/points.ply and DIR/report.json."""
+    image = images[0]
     try:
         r = load_rig(rig)
-        img = cv2.imread(str(image), cv2.IMREAD_GRAYSCALE)
-        if img is None:
-            raise InputError("cannot read image", path=image)
+        frames = []
+        for path in images:
+            f = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            if f is None:
+                raise InputError("cannot read image", path=path)
+            if frames and f.shape != frames[0].shape:
+                raise InputError(
+                    f"a burst's frames must have one size: this is {f.shape[1]}x{f.shape[0]}, "
+                    f"{image} is {frames[0].shape[1]}x{frames[0].shape[0]}",
+                    path=path,
+                )
+            frames.append(f)
+        img = frames[0] if len(frames) == 1 else average_frames(frames)
         try:
             det, m, irregular = scan_image(img, r)
         except EndofuseError as e:
@@ -76,6 +94,8 @@ def dots(
         summary = m.summary()
         report = {
             "image": str(image),
+            "frames": len(frames),
+            "images": [str(p) for p in images],
             "rig": str(rig),
             "unit": "m",
             "dots_found": len(det.uv),
@@ -92,7 +112,8 @@ def dots(
     if rerun is not None:
         from frontends.rerun_dots import log_scan  # rerun is a heavy import
 
-        if log_scan(rerun, img, r, det, m, irregular):
+        shown = np.clip(np.rint(img), 0, 255).astype(np.uint8)  # a burst's mean, as 8 bits
+        if log_scan(rerun, shown, r, det, m, irregular):
             typer.echo(f"rerun recording -> {rerun}")
         else:
             typer.echo(f"endofuse: warning: could not write the rerun recording {rerun}", err=True)

@@ -610,6 +610,39 @@ def _distort(rig: ActiveRig, xy: F64) -> F64:
     return uv.reshape(-1, 2)
 
 
+def average_frames(frames: list[npt.ArrayLike]) -> np.ndarray:
+    """The mean of a burst of frames of a still scene, for `scan`: the dot centres' noise falls
+    as 1/sqrt(frames), and dots too dim to find in one frame come out of the noise.
+
+    Args:
+        frames: one or more HxW grey or HxWx3 BGR images of one size (uint8 or float).
+
+    Returns:
+        HxW float32 grey mean image (the one frame itself, as grey, for a single frame).
+
+    Raises:
+        FrameError: no frames, or a frame whose size or kind differs from the first.
+    """
+    if len(frames) == 0:
+        raise FrameError("no frames to average")
+    acc = None
+    for i, f in enumerate(frames):
+        a = np.asarray(f)
+        if a.ndim == 3 and a.shape[2] == 3:
+            a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
+        if a.ndim != 2 or a.size == 0:
+            raise FrameError(f"frame {i}: expected a grey or BGR image, got shape {np.shape(f)}")
+        if acc is None:
+            acc = a.astype(np.float64)
+        elif a.shape != acc.shape:
+            raise FrameError(
+                f"frame {i} is {a.shape[1]}x{a.shape[0]}; frame 0 is {acc.shape[1]}x{acc.shape[0]}"
+            )
+        else:
+            acc += a
+    return (acc / len(frames)).astype(np.float32)
+
+
 def scan(
     image: npt.ArrayLike,
     rig: ActiveRig,
@@ -625,7 +658,8 @@ def scan(
     flagged off_surface (engine.active.refine).
 
     Args:
-        image: the camera image (grey or BGR uint8) of the projected dots.
+        image: the camera image (grey or BGR uint8, or a burst's float mean from
+            `average_frames`) of the projected dots.
         rig: the calibrated active rig (its camera size must match the image).
         extract/match/refine: stage parameters. min_dots: fewest dots to attempt matching.
 

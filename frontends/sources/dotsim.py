@@ -375,6 +375,7 @@ class DotShot:
     (NaN when the dot hits nothing). dot_visible: the lit point is seen by the camera inside the
     image. dot_uv: the lit point's camera pixel. dot_prim: primitive index of each dot's hit.
     dot_signal: the dot's expected peak level before blur (DN). glints_uv: the glints' centres.
+    burst: a burst's frames (HxW uint8 each, the first is image), None for one frame.
     """
 
     image: npt.NDArray[np.uint8]
@@ -384,6 +385,7 @@ class DotShot:
     dot_prim: npt.NDArray[np.int64]
     dot_signal: F64
     glints_uv: F64
+    burst: list[npt.NDArray[np.uint8]] | None = None
 
 
 def _lit(rig: DotRig, target: Target, X: F64) -> npt.NDArray[np.bool_]:
@@ -433,16 +435,23 @@ def dot_truth(rig: DotRig, target: Target) -> tuple[F64, npt.NDArray[np.bool_], 
 
 
 def render_dots(
-    rig: DotRig, target: Target, noise: DotNoise | None = None, seed: int = 0, ss: int = 2
+    rig: DotRig,
+    target: Target,
+    noise: DotNoise | None = None,
+    seed: int = 0,
+    ss: int = 2,
+    frames: int = 1,
 ) -> DotShot:
     """Render the camera image of the dot matrix cast onto a target.
 
     Args:
         rig: the true rig. target: the scene. noise: simulation noise (default DotNoise()).
-        seed: noise seed. ss: supersampling per pixel axis.
+        seed: noise seed. ss: supersampling per pixel axis. frames: frames of a burst of the
+            still scene: the same glints, independent shot and read noise in each (frame 0 is the
+            image of frames=1).
 
     Returns:
-        The DotShot (image and per-dot truth).
+        The DotShot (image and per-dot truth; with frames > 1 also burst, the frames).
     """
     noise = noise or DotNoise()
     rng = np.random.default_rng(seed)
@@ -486,8 +495,11 @@ def render_dots(
         )
     # Optics blur, dark field, shot and read noise.
     img = cv2.GaussianBlur(img, (0, 0), noise.blur_px) + noise.dark
-    img += rng.normal(0, 1, img.shape) * np.sqrt(noise.read_noise**2 + noise.shot**2 * img)
-    image = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    sd = np.sqrt(noise.read_noise**2 + noise.shot**2 * img)
+    burst = [
+        np.clip(np.rint(img + r.normal(0, 1, img.shape) * sd), 0, 255).astype(np.uint8)
+        for r in [rng] + [np.random.default_rng([seed, f]) for f in range(1, frames)]
+    ]
     xyz, visible, uv, prim = dot_truth(rig, target)
     signal = np.zeros(len(xyz))
     hit = prim >= 0
@@ -497,7 +509,8 @@ def render_dots(
         _, _, n_hit = intersect(target.primitives, rig.projector_centre, -to_p / dist[:, None])
         cos_i = np.abs(np.einsum("ij,ij->i", n_hit, to_p)) / dist
         signal[hit] = noise.peak * rig.dot_gain[hit] * cos_i * (25.0 * MM / dist) ** 2
-    return DotShot(image, xyz, visible, uv, prim, signal, glints)
+    many = burst if frames > 1 else None
+    return DotShot(burst[0], xyz, visible, uv, prim, signal, glints, many)
 
 
 def surface_distance(target: Target, points: npt.ArrayLike) -> F64:

@@ -4,6 +4,7 @@ import json
 
 import cv2
 import numpy as np
+import open3d as o3d
 import pytest
 from typer.testing import CliRunner
 
@@ -102,3 +103,39 @@ def test_too_few_screens():
         calibrate_projector(
             rig.camera, rig.T_stage_cam, [np.zeros((576, 768), np.uint8)], [0.02], 32, 32
         )
+
+
+def test_scan_dots_averages_a_burst(tmp_path):
+    # A burst of 8 frames of a still plane at 40 mm (dim dots): the frames' mean gives points
+    # whose scatter about the true plane is about 1/sqrt(8) of one frame's.
+    from engine.active.rays import ActiveRig
+
+    rig = ds.default_rig()
+    p = save_rig(
+        tmp_path / "rig.yaml", ActiveRig(rig.camera, rig.projector, rig.R, rig.T, rig.dots, 32, 32)
+    )
+    target = ds.plane_target(40 * MM)
+    shot = ds.render_dots(rig, target, seed=7, frames=8)
+    assert len(shot.burst) == 8 and np.array_equal(shot.burst[0], shot.image)
+    assert not np.array_equal(shot.burst[0], shot.burst[1])
+    names = []
+    for i, f in enumerate(shot.burst):
+        names.append(str(tmp_path / f"f{i}.png"))
+        cv2.imwrite(names[-1], f)
+    spread = {}
+    for n, files in (("one", names[:1]), ("burst", names)):
+        out = tmp_path / n
+        r = CliRunner().invoke(scan_app, ["dots", *files, "--rig", str(p), "--out", str(out)])
+        assert r.exit_code == 0, r.output
+        rep = json.loads((out / "report.json").read_text())
+        assert rep["frames"] == len(files) and rep["images"] == files
+        P = np.asarray(o3d.io.read_point_cloud(str(out / "points.ply")).points)
+        spread[n] = np.std(P @ target.truth["normal"] - target.truth["d"])
+        assert rep["matched"] > 900
+    assert spread["burst"] < 0.5 * spread["one"], spread
+    # A frame of another size is named, and nothing is written.
+    cv2.imwrite(str(tmp_path / "small.png"), shot.image[:100, :100])
+    r = CliRunner().invoke(
+        scan_app, ["dots", names[0], str(tmp_path / "small.png"), "--rig", str(p), "--out", "x"]
+    )
+    assert r.exit_code == 2 and "small.png" in r.output and "one size" in r.output
