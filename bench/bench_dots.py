@@ -24,13 +24,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from engine import fitting
-from engine.active.dots import extract_dots, scan, spots
+from engine.active.dots import average_frames, burst_refine, extract_dots, scan, spots
 from engine.active.projector import calibrate_projector, error_3d, stage_plane
-from engine.active.rays import camera_rays, intersect_plane, projector_rays, triangulate
+from engine.active.rays import camera_rays, intersect_plane, projector_rays
 from engine.calibration import Board, calibrate_camera, detect_board
+from engine.camera import project_distorted
 from frontends.sources import dotsim as ds
 
 MM = 1e-3
+BURST = 8  # frames of a burst of the still scene (scan dots IMAGES...), averaged before the scan
 VISIBLE_DN = 10.0  # 5 read-noise sigmas (Rose's detectability criterion)
 VISIBLE_DEFINITION = (
     "visible: the dot's projector ray hits the target first at a point the camera sees inside "
@@ -211,18 +213,26 @@ def _step_fit(P: np.ndarray, sp: fitting.Spots | None) -> dict:
 def step_case(rig_true, rig, rot, noise, seed, shots: int = 5) -> dict:
     """One shot's full figures (seed), plus the plane figures of `shots` noise seeds (seed,
     seed + 10, ...): per shot, and the worst angle and separation errors over them; the same
-    without leaving out the spots cut by a crease (`without_spot_test`)."""
+    without leaving out the spots cut by a crease (`without_spot_test`); the same for a burst
+    of BURST frames of each shot (`burst`: its first frame is the shot)."""
     target = ds.step_target(rot)
     out: dict = {"rotation_deg": rot}
-    per_shot, per_shot_all, offs = [], [], []
+    per_shot, per_shot_all, offs, burst, burst_offs = [], [], [], [], []
     for s in range(seed, seed + 10 * shots, 10):
-        shot = ds.render_dots(rig_true, target, noise, seed=s)
+        shot = ds.render_dots(rig_true, target, noise, seed=s, frames=BURST)
         _, m, irr = scan(shot.image, rig)
         P = m.points[m.matched]
         offs.append(off_surface(target, m))
         fit = _step_fit(P, spots(rig, m))
         per_shot.append({"seed": s} | fit)
         per_shot_all.append({"seed": s} | _step_fit(P, None))
+        _, mb, irr_b = scan(average_frames(shot.burst), rig, refine=burst_refine(BURST))
+        burst.append({"seed": s} | _step_fit(mb.points[mb.matched], spots(rig, mb)))
+        burst_offs.append(off_surface(target, mb))
+        if s == seed:
+            out["burst_reconstructed_visible_pct"] = dot_stats(rig_true, target, shot, mb, irr_b)[
+                "reconstructed_visible_pct"
+            ]
         if s == seed:
             vis = shot.dot_visible & (shot.dot_signal >= VISIBLE_DN)
             out["visible_dots_per_plane_ABC"] = [
@@ -235,6 +245,8 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = 5) -> dict:
     out["over_shots"]["without_spot_test"] = _worst(per_shot_all)
     out["per_shot"] = per_shot
     out["off_surface_shots"] = offs
+    out["burst"] = {"frames": BURST, "over_shots": _worst(burst), "per_shot": burst}
+    out["burst"]["off_surface_shots"] = burst_offs
     return out
 
 
@@ -285,36 +297,50 @@ def cylinder_case(rig_true, rig, noise, seed, shots: int = 5) -> dict:
     """One shot's full figures (seed), plus each diameter's mean +- std over `shots` noise
     seeds (seed, seed + 1, ...), as the published +- figures are, the mean of the fits' own
     1-sigma diameter uncertainty, and the Cramer-Rao bound of the first shot's diameter."""
-    out = _cylinder_shot(rig_true, rig, noise, seed, bound=True)
-    diam = {"small": [out["small"]["diameter_mm"]], "large": [out["large"]["diameter_mm"]]}
-    fit_std = {name: [out[name]["diameter_std_fit_mm"]] for name in diam}
-    offs = [out.pop("off_surface")]
-    for s in range(seed + 1, seed + shots):
-        o = _cylinder_shot(rig_true, rig, noise, s)
-        offs.append(o["off_surface"])
-        for name in diam:
-            diam[name].append(o[name]["diameter_mm"])
-            fit_std[name].append(o[name]["diameter_std_fit_mm"])
-    for name, vals in diam.items():
-        out[name]["shots"] = shots
-        out[name]["diameter_mean_mm"] = round(float(np.mean(vals)), 4)
-        out[name]["diameter_std_mm"] = round(float(np.std(vals, ddof=1)), 4)
-        out[name]["diameter_std_fit_mean_mm"] = round(float(np.mean(fit_std[name])), 4)
-        out[name]["mean_error_mm"] = round(abs(float(np.mean(vals)) - out[name]["true_mm"]), 4)
-    out["off_surface_shots"] = offs
+    out, burst = _cylinder_shot(rig_true, rig, noise, seed, bound=True)
+    shots_ = [(out, burst)] + [
+        _cylinder_shot(rig_true, rig, noise, s) for s in range(seed + 1, seed + shots)
+    ]
+    for key, pick in (("", 0), ("burst_", 1)):
+        for name in ("small", "large"):
+            vals = [sh[pick][name]["diameter_mm"] for sh in shots_]
+            fit_std = [sh[pick][name]["diameter_std_fit_mm"] for sh in shots_]
+            d = out[name]
+            d[key + "shots"] = shots
+            d[key + "diameter_mean_mm"] = round(float(np.mean(vals)), 4)
+            d[key + "diameter_std_mm"] = round(float(np.std(vals, ddof=1)), 4)
+            d[key + "diameter_std_fit_mean_mm"] = round(float(np.mean(fit_std)), 4)
+            d[key + "mean_error_mm"] = round(abs(float(np.mean(vals)) - d["true_mm"]), 4)
+            d[key + "max_error_mm"] = round(max(abs(v - d["true_mm"]) for v in vals), 4)
+        out[key + "off_surface_shots"] = [sh[pick]["off_surface"] for sh in shots_]
+    out.pop("off_surface")
+    out["burst_frames"] = BURST
+    out["burst_reconstructed_visible_pct"] = burst["reconstructed_visible_pct"]
     return out
 
 
-def _cylinder_shot(rig_true, rig, noise, seed, bound: bool = False) -> dict:
+def _cylinder_shot(rig_true, rig, noise, seed, bound: bool = False) -> tuple[dict, dict]:
+    """The cylinders' figures of one shot (seed) and of a burst of BURST frames of it (its
+    first frame is the shot); the Cramer-Rao bounds of the shot's with bound."""
     target = ds.cylinders_target()
-    shot = ds.render_dots(rig_true, target, noise, seed=seed)
-    _, m, irr = scan(shot.image, rig)
+    shot = ds.render_dots(rig_true, target, noise, seed=seed, frames=BURST)
+    clean = _noise_free(rig_true, noise, target) if bound else None
+    single = _cylinder_figures(rig_true, rig, noise, target, shot, shot.image, clean)
+    mean = average_frames(shot.burst)
+    return single, _cylinder_figures(
+        rig_true, rig, noise, target, shot, mean, refine=burst_refine(BURST)
+    )
+
+
+def _cylinder_figures(rig_true, rig, noise, target, shot, image, clean=None, refine=None) -> dict:
+    """The cylinders' diameters, fits and coverage from a scan of image (of shot's scene);
+    with clean (`_noise_free`), each diameter's Cramer-Rao bound from the dots the fit used."""
+    _, m, irr = scan(image, rig, refine=refine)
     P = m.points[m.matched]
     creased = m.creased[m.matched]
     # Split the points by the nearer true cylinder (the user's selection of each patch).
     dist = np.stack([ds.surface_distance(ds.Target("c", (p,)), P) for p in target.primitives])
     lab = np.argmin(dist, axis=0)
-    clean = _noise_free(rig_true, noise, target) if bound else None
     out = {}
     for k, name, true_d in ((0, "small", 12.34), (1, "large", 28.77)):
         # Crease-flagged dots (spots cut by the small cylinder's occluding edge) are left out,
@@ -340,8 +366,8 @@ def _cylinder_shot(rig_true, rig, noise, seed, bound: bool = False) -> dict:
                 float(np.degrees(np.arccos(min(1.0, abs(f.axis @ np.array([0, 1.0, 0])))))), 4
             ),
         }
-        if bound:
-            b = _diameter_bound(rig_true, noise, target, clean, k, shot.dot_uv[pi], pi)
+        if clean is not None:
+            b = _diameter_bound(rig_true, noise, target, clean, k, pi)
             out[name]["diameter_cramer_rao_std_mm"] = round(b / MM, 4)
     out.update(dot_stats(rig_true, target, shot, m, irr))
     out["off_surface"] = off_surface(target, m)
@@ -356,77 +382,75 @@ def _noise_free(rig_true, noise, target) -> ds.DotShot:
     )
 
 
-def _depth_sigmas(rig_true, noise, clean: ds.DotShot, uv, pi) -> np.ndarray:
-    """The smallest 1-sigma error (metres) of each dot's depth along its camera ray that any
-    unbiased centre estimator reaches (Cramer-Rao): each centre's Fisher information from the
-    noise-free image `clean` (`_noise_free`: its gradients over the read + shot + quantisation
-    noise variance), carried to depth through the true rig's triangulation with the dot's
-    projector ray."""
+def _centre_information(noise, clean: ds.DotShot, uv) -> np.ndarray:
+    """Each dot centre's Fisher information (Nx2x2, per pixel^2) from the noise-free image
+    `clean` (`_noise_free`): its gradients over the read + shot + quantisation noise variance in
+    a 13x13 window about the dot; its inverse is the smallest covariance any unbiased centre
+    estimator reaches (Cramer-Rao)."""
     img = clean.image.astype(float)
     gu, gv = np.gradient(img, axis=1), np.gradient(img, axis=0)
     var = noise.read_noise**2 + noise.shot**2 * img + 1.0 / 12
-    cov_uv = []
+    info = []
     for u, v in np.rint(uv).astype(int):
         win = (slice(v - 6, v + 7), slice(u - 6, u + 7))
         g = np.stack([gu[win].ravel(), gv[win].ravel()], 1)
-        cov_uv.append(np.linalg.inv(g.T @ (g / var[win].ravel()[:, None])))
-    # Depth along the camera ray per camera pixel (central differences).
+        info.append(g.T @ (g / var[win].ravel()[:, None]))
+    return np.array(info)
+
+
+def _bound(rig_true, noise, clean: ds.DotShot, pi, hits, x0, h) -> np.ndarray:
+    """Cramer-Rao covariance of a surface's parameters x from the dots pi on it. The dots'
+    projector rays are fixed (the grating casts them); a change of the surface moves where each
+    ray hits it (hits(x, origins, dirs) -> Nx3), hence that hit's image in the camera, which the
+    centre measures with the information of `_centre_information`. (A model that held the
+    camera rays fixed instead would put the error along the camera ray, where it is not: on a
+    face seen obliquely that under-states the bound by the ratio of the two rays' incidences.)
+    h: the finite-difference steps of the parameters."""
     o_p, d_p = projector_rays(rig_true, pi)
+    info = _centre_information(noise, clean, clean.dot_uv[pi])
 
-    def depth(x):
-        X, _, _, _ = triangulate(np.zeros(3), camera_rays(rig_true.camera, x), o_p, d_p)
-        return np.linalg.norm(X, axis=1)
+    def image(x):
+        return project_distorted(rig_true.camera, hits(x, o_p, d_p))
 
-    h = 0.01
-    Jd = np.stack([(depth(uv + e) - depth(uv - e)) / (2 * h) for e in np.eye(2) * h], 1)
-    return np.sqrt(np.einsum("ni,nij,nj->n", Jd, np.array(cov_uv), Jd))
+    J = np.stack([(image(x0 + e) - image(x0 - e)) / (2 * e.sum()) for e in np.diag(h)], 2)
+    return np.linalg.inv(np.einsum("nip,nij,njq->pq", J, info, J))
 
 
 def _riser_bound(rig_true, noise, target, clean: ds.DotShot, pi) -> float:
     """Cramer-Rao bound (1 sigma, degrees) of the step riser's tilt about the vertical rotation
-    axis from these dots (projector indices pi) on it: the plane's two tilts and offset enter
-    through the depths at which the dots' camera rays meet it."""
-    uv = clean.dot_uv[pi]
-    sig = _depth_sigmas(rig_true, noise, clean, uv, pi)
+    axis from these dots (projector indices pi) on it; the plane's two tilts and offset are the
+    parameters (`_bound`)."""
     n0, d0 = target.truth["planes"][2]
     y = np.array([0.0, 1.0, 0.0])
     t1 = np.cross(y, n0)
     t1 /= np.linalg.norm(t1)
-    rays = camera_rays(rig_true.camera, uv)
 
-    def depths(x):
+    def hits(x, o, d):
         n = n0 + x[0] * t1 + x[1] * y
         n /= np.linalg.norm(n)
-        return (d0 + x[2]) / (rays @ n)
+        return o + ((d0 + x[2] - o @ n) / (d @ n))[:, None] * d
 
-    h = 1e-7
-    J = np.stack([(depths(e) - depths(-e)) / (2 * h) for e in np.eye(3) * h], 1)
-    W = J / sig[:, None]
-    return float(np.degrees(np.sqrt(np.linalg.inv(W.T @ W)[0, 0])))
+    cov = _bound(rig_true, noise, clean, pi, hits, np.zeros(3), np.full(3, 1e-7))
+    return float(np.degrees(np.sqrt(cov[0, 0])))
 
 
-def _diameter_bound(rig_true, noise, target, clean: ds.DotShot, k, uv, pi) -> float:
-    """Cramer-Rao bound (1 sigma, metres) of cylinder k's diameter from these dots' centres
-    (`_depth_sigmas`); the cylinder's five parameters (axis position across, two tilts, radius)
-    enter through the depths at which the rays meet it.
-    """
-    sig = _depth_sigmas(rig_true, noise, clean, uv, pi)
-    # The ray-cylinder depths' derivatives with respect to the cylinder's parameters.
+def _diameter_bound(rig_true, noise, target, clean: ds.DotShot, k, pi) -> float:
+    """Cramer-Rao bound (1 sigma, metres) of cylinder k's diameter from these dots (projector
+    indices pi) on it; the cylinder's five parameters (axis position across, two tilts, radius)
+    are the parameters (`_bound`)."""
     cyl = target.primitives[k]
-    rays = camera_rays(rig_true.camera, uv)
     e1 = np.cross(cyl.axis, [1.0, 0, 0] if abs(cyl.axis[0]) < 0.9 else [0, 1.0, 0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(cyl.axis, e1)
 
-    def hits(x):
+    def hits(x, o, d):
         ax = cyl.axis + x[2] * e1 + x[3] * e2
         c = ds.Cylinder(cyl.centre + x[0] * e1 + x[1] * e2, ax / np.linalg.norm(ax), x[4], 1.0)
-        return ds.intersect((c,), np.zeros(3), rays)[0]
+        return o + ds.intersect((c,), o, d)[0][:, None] * d
 
-    x0, h = np.array([0, 0, 0, 0, cyl.radius]), 1e-7
-    J = np.stack([(hits(x0 + e) - hits(x0 - e)) / (2 * h) for e in np.eye(5) * h], 1)
-    W = J / sig[:, None]
-    return float(2 * np.sqrt(np.linalg.inv(W.T @ W)[4, 4]))
+    x0 = np.array([0, 0, 0, 0, cyl.radius])
+    cov = _bound(rig_true, noise, clean, pi, hits, x0, np.full(5, 1e-7))
+    return float(2 * np.sqrt(cov[4, 4]))
 
 
 def peers(rig_true, rig, noise) -> dict:
@@ -546,6 +570,30 @@ def main(out_dir: Path | None = None) -> dict:
             cyl["large"]["diameter_mean_mm"],
             cyl["large"]["diameter_std_mm"],
         ],
+        "burst_frames": BURST,
+        "burst_step_common_normal_angle_deg_range": _span(
+            [s["burst"] for s in steps], "common_normal_angle_range_deg"
+        ),
+        "burst_step_common_normal_separation_mm_range": _span(
+            [s["burst"] for s in steps], "common_normal_separation_range_mm"
+        ),
+        "burst_step_angle_deg_range": _span([s["burst"] for s in steps], "angle_range_deg"),
+        "burst_step_separation_mm_range": _span([s["burst"] for s in steps], "separation_range_mm"),
+        "burst_cylinder_small_mm_mean_std_max_error": [
+            cyl["small"][k]
+            for k in ("burst_diameter_mean_mm", "burst_diameter_std_mm", "burst_max_error_mm")
+        ],
+        "burst_cylinder_large_mm_mean_std_max_error": [
+            cyl["large"][k]
+            for k in ("burst_diameter_mean_mm", "burst_diameter_std_mm", "burst_max_error_mm")
+        ],
+        "burst_off_surface_all_shots": _pool(
+            [o for s in steps for o in s["burst"]["off_surface_shots"]]
+            + cyl["burst_off_surface_shots"]
+        ),
+        "burst_reconstructed_visible_pct_min": min(
+            s["burst_reconstructed_visible_pct"] for s in steps + [cyl]
+        ),
         "cylinder_point_to_surface_pct": round(
             0.5 * (cyl["small"]["point_to_surface_pct"] + cyl["large"]["point_to_surface_pct"]), 4
         ),

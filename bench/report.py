@@ -194,6 +194,36 @@ def _off_all_row(a: dict | None) -> list[str]:
     ]
 
 
+def _burst_rows(o: dict) -> list[str]:
+    if "burst_frames" not in o:
+        return []
+    f = o["burst_frames"]
+    ac, sc = (
+        o["burst_step_common_normal_angle_deg_range"],
+        o["burst_step_common_normal_separation_mm_range"],
+    )
+    aa, sa = o["burst_step_angle_deg_range"], o["burst_step_separation_mm_range"]
+    cs, cl = (
+        o["burst_cylinder_small_mm_mean_std_max_error"],
+        o["burst_cylinder_large_mm_mean_std_max_error"],
+    )
+    a = o["burst_off_surface_all_shots"]
+    return [
+        f"| **a burst of {f} frames of each shot** (a still scene, `scan dots IMAGES...`): step, "
+        f"common normal: angles; separation | | {ac[0]:.2f}-{ac[1]:.2f} deg; {sc[0]:.3f}-{sc[1]:.3f} mm"
+        " | 90 +- 0.5 deg; +- 0.1 mm |",
+        f"| burst: step, each face alone: angles; separation | | {aa[0]:.2f}-{aa[1]:.2f} deg; "
+        f"{sa[0]:.3f}-{sa[1]:.3f} mm | 90 +- 0.5 deg; +- 0.1 mm |",
+        f"| burst: cylinders 12.34 / 28.77 mm, mean +- std of 5; worst error | | {cs[0]:.3f} +- "
+        f"{cs[1]:.3f}; {cs[2]:.3f} / {cl[0]:.3f} +- {cl[1]:.3f}; {cl[2]:.3f} mm | +- 0.1 mm |",
+        f"| burst: every step and cylinder shot ({a['shots']} scans, {a['points']} points): largest "
+        f"off-surface; over 0.5 mm; over 2 mm | | {a['max_mm']:.3f} mm; {a['over_0.5mm']}; "
+        f"{a['over_2mm']} | none over 0.5 mm |",
+        f"| burst: visible dots reconstructed (worst target) | | "
+        f"{o['burst_reconstructed_visible_pct_min']:.1f} % | >= 95 % |",
+    ]
+
+
 def _riser_bound_row(d: dict) -> list[str]:
     b = [(st["rotation_deg"], st.get("riser_tilt_cramer_rao_deg")) for st in d.get("steps", [])]
     if not b or any(x is None for _, x in b):
@@ -261,6 +291,7 @@ def dots(d: dict) -> list[str]:
         f"| largest off-surface error (first shot of each target) | | "
         f"{o['max_off_surface_mm']:.3f} mm | <= 0.5 mm |",
         *_off_all_row(o.get("off_surface_all_shots")),
+        *_burst_rows(o),
         "",
         "| step target rotation | angles, 5 shots (alone / common normal) | separation, 5 shots "
         "(alone / common normal) | visible dots reconstructed (1st shot) | largest off-surface "

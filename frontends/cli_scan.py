@@ -16,7 +16,7 @@ import numpy as np
 import typer
 
 from engine import fitting
-from engine.active.dots import REJECTION_REASONS, average_frames, spots
+from engine.active.dots import REJECTION_REASONS, average_frames, burst_refine, spots
 from engine.active.dots import scan as scan_image
 from engine.errors import EndofuseError, InputError
 from frontends.atomic import write_text
@@ -76,7 +76,7 @@ def dots(
             frames.append(f)
         img = frames[0] if len(frames) == 1 else average_frames(frames)
         try:
-            det, m, irregular = scan_image(img, r)
+            det, m, irregular = scan_image(img, r, refine=burst_refine(len(frames)))
         except EndofuseError as e:
             raise type(e)(e.message, path=image) from e
         out.mkdir(parents=True, exist_ok=True)

@@ -643,6 +643,19 @@ def average_frames(frames: list[npt.ArrayLike]) -> np.ndarray:
     return (acc / len(frames)).astype(np.float32)
 
 
+BURST_SURFACE_TOL = 0.55e-3  # metres at one frame, over sqrt(frames); never under 0.15 mm
+
+
+def burst_refine(frames: int) -> RefineConfig:
+    """The second pass for the mean of a burst of `frames` frames: with the noise down by
+    sqrt(frames), a dot more than BURST_SURFACE_TOL / sqrt(frames) (0.19 mm at 8 frames, at least
+    0.15 mm) off its neighbours' surface is a spot cut by an edge or a crease, not noise, and is
+    rejected (RefineConfig.surface_tol); one frame keeps the default (no such check)."""
+    if frames <= 1:
+        return RefineConfig()
+    return RefineConfig(surface_tol=max(0.15e-3, BURST_SURFACE_TOL / np.sqrt(frames)))
+
+
 def scan(
     image: npt.ArrayLike,
     rig: ActiveRig,

@@ -400,3 +400,25 @@ def test_step_riser_seen_edge_on_is_fitted_without_the_spots_cut_by_its_creases(
         ang = float(line.split("angle to plane ")[1].split(" ")[1])
         errs[bool(opt)] = abs(min(ang, 180 - ang) - 90)
     assert errs[False] < 0.5 and errs[True] > 1.0
+
+
+def test_a_burst_rejects_the_spots_cut_by_an_edge_that_its_low_noise_exposes(sim):
+    # The mean of 8 frames of the two cylinders: with the noise down by sqrt(8), spots cut by
+    # the small cylinder's occluding edge pass the matching and land over 0.5 mm off the surface
+    # unless the burst's surface check (burst_refine) rejects them; it keeps >= 95 % of the rest.
+    from engine.active.dots import average_frames, burst_refine
+
+    rig, ar = sim
+    target = ds.cylinders_target()
+    shot = ds.render_dots(rig, target, seed=301, frames=8)
+    mean = average_frames(shot.burst)
+    off = {}
+    for name, cfg in (("plain", RefineConfig()), ("burst", burst_refine(8))):
+        _, m, _ = scan(mean, ar, refine=cfg)
+        off[name] = ds.surface_distance(target, m.points[m.matched])
+    assert off["plain"].max() > 0.5 * MM
+    assert off["burst"].max() < 0.5 * MM
+    assert len(off["burst"]) > 0.95 * len(off["plain"])
+    assert burst_refine(1) == RefineConfig()
+    with pytest.raises(FrameError, match="frame 1 is 100x50"):
+        average_frames([shot.image, shot.image[:50, :100]])
