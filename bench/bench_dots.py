@@ -32,6 +32,7 @@ from engine.camera import project_distorted
 from frontends.sources import dotsim as ds
 
 MM = 1e-3
+SHOTS = 10  # noise seeds of each step rotation and of the cylinders
 BURST = 8  # frames of a burst of the still scene (scan dots IMAGES...), averaged before the scan
 VISIBLE_DN = 10.0  # 5 read-noise sigmas (Rose's detectability criterion)
 VISIBLE_DEFINITION = (
@@ -210,7 +211,7 @@ def _step_fit(P: np.ndarray, sp: fitting.Spots | None) -> dict:
     return out
 
 
-def step_case(rig_true, rig, rot, noise, seed, shots: int = 5) -> dict:
+def step_case(rig_true, rig, rot, noise, seed, shots: int = SHOTS) -> dict:
     """One shot's full figures (seed), plus the plane figures of `shots` noise seeds (seed,
     seed + 10, ...): per shot, and the worst angle and separation errors over them; the same
     without leaving out the spots cut by a crease (`without_spot_test`); the same for a burst
@@ -293,7 +294,7 @@ def _worst(per_shot: list[dict]) -> dict:
     return worst
 
 
-def cylinder_case(rig_true, rig, noise, seed, shots: int = 5) -> dict:
+def cylinder_case(rig_true, rig, noise, seed, shots: int = SHOTS) -> dict:
     """One shot's full figures (seed), plus each diameter's mean +- std over `shots` noise
     seeds (seed, seed + 1, ...), as the published +- figures are, the mean of the fits' own
     1-sigma diameter uncertainty, and the Cramer-Rao bound of the first shot's diameter."""
@@ -562,14 +563,15 @@ def main(out_dir: Path | None = None) -> dict:
         ],
         "cylinder_small_mm": cyl["small"]["diameter_mm"],
         "cylinder_large_mm": cyl["large"]["diameter_mm"],
-        "cylinder_small_mm_mean_std_5shots": [
+        "cylinder_small_mm_mean_std": [
             cyl["small"]["diameter_mean_mm"],
             cyl["small"]["diameter_std_mm"],
         ],
-        "cylinder_large_mm_mean_std_5shots": [
+        "cylinder_large_mm_mean_std": [
             cyl["large"]["diameter_mean_mm"],
             cyl["large"]["diameter_std_mm"],
         ],
+        "shots_per_target": SHOTS,
         "burst_frames": BURST,
         "burst_step_common_normal_angle_deg_range": _span(
             [s["burst"] for s in steps], "common_normal_angle_range_deg"
@@ -603,7 +605,7 @@ def main(out_dir: Path | None = None) -> dict:
         "reconstructed_bright_pct_min": min(s["reconstructed_bright_pct"] for s in scans),
         "max_off_surface_mm": max(s["max_off_surface_mm"] for s in scans),
         "points_over_0.5mm": sum(s["over_0.5mm"] for s in scans),
-        # Every shot of every target (planes 1, step 4 x 5, cylinders 5).
+        # Every shot of every target (planes 1, step 4 x SHOTS, cylinders SHOTS).
         "off_surface_all_shots": _pool([o for s in scans for o in s["off_surface_shots"]]),
     }
     result = {

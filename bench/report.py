@@ -197,7 +197,7 @@ def _off_all_row(a: dict | None) -> list[str]:
 def _burst_rows(o: dict) -> list[str]:
     if "burst_frames" not in o:
         return []
-    f = o["burst_frames"]
+    f, n = o["burst_frames"], o.get("shots_per_target", 5)
     ac, sc = (
         o["burst_step_common_normal_angle_deg_range"],
         o["burst_step_common_normal_separation_mm_range"],
@@ -214,7 +214,7 @@ def _burst_rows(o: dict) -> list[str]:
         " | 90 +- 0.5 deg; +- 0.1 mm |",
         f"| burst: step, each face alone: angles; separation | | {aa[0]:.2f}-{aa[1]:.2f} deg; "
         f"{sa[0]:.3f}-{sa[1]:.3f} mm | 90 +- 0.5 deg; +- 0.1 mm |",
-        f"| burst: cylinders 12.34 / 28.77 mm, mean +- std of 5; worst error | | {cs[0]:.3f} +- "
+        f"| burst: cylinders 12.34 / 28.77 mm, mean +- std of {n}; worst error | | {cs[0]:.3f} +- "
         f"{cs[1]:.3f}; {cs[2]:.3f} / {cl[0]:.3f} +- {cl[1]:.3f}; {cl[2]:.3f} mm | +- 0.1 mm |",
         f"| burst: every step and cylinder shot ({a['shots']} scans, {a['points']} points): largest "
         f"off-surface; over 0.5 mm; over 2 mm | | {a['max_mm']:.3f} mm; {a['over_0.5mm']}; "
@@ -264,21 +264,22 @@ def dots(d: dict) -> list[str]:
     o, p = d["ours"], d["published"]
     n = d["simulation"]["noise"]
     sa, ss = o["step_angle_deg_range"], o["step_separation_mm_range"]
+    k = o.get("shots_per_target", 5)
     return [
         "| figure | published | ours | goal |",
         "|---|---|---|---|",
         f"| plane 15-45 mm: distance error (worst) | < 2 % depth | "
         f"{o['plane_distance_error_pct_max']:.3f} %, normal {o['plane_normal_error_deg_max']:.2f} deg"
         " | < 1 %, < 0.5 deg |",
-        f"| step target (4 rotations x 5 shots): angles between planes, each fitted alone | "
+        f"| step target (4 rotations x {k} shots): angles between planes, each fitted alone | "
         f"{p['step_angle_deg_range']} deg | {sa[0]:.2f}-{sa[1]:.2f} deg | 90 +- 0.5 deg |",
         f"| step target: separation (9.2 mm), each fitted alone | "
         f"{p['step_separation_mm_range']} mm | {ss[0]:.3f}-{ss[1]:.3f} mm | +- 0.1 mm |",
         *_common_normal_rows(o),
-        f"| cylinder 12.34 mm: one shot; mean +- std of 5 | {p['cylinder_small_mm']} | "
-        f"{o['cylinder_small_mm']:.3f} mm; {_ms(o.get('cylinder_small_mm_mean_std_5shots'))} | +- 0.1 |",
-        f"| cylinder 28.77 mm: one shot; mean +- std of 5 | {p['cylinder_large_mm']} | "
-        f"{o['cylinder_large_mm']:.3f} mm; {_ms(o.get('cylinder_large_mm_mean_std_5shots'))} | +- 0.1 |",
+        f"| cylinder 12.34 mm: one shot; mean +- std of {k} | {p['cylinder_small_mm']} | "
+        f"{o['cylinder_small_mm']:.3f} mm; {_ms(o.get('cylinder_small_mm_mean_std'))} | +- 0.1 |",
+        f"| cylinder 28.77 mm: one shot; mean +- std of {k} | {p['cylinder_large_mm']} | "
+        f"{o['cylinder_large_mm']:.3f} mm; {_ms(o.get('cylinder_large_mm_mean_std'))} | +- 0.1 |",
         *_cylinder_bound_row(d),
         *_riser_bound_row(d),
         f"| cylinder point-to-surface | {p['cylinder_point_to_surface_pct']} % | "
@@ -293,9 +294,9 @@ def dots(d: dict) -> list[str]:
         *_off_all_row(o.get("off_surface_all_shots")),
         *_burst_rows(o),
         "",
-        "| step target rotation | angles, 5 shots (alone / common normal) | separation, 5 shots "
+        f"| step target rotation | angles, {k} shots (alone / common normal) | separation, {k} shots "
         "(alone / common normal) | visible dots reconstructed (1st shot) | largest off-surface "
-        "(5 shots) |",
+        f"({k} shots) |",
         "|---|---|---|---|---|",
         *(_step_row(st) for st in d.get("steps", [])),
         f"\nDot classes. {d.get('visible_definition', '')}",
