@@ -643,17 +643,21 @@ def average_frames(frames: list[npt.ArrayLike]) -> np.ndarray:
     return (acc / len(frames)).astype(np.float32)
 
 
-BURST_SURFACE_TOL = 0.55e-3  # metres at one frame, over sqrt(frames); never under 0.15 mm
+BURST_SURFACE_TOL = 0.45e-3  # metres at one frame, over sqrt(frames); never under 0.1 mm
+BURST_CREASE_TOL = 2.5  # a crease dot's tolerance, in units of the burst's surface tolerance
 
 
 def burst_refine(frames: int) -> RefineConfig:
-    """The second pass for the mean of a burst of `frames` frames: with the noise down by
-    sqrt(frames), a dot more than BURST_SURFACE_TOL / sqrt(frames) (0.19 mm at 8 frames, at least
-    0.15 mm) off its neighbours' surface is a spot cut by an edge or a crease, not noise, and is
-    rejected (RefineConfig.surface_tol); one frame keeps the default (no such check)."""
+    """The second pass for the mean of a burst of `frames` frames. With the noise down by
+    sqrt(frames), a dot more than BURST_SURFACE_TOL / sqrt(frames) (0.16 mm at 8 frames, at
+    least 0.1 mm) off its own neighbours' surface is a spot cut by an edge or a crease, not
+    noise, and is rejected; a crease dot only beyond BURST_CREASE_TOL times that from its
+    quadric and from every clean face beside it (RefineConfig.surface_tol, strict_smooth,
+    crease_tol). One frame keeps the default (no such check)."""
     if frames <= 1:
         return RefineConfig()
-    return RefineConfig(surface_tol=max(0.15e-3, BURST_SURFACE_TOL / np.sqrt(frames)))
+    tol = max(0.1e-3, BURST_SURFACE_TOL / np.sqrt(frames))
+    return RefineConfig(surface_tol=tol, strict_smooth=True, crease_tol=BURST_CREASE_TOL * tol)
 
 
 def scan(

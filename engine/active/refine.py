@@ -43,7 +43,12 @@ class RefineConfig:
     reach: neighbourhood radius in dot-matrix steps. min_quadric: fewest neighbours of a local
     quadric. clean_rms: largest rms (metres) of a clean local surface. surface_tol: a dot
     farther (metres) from its own local quadric and from every clean face around it (a crease
-    dot: from every clean face) is rejected as off-surface (0: no check).
+    dot: from every clean face) is rejected as off-surface (0: no check). strict_smooth: a dot
+    on a smooth neighbourhood must lie within surface_tol of its own quadric (a clean face
+    beside it does not do: at a face's outer edge a whole column of spots is cut, and the
+    half-neighbourhood along that column agrees with its own biased dots). crease_tol: if > 0,
+    a crease dot is tested against this tolerance (metres), and its own quadric counts too (a
+    face too narrow for a clean half-neighbourhood of its own, e.g. a riser seen edge-on).
     correct: apply the expected-dot-shape correction. samples: spot samples per axis.
     spot_extent: spot half-width sampled (sigmas). max_offset_px: larger predicted offsets (a
     spot running off its local surface) are not applied. rounds: correction rounds.
@@ -57,6 +62,8 @@ class RefineConfig:
     min_quadric: int = 6
     clean_rms: float = 1e-3
     surface_tol: float = 0.0
+    crease_tol: float = 0.0
+    strict_smooth: bool = False
     correct: bool = True
     samples: int = 11
     spot_extent: float = 3.0
@@ -449,9 +456,15 @@ def refine_points(
         clean = cfg.crease_k * typical_rms(P, surf)
         best = _half_plane_residual(P, pi, rows, cols, clean, cfg)
         cut = creased(P, surf, cfg)
-        own = np.where(cut | ~np.isfinite(surf.rms), np.inf, surf.residual)
-        near = np.minimum(own, best)
-        rejected = np.isfinite(near) & (near > cfg.surface_tol)
+        own = np.where(np.isfinite(surf.rms), surf.residual, np.inf)
+        either = np.minimum(own, best)
+        near = np.where(
+            cut,
+            either if cfg.crease_tol > 0 else best,
+            own if cfg.strict_smooth else either,
+        )
+        tol = np.where(cut & (cfg.crease_tol > 0), cfg.crease_tol, cfg.surface_tol)
+        rejected = np.isfinite(near) & (near > tol)
     log.debug(
         "refine_points: %d corrected (spot sigma %.2f px), %d off-surface",
         corrected.sum(),
