@@ -422,3 +422,37 @@ def test_a_burst_rejects_the_spots_cut_by_an_edge_that_its_low_noise_exposes(sim
     assert burst_refine(1) == RefineConfig()
     with pytest.raises(FrameError, match="frame 1 is 100x50"):
         average_frames([shot.image, shot.image[:50, :100]])
+
+
+def test_a_bursts_surface_check_tests_smooth_dots_on_their_own_surface_and_keeps_a_narrow_face(
+    sim,
+):
+    # At 40 deg the far face ends at the matrix's first columns: their spots are cut by its
+    # outer edge, the whole column is biased alike, and a half-neighbourhood along it agrees;
+    # only the dot's own quadric exposes it (strict_smooth). At 0 deg the riser, seen 10 deg
+    # from edge-on, is too narrow for a clean half-neighbourhood of its own: its crease dots are
+    # kept by their own quadric (crease_tol).
+    from dataclasses import replace as dc_replace
+
+    from engine.active.dots import average_frames, burst_refine
+
+    rig, ar = sim
+    cfg = burst_refine(8)
+    t40 = ds.step_target(40.0)
+    mean = average_frames(ds.render_dots(rig, t40, seed=520, frames=8).burst)
+    off = {}
+    for name, c in (("lenient", dc_replace(cfg, strict_smooth=False)), ("default", cfg)):
+        _, m, _ = scan(mean, ar, refine=c)
+        off[name] = ds.surface_distance(t40, m.points[m.matched])
+    # (Here, on the true rig, the cut dot lies 0.49 mm off; the next worst point 0.27 mm.)
+    assert off["lenient"].max() > 0.4 * MM
+    assert off["default"].max() < 0.3 * MM
+    t0 = ds.step_target(0.0)
+    shot = ds.render_dots(rig, t0, seed=500, frames=8)
+    mean = average_frames(shot.burst)
+    riser = {}
+    for name, c in (("faces only", dc_replace(cfg, crease_tol=0.0)), ("default", cfg)):
+        _, m, _ = scan(mean, ar, refine=c)
+        riser[name] = int(np.sum(shot.dot_prim[m.proj_index[m.matched]] == 2))
+        assert ds.surface_distance(t0, m.points[m.matched]).max() < 0.5 * MM
+    assert riser["default"] >= riser["faces only"] + 20, riser
