@@ -234,7 +234,6 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = SHOTS) -> dict:
             out["burst_reconstructed_visible_pct"] = dot_stats(rig_true, target, shot, mb, irr_b)[
                 "reconstructed_visible_pct"
             ]
-        if s == seed:
             vis = shot.dot_visible & (shot.dot_signal >= VISIBLE_DN)
             out["visible_dots_per_plane_ABC"] = [
                 int((vis & (shot.dot_prim == k)).sum()) for k in range(3)

@@ -254,10 +254,8 @@ def _step_row(st: dict) -> str:
 
 
 def _off_max(st: dict) -> float:
-    """The largest off-surface distance over a target's shots (the first shot's before the
-    bench kept every shot's)."""
-    shots = st.get("off_surface_shots")
-    return max(o["max_mm"] for o in shots) if shots else st["max_off_surface_mm"]
+    """The largest off-surface distance over a target's shots."""
+    return max(o["max_mm"] for o in st["off_surface_shots"])
 
 
 def dots(d: dict) -> list[str]:

@@ -67,14 +67,8 @@ def dots(
             f = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
             if f is None:
                 raise InputError("cannot read image", path=path)
-            if frames and f.shape != frames[0].shape:
-                raise InputError(
-                    f"a burst's frames must have one size: this is {f.shape[1]}x{f.shape[0]}, "
-                    f"{image} is {frames[0].shape[1]}x{frames[0].shape[0]}",
-                    path=path,
-                )
             frames.append(f)
-        img = frames[0] if len(frames) == 1 else average_frames(frames)
+        img = frames[0] if len(frames) == 1 else average_frames(frames, [str(p) for p in images])
         try:
             det, m, irregular = scan_image(img, r, refine=burst_refine(len(frames)))
         except EndofuseError as e:

@@ -610,33 +610,36 @@ def _distort(rig: ActiveRig, xy: F64) -> F64:
     return uv.reshape(-1, 2)
 
 
-def average_frames(frames: list[npt.ArrayLike]) -> np.ndarray:
+def average_frames(frames: list[npt.ArrayLike], names: list[str] | None = None) -> np.ndarray:
     """The mean of a burst of frames of a still scene, for `scan`: the dot centres' noise falls
     as 1/sqrt(frames), and dots too dim to find in one frame come out of the noise.
 
     Args:
         frames: one or more HxW grey or HxWx3 BGR images of one size (uint8 or float).
+        names: what the errors call each frame (e.g. its file; default "frame i").
 
     Returns:
-        HxW float32 grey mean image (the one frame itself, as grey, for a single frame).
+        HxW float32 grey mean image (for one frame, that frame as float32 grey).
 
     Raises:
         FrameError: no frames, or a frame whose size or kind differs from the first.
     """
     if len(frames) == 0:
         raise FrameError("no frames to average")
+    names = names or [f"frame {i}" for i in range(len(frames))]
     acc = None
-    for i, f in enumerate(frames):
+    for name, f in zip(names, frames, strict=True):
         a = np.asarray(f)
         if a.ndim == 3 and a.shape[2] == 3:
             a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
         if a.ndim != 2 or a.size == 0:
-            raise FrameError(f"frame {i}: expected a grey or BGR image, got shape {np.shape(f)}")
+            raise FrameError(f"{name}: expected a grey or BGR image, got shape {np.shape(f)}")
         if acc is None:
             acc = a.astype(np.float64)
         elif a.shape != acc.shape:
             raise FrameError(
-                f"frame {i} is {a.shape[1]}x{a.shape[0]}; frame 0 is {acc.shape[1]}x{acc.shape[0]}"
+                f"a burst's frames must have one size: {name} is {a.shape[1]}x{a.shape[0]}, "
+                f"{names[0]} is {acc.shape[1]}x{acc.shape[0]}"
             )
         else:
             acc += a

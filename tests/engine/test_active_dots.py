@@ -13,6 +13,8 @@ from engine.active.dots import (
     INCONSISTENT,
     MATCHED,
     MatchConfig,
+    average_frames,
+    burst_refine,
     extract_dots,
     irregular_blobs,
     match_dots,
@@ -406,8 +408,6 @@ def test_a_burst_rejects_the_spots_cut_by_an_edge_that_its_low_noise_exposes(sim
     # The mean of 8 frames of the two cylinders: with the noise down by sqrt(8), spots cut by
     # the small cylinder's occluding edge pass the matching and land over 0.5 mm off the surface
     # unless the burst's surface check (burst_refine) rejects them; it keeps >= 95 % of the rest.
-    from engine.active.dots import average_frames, burst_refine
-
     rig, ar = sim
     target = ds.cylinders_target()
     shot = ds.render_dots(rig, target, seed=301, frames=8)
@@ -432,16 +432,12 @@ def test_a_bursts_surface_check_tests_smooth_dots_on_their_own_surface_and_keeps
     # only the dot's own quadric exposes it (strict_smooth). At 0 deg the riser, seen 10 deg
     # from edge-on, is too narrow for a clean half-neighbourhood of its own: its crease dots are
     # kept by their own quadric (crease_tol).
-    from dataclasses import replace as dc_replace
-
-    from engine.active.dots import average_frames, burst_refine
-
     rig, ar = sim
     cfg = burst_refine(8)
     t40 = ds.step_target(40.0)
     mean = average_frames(ds.render_dots(rig, t40, seed=520, frames=8).burst)
     off = {}
-    for name, c in (("lenient", dc_replace(cfg, strict_smooth=False)), ("default", cfg)):
+    for name, c in (("lenient", replace(cfg, strict_smooth=False)), ("default", cfg)):
         _, m, _ = scan(mean, ar, refine=c)
         off[name] = ds.surface_distance(t40, m.points[m.matched])
     # (Here, on the true rig, the cut dot lies 0.49 mm off; the next worst point 0.27 mm.)
@@ -451,7 +447,7 @@ def test_a_bursts_surface_check_tests_smooth_dots_on_their_own_surface_and_keeps
     shot = ds.render_dots(rig, t0, seed=500, frames=8)
     mean = average_frames(shot.burst)
     riser = {}
-    for name, c in (("faces only", dc_replace(cfg, crease_tol=0.0)), ("default", cfg)):
+    for name, c in (("faces only", replace(cfg, crease_tol=0.0)), ("default", cfg)):
         _, m, _ = scan(mean, ar, refine=c)
         riser[name] = int(np.sum(shot.dot_prim[m.proj_index[m.matched]] == 2))
         assert ds.surface_distance(t0, m.points[m.matched]).max() < 0.5 * MM

@@ -108,12 +108,8 @@ def test_too_few_screens():
 def test_scan_dots_averages_a_burst(tmp_path):
     # A burst of 8 frames of a still plane at 40 mm (dim dots): the frames' mean gives points
     # whose scatter about the true plane is about 1/sqrt(8) of one frame's.
-    from engine.active.rays import ActiveRig
-
     rig = ds.default_rig()
-    p = save_rig(
-        tmp_path / "rig.yaml", ActiveRig(rig.camera, rig.projector, rig.R, rig.T, rig.dots, 32, 32)
-    )
+    p = save_rig(tmp_path / "rig.yaml", rig)
     target = ds.plane_target(40 * MM)
     shot = ds.render_dots(rig, target, seed=7, frames=8)
     assert len(shot.burst) == 8 and np.array_equal(shot.burst[0], shot.image)
