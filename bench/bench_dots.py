@@ -343,14 +343,20 @@ def _cylinder_figures(rig_true, rig, noise, target, shot, image, clean=None, ref
     lab = np.argmin(dist, axis=0)
     out = {}
     for k, name, true_d in ((0, "small", 12.34), (1, "large", 28.77)):
-        # Crease-flagged dots (spots cut by the small cylinder's occluding edge) are left out,
-        # as `endofuse fit cylinder` does by default. The maximum-likelihood fit: residuals along
-        # the camera rays, whose triangulation error grows with range squared.
+        # Crease-flagged dots (spots cut by the small cylinder's occluding edge) and limb dots
+        # seen over 60 deg from the surface normal are left out, as `endofuse fit cylinder` does
+        # by default. The maximum-likelihood fit: residuals along the camera rays, whose
+        # triangulation error grows with range squared.
         Q, ex = P[lab == k], creased[lab == k]
         f = fitting.fit_cylinder(
-            Q, threshold=0.3 * MM, exclude=ex, origin=np.zeros(3), sigma=np.sum(Q**2, axis=1)
+            Q,
+            threshold=0.3 * MM,
+            exclude=ex,
+            origin=np.zeros(3),
+            sigma=np.sum(Q**2, axis=1),
+            max_incidence_deg=fitting.CYLINDER_MAX_INCIDENCE_DEG,
         )
-        pi = m.proj_index[m.matched][lab == k][~ex]
+        pi = m.proj_index[m.matched][lab == k][~ex][f.inliers]
         Q = Q[~ex]
         r = np.abs(f.distance(Q))
         out[name] = {

@@ -353,6 +353,7 @@ def fit_parallel_planes(
     return fa, fb, abs(fa.d - fb.d)
 
 
+CYLINDER_MAX_INCIDENCE_DEG = 60.0  # `fit cylinder`'s default: limb points seen edge-on left out
 _MIN_COS = 0.2  # along-ray residuals: rays more grazing than this count as this steep
 
 
@@ -377,6 +378,7 @@ def fit_cylinder(
     exclude: npt.ArrayLike | None = None,
     origin: npt.ArrayLike | None = None,
     sigma: npt.ArrayLike | None = None,
+    max_incidence_deg: float | None = None,
 ) -> CylinderFit:
     """Least-squares cylinder (axis and radius), optionally weighted, along rays, and trimmed.
 
@@ -395,10 +397,16 @@ def fit_cylinder(
             depth_sigma along the rays); each point is weighted by 1/sigma, the maximum-
             likelihood fit for Gaussian errors. Only their ratios matter: diameter_std takes
             its noise level from the residuals. Default: equal weights.
+        max_incidence_deg: with origin, points whose viewing ray meets the fitted surface
+            farther than this from its normal (a limb seen edge-on) are left out and the fit
+            redone. A scan's depth there is the least certain: the spot is stretched most, and
+            its shape correction rests on a neighbourhood cut by the limb.
 
     Returns:
         The CylinderFit (inliers: mask over the finite, not excluded points).
     """
+    if max_incidence_deg is not None and origin is None:
+        raise InputError("max_incidence_deg needs the origin the points were seen from")
     ex = _exclusion(points, exclude)
     P = _check(points, 6, "a cylinder")[~ex]
     if len(P) < 6:
@@ -448,11 +456,17 @@ def fit_cylinder(
     # All points first; then a robust (soft L1) refit scaled to the residuals' robust spread,
     # keeping points within robust_k sigmas of it (and within threshold radially).
     x = least_squares(resid, x, args=(keep,), method="lm", **_TOL).x
-    for _ in range(3 if threshold is not None else 0):
+    min_cos = None if max_incidence_deg is None else np.cos(np.radians(max_incidence_deg))
+    for _ in range(3 if threshold is not None or min_cos is not None else 0):
         every = np.ones(len(P), bool)
         r = np.abs(resid(x, every))
         scale = max(robust_sigma(r[keep]), 1e-300)
-        keep = (r < robust_k * scale) & (np.abs(radial(x, every)[0]) < threshold)
+        d, n = radial(x, every)
+        keep = np.ones(len(P), bool)
+        if threshold is not None:
+            keep &= (r < robust_k * scale) & (np.abs(d) < threshold)
+        if min_cos is not None:
+            keep &= np.abs(np.einsum("ij,ij->i", n, U)) >= min_cos
         if keep.sum() < 6:
             raise InputError(f"a cylinder needs at least 6 inliers, got {keep.sum()}")
         x = least_squares(

@@ -316,12 +316,28 @@ def cylinder(
             "noise; maximum likelihood); --no-along-rays: radial distances, for any point cloud"
         ),
     ] = True,
+    max_incidence: Annotated[
+        float,
+        typer.Option(
+            help="with --along-rays, leave out points whose viewing ray meets the fitted surface "
+            "more than this many degrees from its normal (a limb seen edge-on, where a scan's "
+            "depth is least certain); 90: keep them"
+        ),
+    ] = fitting.CYLINDER_MAX_INCIDENCE_DEG,
     box: BoxOpt = None,
 ) -> None:
     """Fit one cylinder (diameter with its 1-sigma uncertainty, and axis)."""
     try:
         P, ex, _ = _points(points, box, exclude_creased)
-        ml = {"origin": np.zeros(3), "sigma": np.sum(P**2, axis=1)} if along_rays else {}
+        ml = (
+            {
+                "origin": np.zeros(3),
+                "sigma": np.sum(P**2, axis=1),
+                "max_incidence_deg": max_incidence if max_incidence < 90 else None,
+            }
+            if along_rays
+            else {}
+        )
         f = fitting.fit_cylinder(P, threshold=threshold * 1e-3, exclude=ex, **ml)
     except EndofuseError as e:
         _fail(e)

@@ -329,26 +329,36 @@ def test_creased_flag_marks_cut_spots_beside_the_occluding_edge(sim, shots):
 def test_cylinder_fits_on_a_scan_agree_with_the_truth_within_their_own_uncertainty(shots):
     # The maximum-likelihood cylinder fit (residuals along the camera rays, sigma growing with
     # range squared) of each true cylinder's points. Its own sigma is what the centroid noise
-    # allows (Cramer-Rao, the bench: 0.013 mm for the small, 0.27 mm for the large one, whose
+    # allows (Cramer-Rao, the bench: 0.018 mm for the small, 0.27 mm for the large one, whose
     # narrow arc leaves it noise-limited). The small one is within the issue's 0.1 mm (its
     # error is mostly systematic: several of its sigmas), the large one within 3 sigmas.
+    # The small cylinder's limb, seen over 60 deg from its normal, lies outside it (the spots'
+    # shape correction rests on neighbourhoods the limb cuts); the default fit leaves it out.
     target, _, (_, m, _) = shots("cylinders")
     ok = m.matched
     P, cr = m.points[ok], m.creased[ok]
     dist = np.stack([ds.surface_distance(ds.Target("c", (p,)), P) for p in target.primitives])
     lab = np.argmin(dist, axis=0)
-    fits = []
+    fits, plain = [], []
     for k in (0, 1):
         Q, ex = P[lab == k], cr[lab == k]
-        fits.append(
-            fitting.fit_cylinder(
-                Q, threshold=0.3 * MM, exclude=ex, origin=np.zeros(3), sigma=np.sum(Q**2, axis=1)
-            )
-        )
+        kw = {"threshold": 0.3 * MM, "exclude": ex, "origin": np.zeros(3)}
+        kw["sigma"] = np.sum(Q**2, axis=1)
+        lim = fitting.CYLINDER_MAX_INCIDENCE_DEG
+        fits.append(fitting.fit_cylinder(Q, max_incidence_deg=lim, **kw))
+        plain.append(fitting.fit_cylinder(Q, **kw))
     small, large = fits
     assert 0 < small.diameter_std < 0.03 * MM and 0.15 * MM < large.diameter_std < 0.45 * MM
-    assert abs(small.diameter - 12.34 * MM) < 0.1 * MM
+    assert abs(small.diameter - 12.34 * MM) < 0.03 * MM
+    assert abs(small.diameter - 12.34 * MM) < abs(plain[0].diameter - 12.34 * MM)
     assert abs(large.diameter - 28.77 * MM) < 3 * large.diameter_std
+    c, a, r = target.truth["cylinders"][0]
+    Q = P[(lab == 0) & ~cr]
+    w = Q - c - np.outer((Q - c) @ a, a)
+    rho = np.linalg.norm(w, axis=1)
+    cos = np.abs(np.sum(w / rho[:, None] * Q / np.linalg.norm(Q, axis=1)[:, None], axis=1))
+    limb = cos < np.cos(np.radians(lim))
+    assert limb.sum() >= 10 and np.mean(rho[limb] - r) > 20e-6
 
 
 def test_step_riser_seen_edge_on_is_fitted_without_the_spots_cut_by_its_creases(sim, tmp_path):

@@ -220,6 +220,30 @@ def test_cylinder_fit_options_are_checked():
     assert f.diameter_std < 1e-9
 
 
+def test_cylinder_fit_leaves_out_limb_points_seen_edge_on():
+    # The 12.34 mm cylinder 37 mm away, seen from the origin from one limb to past its middle
+    # (-80..+40 deg about the axis); the points seen more than 60 deg from the surface normal
+    # lie 0.1 mm outside, as a dot scan's limb does. The plain fit takes them in and grows;
+    # max_incidence_deg=60 leaves exactly those out and recovers the diameter.
+    rng = np.random.default_rng(4)
+    r, c = 6.17e-3, np.array([-0.004, 0.0, 0.037])
+    th = np.radians(rng.uniform(-80, 40, 500))
+    n = np.column_stack([np.sin(th), np.zeros_like(th), -np.cos(th)])
+    P = c + r * n + np.column_stack([np.zeros_like(th), rng.uniform(-0.012, 0.012, 500), 0 * th])
+    u = P / np.linalg.norm(P, axis=1, keepdims=True)
+    limb = np.degrees(np.arccos(np.abs(np.sum(n * u, axis=1)))) > 60
+    P = P + 1e-4 * n * limb[:, None] + u * rng.normal(0, 2e-6, (500, 1))
+    assert 20 < limb.sum() < 200
+    kw = {"threshold": 3e-4, "origin": np.zeros(3)}
+    plain = fitting.fit_cylinder(P, **kw)
+    f = fitting.fit_cylinder(P, max_incidence_deg=60, **kw)
+    assert plain.diameter - 2 * r > 2e-5
+    assert abs(f.diameter - 2 * r) < 2e-6
+    assert np.mean(f.inliers == ~limb) > 0.98
+    with pytest.raises(InputError, match="needs the origin"):
+        fitting.fit_cylinder(P, max_incidence_deg=60)
+
+
 def test_fit_cylinder_cli_prints_diameter_with_its_uncertainty(tmp_path):
     from typer.testing import CliRunner
 
@@ -239,7 +263,7 @@ def test_fit_cylinder_cli_prints_diameter_with_its_uncertainty(tmp_path):
                          np.full(300, 0.04)])  # fmt: skip
     write_ply(tmp_path / "c.ply", np.vstack([P, Q]).astype(np.float64))
     box = ["--box", "-15 15 -10 10 0 60"]
-    for flag in ("--along-rays", "--no-along-rays"):
+    for flag in ("--along-rays", "--no-along-rays", "--max-incidence=90"):
         out = CliRunner().invoke(fit_app, ["cylinder", str(tmp_path / "c.ply"), flag, *box])
         assert out.exit_code == 0, out.output
         d, sd = (float(v) for v in out.output.split("diameter ")[1].split(" mm")[0].split(" +- "))
