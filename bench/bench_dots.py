@@ -24,7 +24,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from engine import fitting
-from engine.active.dots import average_frames, burst_refine, extract_dots, scan, spots
+from engine.active.creases import refit_planes
+from engine.active.dots import (
+    ExtractConfig,
+    average_frames,
+    burst_refine,
+    extract_dots,
+    scan,
+    spots,
+)
 from engine.active.projector import calibrate_projector, error_3d, stage_plane
 from engine.active.rays import camera_rays, intersect_plane, projector_rays
 from engine.calibration import Board, calibrate_camera, detect_board
@@ -176,15 +184,23 @@ def plane_case(rig_true, rig, z, noise, seed) -> dict:
     return out
 
 
-def _step_fit(P: np.ndarray, sp: fitting.Spots | None) -> dict:
+def _step_fit(P: np.ndarray, sp: fitting.Spots | None, crease=None) -> dict:
     """The step's three planes from one scan's points: the angles of the riser to the two
     parallel faces and their separation, each face fitted alone (as published) and the parallel
     pair with one common normal (fitting.fit_parallel_planes). sp: the points' projector spots,
-    whose spots cut by the faces' creases are left out (None: all points kept)."""
+    whose spots cut by the faces' creases are left out (None: all points kept). crease: (rig,
+    scan matches) to refit the planes with those crease dots' centres (`refit_planes`)."""
     fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15, spots=sp)
     out: dict = {"planes_found": len(fits)}
     if len(fits) != 3:
         return out
+    if crease is not None:
+        rig, m = crease
+        ok = m.matched
+        r = refit_planes(rig, fits, P, m.proj_index[ok], m.cam_uv[ok], m.spot_sigma_px,
+                         ExtractConfig().window_sigma)  # fmt: skip
+        fits = r.planes
+        out["crease_dots"] = int(r.crease_dots.sum())
     # Identify the two parallel planes and the riser among the fits.
     par = {(i, j): fitting.plane_tilt(fits[i], fits[j]) for i in range(3) for j in range(i + 1, 3)}
     i, j = min(par, key=par.get)
@@ -218,7 +234,7 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = SHOTS) -> dict:
     of BURST frames of each shot (`burst`: its first frame is the shot)."""
     target = ds.step_target(rot)
     out: dict = {"rotation_deg": rot}
-    per_shot, per_shot_all, offs, burst, burst_offs = [], [], [], [], []
+    per_shot, per_shot_all, per_shot_crease, offs, burst, burst_offs = [], [], [], [], [], []
     for s in range(seed, seed + 10 * shots, 10):
         shot = ds.render_dots(rig_true, target, noise, seed=s, frames=BURST)
         _, m, irr = scan(shot.image, rig)
@@ -227,6 +243,7 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = SHOTS) -> dict:
         fit = _step_fit(P, spots(rig, m))
         per_shot.append({"seed": s} | fit)
         per_shot_all.append({"seed": s} | _step_fit(P, None))
+        per_shot_crease.append({"seed": s} | _step_fit(P, spots(rig, m), crease=(rig, m)))
         _, mb, irr_b = scan(average_frames(shot.burst), rig, refine=burst_refine(BURST))
         burst.append({"seed": s} | _step_fit(mb.points[mb.matched], spots(rig, mb)))
         burst_offs.append(off_surface(target, mb))
@@ -243,7 +260,9 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = SHOTS) -> dict:
             out["riser_tilt_cramer_rao_deg"] = _riser_bounds(rig_true, noise, target, P, m, rig)
     out["over_shots"] = _worst(per_shot)
     out["over_shots"]["without_spot_test"] = _worst(per_shot_all)
+    out["over_shots"]["crease_spots"] = _worst(per_shot_crease)
     out["per_shot"] = per_shot
+    out["per_shot_crease_spots"] = per_shot_crease
     out["off_surface_shots"] = offs
     out["burst"] = {"frames": BURST, "over_shots": _worst(burst), "per_shot": burst}
     out["burst"]["off_surface_shots"] = burst_offs
@@ -519,10 +538,11 @@ def peers(rig_true, rig, noise) -> dict:
     }
 
 
-def _span(steps: list[dict], key: str, spot_test: bool = True) -> list[float]:
+def _span(steps: list[dict], key: str, spot_test: bool = True, variant: str = "") -> list[float]:
     """The [min, max] of a step range figure over all rotations' shots (with the plane fits'
-    spot test, or without it)."""
+    spot test, or without it; or of a variant of the fits, e.g. "crease_spots")."""
     w = [s["over_shots"] if spot_test else s["over_shots"]["without_spot_test"] for s in steps]
+    w = [o[variant] for o in w] if variant else w
     got = [o[key] for o in w if key in o]
     return [min(g[0] for g in got), max(g[1] for g in got)] if got else [np.nan, np.nan]
 
@@ -553,6 +573,15 @@ def main(out_dir: Path | None = None) -> dict:
         "step_separation_mm_range": _span(steps, "separation_range_mm"),
         "step_common_normal_angle_deg_range": _span(steps, "common_normal_angle_range_deg"),
         "step_common_normal_separation_mm_range": _span(steps, "common_normal_separation_range_mm"),
+        "step_crease_spots": {
+            k: _span(steps, k, variant="crease_spots")
+            for k in (
+                "angle_range_deg",
+                "separation_range_mm",
+                "common_normal_angle_range_deg",
+                "common_normal_separation_range_mm",
+            )
+        },
         "step_without_spot_test": {
             k: _span(steps, k, spot_test=False)
             for k in (

@@ -16,7 +16,14 @@ import numpy as np
 import typer
 
 from engine import fitting
-from engine.active.dots import REJECTION_REASONS, average_frames, burst_refine, spots
+from engine.active.creases import refit_planes
+from engine.active.dots import (
+    REJECTION_REASONS,
+    ExtractConfig,
+    average_frames,
+    burst_refine,
+    spots,
+)
 from engine.active.dots import scan as scan_image
 from engine.errors import EndofuseError, InputError
 from frontends.atomic import write_text
@@ -82,8 +89,14 @@ def dots(
             comments += [
                 "projector_centre_m " + " ".join(f"{v:.9g}" for v in sp.origin),
                 f"spot_cone_rad {sp.cone:.9g}",
+                f"spot_sigma_px {m.spot_sigma_px:.9g}",
+                f"window_sigma_px {ExtractConfig().window_sigma:.9g}",
             ]
             extra |= {f"spot_d{a}": sp.directions[:, k] for k, a in enumerate("xyz")}
+            # Each point's projector dot and observed centre, for `fit planes --rig` to refit
+            # with the dots whose spot falls across a crease.
+            extra |= {"dot": m.proj_index[ok].astype(np.int32)}
+            extra |= {"cam_u": m.cam_uv[ok, 0], "cam_v": m.cam_uv[ok, 1]}
         write_ply(out / "points.ply", m.points[ok], comments=tuple(comments), extra=extra)
         summary = m.summary()
         report = {
@@ -211,13 +224,42 @@ def _points(
     sp = _spots(props, comments)
     if box is None:
         return P, ex, sp
+    inside = _inside(P, box, path)
+    if sp is not None:
+        sp = fitting.Spots(sp.origin, sp.directions[inside], sp.cone)
+    return P[inside], None if ex is None else ex[inside], sp
+
+
+def _inside(P: np.ndarray, box: str, path: Path) -> np.ndarray:
+    """Mask of the points inside a --box (mm)."""
     b = _mm(box, 6, "--box", "six numbers XMIN XMAX YMIN YMAX ZMIN ZMAX").reshape(3, 2)
     inside = np.all((P >= b[:, 0]) & (P <= b[:, 1]), axis=1)
     if not inside.any():
         raise InputError(f"no points inside the box {box} mm", path=path)
-    if sp is not None:
-        sp = fitting.Spots(sp.origin, sp.directions[inside], sp.cone)
-    return P[inside], None if ex is None else ex[inside], sp
+    return inside
+
+
+def _crease_refit(path: Path, box: str | None, rig: Path, fits: list, P: np.ndarray) -> tuple:
+    """The planes refitted with the dots whose spot falls across a crease (`refit_planes`),
+    from the dots and observed centres a `scan dots` PLY records, and its crease dots' count."""
+    P_all, props, comments = _read_points(path)
+    head = dict(c.split(" ", 1) for c in comments if " " in c)
+    need = {"dot", "cam_u", "cam_v"}
+    if not need <= props.keys() or not {"spot_sigma_px", "window_sigma_px"} <= head.keys():
+        raise InputError(
+            "--rig needs a PLY from `scan dots` that records each point's dot and centre "
+            "(properties dot, cam_u, cam_v; comments spot_sigma_px, window_sigma_px)",
+            path=path,
+        )
+    keep = np.ones(len(P_all), bool) if box is None else _inside(P_all, box, path)
+    pi = props["dot"][keep].astype(np.int64)
+    uv = np.column_stack([props["cam_u"][keep], props["cam_v"][keep]]).astype(float)
+    r = load_rig(rig)
+    if pi.size and (pi.min() < 0 or pi.max() >= len(r.dots)):
+        raise InputError(f"the PLY's dots run to {pi.max()}; the rig has {len(r.dots)}", path=rig)
+    sigma, window = float(head["spot_sigma_px"]), float(head["window_sigma_px"])
+    res = refit_planes(r, fits, P, pi, uv, sigma, window)
+    return res.planes, int(res.crease_dots.sum())
 
 
 ExcludeOpt = Annotated[
@@ -262,6 +304,14 @@ def planes(
             "`scan dots`, which records the spots"
         ),
     ] = True,
+    rig: Annotated[
+        Path | None,
+        typer.Option(
+            help="RIG.yaml of the scan: refit the planes with the dots whose spot falls across "
+            "a crease, by a model of the spot cast onto the found faces (with the spot test; "
+            "a PLY from `scan dots`)"
+        ),
+    ] = None,
 ) -> None:
     """Fit several planes; print their angles and the separation of parallel ones."""
     try:
@@ -276,6 +326,10 @@ def planes(
         )
         if len(fits) < 2:
             raise InputError(f"found {len(fits)} plane(s); need 2 or more", path=points)
+        if rig is not None and not (spot_test and sp is not None):
+            raise InputError("--rig refits after the spot test: needs it on and a `scan dots` PLY")
+        if rig is not None:
+            fits, n_crease = _crease_refit(points, box, rig, fits, P)
     except EndofuseError as e:
         _fail(e)
     if spot_test:
@@ -284,6 +338,8 @@ def planes(
             if sp is not None
             else "spot test: off (the PLY records no projector spots; `scan dots` writes them)"
         )
+    if rig is not None:
+        typer.echo(f"crease spots: planes refitted with {n_crease} dots cut by a crease")
     for i, f in enumerate(fits):
         typer.echo(
             f"plane {i}: normal {np.round(f.normal, 5).tolist()} distance "
