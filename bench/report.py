@@ -157,7 +157,23 @@ def _common_normal_rows(o: dict) -> list[str]:
         f"| step target: riser to the parallel faces fitted with one common normal | | "
         f"{a[0]:.2f}-{a[1]:.2f} deg | 90 +- 0.5 deg |",
         f"| step target: separation, common normal | | {s[0]:.3f}-{s[1]:.3f} mm | +- 0.1 mm |",
+        *_crease_rows(o),
         *_no_spot_test_row(o),
+    ]
+
+
+def _crease_rows(o: dict) -> list[str]:
+    w = o.get("step_crease_spots")
+    if not w:
+        return []
+    a, s = w["common_normal_angle_range_deg"], w["common_normal_separation_range_mm"]
+    aa, sa = w["angle_range_deg"], w["separation_range_mm"]
+    return [
+        "| **step target, planes refitted with the dots whose spot falls across a crease** "
+        f"(`fit planes --rig`): common normal: angles; separation | | {a[0]:.2f}-{a[1]:.2f} deg; "
+        f"{s[0]:.3f}-{s[1]:.3f} mm | 90 +- 0.5 deg; +- 0.1 mm |",
+        f"| same, each face alone: angles; separation | | {aa[0]:.2f}-{aa[1]:.2f} deg; "
+        f"{sa[0]:.3f}-{sa[1]:.3f} mm | 90 +- 0.5 deg; +- 0.1 mm |",
     ]
 
 
@@ -243,12 +259,14 @@ def _riser_bound_row(d: dict) -> list[str]:
 def _step_row(st: dict) -> str:
     w = st.get("over_shots", {})
     if "angle_range_deg" not in w:
-        return f"| {st['rotation_deg']} deg | {st.get('planes_found', 0)} planes found | | | |"
+        return f"| {st['rotation_deg']} deg | {st.get('planes_found', 0)} planes found | | | | |"
     a, ac = w["angle_range_deg"], w["common_normal_angle_range_deg"]
     sp, sc = w["separation_range_mm"], w["common_normal_separation_range_mm"]
+    cr = w.get("crease_spots", {}).get("common_normal_angle_range_deg")
+    crease = f"{cr[0]:.2f}-{cr[1]:.2f} deg" if cr else ""
     return (
         f"| {st['rotation_deg']} deg | {a[0]:.2f}-{a[1]:.2f} / {ac[0]:.2f}-{ac[1]:.2f} deg | "
-        f"{sp[0]:.3f}-{sp[1]:.3f} / {sc[0]:.3f}-{sc[1]:.3f} mm | "
+        f"{crease} | {sp[0]:.3f}-{sp[1]:.3f} / {sc[0]:.3f}-{sc[1]:.3f} mm | "
         f"{st['reconstructed_visible_pct']:.1f} % | {_off_max(st):.3f} mm |"
     )
 
@@ -292,10 +310,10 @@ def dots(d: dict) -> list[str]:
         *_off_all_row(o.get("off_surface_all_shots")),
         *_burst_rows(o),
         "",
-        f"| step target rotation | angles, {k} shots (alone / common normal) | separation, {k} shots "
-        "(alone / common normal) | visible dots reconstructed (1st shot) | largest off-surface "
-        f"({k} shots) |",
-        "|---|---|---|---|---|",
+        f"| step target rotation | angles, {k} shots (alone / common normal) | common normal, "
+        f"crease dots refitted | separation, {k} shots (alone / common normal) | visible dots "
+        f"reconstructed (1st shot) | largest off-surface ({k} shots) |",
+        "|---|---|---|---|---|---|",
         *(_step_row(st) for st in d.get("steps", [])),
         f"\nDot classes. {d.get('visible_definition', '')}",
         f"\nRig calibrated from rendered images by `calibrate camera --stage-z` and `calibrate "

@@ -27,3 +27,20 @@ def require_data(*parts: str) -> Path:
 @pytest.fixture
 def shared_data() -> Path:
     return require_data()
+
+
+def scan_dots_cli(image, rig, folder: Path) -> tuple[Path, Path]:
+    """Write a dot image and its rig to folder and run `endofuse scan dots` on them through the
+    CLI: (rig file, points.ply)."""
+    import cv2
+    from typer.testing import CliRunner
+
+    from frontends.cli_scan import app as scan_app
+    from frontends.rig_io import save_rig
+
+    cv2.imwrite(str(folder / "dots.png"), image)
+    rig_file = save_rig(folder / "rig.yaml", rig)
+    args = ["dots", str(folder / "dots.png"), "--rig", str(rig_file), "--out", str(folder)]
+    r = CliRunner().invoke(scan_app, args)
+    assert r.exit_code == 0, r.output
+    return rig_file, folder / "points.ply"

@@ -28,10 +28,9 @@ from scipy.optimize import minimize
 
 from engine.active.rays import ActiveRig, normalised_to_rays
 from engine.camera import project_distorted, undistort_points
-from engine.fitting import PlaneFit, plane_tilt, robust_sigma
+from engine.fitting import _PARALLEL_DEG, PlaneFit, plane_tilt, robust_sigma
 from engine.types import F64
 
-_PARALLEL_DEG = 20.0  # as fitting: planes closer than this to parallel do not meet in a crease
 _STEP_PX = 0.05  # projector pixels: the finite step of each sample's camera-area Jacobian
 _WINDOW_ITERATIONS = 15
 

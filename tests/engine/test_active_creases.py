@@ -111,23 +111,15 @@ def test_fit_planes_cli_refits_with_crease_spots_from_a_scan(rig, tmp_path):
     # Through the CLI: `scan dots` records each point's dot and observed centre in its PLY, and
     # `fit planes --rig` refits with the crease dots. A shot whose riser the spot test alone
     # leaves 0.86 deg off comes within 0.3 deg of its true angle to the parallel faces.
-    import cv2
     from typer.testing import CliRunner
 
-    from frontends.cli_scan import app as scan_app
     from frontends.cli_scan import fit_app
     from frontends.ply import write_ply
-    from frontends.rig_io import save_rig
+    from tests.conftest import scan_dots_cli
 
     shot = ds.render_dots(rig, ds.step_target(0.0), seed=260)
-    cv2.imwrite(str(tmp_path / "step.png"), shot.image)
-    rig_file = save_rig(tmp_path / "rig.yaml", rig)
-    r = CliRunner().invoke(
-        scan_app,
-        ["dots", str(tmp_path / "step.png"), "--rig", str(rig_file), "--out", str(tmp_path)],
-    )
-    assert r.exit_code == 0, r.output
-    ply = str(tmp_path / "points.ply")
+    rig_file, ply = scan_dots_cli(shot.image, rig, tmp_path)
+    ply = str(ply)
     errs = {}
     for opt in ([], ["--rig", str(rig_file)]):
         r = CliRunner().invoke(fit_app, ["planes", ply, *opt])

@@ -2,7 +2,6 @@
 
 from dataclasses import replace
 
-import cv2
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -367,9 +366,8 @@ def test_step_riser_seen_edge_on_is_fitted_without_the_spots_cut_by_its_creases(
     # out; through the CLI, the PLY of `scan dots` carries the spots to `fit planes`.
     from typer.testing import CliRunner
 
-    from frontends.cli_scan import app as scan_app
     from frontends.cli_scan import fit_app
-    from frontends.rig_io import save_rig
+    from tests.conftest import scan_dots_cli
 
     rig, ar = sim
     target = ds.step_target(0.0)
@@ -395,16 +393,10 @@ def test_step_riser_seen_edge_on_is_fitted_without_the_spots_cut_by_its_creases(
     assert a_clear.mean() < 0.4 and a_clear.max() < 0.6  # true riser normal, deg
     assert a_clear.mean() < 0.5 * a_plain.mean()
     # The CLI on the last shot (the cut spots tilt its plain riser fit by degrees).
-    cv2.imwrite(str(tmp_path / "step.png"), shot.image)
-    rig_file = save_rig(tmp_path / "rig.yaml", ar)
-    r = CliRunner().invoke(
-        scan_app,
-        ["dots", str(tmp_path / "step.png"), "--rig", str(rig_file), "--out", str(tmp_path)],
-    )
-    assert r.exit_code == 0, r.output
+    _, ply = scan_dots_cli(shot.image, ar, tmp_path)
     errs = {}
     for opt in ([], ["--no-spot-test"]):
-        r = CliRunner().invoke(fit_app, ["planes", str(tmp_path / "points.ply"), *opt])
+        r = CliRunner().invoke(fit_app, ["planes", str(ply), *opt])
         assert r.exit_code == 0, r.output
         assert ("spot test: points whose spot crosses a crease left out" in r.output) == (not opt)
         # The riser's angle to the parallel faces' common normal, against the true 90 deg.
