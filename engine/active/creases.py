@@ -223,7 +223,7 @@ def refit_planes(
     sc = cfg.sigma_crease_px
     for k in sorted(range(len(planes)), key=lambda q: planes[q].inliers.sum()):
         own = np.flatnonzero(planes[k].inliers)
-        if count[k] < max(cfg.min_dots, cfg.min_fraction * len(own)):
+        if len(own) < 3 or count[k] < max(cfg.min_dots, cfg.min_fraction * len(own)):
             continue
         mine = cand[touched[:, k]]
         model = _SpotModel(rig, pi[mine], spot_sigma_px, window_sigma_px, cfg)
