@@ -27,6 +27,7 @@ import numpy.typing as npt
 from scipy.optimize import minimize
 
 from engine.active.rays import ActiveRig, normalised_to_rays
+from engine.active.refine import windowed_centres
 from engine.camera import project_distorted, undistort_points
 from engine.fitting import _PARALLEL_DEG, PlaneFit, plane_tilt, robust_sigma
 from engine.types import F64
@@ -151,10 +152,7 @@ class _SpotModel:
         w = np.where(seen, np.tile(self.g, m) * lam * area, 0.0).reshape(m, self.k)
         w = np.nan_to_num(w)
         u = np.nan_to_num(u0).reshape(m, self.k, 2)
-        c = np.einsum("mk,mki->mi", w, u) / np.maximum(w.sum(axis=1), 1e-300)[:, None]
-        for _ in range(_WINDOW_ITERATIONS):
-            a = w * np.exp(-np.sum((u - c[:, None]) ** 2, axis=-1) / (2 * self.window**2))
-            c = np.einsum("mk,mki->mi", a, u) / np.maximum(a.sum(axis=1), 1e-300)[:, None]
+        c = windowed_centres(w, u, self.window, _WINDOW_ITERATIONS)
         centre_hit = hit.reshape(m, self.k)[:, self.k // 2]
         c[~centre_hit | (w.sum(axis=1) <= 0)] = np.nan
         strong = (hit & (np.tile(self.g, m) > 0.05)).reshape(m, self.k)

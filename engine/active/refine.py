@@ -352,14 +352,20 @@ def expected_offsets(
     centre = u[:, len(off) // 2]
     w = np.where(np.isfinite(w), w, 0.0)
     u = np.where(np.isfinite(u), u, 0.0)
-    sw = np.maximum(w.sum(axis=1), 1e-300)
-    c = np.einsum("ms,msi->mi", w, u) / sw[:, None]
-    # Windowed centre of gravity: iterate to its fixed point.
-    for _ in range(10 if window_sigma > 0 else 0):
-        a = w * np.exp(-np.sum((u - c[:, None]) ** 2, axis=-1) / (2 * window_sigma**2))
-        c = np.einsum("ms,msi->mi", a, u) / np.maximum(a.sum(axis=1), 1e-300)[:, None]
+    c = windowed_centres(w, u, window_sigma)
     miss = (g[None, :] > 0.05) & ~np.isfinite(X[..., 0])
     return np.where(miss.any(axis=1)[:, None], np.nan, c - centre)
+
+
+def windowed_centres(w: F64, u: F64, window_sigma: float, iterations: int = 10) -> F64:
+    """The Gaussian-windowed centres of gravity (Mx2) of M sampled spots, as extraction takes
+    them: w MxS sample weights, u MxSx2 their camera pixels; the fixed point of the window
+    (window_sigma px; 0: the plain centre of gravity) iterated from the plain centre."""
+    c = np.einsum("ms,msi->mi", w, u) / np.maximum(w.sum(axis=1), 1e-300)[:, None]
+    for _ in range(iterations if window_sigma > 0 else 0):
+        a = w * np.exp(-np.sum((u - c[:, None]) ** 2, axis=-1) / (2 * window_sigma**2))
+        c = np.einsum("ms,msi->mi", a, u) / np.maximum(a.sum(axis=1), 1e-300)[:, None]
+    return c
 
 
 @dataclass(frozen=True)
