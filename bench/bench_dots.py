@@ -144,7 +144,12 @@ def dot_stats(rig_true: ds.DotRig, target: ds.Target, shot: ds.DotShot, m, irreg
 def off_surface(target: ds.Target, m) -> dict:
     """One scan's matched points against the true surface: how many, the largest distance, how
     many lie over 0.5 mm (the goal's bound) and over 2 mm (a mismatch, not a biased centre)."""
-    off = ds.surface_distance(target, m.points[m.matched])
+    return _off_points(target, m.points[m.matched])
+
+
+def _off_points(target: ds.Target, X: np.ndarray) -> dict:
+    """`off_surface` of points X."""
+    off = ds.surface_distance(target, X)
     return {
         "points": int(len(off)),
         "max_mm": round(float(off.max()) / MM, 4) if len(off) else 0.0,
@@ -184,12 +189,13 @@ def plane_case(rig_true, rig, z, noise, seed) -> dict:
     return out
 
 
-def _step_fit(P: np.ndarray, sp: fitting.Spots | None, crease=None) -> dict:
+def _step_fit(P: np.ndarray, sp: fitting.Spots | None, crease=None, target=None) -> dict:
     """The step's three planes from one scan's points: the angles of the riser to the two
     parallel faces and their separation, each face fitted alone (as published) and the parallel
     pair with one common normal (fitting.fit_parallel_planes). sp: the points' projector spots,
     whose spots cut by the faces' creases are left out (None: all points kept). crease: (rig,
-    scan matches) to refit the planes with those crease dots' centres (`refit_planes`)."""
+    scan matches) to refit the planes with those crease dots' centres (`refit_planes`); with
+    target, also the off-surface figures of the points with the crease dots' corrected."""
     fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15, spots=sp)
     out: dict = {"planes_found": len(fits)}
     if len(fits) != 3:
@@ -201,6 +207,8 @@ def _step_fit(P: np.ndarray, sp: fitting.Spots | None, crease=None) -> dict:
                          ExtractConfig().window_sigma)  # fmt: skip
         fits = r.planes
         out["crease_dots"] = int(r.crease_dots.sum())
+        if target is not None:
+            out["crease_corrected_off_surface"] = _off_points(target, r.points)
     # Identify the two parallel planes and the riser among the fits.
     par = {(i, j): fitting.plane_tilt(fits[i], fits[j]) for i in range(3) for j in range(i + 1, 3)}
     i, j = min(par, key=par.get)
@@ -243,7 +251,9 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = SHOTS) -> dict:
         fit = _step_fit(P, spots(rig, m))
         per_shot.append({"seed": s} | fit)
         per_shot_all.append({"seed": s} | _step_fit(P, None))
-        per_shot_crease.append({"seed": s} | _step_fit(P, spots(rig, m), crease=(rig, m)))
+        per_shot_crease.append(
+            {"seed": s} | _step_fit(P, spots(rig, m), crease=(rig, m), target=target)
+        )
         _, mb, irr_b = scan(average_frames(shot.burst), rig, refine=burst_refine(BURST))
         burst.append({"seed": s} | _step_fit(mb.points[mb.matched], spots(rig, mb)))
         burst_offs.append(off_surface(target, mb))
@@ -263,6 +273,11 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = SHOTS) -> dict:
     out["over_shots"]["crease_spots"] = _worst(per_shot_crease)
     out["per_shot"] = per_shot
     out["per_shot_crease_spots"] = per_shot_crease
+    out["crease_corrected_off_surface_shots"] = [
+        f["crease_corrected_off_surface"]
+        for f in per_shot_crease
+        if "crease_corrected_off_surface" in f
+    ]
     out["off_surface_shots"] = offs
     out["burst"] = {"frames": BURST, "over_shots": _worst(burst), "per_shot": burst}
     out["burst"]["off_surface_shots"] = burst_offs
@@ -641,6 +656,11 @@ def main(out_dir: Path | None = None) -> dict:
         "points_over_0.5mm": sum(s["over_0.5mm"] for s in scans),
         # Every shot of every target (planes 1, step 4 x SHOTS, cylinders SHOTS).
         "off_surface_all_shots": _pool([o for s in scans for o in s["off_surface_shots"]]),
+        # The step shots as scanned, and with the crease dots' points corrected by the model.
+        "off_surface_step_shots": _pool([o for s in steps for o in s["off_surface_shots"]]),
+        "off_surface_step_shots_crease_corrected": _pool(
+            [o for s in steps for o in s["crease_corrected_off_surface_shots"]]
+        ),
     }
     result = {
         "simulation": {

@@ -174,6 +174,19 @@ def _crease_rows(o: dict) -> list[str]:
         f"{s[0]:.3f}-{s[1]:.3f} mm | 90 +- 0.5 deg; +- 0.1 mm |",
         f"| same, each face alone: angles; separation | | {aa[0]:.2f}-{aa[1]:.2f} deg; "
         f"{sa[0]:.3f}-{sa[1]:.3f} mm | 90 +- 0.5 deg; +- 0.1 mm |",
+        *_crease_off_row(o),
+    ]
+
+
+def _crease_off_row(o: dict) -> list[str]:
+    a, b = o.get("off_surface_step_shots"), o.get("off_surface_step_shots_crease_corrected")
+    if not a or not b:
+        return []
+    return [
+        f"| step shots ({a['shots']} scans, {a['points']} points): points over 0.5 mm; largest; "
+        "as scanned / with the crease dots' points corrected (`fit planes --rig --corrected`) | | "
+        f"{a['over_0.5mm']}; {a['max_mm']:.3f} mm / {b['over_0.5mm']}; {b['max_mm']:.3f} mm | "
+        "none over 0.5 mm |"
     ]
 
 

@@ -239,9 +239,9 @@ def _inside(P: np.ndarray, box: str, path: Path) -> np.ndarray:
     return inside
 
 
-def _crease_refit(path: Path, box: str | None, rig: Path, fits: list, P: np.ndarray) -> tuple:
-    """The planes refitted with the dots whose spot falls across a crease (`refit_planes`),
-    from the dots and observed centres a `scan dots` PLY records, and its crease dots' count."""
+def _crease_refit(path: Path, box: str | None, rig: Path, fits: list, P: np.ndarray):
+    """The planes refitted with the dots whose spot falls across a crease (`refit_planes`, its
+    CreaseRefit), from the dots and observed centres a `scan dots` PLY records."""
     P_all, props, comments = _read_points(path)
     head = dict(c.split(" ", 1) for c in comments if " " in c)
     need = {"dot", "cam_u", "cam_v"}
@@ -258,8 +258,7 @@ def _crease_refit(path: Path, box: str | None, rig: Path, fits: list, P: np.ndar
     if pi.size and (pi.min() < 0 or pi.max() >= len(r.dots)):
         raise InputError(f"the PLY's dots run to {pi.max()}; the rig has {len(r.dots)}", path=rig)
     sigma, window = float(head["spot_sigma_px"]), float(head["window_sigma_px"])
-    res = refit_planes(r, fits, P, pi, uv, sigma, window)
-    return res.planes, int(res.crease_dots.sum())
+    return refit_planes(r, fits, P, pi, uv, sigma, window)
 
 
 ExcludeOpt = Annotated[
@@ -312,6 +311,14 @@ def planes(
             "a PLY from `scan dots`)"
         ),
     ] = None,
+    corrected: Annotated[
+        Path | None,
+        typer.Option(
+            help="with --rig, write the points to this PLY with the crease dots' points "
+            "re-triangulated from their centres less the bias the model gives them (metres, "
+            "camera frame; property crease_corrected)"
+        ),
+    ] = None,
 ) -> None:
     """Fit several planes; print their angles and the separation of parallel ones."""
     try:
@@ -328,8 +335,18 @@ def planes(
             raise InputError(f"found {len(fits)} plane(s); need 2 or more", path=points)
         if rig is not None and not (spot_test and sp is not None):
             raise InputError("--rig refits after the spot test: needs it on and a `scan dots` PLY")
+        if corrected is not None and rig is None:
+            raise InputError("--corrected needs --rig (the crease-spot model)")
         if rig is not None:
-            fits, n_crease = _crease_refit(points, box, rig, fits, P)
+            res = _crease_refit(points, box, rig, fits, P)
+            fits = res.planes
+            if corrected is not None:
+                write_ply(
+                    corrected,
+                    res.points,
+                    comments=("unit metres", "frame camera"),
+                    extra={"crease_corrected": res.crease_dots},
+                )
     except EndofuseError as e:
         _fail(e)
     if spot_test:
@@ -339,7 +356,10 @@ def planes(
             else "spot test: off (the PLY records no projector spots; `scan dots` writes them)"
         )
     if rig is not None:
-        typer.echo(f"crease spots: planes refitted with {n_crease} dots cut by a crease")
+        typer.echo(
+            f"crease spots: planes refitted with {int(res.crease_dots.sum())} dots cut by a crease"
+            + (f"; their points corrected in {corrected}" if corrected is not None else "")
+        )
     for i, f in enumerate(fits):
         typer.echo(
             f"plane {i}: normal {np.round(f.normal, 5).tolist()} distance "

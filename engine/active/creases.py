@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import minimize
 
-from engine.active.rays import ActiveRig, normalised_to_rays
+from engine.active.rays import ActiveRig, camera_rays, normalised_to_rays, triangulate
 from engine.active.refine import windowed_centres
 from engine.camera import project_distorted, undistort_points
 from engine.fitting import _PARALLEL_DEG, PlaneFit, plane_tilt, robust_sigma
@@ -61,11 +61,13 @@ class CreaseConfig:
 @dataclass(frozen=True)
 class CreaseRefit:
     """Result of `refit_planes`: the planes (inliers unchanged), the crease dots used (mask over
-    the points) and how many touch each plane."""
+    the points), how many touch each plane, and the points with the crease dots' re-triangulated
+    from their observed centres less the bias the model gives them on the refitted faces."""
 
     planes: list[PlaneFit]
     crease_dots: npt.NDArray[np.bool_]
     per_plane: list[int]
+    points: F64 | None = None
 
 
 def _sides(planes: list[PlaneFit], P: F64) -> dict[tuple[int, int], float]:
@@ -123,9 +125,12 @@ class _SpotModel:
         rig = self.rig
         return normalised_to_rays(undistort_points(rig.projector, puv)) @ rig.R
 
-    def centres(self, normals: list[F64], ds: list[float], sides: dict) -> tuple[F64, np.ndarray]:
-        """Model windowed centres (Mx2 camera px, NaN where the dot's own ray hits no face) and
-        each dot's faces touched by its spot (MxF bool, samples above 5 % of the peak)."""
+    def centres(
+        self, normals: list[F64], ds: list[float], sides: dict
+    ) -> tuple[F64, np.ndarray, F64]:
+        """Model windowed centres (Mx2 camera px, NaN where the dot's own ray hits no face),
+        each dot's faces touched by its spot (MxF bool, samples above 5 % of the peak) and the
+        image of its own ray's hit (Mx2)."""
         o = self.rig.projector_centre
         t, face = _first_face(normals, ds, sides, o, self.d[0])
         hit = np.isfinite(t)
@@ -158,7 +163,7 @@ class _SpotModel:
         strong = (hit & (np.tile(self.g, m) > 0.05)).reshape(m, self.k)
         fk = face.reshape(m, self.k)
         touched = np.stack([np.any(strong & (fk == k), axis=1) for k in range(len(normals))], 1)
-        return c, touched
+        return c, touched, u[:, self.k // 2]
 
 
 def _basis(n: F64) -> tuple[F64, F64]:
@@ -196,7 +201,7 @@ def refit_planes(
     pi = np.asarray(proj_index, np.int64)
     uv = np.asarray(cam_uv, float).reshape(-1, 2)
     out = list(planes)
-    none = CreaseRefit(out, np.zeros(len(P), bool), [0] * len(planes))
+    none = CreaseRefit(out, np.zeros(len(P), bool), [0] * len(planes), P.copy())
     sides = _sides(planes, P)
     if not sides or not np.isfinite(spot_sigma_px) or spot_sigma_px <= 0:
         return none
@@ -208,7 +213,7 @@ def refit_planes(
         return none
     normals, ds = [f.normal for f in planes], [f.d for f in planes]
     model = _SpotModel(rig, pi[cand], spot_sigma_px, window_sigma_px, cfg)
-    c0, touched = model.centres(normals, ds, sides)
+    c0, touched, _ = model.centres(normals, ds, sides)
     crease = np.isfinite(c0[:, 0]) & (touched.sum(axis=1) >= 2)
     cand, touched = cand[crease], touched[crease]
     # Epipolar directions: the image motion of each point along its projector ray.
@@ -243,7 +248,7 @@ def refit_planes(
             )
             ns, dd = list(normals), list(ds)
             ns[k], dd[k] = n, d
-            c, _ = model.centres(ns, dd, sides)
+            c, _, _ = model.centres(ns, dd, sides)
             return rk, np.einsum("ij,ij->i", c - uv[mine], e[mine])
 
         rk0, _ = residuals(np.zeros(3))
@@ -274,6 +279,17 @@ def refit_planes(
             n, d, float(np.sqrt(np.mean(res**2))), float(np.max(np.abs(res))), planes[k].inliers
         )
         normals[k], ds[k] = out[k].normal, out[k].d
+    # The crease dots' points, re-triangulated from their centres less the modelled bias.
+    Pc = P.copy()
+    if len(cand):
+        c, _, ray = _SpotModel(rig, pi[cand], spot_sigma_px, window_sigma_px, cfg).centres(
+            normals, ds, sides
+        )
+        good = np.isfinite(c[:, 0])
+        X, _, _, _ = triangulate(
+            np.zeros(3), camera_rays(rig.camera, uv[cand] - (c - ray)), o, dirs[cand]
+        )
+        Pc[cand[good]] = X[good]
     mask = np.zeros(len(P), bool)
     mask[cand] = True
-    return CreaseRefit(out, mask, count)
+    return CreaseRefit(out, mask, count, Pc)

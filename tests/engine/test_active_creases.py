@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -59,7 +60,7 @@ def test_the_crease_spot_model_predicts_the_centres_of_spots_cut_by_a_crease(rig
     sides = _sides(fits, P)
     cand = np.flatnonzero(~used)
     model = _SpotModel(rig, pi[cand], m.spot_sigma_px, ExtractConfig().window_sigma, CreaseConfig())
-    c, touched = model.centres([t[0] for t in truth], [t[1] for t in truth], sides)
+    c, touched, _ = model.centres([t[0] for t in truth], [t[1] for t in truth], sides)
     cr = np.isfinite(c[:, 0]) & (touched.sum(axis=1) >= 2)
     assert cr.sum() >= 20
     seen = uv[cand[cr]]
@@ -113,7 +114,7 @@ def test_fit_planes_cli_refits_with_crease_spots_from_a_scan(rig, tmp_path):
     # leaves 0.86 deg off comes within 0.3 deg of its true angle to the parallel faces.
     from typer.testing import CliRunner
 
-    from frontends.cli_scan import fit_app
+    from frontends.cli_scan import _read_points, fit_app
     from frontends.ply import write_ply
     from tests.conftest import scan_dots_cli
 
@@ -129,6 +130,24 @@ def test_fit_planes_cli_refits_with_crease_spots_from_a_scan(rig, tmp_path):
         ang = float(line.split("angle to plane ")[1].split(" ")[1])
         errs[bool(opt)] = abs(min(ang, 180 - ang) - 90)
     assert errs[False] > 0.5 and errs[True] < 0.3, errs
+    # --corrected: the crease dots' points re-triangulated from their modelled bias lie nearer
+    # the true faces (median 0.22 -> 0.06 mm on this shot).
+    out = tmp_path / "corrected.ply"
+    args = ["planes", ply, "--rig", str(rig_file), "--corrected", str(out)]
+    r = CliRunner().invoke(fit_app, args)
+    assert r.exit_code == 0 and str(out) in r.output, r.output
+
+    Q, props, _ = _read_points(out)
+    P, _, _ = _read_points(Path(ply))
+    fixed = props["crease_corrected"] > 0
+    assert len(Q) == len(P) and fixed.sum() >= 20
+    np.testing.assert_array_equal(Q[~fixed], P[~fixed])
+    target = ds.step_target(0.0)
+    before = np.median(ds.surface_distance(target, P[fixed]))
+    after = np.median(ds.surface_distance(target, Q[fixed]))
+    assert after < 0.5 * before and after < 0.1 * MM, (before, after)
+    r = CliRunner().invoke(fit_app, ["planes", ply, "--corrected", str(out)])
+    assert r.exit_code == 2 and "needs --rig" in r.output, r.output
     # Bad input: no spot test, or a PLY without the scan's records.
     r = CliRunner().invoke(fit_app, ["planes", ply, "--no-spot-test", "--rig", str(rig_file)])
     assert r.exit_code == 2 and "needs it on" in r.output, r.output
