@@ -175,9 +175,9 @@ def _read_props(path: Path) -> tuple[dict[str, np.ndarray], list[str]]:
     return {name: rec[name] for name in dtype.names}, comments
 
 
-def _spots(props: dict[str, np.ndarray], comments: list[str]) -> fitting.Spots | None:
-    """The projector spots a scan's PLY carries (None if it has none)."""
-    head = dict(c.split(" ", 1) for c in comments if " " in c)
+def _spots(props: dict[str, np.ndarray], head: dict[str, str]) -> fitting.Spots | None:
+    """The projector spots a scan's PLY carries (None if it has none); head: its header
+    comments as key -> value."""
     if (
         not {"spot_dx", "spot_dy", "spot_dz"} <= props.keys()
         or not {
@@ -214,36 +214,40 @@ BoxOpt = Annotated[
 ]
 
 
+def _cloud(path: Path, box: str | None) -> tuple[np.ndarray, dict[str, np.ndarray], dict]:
+    """The points of a PLY (metres), their per-vertex properties, both cut to the box (mm) when
+    given, and its header comments as key -> value."""
+    P, props, comments = _read_points(path)
+    head = dict(c.split(" ", 1) for c in comments if " " in c)
+    if box is None:
+        return P, props, head
+    b = _mm(box, 6, "--box", "six numbers XMIN XMAX YMIN YMAX ZMIN ZMAX").reshape(3, 2)
+    inside = np.all((P >= b[:, 0]) & (P <= b[:, 1]), axis=1)
+    if not inside.any():
+        raise InputError(f"no points inside the box {box} mm", path=path)
+    return P[inside], {k: v[inside] for k, v in props.items()}, head
+
+
+def _creased(props: dict[str, np.ndarray], creased: bool) -> np.ndarray | None:
+    """The points' `creased` flags, if asked and present."""
+    return props["creased"] > 0 if creased and "creased" in props else None
+
+
 def _points(
     path: Path, box: str | None, creased: bool
 ) -> tuple[np.ndarray, np.ndarray | None, fitting.Spots | None]:
     """The points of a PLY (metres), their `creased` flags (if asked and present) and their
     projector spots (if present), cut to the box (mm) when given."""
-    P, props, comments = _read_points(path)
-    ex = props["creased"] > 0 if creased and "creased" in props else None
-    sp = _spots(props, comments)
-    if box is None:
-        return P, ex, sp
-    inside = _inside(P, box, path)
-    if sp is not None:
-        sp = fitting.Spots(sp.origin, sp.directions[inside], sp.cone)
-    return P[inside], None if ex is None else ex[inside], sp
+    P, props, head = _cloud(path, box)
+    return P, _creased(props, creased), _spots(props, head)
 
 
-def _inside(P: np.ndarray, box: str, path: Path) -> np.ndarray:
-    """Mask of the points inside a --box (mm)."""
-    b = _mm(box, 6, "--box", "six numbers XMIN XMAX YMIN YMAX ZMIN ZMAX").reshape(3, 2)
-    inside = np.all((P >= b[:, 0]) & (P <= b[:, 1]), axis=1)
-    if not inside.any():
-        raise InputError(f"no points inside the box {box} mm", path=path)
-    return inside
-
-
-def _crease_refit(path: Path, box: str | None, rig: Path, fits: list, P: np.ndarray):
+def _crease_refit(
+    path: Path, props: dict[str, np.ndarray], head: dict, rig: Path, fits: list, P: np.ndarray
+):
     """The planes refitted with the dots whose spot falls across a crease (`refit_planes`, its
-    CreaseRefit), from the dots and observed centres a `scan dots` PLY records."""
-    P_all, props, comments = _read_points(path)
-    head = dict(c.split(" ", 1) for c in comments if " " in c)
+    CreaseRefit), from the dots and observed centres a `scan dots` PLY records (its properties
+    and header comments, as `_cloud` gives them)."""
     need = {"dot", "cam_u", "cam_v"}
     if not need <= props.keys() or not {"spot_sigma_px", "window_sigma_px"} <= head.keys():
         raise InputError(
@@ -251,9 +255,8 @@ def _crease_refit(path: Path, box: str | None, rig: Path, fits: list, P: np.ndar
             "(properties dot, cam_u, cam_v; comments spot_sigma_px, window_sigma_px)",
             path=path,
         )
-    keep = np.ones(len(P_all), bool) if box is None else _inside(P_all, box, path)
-    pi = props["dot"][keep].astype(np.int64)
-    uv = np.column_stack([props["cam_u"][keep], props["cam_v"][keep]]).astype(float)
+    pi = props["dot"].astype(np.int64)
+    uv = np.column_stack([props["cam_u"], props["cam_v"]]).astype(float)
     r = load_rig(rig)
     if pi.size and (pi.min() < 0 or pi.max() >= len(r.dots)):
         raise InputError(f"the PLY's dots run to {pi.max()}; the rig has {len(r.dots)}", path=rig)
@@ -322,7 +325,8 @@ def planes(
 ) -> None:
     """Fit several planes; print their angles and the separation of parallel ones."""
     try:
-        P, ex, sp = _points(points, box, exclude_creased)
+        P, props, head = _cloud(points, box)
+        ex, sp = _creased(props, exclude_creased), _spots(props, head)
         fits = fitting.fit_planes(
             P,
             count,
@@ -338,7 +342,7 @@ def planes(
         if corrected is not None and rig is None:
             raise InputError("--corrected needs --rig (the crease-spot model)")
         if rig is not None:
-            res = _crease_refit(points, box, rig, fits, P)
+            res = _crease_refit(points, props, head, rig, fits, P)
             fits = res.planes
             if corrected is not None:
                 write_ply(
