@@ -479,9 +479,7 @@ def _diameter_bound(rig_true, noise, target, clean: ds.DotShot, k, pi) -> float:
     indices pi) on it; the cylinder's five parameters (axis position across, two tilts, radius)
     are the parameters (`_bound`)."""
     cyl = target.primitives[k]
-    e1 = np.cross(cyl.axis, [1.0, 0, 0] if abs(cyl.axis[0]) < 0.9 else [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(cyl.axis, e1)
+    e1, e2 = fitting.perpendicular_basis(cyl.axis)
 
     def hits(x, o, d):
         ax = cyl.axis + x[2] * e1 + x[3] * e2

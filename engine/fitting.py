@@ -353,6 +353,14 @@ def fit_parallel_planes(
     return fa, fb, abs(fa.d - fb.d)
 
 
+def perpendicular_basis(n: npt.ArrayLike) -> tuple[F64, F64]:
+    """Two unit vectors (e1, e2) that make a right-handed frame with the unit vector n."""
+    n = np.asarray(n, float)
+    e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(n, e1)
+
+
 CYLINDER_MAX_INCIDENCE_DEG = 60.0  # `fit cylinder`'s default: limb points seen edge-on left out
 _MIN_COS = 0.2  # along-ray residuals: rays more grazing than this count as this steep
 
@@ -423,9 +431,7 @@ def fit_cylinder(
     a0 = np.asarray(axis_guess, float) if axis_guess is not None else Vt[0]
     a0 = a0 / np.linalg.norm(a0)
     # Start: circle fit in the plane across the axis.
-    e1 = np.cross(a0, [1.0, 0, 0] if abs(a0[0]) < 0.9 else [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(a0, e1)
+    e1, e2 = perpendicular_basis(a0)
     q = np.column_stack([(P - c0) @ e1, (P - c0) @ e2])
     A = np.column_stack([2 * q, np.ones(len(q))])
     sol = np.linalg.lstsq(A, np.sum(q**2, axis=1), rcond=None)[0]

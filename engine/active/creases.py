@@ -29,7 +29,13 @@ from scipy.optimize import minimize
 from engine.active.rays import ActiveRig, camera_rays, normalised_to_rays, triangulate
 from engine.active.refine import windowed_centres
 from engine.camera import project_distorted, undistort_points
-from engine.fitting import _PARALLEL_DEG, PlaneFit, plane_tilt, robust_sigma
+from engine.fitting import (
+    _PARALLEL_DEG,
+    PlaneFit,
+    perpendicular_basis,
+    plane_tilt,
+    robust_sigma,
+)
 from engine.types import F64
 
 _STEP_PX = 0.05  # projector pixels: the finite step of each sample's camera-area Jacobian
@@ -67,7 +73,7 @@ class CreaseRefit:
     planes: list[PlaneFit]
     crease_dots: npt.NDArray[np.bool_]
     per_plane: list[int]
-    points: F64 | None = None
+    points: F64
 
 
 def _sides(planes: list[PlaneFit], P: F64) -> dict[tuple[int, int], float]:
@@ -101,29 +107,41 @@ def _first_face(
 
 
 class _SpotModel:
-    """The spot samples of a set of dots, cast onto a set of faces on demand."""
+    """The spot samples of a set of dots, cast onto a set of faces on demand.
 
-    def __init__(
-        self,
+    rig: the rig. window: the centre window (camera px). g: S sample weights of the spot. d:
+    the samples' projector rays and those of their steps in u and v (3 arrays of (M*S)x3, dot
+    by dot; fixed: only the faces move).
+    """
+
+    def __init__(self, rig: ActiveRig, window: float, g: F64, d: list[F64]) -> None:
+        self.rig, self.window, self.g, self.k, self.d = rig, window, g, len(g), d
+
+    @classmethod
+    def cast(
+        cls,
         rig: ActiveRig,
         proj_index: npt.ArrayLike,
         sigma: float,
         window: float,
         cfg: CreaseConfig,
-    ) -> None:
+    ) -> _SpotModel:
+        """The model of dots proj_index: their spots (sigma, projector px) sampled."""
         n = cfg.samples | 1
         g = np.linspace(-cfg.extent, cfg.extent, n) * sigma
         du, dv = np.meshgrid(g, g)
         off = np.column_stack([du.ravel(), dv.ravel()])
-        self.rig, self.window, self.k = rig, window, len(off)
-        self.g = np.exp(-np.sum(off**2, axis=1) / (2 * sigma**2))
         puv = (rig.dots[np.asarray(proj_index, np.int64)][:, None, :] + off[None]).reshape(-1, 2)
-        # Projector rays of the samples and of their steps in u and v (fixed: only the faces move).
-        self.d = [self._rays(puv + e) for e in ([0, 0], [_STEP_PX, 0], [0, _STEP_PX])]
+        d = [
+            normalised_to_rays(undistort_points(rig.projector, puv + e)) @ rig.R
+            for e in ([0, 0], [_STEP_PX, 0], [0, _STEP_PX])
+        ]
+        return cls(rig, window, np.exp(-np.sum(off**2, axis=1) / (2 * sigma**2)), d)
 
-    def _rays(self, puv: F64) -> F64:
-        rig = self.rig
-        return normalised_to_rays(undistort_points(rig.projector, puv)) @ rig.R
+    def subset(self, keep: npt.NDArray[np.bool_]) -> _SpotModel:
+        """The model of the dots `keep` (mask over this model's dots), without casting again."""
+        d = [r.reshape(-1, self.k, 3)[keep].reshape(-1, 3) for r in self.d]
+        return _SpotModel(self.rig, self.window, self.g, d)
 
     def centres(
         self, normals: list[F64], ds: list[float], sides: dict
@@ -166,13 +184,6 @@ class _SpotModel:
         return c, touched, u[:, self.k // 2]
 
 
-def _basis(n: F64) -> tuple[F64, F64]:
-    a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
-    e1 = np.cross(n, a)
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(n, e1)
-
-
 def refit_planes(
     rig: ActiveRig,
     planes: list[PlaneFit],
@@ -212,10 +223,10 @@ def refit_planes(
     if not len(cand):
         return none
     normals, ds = [f.normal for f in planes], [f.d for f in planes]
-    model = _SpotModel(rig, pi[cand], spot_sigma_px, window_sigma_px, cfg)
+    model = _SpotModel.cast(rig, pi[cand], spot_sigma_px, window_sigma_px, cfg)
     c0, touched, _ = model.centres(normals, ds, sides)
     crease = np.isfinite(c0[:, 0]) & (touched.sum(axis=1) >= 2)
-    cand, touched = cand[crease], touched[crease]
+    cand, touched, model = cand[crease], touched[crease], model.subset(crease)
     # Epipolar directions: the image motion of each point along its projector ray.
     o = rig.projector_centre
     dirs = normalised_to_rays(rig.dot_normalised[pi]) @ rig.R
@@ -228,9 +239,8 @@ def refit_planes(
         own = np.flatnonzero(planes[k].inliers)
         if len(own) < 3 or count[k] < max(cfg.min_dots, cfg.min_fraction * len(own)):
             continue
-        mine = cand[touched[:, k]]
-        model = _SpotModel(rig, pi[mine], spot_sigma_px, window_sigma_px, cfg)
-        b1, b2 = _basis(out[k].normal)
+        mine, spots_k = cand[touched[:, k]], model.subset(touched[:, k])
+        b1, b2 = perpendicular_basis(out[k].normal)
         cen = P[own].mean(axis=0)
 
         def plane(x, k=k, b1=b1, b2=b2, cen=cen):
@@ -238,7 +248,7 @@ def refit_planes(
             n = n / np.linalg.norm(n)
             return n, float(n @ cen + 1e-5 * x[2])
 
-        def residuals(x, k=k, own=own, mine=mine, plane=plane, model=model):
+        def residuals(x, k=k, own=own, mine=mine, plane=plane, spots_k=spots_k):
             n, d = plane(x)
             t = (d - o @ n) / (dirs[own] @ n)
             rk = np.einsum(
@@ -248,7 +258,7 @@ def refit_planes(
             )
             ns, dd = list(normals), list(ds)
             ns[k], dd[k] = n, d
-            c, _, _ = model.centres(ns, dd, sides)
+            c, _, _ = spots_k.centres(ns, dd, sides)
             return rk, np.einsum("ij,ij->i", c - uv[mine], e[mine])
 
         rk0, _ = residuals(np.zeros(3))
@@ -282,9 +292,7 @@ def refit_planes(
     # The crease dots' points, re-triangulated from their centres less the modelled bias.
     Pc = P.copy()
     if len(cand):
-        c, _, ray = _SpotModel(rig, pi[cand], spot_sigma_px, window_sigma_px, cfg).centres(
-            normals, ds, sides
-        )
+        c, _, ray = model.centres(normals, ds, sides)
         good = np.isfinite(c[:, 0])
         X, _, _, _ = triangulate(
             np.zeros(3), camera_rays(rig.camera, uv[cand] - (c - ray)), o, dirs[cand]

@@ -59,7 +59,9 @@ def test_the_crease_spot_model_predicts_the_centres_of_spots_cut_by_a_crease(rig
         truth.append((n * s, d * s))
     sides = _sides(fits, P)
     cand = np.flatnonzero(~used)
-    model = _SpotModel(rig, pi[cand], m.spot_sigma_px, ExtractConfig().window_sigma, CreaseConfig())
+    model = _SpotModel.cast(
+        rig, pi[cand], m.spot_sigma_px, ExtractConfig().window_sigma, CreaseConfig()
+    )
     c, touched, _ = model.centres([t[0] for t in truth], [t[1] for t in truth], sides)
     cr = np.isfinite(c[:, 0]) & (touched.sum(axis=1) >= 2)
     assert cr.sum() >= 20
