@@ -189,26 +189,19 @@ def plane_case(rig_true, rig, z, noise, seed) -> dict:
     return out
 
 
-def _step_fit(P: np.ndarray, sp: fitting.Spots | None, crease=None, target=None) -> dict:
-    """The step's three planes from one scan's points: the angles of the riser to the two
-    parallel faces and their separation, each face fitted alone (as published) and the parallel
-    pair with one common normal (fitting.fit_parallel_planes). sp: the points' projector spots,
-    whose spots cut by the faces' creases are left out (None: all points kept). crease: (rig,
-    scan matches) to refit the planes with those crease dots' centres (`refit_planes`); with
-    target, also the off-surface figures of the points with the crease dots' corrected."""
-    fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15, spots=sp)
+def _step_planes(P: np.ndarray, sp: fitting.Spots | None) -> list[fitting.PlaneFit]:
+    """The step's three planes from one scan's points. sp: the points' projector spots, whose
+    spots cut by the faces' creases are left out (None: all points kept)."""
+    return fitting.fit_planes(P, 3, 0.3 * MM, min_points=15, spots=sp)
+
+
+def _step_fit(P: np.ndarray, fits: list[fitting.PlaneFit]) -> dict:
+    """The step's figures from its three planes (`_step_planes`): the angles of the riser to the
+    two parallel faces and their separation, each face fitted alone (as published) and the
+    parallel pair with one common normal (fitting.fit_parallel_planes)."""
     out: dict = {"planes_found": len(fits)}
     if len(fits) != 3:
         return out
-    if crease is not None:
-        rig, m = crease
-        ok = m.matched
-        r = refit_planes(rig, fits, P, m.proj_index[ok], m.cam_uv[ok], m.spot_sigma_px,
-                         ExtractConfig().window_sigma)  # fmt: skip
-        fits = r.planes
-        out["crease_dots"] = int(r.crease_dots.sum())
-        if target is not None:
-            out["crease_corrected_off_surface"] = _off_points(target, r.points)
     # Identify the two parallel planes and the riser among the fits.
     par = {(i, j): fitting.plane_tilt(fits[i], fits[j]) for i in range(3) for j in range(i + 1, 3)}
     i, j = min(par, key=par.get)
@@ -235,11 +228,27 @@ def _step_fit(P: np.ndarray, sp: fitting.Spots | None, crease=None, target=None)
     return out
 
 
+def _crease_fit(rig, m, P: np.ndarray, fits: list[fitting.PlaneFit], target) -> dict:
+    """`_step_fit` of the planes refitted with the dots whose spot falls across a crease
+    (`refit_planes` of scan m's centres), with the off-surface figures of the points whose
+    crease dots are corrected by the model."""
+    if len(fits) != 3:
+        return _step_fit(P, fits)
+    ok = m.matched
+    window = ExtractConfig().window_sigma
+    r = refit_planes(rig, fits, P, m.proj_index[ok], m.cam_uv[ok], m.spot_sigma_px, window)
+    return _step_fit(P, r.planes) | {
+        "crease_dots": int(r.crease_dots.sum()),
+        "crease_corrected_off_surface": _off_points(target, r.points),
+    }
+
+
 def step_case(rig_true, rig, rot, noise, seed, shots: int = SHOTS) -> dict:
     """One shot's full figures (seed), plus the plane figures of `shots` noise seeds (seed,
     seed + 10, ...): per shot, and the worst angle and separation errors over them; the same
-    without leaving out the spots cut by a crease (`without_spot_test`); the same for a burst
-    of BURST frames of each shot (`burst`: its first frame is the shot)."""
+    without leaving out the spots cut by a crease (`without_spot_test`) and with the planes
+    refitted to those crease dots (`crease_spots`); the same for a burst of BURST frames of each
+    shot (`burst`: its first frame is the shot)."""
     target = ds.step_target(rot)
     out: dict = {"rotation_deg": rot}
     per_shot, per_shot_all, per_shot_crease, offs, burst, burst_offs = [], [], [], [], [], []
@@ -248,14 +257,14 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = SHOTS) -> dict:
         _, m, irr = scan(shot.image, rig)
         P = m.points[m.matched]
         offs.append(off_surface(target, m))
-        fit = _step_fit(P, spots(rig, m))
+        fits = _step_planes(P, spots(rig, m))
+        fit = _step_fit(P, fits)
         per_shot.append({"seed": s} | fit)
-        per_shot_all.append({"seed": s} | _step_fit(P, None))
-        per_shot_crease.append(
-            {"seed": s} | _step_fit(P, spots(rig, m), crease=(rig, m), target=target)
-        )
+        per_shot_all.append({"seed": s} | _step_fit(P, _step_planes(P, None)))
+        per_shot_crease.append({"seed": s} | _crease_fit(rig, m, P, fits, target))
         _, mb, irr_b = scan(average_frames(shot.burst), rig, refine=burst_refine(BURST))
-        burst.append({"seed": s} | _step_fit(mb.points[mb.matched], spots(rig, mb)))
+        Pb = mb.points[mb.matched]
+        burst.append({"seed": s} | _step_fit(Pb, _step_planes(Pb, spots(rig, mb))))
         burst_offs.append(off_surface(target, mb))
         if s == seed:
             out["burst_reconstructed_visible_pct"] = dot_stats(rig_true, target, shot, mb, irr_b)[
@@ -267,7 +276,7 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = SHOTS) -> dict:
             ]
             out.update(fit)
             out.update(dot_stats(rig_true, target, shot, m, irr))
-            out["riser_tilt_cramer_rao_deg"] = _riser_bounds(rig_true, noise, target, P, m, rig)
+            out["riser_tilt_cramer_rao_deg"] = _riser_bounds(rig_true, noise, target, fits, m)
     out["over_shots"] = _worst(per_shot)
     out["over_shots"]["without_spot_test"] = _worst(per_shot_all)
     out["over_shots"]["crease_spots"] = _worst(per_shot_crease)
@@ -284,11 +293,10 @@ def step_case(rig_true, rig, rot, noise, seed, shots: int = SHOTS) -> dict:
     return out
 
 
-def _riser_bounds(rig_true, noise, target, P, m, rig) -> dict:
-    """The riser tilt's Cramer-Rao bound (degrees) from the riser dots the spot-tested fit keeps
-    in this shot, and from every visible riser dot (what a model of the spots cut by a crease
-    could use)."""
-    fits = fitting.fit_planes(P, 3, 0.3 * MM, min_points=15, spots=spots(rig, m))
+def _riser_bounds(rig_true, noise, target, fits, m) -> dict:
+    """The riser tilt's Cramer-Rao bound (degrees) from the riser dots the spot-tested fits
+    (`_step_planes` of scan m) keep in this shot, and from every visible riser dot (what a model
+    of the spots cut by a crease uses)."""
     n0 = target.truth["planes"][2][0]
     clean = _noise_free(rig_true, noise, target)
     out = {}
