@@ -308,6 +308,7 @@ def _riser_bounds(rig_true, noise, target, fits, m) -> dict:
         clean.dot_visible & (clean.dot_prim == 2) & (clean.dot_signal >= VISIBLE_DN)
     )
     out["all_visible_dots"] = round(_riser_bound(rig_true, noise, target, clean, every), 4)
+    out["faces_AB_angle_all_visible_dots"] = _face_bounds(rig_true, noise, target, clean)
     return out
 
 
@@ -464,22 +465,41 @@ def _bound(rig_true, noise, clean: ds.DotShot, pi, hits, x0, h) -> np.ndarray:
     return np.linalg.inv(np.einsum("nip,nij,njq->pq", J, info, J))
 
 
-def _riser_bound(rig_true, noise, target, clean: ds.DotShot, pi) -> float:
-    """Cramer-Rao bound (1 sigma, degrees) of the step riser's tilt about the vertical rotation
-    axis from these dots (projector indices pi) on it; the plane's two tilts and offset are the
-    parameters (`_bound`)."""
-    n0, d0 = target.truth["planes"][2]
-    y = np.array([0.0, 1.0, 0.0])
-    t1 = np.cross(y, n0)
-    t1 /= np.linalg.norm(t1)
+def _tilt_bound(rig_true, noise, plane, t, clean: ds.DotShot, pi) -> float:
+    """Cramer-Rao bound (1 sigma, degrees) of a plane's (normal, offset) tilt towards the unit
+    vector t (perpendicular to its normal) from these dots (projector indices pi) on it; the
+    plane's two tilts and offset are the parameters (`_bound`)."""
+    n0, d0 = plane
+    s = np.cross(n0, t)
 
     def hits(x, o, d):
-        n = n0 + x[0] * t1 + x[1] * y
+        n = n0 + x[0] * t + x[1] * s
         n /= np.linalg.norm(n)
         return o + ((d0 + x[2] - o @ n) / (d @ n))[:, None] * d
 
     cov = _bound(rig_true, noise, clean, pi, hits, np.zeros(3), np.full(3, 1e-7))
     return float(np.degrees(np.sqrt(cov[0, 0])))
+
+
+def _riser_bound(rig_true, noise, target, clean: ds.DotShot, pi) -> float:
+    """`_tilt_bound` of the step riser about the vertical rotation axis."""
+    n0 = target.truth["planes"][2][0]
+    t = np.cross([0.0, 1.0, 0.0], n0)
+    return _tilt_bound(rig_true, noise, target.truth["planes"][2], t / np.linalg.norm(t), clean, pi)
+
+
+def _face_bounds(rig_true, noise, target, clean: ds.DotShot) -> list[float]:
+    """`_tilt_bound` of each parallel face's angle to the riser (its tilt towards the riser's
+    normal, about their crease) from all its visible dots: the limit of that face fitted alone."""
+    nR = target.truth["planes"][2][0]
+    out = []
+    for k in (0, 1):
+        pi = np.flatnonzero(
+            clean.dot_visible & (clean.dot_prim == k) & (clean.dot_signal >= VISIBLE_DN)
+        )
+        b = _tilt_bound(rig_true, noise, target.truth["planes"][k], nR, clean, pi)
+        out.append(round(b, 4) if len(pi) >= 3 else None)
+    return out
 
 
 def _diameter_bound(rig_true, noise, target, clean: ds.DotShot, k, pi) -> float:

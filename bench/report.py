@@ -262,11 +262,22 @@ def _riser_bound_row(d: dict) -> list[str]:
         return " / ".join(f"{x[key]:.2f}" if key in x else "-" for _, x in b)
 
     rot = "/".join(str(r) for r, _ in b)
-    return [
+    rows = [
         f"| step riser tilt, Cramer-Rao bound (1 sigma) at {rot} deg, first shot: from the dots "
         "the spot test keeps; from every visible riser dot (those cut by a crease too) | | "
         f"{fmt('kept_dots')} deg; {fmt('all_visible_dots')} deg | |"
     ]
+    faces = [x.get("faces_AB_angle_all_visible_dots") for _, x in b]
+    if all(f is not None for f in faces):
+        worst = " / ".join(
+            f"{max(v for v in f if v is not None):.2f}" if any(f) else "-" for f in faces
+        )
+        rows.append(
+            f"| step, the less seen parallel face's angle to the riser, Cramer-Rao bound "
+            f"(1 sigma) at {rot} deg from all its visible dots: the limit of that face fitted "
+            f"alone | | {worst} deg | |"
+        )
+    return rows
 
 
 def _step_row(st: dict) -> str:

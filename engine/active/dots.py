@@ -361,7 +361,8 @@ class DotMatches:
     n_consistent: N consistent neighbours of the final assignment. candidates: NxK candidate
     projector dots (-1 padded). cam_rays: Nx3 unit camera rays. epipolar_uv: NxSx2 the epipolar
     segment z_min..z_max sampled in projector pixels (distorted), for display. creased: N
-    matched dots whose neighbourhood spans a crease. off_surface: N dots matched but rejected
+    matched dots whose neighbourhood spans a crease and that lie on neither clean side of it
+    (left uncorrected). off_surface: N dots matched but rejected
     by the second pass as off their neighbours' surface (their status is INCONSISTENT).
     spot_sigma_px: the projector spot's Gaussian sigma (projector pixels) the second pass
     estimated from the blobs. small_group: N dots whose match was consistent with its neighbours

@@ -11,7 +11,9 @@ offset from the ray's own image is subtracted from the observed centre before re
 
 The correction is applied only where the neighbourhood is one smooth surface: a quadric whose
 rms exceeds a few times the scan's typical rms at that depth (triangulation noise grows with
-depth squared) spans a crease, its model would be wrong, and the dot is left as seen. Finally
+depth squared) spans a crease, and its model would be wrong. Such a dot is corrected on the
+quadric of one side of its neighbourhood when it lies on that clean side (beside the line where
+two cylinders touch, or beside a step's crease), else left as seen and flagged creased. Finally
 (surface_tol) every dot must lie near its neighbours' surface: its own local quadric or one
 clean face beside it (one of four half-neighbourhood planes that stop at a crease; for a crease
 dot only these), or it is rejected (a missing dot is better than a wrong one).
@@ -40,7 +42,9 @@ _MAD_SCALE = 1.4826
 class RefineConfig:
     """Second-pass parameters.
 
-    reach: neighbourhood radius in dot-matrix steps. min_quadric: fewest neighbours of a local
+    reach: neighbourhood radius in dot-matrix steps of the surface checks. correct_reach: the
+    same for the quadrics of the shape correction (wider: less noise in their slope and
+    curvature, hence in the correction). min_quadric: fewest neighbours of a local
     quadric. clean_rms: largest rms (metres) of a clean local surface. surface_tol: a dot
     farther (metres) from its own local quadric and from every clean face around it (a crease
     dot: from every clean face) is rejected as off-surface (0: no check). strict_smooth: a dot
@@ -55,10 +59,14 @@ class RefineConfig:
     crease_k: a neighbourhood whose quadric rms exceeds crease_k times the scan's typical rms
     (scaled with depth^2) holds a crease: its dot is not corrected (the quadric spans two
     faces), and with surface_tol > 0 it is rejected unless it lies within surface_tol of a
-    clean half-neighbourhood plane (rms below crease_k typical).
+    clean half-neighbourhood plane (rms below crease_k typical). one_sided: a crease dot that
+    lies on the clean quadric of one side of its neighbourhood (`one_sided_surfaces`) is
+    corrected on that surface and no longer counts as creased. side_min: fewest neighbours of
+    such a one-sided quadric.
     """
 
     reach: int = 2
+    correct_reach: int = 3
     min_quadric: int = 6
     clean_rms: float = 1e-3
     surface_tol: float = 0.0
@@ -72,6 +80,8 @@ class RefineConfig:
     crease_k: float = 3.0
     trim_rounds: int = 3
     trim_k: float = 4.0
+    one_sided: bool = True
+    side_min: int = 12
 
 
 @dataclass(frozen=True)
@@ -145,7 +155,13 @@ def _monomials(x: F64, y: F64) -> F64:
 
 
 def local_quadrics(
-    points: F64, proj_index: npt.ArrayLike, rows: int, cols: int, cfg: RefineConfig
+    points: F64,
+    proj_index: npt.ArrayLike,
+    rows: int,
+    cols: int,
+    cfg: RefineConfig,
+    offsets: npt.ArrayLike | None = None,
+    min_count: int | None = None,
 ) -> LocalSurfaces:
     """Fit each matched point's local quadric to its matched neighbours (not to itself).
 
@@ -156,12 +172,15 @@ def local_quadrics(
     Args:
         points: Mx3 matched points. proj_index: their projector dots. rows, cols: the matrix.
         cfg: the reach, the fewest neighbours, the clean rms and the trimming.
+        offsets: Kx2 (row, col) neighbourhood (default: the square of cfg.reach without its
+        centre). min_count: fewest neighbours (default cfg.min_quadric).
 
     Returns:
         The LocalSurfaces.
     """
     P = np.asarray(points, float).reshape(-1, 3)
-    nb = grid_neighbours(proj_index, rows, cols, _square(cfg.reach))
+    least = cfg.min_quadric if min_count is None else min_count
+    nb = grid_neighbours(proj_index, rows, cols, _square(cfg.reach) if offsets is None else offsets)
     have0 = nb >= 0
     have = have0.copy()
     for it in range(cfg.trim_rounds + 1):
@@ -182,11 +201,11 @@ def local_quadrics(
             med = np.nanmedian(np.where(have, res, np.nan), axis=1) if have.any() else 0.0
         scale = _MAD_SCALE * np.nan_to_num(med, nan=np.inf)
         keep = have0 & (res <= cfg.trim_k * scale[:, None])
-        have = np.where((keep.sum(axis=1) >= cfg.min_quadric)[:, None], keep, have0)
+        have = np.where((keep.sum(axis=1) >= least)[:, None], keep, have0)
     res = np.where(have, res, 0.0)
     dof = np.maximum(cnt - 6, 1)
     rms = np.sqrt(np.sum(res**2, axis=1) / dof)
-    ok = cnt >= cfg.min_quadric
+    ok = cnt >= least
     rms = np.where(ok, rms, np.inf)
     trimmed = (have0.sum(axis=1) - have.sum(axis=1)).astype(np.int64)
     surf = LocalSurfaces(cen, E, coef, rms, np.zeros(len(P)), ok & (rms < cfg.clean_rms), trimmed)
@@ -197,6 +216,52 @@ def _surface_residual(surf: LocalSurfaces, X: F64) -> F64:
     """Distance (metres, M) of each point X from its own local quadric (along its normal)."""
     own = np.einsum("nij,nj->ni", surf.frame, X - surf.centre)
     return np.abs(own[:, 2] - np.einsum("ni,ni->n", _monomials(own[:, 0], own[:, 1]), surf.coef))
+
+
+def _merged(a: LocalSurfaces, b: LocalSurfaces, take: npt.NDArray[np.bool_]) -> LocalSurfaces:
+    """a's surfaces with b's where take (M)."""
+    return LocalSurfaces(
+        *(
+            np.where(take.reshape(-1, *([1] * (x.ndim - 1))), y, x)
+            for x, y in zip(
+                (a.centre, a.frame, a.coef, a.rms, a.residual, a.clean, a.trimmed),
+                (b.centre, b.frame, b.coef, b.rms, b.residual, b.clean, b.trimmed),
+                strict=True,
+            )
+        )
+    )
+
+
+def one_sided_surfaces(
+    P: F64, proj_index: npt.ArrayLike, rows: int, cols: int, cfg: RefineConfig, lim: F64
+) -> tuple[LocalSurfaces, npt.NDArray[np.bool_]]:
+    """Each point's surface from one side of its neighbourhood, for a point beside a crease.
+
+    The quadrics of the four half-neighbourhoods one step deeper than cfg.reach (left, right,
+    above, below in the matrix; at least cfg.side_min neighbours each) are fitted; a side counts
+    where its rms is below lim and the point itself lies within lim of it (a dot whose spot
+    reaches across the crease is biased off both sides). Of those the one the point lies
+    nearest is taken.
+
+    Args:
+        P: Mx3 matched points. proj_index: their projector dots. rows, cols: the matrix.
+        cfg: the trimming and side_min. lim: M largest rms and residual (metres) of a side.
+
+    Returns:
+        (the chosen sides' LocalSurfaces, M whether a side was found).
+    """
+    best: LocalSurfaces | None = None
+    found = np.zeros(len(P), bool)
+    near = np.full(len(P), np.inf)
+    for off in _half_offsets(cfg.reach + 1):
+        side = local_quadrics(P, proj_index, rows, cols, cfg, off, cfg.side_min)
+        ok = np.isfinite(side.rms) & (side.rms < lim) & (side.residual < lim)
+        take = ok & (side.residual < near)
+        best = side if best is None else _merged(best, side, take)
+        near = np.where(take, side.residual, near)
+        found |= ok
+    assert best is not None
+    return best, found
 
 
 def _half_offsets(reach: int) -> list[list[tuple[int, int]]]:
@@ -423,10 +488,11 @@ def refine_points(
     gap = np.full(len(P), np.nan)
     if len(P) and cfg.correct and blob_cov is not None:
         cov = np.asarray(blob_cov, float).reshape(-1, 2, 2)
+        ccfg = replace(cfg, reach=cfg.correct_reach)
         for _ in range(cfg.rounds):
             # Local surfaces from the current points and the spot size from the blobs; only
             # smooth neighbourhoods (one surface, no crease) are corrected.
-            surf = local_quadrics(P, pi, rows, cols, cfg)
+            surf = local_quadrics(P, pi, rows, cols, ccfg)
             sel = np.flatnonzero(surf.clean)
             if len(sel) < 10:
                 break
@@ -435,7 +501,14 @@ def refine_points(
             if not np.isfinite(sigma):
                 break
             crease = creased(P, surf, cfg)
-            sel = np.flatnonzero(surf.clean & ~crease)
+            typical = typical_rms(P, surf)
+            side = np.zeros(len(P), bool)
+            if cfg.one_sided and crease.any():
+                # A crease dot on one clean side of its neighbourhood gets that side's surface.
+                sided, side = one_sided_surfaces(P, pi, rows, cols, ccfg, cfg.crease_k * typical)
+                side &= crease
+                surf = _merged(surf, sided, side)
+            sel = np.flatnonzero((surf.clean & ~crease) | side)
             off = expected_offsets(rig, surf, sel, pi[sel], sigma, window_sigma, cfg)
             good = np.all(np.isfinite(off), axis=1) & (
                 np.linalg.norm(off, axis=1) < cfg.max_offset_px
@@ -445,12 +518,13 @@ def refine_points(
             Pn, gap, _, _ = triangulate(np.zeros(3), camera_rays(rig.camera, uv), o_p, d_p)
             # A correction must not take the point off its neighbours' surface (a spot model
             # that does not hold, e.g. a crease the quadric smoothed over): such dots stay as seen.
-            allowed = np.maximum(surf.residual, cfg.crease_k * typical_rms(P, surf))
+            allowed = np.maximum(surf.residual, cfg.crease_k * typical)
             undo = sel[good][_surface_residual(surf, Pn)[sel[good]] > allowed[sel[good]]]
             uv[undo] = uv0[undo]
             corrected[:] = False
             corrected[sel[good]] = True
             corrected[undo] = False
+            crease &= ~(side & corrected)
             P, gap, _, _ = triangulate(np.zeros(3), camera_rays(rig.camera, uv), o_p, d_p)
     else:
         _, gap, _, _ = triangulate(np.zeros(3), camera_rays(rig.camera, uv), o_p, d_p)

@@ -325,39 +325,81 @@ def test_creased_flag_marks_cut_spots_beside_the_occluding_edge(sim, shots):
     assert cr.mean() < 0.15
 
 
-def test_cylinder_fits_on_a_scan_agree_with_the_truth_within_their_own_uncertainty(shots):
-    # The maximum-likelihood cylinder fit (residuals along the camera rays, sigma growing with
-    # range squared) of each true cylinder's points. Its own sigma is what the centroid noise
-    # allows (Cramer-Rao, the bench: 0.018 mm for the small, 0.27 mm for the large one, whose
-    # narrow arc leaves it noise-limited). The small one is within the issue's 0.1 mm (its
-    # error is mostly systematic: several of its sigmas), the large one within 3 sigmas.
-    # The small cylinder's limb, seen over 60 deg from its normal, lies outside it (the spots'
-    # shape correction rests on neighbourhoods the limb cuts); the default fit leaves it out.
-    target, _, (_, m, _) = shots("cylinders")
+def _cylinder_fits(target, m, **kw) -> list[fitting.CylinderFit]:
+    """The maximum-likelihood fit (residuals along the camera rays, sigma growing with range
+    squared) of each true cylinder's points in scan m, without its crease-flagged dots."""
     ok = m.matched
     P, cr = m.points[ok], m.creased[ok]
     dist = np.stack([ds.surface_distance(ds.Target("c", (p,)), P) for p in target.primitives])
     lab = np.argmin(dist, axis=0)
-    fits, plain = [], []
+    fits = []
     for k in (0, 1):
         Q, ex = P[lab == k], cr[lab == k]
-        kw = {"threshold": 0.3 * MM, "exclude": ex, "origin": np.zeros(3)}
-        kw["sigma"] = np.sum(Q**2, axis=1)
-        lim = fitting.CYLINDER_MAX_INCIDENCE_DEG
-        fits.append(fitting.fit_cylinder(Q, max_incidence_deg=lim, **kw))
-        plain.append(fitting.fit_cylinder(Q, **kw))
-    small, large = fits
-    assert 0 < small.diameter_std < 0.03 * MM and 0.15 * MM < large.diameter_std < 0.45 * MM
+        fits.append(
+            fitting.fit_cylinder(
+                Q, threshold=0.3 * MM, exclude=ex, origin=np.zeros(3), sigma=np.sum(Q**2, 1), **kw
+            )
+        )
+    return fits
+
+
+def test_cylinder_fits_on_a_scan_agree_with_the_truth_within_their_own_uncertainty(sim, shots):
+    # Each fit's own sigma is what the centroid noise allows (Cramer-Rao, the bench: 0.01 mm
+    # for the small, 0.18-0.27 mm for the large one, whose narrow arc leaves it noise-limited).
+    # The small one is within the issue's 0.1 mm (its error is mostly systematic: several of its
+    # sigmas). The large one's errors over 4 shots scatter about the truth as its sigmas say.
+    # The small cylinder's limb, seen over 60 deg from its normal, lies outside it (the spots'
+    # shape correction rests on neighbourhoods the limb cuts); the default fit leaves it out.
+    rig, ar = sim
+    lim = fitting.CYLINDER_MAX_INCIDENCE_DEG
+    target, _, (_, m, _) = shots("cylinders")
+    small, large = _cylinder_fits(target, m, max_incidence_deg=lim)
+    plain = _cylinder_fits(target, m)[0]
+    assert 0 < small.diameter_std < 0.03 * MM and 0.1 * MM < large.diameter_std < 0.45 * MM
     assert abs(small.diameter - 12.34 * MM) < 0.03 * MM
-    assert abs(small.diameter - 12.34 * MM) < abs(plain[0].diameter - 12.34 * MM)
-    assert abs(large.diameter - 28.77 * MM) < 3 * large.diameter_std
+    assert abs(small.diameter - 12.34 * MM) < abs(plain.diameter - 12.34 * MM)
+    z = [(large.diameter - 28.77 * MM) / large.diameter_std]
+    for seed in (6, 7, 8):
+        _, mm, _ = scan(ds.render_dots(rig, target, seed=seed).image, ar)
+        f = _cylinder_fits(target, mm, max_incidence_deg=lim)[1]
+        z.append((f.diameter - 28.77 * MM) / f.diameter_std)
+    assert abs(np.mean(z)) < 3 / np.sqrt(len(z)) and np.sqrt(np.mean(np.square(z))) < 2.0, z
+    ok = m.matched
+    P, cr = m.points[ok], m.creased[ok]
+    lab = np.argmin(
+        np.stack([ds.surface_distance(ds.Target("c", (p,)), P) for p in target.primitives]), 0
+    )
     c, a, r = target.truth["cylinders"][0]
     Q = P[(lab == 0) & ~cr]
     w = Q - c - np.outer((Q - c) @ a, a)
     rho = np.linalg.norm(w, axis=1)
     cos = np.abs(np.sum(w / rho[:, None] * Q / np.linalg.norm(Q, axis=1)[:, None], axis=1))
     limb = cos < np.cos(np.radians(lim))
-    assert limb.sum() >= 10 and np.mean(rho[limb] - r) > 20e-6
+    assert limb.sum() >= 10 and np.mean(rho[limb] - r) > np.mean(rho[~limb] - r) + 5e-6
+
+
+def test_dots_beside_the_cylinders_contact_are_corrected_on_their_own_side(sim, shots):
+    # Beside the line where the cylinders touch, a dot's neighbourhood spans both and its
+    # quadric is no surface: without the one-sided surfaces such a dot stays as seen (on the
+    # small cylinder about 50-60 um inside it) and is flagged creased, so the fits lose it. With
+    # them, most are corrected on the quadric of their own side.
+    _, ar = sim
+    target, shot, (_, m, _) = shots("cylinders")
+    _, plain, _ = scan(shot.image, ar, refine=RefineConfig(one_sided=False))
+    both = m.matched & plain.matched
+    new = both & plain.creased & ~m.creased
+    assert m.creased.sum() < 0.5 * plain.creased.sum()
+    c, a, r = target.truth["cylinders"][0]
+    dist = [ds.surface_distance(ds.Target("c", (p,)), m.points[new]) for p in target.primitives]
+    small = np.flatnonzero(new)[dist[0] < dist[1]]
+    assert len(small) >= 10
+
+    def radial(P):
+        w = P - c - np.outer((P - c) @ a, a)
+        return np.linalg.norm(w, axis=1) - r
+
+    assert abs(np.median(radial(m.points[small]))) < 20e-6
+    assert np.median(radial(plain.points[small])) < -30e-6
 
 
 def test_step_riser_seen_edge_on_is_fitted_without_the_spots_cut_by_its_creases(sim, tmp_path):
@@ -437,12 +479,13 @@ def test_a_bursts_surface_check_tests_smooth_dots_on_their_own_surface_and_keeps
     rig, ar = sim
     cfg = burst_refine(8)
     t40 = ds.step_target(40.0)
-    mean = average_frames(ds.render_dots(rig, t40, seed=520, frames=8).burst)
+    mean = average_frames(ds.render_dots(rig, t40, seed=524, frames=8).burst)
     off = {}
     for name, c in (("lenient", replace(cfg, strict_smooth=False)), ("default", cfg)):
         _, m, _ = scan(mean, ar, refine=c)
         off[name] = ds.surface_distance(t40, m.points[m.matched])
-    # (Here, on the true rig, the cut dot lies 0.49 mm off; the next worst point 0.27 mm.)
+    # (Here, on the true rig, the cut dot lies 0.43 mm off; the next worst point 0.29 mm. The
+    # one-sided surfaces correct most such columns: of seeds 520-531 only this one shows it.)
     assert off["lenient"].max() > 0.4 * MM
     assert off["default"].max() < 0.3 * MM
     t0 = ds.step_target(0.0)
