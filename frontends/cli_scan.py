@@ -383,6 +383,10 @@ def planes(
             typer.echo(line)
 
 
+CYLINDER_ILL_POSED = 0.1  # a diameter 1-sigma over this fraction of it, or fewer than half the
+# points within the threshold: no one cylinder in the points
+
+
 @fit_app.command()
 def cylinder(
     points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")],
@@ -424,8 +428,16 @@ def cylinder(
     typer.echo(
         f"cylinder: diameter {f.diameter * 1e3:.4f} +- {f.diameter_std * 1e3:.4f} mm axis "
         f"{np.round(f.axis, 5).tolist()} through {np.round(f.centre * 1e3, 4).tolist()} mm "
-        f"rms {f.rms * 1e3:.4f} mm"
+        f"rms {f.rms * 1e3:.4f} mm, {int(f.inliers.sum())} of {len(f.inliers)} points"
     )
+    n_in, n = int(f.inliers.sum()), len(f.inliers)
+    if not f.diameter_std < CYLINDER_ILL_POSED * f.diameter or n_in < 0.5 * n:
+        typer.echo(
+            f"warning: these points do not pin a cylinder down (its diameter's 1-sigma is "
+            f"{f.diameter_std * 1e3:.4g} mm; {n_in} of {n} points within {threshold} mm of it): "
+            "a patch too flat, or more than one surface; select one cylinder's patch with --box",
+            err=True,
+        )
 
 
 def _pick(P: np.ndarray, at: str, radius_mm: float, what: str) -> tuple[np.ndarray, float, int]:

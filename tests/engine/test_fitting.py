@@ -269,9 +269,15 @@ def test_fit_cylinder_cli_prints_diameter_with_its_uncertainty(tmp_path):
         d, sd = (float(v) for v in out.output.split("diameter ")[1].split(" mm")[0].split(" +- "))
         assert 0 < sd < 0.2
         assert abs(d - 20.0) < 3 * sd + 0.005, (flag, d, sd)
+        assert "warning" not in out.output
     for bad, msg in (("1 2 3", "expected six numbers"), ("0 1 0 1 0 1", "no points inside")):
         out = CliRunner().invoke(fit_app, ["cylinder", str(tmp_path / "c.ply"), "--box", bad])
         assert out.exit_code == 2 and msg in out.output, out.output
+    # The plane alone fits no cylinder: the fit says so, and names the way out.
+    out = CliRunner().invoke(
+        fit_app, ["cylinder", str(tmp_path / "c.ply"), "--box", "25 55 -10 10 0 60"]
+    )
+    assert out.exit_code == 0 and "do not pin a cylinder down" in out.output, out.output
 
 
 def _crease_scene(rng, bias=1.5e-3):
