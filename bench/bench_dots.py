@@ -170,22 +170,32 @@ def _pool(shots: list[dict]) -> dict:
 
 
 def plane_case(rig_true, rig, z, noise, seed) -> dict:
+    """The plane at z: one shot's fit and dot figures, and the same for a burst of BURST frames
+    of it (`burst`: its first frame is the shot)."""
     target = ds.plane_target(z)
-    shot = ds.render_dots(rig_true, target, noise, seed=seed)
-    _, m, irr = scan(shot.image, rig)
-    f = fitting.fit_plane(m.points[m.matched])
-    n_true, d_true = target.truth["normal"], target.truth["d"]
-    ang = np.degrees(np.arccos(np.clip(abs(f.normal @ n_true), -1, 1)))
-    out = {
-        "z_mm": round(z / MM, 2),
-        "distance_mm": round(f.d / MM, 4),
-        "true_distance_mm": round(d_true / MM, 4),
-        "distance_error_pct": round(100 * abs(f.d - d_true) / d_true, 4),
-        "normal_error_deg": round(float(ang), 4),
-        "rms_mm": round(f.rms / MM, 4),
-    }
-    out.update(dot_stats(rig_true, target, shot, m, irr))
-    out["off_surface_shots"] = [off_surface(target, m)]
+    shot = ds.render_dots(rig_true, target, noise, seed=seed, frames=BURST)
+    out = {"z_mm": round(z / MM, 2)}
+    for key, image, refine in (
+        ("", shot.image, None),
+        ("burst", average_frames(shot.burst), burst_refine(BURST)),
+    ):
+        _, m, irr = scan(image, rig, refine=refine)
+        f = fitting.fit_plane(m.points[m.matched])
+        n_true, d_true = target.truth["normal"], target.truth["d"]
+        ang = np.degrees(np.arccos(np.clip(abs(f.normal @ n_true), -1, 1)))
+        fig = {
+            "distance_mm": round(f.d / MM, 4),
+            "true_distance_mm": round(d_true / MM, 4),
+            "distance_error_pct": round(100 * abs(f.d - d_true) / d_true, 4),
+            "normal_error_deg": round(float(ang), 4),
+            "rms_mm": round(f.rms / MM, 4),
+        }
+        fig.update(dot_stats(rig_true, target, shot, m, irr))
+        fig["off_surface_shots"] = [off_surface(target, m)]
+        if key:
+            out[key] = fig
+        else:
+            out.update(fig)
     return out
 
 
@@ -664,12 +674,16 @@ def main(out_dir: Path | None = None) -> dict:
             cyl["large"][k]
             for k in ("burst_diameter_mean_mm", "burst_diameter_std_mm", "burst_max_error_mm")
         ],
+        "burst_plane_distance_error_pct_max": max(p["burst"]["distance_error_pct"] for p in planes),
+        "burst_plane_normal_error_deg_max": max(p["burst"]["normal_error_deg"] for p in planes),
         "burst_off_surface_all_shots": _pool(
-            [o for s in steps for o in s["burst"]["off_surface_shots"]]
+            [o for p in planes for o in p["burst"]["off_surface_shots"]]
+            + [o for s in steps for o in s["burst"]["off_surface_shots"]]
             + cyl["burst_off_surface_shots"]
         ),
         "burst_reconstructed_visible_pct_min": min(
-            s["burst_reconstructed_visible_pct"] for s in steps + [cyl]
+            [p["burst"]["reconstructed_visible_pct"] for p in planes]
+            + [s["burst_reconstructed_visible_pct"] for s in steps + [cyl]]
         ),
         "cylinder_point_to_surface_pct": round(
             0.5 * (cyl["small"]["point_to_surface_pct"] + cyl["large"]["point_to_surface_pct"]), 4

@@ -237,15 +237,25 @@ def _burst_rows(o: dict) -> list[str]:
         o["burst_cylinder_large_mm_mean_std_max_error"],
     )
     a = o["burst_off_surface_all_shots"]
-    return [
-        f"| **a burst of {f} frames of each shot** (a still scene, `scan dots IMAGES...`): step, "
+    head = f"**a burst of {f} frames of each shot** (a still scene, `scan dots IMAGES...`)"
+    plane = []
+    if "burst_plane_distance_error_pct_max" in o:
+        plane = [
+            f"| {head}: plane 15-45 mm, distance error (worst) | | "
+            f"{o['burst_plane_distance_error_pct_max']:.3f} %, normal "
+            f"{o['burst_plane_normal_error_deg_max']:.2f} deg | < 1 %, < 0.5 deg |"
+        ]
+        head = "burst"
+    every = "every plane, step and cylinder shot" if plane else "every step and cylinder shot"
+    return plane + [
+        f"| {head}: step, "
         f"common normal: angles; separation | | {ac[0]:.2f}-{ac[1]:.2f} deg; {sc[0]:.3f}-{sc[1]:.3f} mm"
         " | 90 +- 0.5 deg; +- 0.1 mm |",
         f"| burst: step, each face alone: angles; separation | | {aa[0]:.2f}-{aa[1]:.2f} deg; "
         f"{sa[0]:.3f}-{sa[1]:.3f} mm | 90 +- 0.5 deg; +- 0.1 mm |",
         f"| burst: cylinders 12.34 / 28.77 mm, mean +- std of {n}; worst error | | {cs[0]:.3f} +- "
         f"{cs[1]:.3f}; {cs[2]:.3f} / {cl[0]:.3f} +- {cl[1]:.3f}; {cl[2]:.3f} mm | +- 0.1 mm |",
-        f"| burst: every step and cylinder shot ({a['shots']} scans, {a['points']} points): largest "
+        f"| burst: {every} ({a['shots']} scans, {a['points']} points): largest "
         f"off-surface; over 0.5 mm; over 2 mm | | {a['max_mm']:.3f} mm; {a['over_0.5mm']}; "
         f"{a['over_2mm']} | none over 0.5 mm |",
         f"| burst: visible dots reconstructed (worst target) | | "
