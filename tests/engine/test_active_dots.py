@@ -381,7 +381,7 @@ def test_cylinder_fits_on_a_scan_agree_with_the_truth_within_their_own_uncertain
 def test_dots_beside_the_cylinders_contact_are_corrected_on_their_own_side(sim, shots):
     # Beside the line where the cylinders touch, a dot's neighbourhood spans both and its
     # quadric is no surface: without the one-sided surfaces such a dot stays as seen (on the
-    # small cylinder about 50-60 um inside it) and is flagged creased, so the fits lose it. With
+    # small cylinder about 45 um inside it) and is flagged creased, so the fits lose it. With
     # them, most are corrected on the quadric of their own side.
     _, ar = sim
     target, shot, (_, m, _) = shots("cylinders")
