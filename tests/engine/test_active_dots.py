@@ -141,12 +141,13 @@ def test_correspondence_missing_and_spurious(sim):
     assert (m2.status == DUPLICATE).sum() + (m2.proj_index == -1).sum() >= 1
 
 
-# Known gap (issue 5): at this seed, step 20 deg keeps a face-A dot at the wide-angle image
-# corner (the edge of the dot matrix) 0.52 mm off: its observed centre is within 0.15 px, but the
-# shape correction on its extrapolated quadric moves it 0.47 px; step 60 deg keeps crease dots
-# 0.55 mm off (the surface check, surface_tol, rejects them but is off by default: it costs the
-# step's riser). Strict, so the test reports when it is fixed.
-_OFF_GAP = pytest.mark.xfail(strict=True, reason="a dot 0.52-0.55 mm off the surface")
+# Known gap (issue 5): at this seed, step 20 deg keeps three dots along the riser's crease with
+# face B 0.51-0.57 mm off, and step 60 deg a dim (10 DN) face-A dot by its crease 0.55 mm off: spots
+# across a crease, flagged `creased` and left uncorrected (the plane fits leave them out, and
+# `fit planes --rig --corrected` corrects such dots). The surface check (surface_tol) rejects
+# them, but it is off for one frame: it costs the step's riser. Strict, so the test reports
+# when it is fixed.
+_OFF_GAP = pytest.mark.xfail(strict=True, reason="crease dots 0.51-0.57 mm off the surface")
 
 
 def test_a_dot_under_a_glint_is_rejected_by_its_distance_from_the_epipolar_line():
