@@ -162,6 +162,7 @@ def local_quadrics(
     cfg: RefineConfig,
     offsets: npt.ArrayLike | None = None,
     min_count: int | None = None,
+    at: npt.NDArray[np.int64] | None = None,
 ) -> LocalSurfaces:
     """Fit each matched point's local quadric to its matched neighbours (not to itself).
 
@@ -173,14 +174,17 @@ def local_quadrics(
         points: Mx3 matched points. proj_index: their projector dots. rows, cols: the matrix.
         cfg: the reach, the fewest neighbours, the clean rms and the trimming.
         offsets: Kx2 (row, col) neighbourhood (default: the square of cfg.reach without its
-        centre). min_count: fewest neighbours (default cfg.min_quadric).
+        centre). min_count: fewest neighbours (default cfg.min_quadric). at: the points whose
+        quadrics to fit (default all; their neighbours may be any point).
 
     Returns:
-        The LocalSurfaces.
+        The LocalSurfaces (of the points at, in that order).
     """
     P = np.asarray(points, float).reshape(-1, 3)
     least = cfg.min_quadric if min_count is None else min_count
     nb = grid_neighbours(proj_index, rows, cols, _square(cfg.reach) if offsets is None else offsets)
+    if at is not None:
+        nb = nb[at]
     have0 = nb >= 0
     have = have0.copy()
     for it in range(cfg.trim_rounds + 1):
@@ -198,7 +202,11 @@ def local_quadrics(
         # Trim: keep neighbours within trim_k robust sigmas (enough of them, else all).
         with warnings.catch_warnings():  # a dot with no neighbour left: NaN, handled below
             warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(np.where(have, res, np.nan), axis=1) if have.any() else 0.0
+            med = (
+                np.nanmedian(np.where(have, res, np.nan), axis=1)
+                if have.any()
+                else np.zeros(len(nb))
+            )
         scale = _MAD_SCALE * np.nan_to_num(med, nan=np.inf)
         keep = have0 & (res <= cfg.trim_k * scale[:, None])
         have = np.where((keep.sum(axis=1) >= least)[:, None], keep, have0)
@@ -208,8 +216,8 @@ def local_quadrics(
     ok = cnt >= least
     rms = np.where(ok, rms, np.inf)
     trimmed = (have0.sum(axis=1) - have.sum(axis=1)).astype(np.int64)
-    surf = LocalSurfaces(cen, E, coef, rms, np.zeros(len(P)), ok & (rms < cfg.clean_rms), trimmed)
-    return replace(surf, residual=_surface_residual(surf, P))
+    surf = LocalSurfaces(cen, E, coef, rms, np.zeros(len(nb)), ok & (rms < cfg.clean_rms), trimmed)
+    return replace(surf, residual=_surface_residual(surf, P if at is None else P[at]))
 
 
 def _surface_residual(surf: LocalSurfaces, X: F64) -> F64:
@@ -218,50 +226,59 @@ def _surface_residual(surf: LocalSurfaces, X: F64) -> F64:
     return np.abs(own[:, 2] - np.einsum("ni,ni->n", _monomials(own[:, 0], own[:, 1]), surf.coef))
 
 
-def _merged(a: LocalSurfaces, b: LocalSurfaces, take: npt.NDArray[np.bool_]) -> LocalSurfaces:
-    """a's surfaces with b's where take (M)."""
-    return LocalSurfaces(
-        *(
-            np.where(take.reshape(-1, *([1] * (x.ndim - 1))), y, x)
-            for x, y in zip(
-                (a.centre, a.frame, a.coef, a.rms, a.residual, a.clean, a.trimmed),
-                (b.centre, b.frame, b.coef, b.rms, b.residual, b.clean, b.trimmed),
-                strict=True,
-            )
-        )
-    )
+def _with(
+    a: LocalSurfaces, rows: npt.NDArray[np.int64], b: LocalSurfaces, sel: npt.ArrayLike
+) -> LocalSurfaces:
+    """a's surfaces with b's surfaces sel put at a's rows."""
+    fields = []
+    for x, y in zip(
+        (a.centre, a.frame, a.coef, a.rms, a.residual, a.clean, a.trimmed),
+        (b.centre, b.frame, b.coef, b.rms, b.residual, b.clean, b.trimmed),
+        strict=True,
+    ):
+        x = x.copy()
+        x[rows] = y[sel]
+        fields.append(x)
+    return LocalSurfaces(*fields)
 
 
 def one_sided_surfaces(
-    P: F64, proj_index: npt.ArrayLike, rows: int, cols: int, cfg: RefineConfig, lim: F64
+    surf: LocalSurfaces,
+    P: F64,
+    proj_index: npt.ArrayLike,
+    rows: int,
+    cols: int,
+    cfg: RefineConfig,
+    lim: F64,
+    at: npt.NDArray[np.int64],
 ) -> tuple[LocalSurfaces, npt.NDArray[np.bool_]]:
-    """Each point's surface from one side of its neighbourhood, for a point beside a crease.
+    """The surfaces surf with the points at (beside a crease) given one side of their
+    neighbourhood.
 
     The quadrics of the four half-neighbourhoods one step deeper than cfg.reach (left, right,
     above, below in the matrix; at least cfg.side_min neighbours each) are fitted; a side counts
     where its rms is below lim and the point itself lies within lim of it (a dot whose spot
     reaches across the crease is biased off both sides). Of those the one the point lies
-    nearest is taken.
+    nearest is taken; a point without one keeps its surface from surf.
 
     Args:
-        P: Mx3 matched points. proj_index: their projector dots. rows, cols: the matrix.
-        cfg: the trimming and side_min. lim: M largest rms and residual (metres) of a side.
+        surf: every matched point's LocalSurfaces. P: Mx3 matched points. proj_index: their
+        projector dots. rows, cols: the matrix. cfg: the trimming and side_min. lim: M largest
+        rms and residual (metres) of a side. at: the points to give a side.
 
     Returns:
-        (the chosen sides' LocalSurfaces, M whether a side was found).
+        (the surfaces, M whether a side was found).
     """
-    best: LocalSurfaces | None = None
     found = np.zeros(len(P), bool)
-    near = np.full(len(P), np.inf)
+    near = np.full(len(at), np.inf)
     for off in _half_offsets(cfg.reach + 1):
-        side = local_quadrics(P, proj_index, rows, cols, cfg, off, cfg.side_min)
-        ok = np.isfinite(side.rms) & (side.rms < lim) & (side.residual < lim)
-        take = ok & (side.residual < near)
-        best = side if best is None else _merged(best, side, take)
-        near = np.where(take, side.residual, near)
-        found |= ok
-    assert best is not None
-    return best, found
+        side = local_quadrics(P, proj_index, rows, cols, cfg, off, cfg.side_min, at)
+        ok = np.isfinite(side.rms) & (side.rms < lim[at]) & (side.residual < lim[at])
+        take = np.flatnonzero(ok & (side.residual < near))
+        surf = _with(surf, at[take], side, take)
+        near[take] = side.residual[take]
+        found[at[ok]] = True
+    return surf, found
 
 
 def _half_offsets(reach: int) -> list[list[tuple[int, int]]]:
@@ -505,9 +522,9 @@ def refine_points(
             side = np.zeros(len(P), bool)
             if cfg.one_sided and crease.any():
                 # A crease dot on one clean side of its neighbourhood gets that side's surface.
-                sided, side = one_sided_surfaces(P, pi, rows, cols, ccfg, cfg.crease_k * typical)
-                side &= crease
-                surf = _merged(surf, sided, side)
+                surf, side = one_sided_surfaces(
+                    surf, P, pi, rows, cols, ccfg, cfg.crease_k * typical, np.flatnonzero(crease)
+                )
             sel = np.flatnonzero((surf.clean & ~crease) | side)
             off = expected_offsets(rig, surf, sel, pi[sel], sigma, window_sigma, cfg)
             good = np.all(np.isfinite(off), axis=1) & (
