@@ -242,12 +242,10 @@ def _points(
     return P, _creased(props, creased), _spots(props, head)
 
 
-def _crease_refit(
-    path: Path, props: dict[str, np.ndarray], head: dict, rig: Path, fits: list, P: np.ndarray
-):
-    """The planes refitted with the dots whose spot falls across a crease (`refit_planes`, its
-    CreaseRefit), from the dots and observed centres a `scan dots` PLY records (its properties
-    and header comments, as `_cloud` gives them)."""
+def _crease_inputs(path: Path, props: dict[str, np.ndarray], head: dict, rig: Path) -> tuple:
+    """What `refit_planes` needs besides the planes and points, from the rig file and the dots
+    and observed centres a `scan dots` PLY records (its properties and header comments, as
+    `_cloud` gives them): (rig, projector dots, camera centres, spot sigma, window sigma)."""
     need = {"dot", "cam_u", "cam_v"}
     if not need <= props.keys() or not {"spot_sigma_px", "window_sigma_px"} <= head.keys():
         raise InputError(
@@ -260,8 +258,7 @@ def _crease_refit(
     r = load_rig(rig)
     if pi.size and (pi.min() < 0 or pi.max() >= len(r.dots)):
         raise InputError(f"the PLY's dots run to {pi.max()}; the rig has {len(r.dots)}", path=rig)
-    sigma, window = float(head["spot_sigma_px"]), float(head["window_sigma_px"])
-    return refit_planes(r, fits, P, pi, uv, sigma, window)
+    return r, pi, uv, float(head["spot_sigma_px"]), float(head["window_sigma_px"])
 
 
 ExcludeOpt = Annotated[
@@ -325,8 +322,13 @@ def planes(
 ) -> None:
     """Fit several planes; print their angles and the separation of parallel ones."""
     try:
+        if corrected is not None and rig is None:
+            raise InputError("--corrected needs --rig (the crease-spot model)")
         P, props, head = _cloud(points, box)
         ex, sp = _creased(props, exclude_creased), _spots(props, head)
+        if rig is not None and not (spot_test and sp is not None):
+            raise InputError("--rig refits after the spot test: needs it on and a `scan dots` PLY")
+        crease_inputs = _crease_inputs(points, props, head, rig) if rig is not None else None
         fits = fitting.fit_planes(
             P,
             count,
@@ -337,12 +339,9 @@ def planes(
         )
         if len(fits) < 2:
             raise InputError(f"found {len(fits)} plane(s); need 2 or more", path=points)
-        if rig is not None and not (spot_test and sp is not None):
-            raise InputError("--rig refits after the spot test: needs it on and a `scan dots` PLY")
-        if corrected is not None and rig is None:
-            raise InputError("--corrected needs --rig (the crease-spot model)")
-        if rig is not None:
-            res = _crease_refit(points, props, head, rig, fits, P)
+        if crease_inputs is not None:
+            r, pi, uv, sigma, window = crease_inputs
+            res = refit_planes(r, fits, P, pi, uv, sigma, window)
             fits = res.planes
             if corrected is not None:
                 write_ply(
@@ -425,12 +424,12 @@ def cylinder(
         f = fitting.fit_cylinder(P, threshold=threshold * 1e-3, exclude=ex, **ml)
     except EndofuseError as e:
         _fail(e)
+    n_in, n = int(f.inliers.sum()), len(f.inliers)
     typer.echo(
         f"cylinder: diameter {f.diameter * 1e3:.4f} +- {f.diameter_std * 1e3:.4f} mm axis "
         f"{np.round(f.axis, 5).tolist()} through {np.round(f.centre * 1e3, 4).tolist()} mm "
-        f"rms {f.rms * 1e3:.4f} mm, {int(f.inliers.sum())} of {len(f.inliers)} points"
+        f"rms {f.rms * 1e3:.4f} mm, {n_in} of {n} points"
     )
-    n_in, n = int(f.inliers.sum()), len(f.inliers)
     if not f.diameter_std < CYLINDER_ILL_POSED * f.diameter or n_in < 0.5 * n:
         typer.echo(
             f"warning: these points do not pin a cylinder down (its diameter's 1-sigma is "
