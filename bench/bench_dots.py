@@ -175,13 +175,13 @@ def plane_case(rig_true, rig, z, noise, seed) -> dict:
     target = ds.plane_target(z)
     shot = ds.render_dots(rig_true, target, noise, seed=seed, frames=BURST)
     out = {"z_mm": round(z / MM, 2)}
+    n_true, d_true = target.truth["normal"], target.truth["d"]
     for key, image, refine in (
         ("", shot.image, None),
         ("burst", average_frames(shot.burst), burst_refine(BURST)),
     ):
         _, m, irr = scan(image, rig, refine=refine)
         f = fitting.fit_plane(m.points[m.matched])
-        n_true, d_true = target.truth["normal"], target.truth["d"]
         ang = np.degrees(np.arccos(np.clip(abs(f.normal @ n_true), -1, 1)))
         fig = {
             "distance_mm": round(f.d / MM, 4),
@@ -507,8 +507,10 @@ def _face_bounds(rig_true, noise, target, clean: ds.DotShot) -> list[float]:
         pi = np.flatnonzero(
             clean.dot_visible & (clean.dot_prim == k) & (clean.dot_signal >= VISIBLE_DN)
         )
-        b = _tilt_bound(rig_true, noise, target.truth["planes"][k], nR, clean, pi)
-        out.append(round(b, 4) if len(pi) >= 3 else None)
+        if len(pi) < 3:  # no plane from its dots
+            out.append(None)
+            continue
+        out.append(round(_tilt_bound(rig_true, noise, target.truth["planes"][k], nR, clean, pi), 4))
     return out
 
 

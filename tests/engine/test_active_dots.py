@@ -326,13 +326,25 @@ def test_creased_flag_marks_cut_spots_beside_the_occluding_edge(sim, shots):
     assert cr.mean() < 0.15
 
 
+def _nearest_cylinder(target, P) -> np.ndarray:
+    """Which true cylinder each point lies nearer (the user's selection of each patch)."""
+    dist = [ds.surface_distance(ds.Target("c", (p,)), P) for p in target.primitives]
+    return np.argmin(np.stack(dist), axis=0)
+
+
+def _radial(target, k, P) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's radial error from true cylinder k (metres), and its offset across the axis."""
+    c, a, r = target.truth["cylinders"][k]
+    w = P - c - np.outer((P - c) @ a, a)
+    return np.linalg.norm(w, axis=1) - r, w
+
+
 def _cylinder_fits(target, m, **kw) -> list[fitting.CylinderFit]:
     """The maximum-likelihood fit (residuals along the camera rays, sigma growing with range
     squared) of each true cylinder's points in scan m, without its crease-flagged dots."""
     ok = m.matched
     P, cr = m.points[ok], m.creased[ok]
-    dist = np.stack([ds.surface_distance(ds.Target("c", (p,)), P) for p in target.primitives])
-    lab = np.argmin(dist, axis=0)
+    lab = _nearest_cylinder(target, P)
     fits = []
     for k in (0, 1):
         Q, ex = P[lab == k], cr[lab == k]
@@ -365,18 +377,13 @@ def test_cylinder_fits_on_a_scan_agree_with_the_truth_within_their_own_uncertain
         f = _cylinder_fits(target, mm, max_incidence_deg=lim)[1]
         z.append((f.diameter - 28.77 * MM) / f.diameter_std)
     assert abs(np.mean(z)) < 3 / np.sqrt(len(z)) and np.sqrt(np.mean(np.square(z))) < 2.0, z
-    ok = m.matched
-    P, cr = m.points[ok], m.creased[ok]
-    lab = np.argmin(
-        np.stack([ds.surface_distance(ds.Target("c", (p,)), P) for p in target.primitives]), 0
-    )
-    c, a, r = target.truth["cylinders"][0]
-    Q = P[(lab == 0) & ~cr]
-    w = Q - c - np.outer((Q - c) @ a, a)
+    P, cr = m.points[m.matched], m.creased[m.matched]
+    Q = P[(_nearest_cylinder(target, P) == 0) & ~cr]
+    err, w = _radial(target, 0, Q)
     rho = np.linalg.norm(w, axis=1)
     cos = np.abs(np.sum(w / rho[:, None] * Q / np.linalg.norm(Q, axis=1)[:, None], axis=1))
     limb = cos < np.cos(np.radians(lim))
-    assert limb.sum() >= 10 and np.mean(rho[limb] - r) > np.mean(rho[~limb] - r) + 5e-6
+    assert limb.sum() >= 10 and np.mean(err[limb]) > np.mean(err[~limb]) + 5e-6
 
 
 def test_dots_beside_the_cylinders_contact_are_corrected_on_their_own_side(sim, shots):
@@ -390,17 +397,10 @@ def test_dots_beside_the_cylinders_contact_are_corrected_on_their_own_side(sim, 
     both = m.matched & plain.matched
     new = both & plain.creased & ~m.creased
     assert m.creased.sum() < 0.5 * plain.creased.sum()
-    c, a, r = target.truth["cylinders"][0]
-    dist = [ds.surface_distance(ds.Target("c", (p,)), m.points[new]) for p in target.primitives]
-    small = np.flatnonzero(new)[dist[0] < dist[1]]
+    small = np.flatnonzero(new)[_nearest_cylinder(target, m.points[new]) == 0]
     assert len(small) >= 10
-
-    def radial(P):
-        w = P - c - np.outer((P - c) @ a, a)
-        return np.linalg.norm(w, axis=1) - r
-
-    assert abs(np.median(radial(m.points[small]))) < 20e-6
-    assert np.median(radial(plain.points[small])) < -30e-6
+    assert abs(np.median(_radial(target, 0, m.points[small])[0])) < 20e-6
+    assert np.median(_radial(target, 0, plain.points[small])[0]) < -30e-6
 
 
 def test_step_riser_seen_edge_on_is_fitted_without_the_spots_cut_by_its_creases(sim, tmp_path):
