@@ -5,8 +5,8 @@
   cornerSubPix 11x11, calibrateCamera, no outlier rejection), timed in the same run.
 - Corner accuracy against the opencv-extra reference corner files (mean / max px).
 - Laparoscope stereo set (14x10, 3 mm, 1920x1080) against its authors' calibration: focal
-  lengths (within 1 %) and baseline (within 2 %), for our default joint refinement and for the
-  authors' procedure (k1 k2 p1 p2, mono intrinsics fixed in the stereo step).
+  lengths (within 1 %) and baseline (within 2 %), as `endofuse calibrate stereo` gives them with
+  its defaults (mono intrinsics fixed in the stereo step), with `--joint` and with `--fix-k3`.
 - da Vinci stereo set (9x6; its reference XML is unreliable): RMS only.
 - A synthetic stage (Tsai) case like the dot-matrix endoscope: K, stage pose errors.
 
@@ -16,7 +16,10 @@ Writes bench/results/bench_calibration.json. Run: python -m bench.bench_calibrat
 from __future__ import annotations
 
 import json
+import re
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -239,25 +242,32 @@ def laparoscope() -> dict:
             "right": _intr(ref.right.K),
         },
     }
-    variants = {
-        "default_joint_5coef": {},
-        "joint_k1k2p1p2": {"flags": cv2.CALIB_FIX_K3},
-        "authors_procedure_k1k2p1p2_fixed_intrinsics": {
-            "flags": cv2.CALIB_FIX_K3,
-            "fix_intrinsics": True,
-        },
-    }
-    for name, kw in variants.items():
-        t0 = time.perf_counter()
-        st = calibrate_stereo(left, right, board, names, **kw)
+    # Each variant is the `endofuse calibrate stereo` command itself (its defaults, then one
+    # flag), its YAML read back with OpenCV: the figures are what a user gets.
+    variants = {"cli_default": [], "cli_joint": ["--joint"], "cli_fix_k3": ["--fix-k3"]}
+    for name, flags in variants.items():
+        with tempfile.TemporaryDirectory() as tmp:
+            yaml = Path(tmp) / "rig.yaml"
+            cmd = [sys.executable, "-m", "frontends.cli", "calibrate", "stereo", *map(str, files)]
+            cmd += ["--right", *(str(d / "right" / f.name.replace("left", "right")) for f in files)]
+            cmd += ["--board", "14x10", "--square", "3", "--out", str(yaml), *flags]
+            t0 = time.perf_counter()
+            done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=True)
+            secs = time.perf_counter() - t0
+            K1, K2, T = _fs(yaml, "K1"), _fs(yaml, "K2"), _fs(yaml, "T")
+            fs = cv2.FileStorage(str(yaml), cv2.FILE_STORAGE_READ)
+            unit = fs.getNode("unit").string()
+            fs.release()
+        baseline_mm = float(np.linalg.norm(T)) * (1.0 if unit == "mm" else 1e3)
+        rms = re.search(r"RMS ([0-9.]+) px over", done.stdout)
         out[name] = {
-            "left": _compare(st.rig.left.K, ref.left.K),
-            "right": _compare(st.rig.right.K, ref.right.K),
-            "baseline_mm": round(st.rig.baseline * 1e3, 4),
-            "baseline_err_pct": round(100 * (st.rig.baseline / ref.baseline - 1), 3),
-            "rms_px": round(st.rms, 4),
-            "rejected": list(st.rejected),
-            "seconds": round(time.perf_counter() - t0, 2),
+            "command": "endofuse calibrate stereo ... --board 14x10 --square 3 " + " ".join(flags),
+            "left": _compare(K1, ref.left.K),
+            "right": _compare(K2, ref.right.K),
+            "baseline_mm": round(baseline_mm, 4),
+            "baseline_err_pct": round(100 * (baseline_mm / (ref.baseline * 1e3) - 1), 3),
+            "rms_px": float(rms.group(1)) if rms else None,
+            "seconds": round(secs, 2),
         }
     return out
 

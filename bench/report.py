@@ -121,7 +121,6 @@ def calibration(d: dict) -> list[str]:
 
     cs = d["opencv_stereo"]
     lap = d["laparoscope"]
-    ap = lap["authors_procedure_k1k2p1p2_fixed_intrinsics"]
     c = d["corners"]["summary"]
     return [
         "| check | ours | reference / peer |",
@@ -134,14 +133,17 @@ def calibration(d: dict) -> list[str]:
         f"{c['chessboard/ours']['mean_px']:.3f} px, max {c['chessboard/ours']['max_px']:.2f} px | "
         f"OpenCV sample window: mean {c['chessboard/peer']['mean_px']:.3f} px, max "
         f"{c['chessboard/peer']['max_px']:.1f} px |",
-        f"| laparoscope 9 pairs (default: mono intrinsics, then R, T) | fx left "
-        f"{err(ap['left'], 'fx')}, right {err(ap['right'], 'fx')}; baseline "
-        f"{ap['baseline_mm']:.3f} mm ({ap['baseline_err_pct']:+.2f} %) | authors "
-        f"{lap['authors']['baseline_mm']} mm; targets 1 % / 2 % |",
-        f"| laparoscope, joint refinement (`--joint`) | baseline "
-        f"{lap['default_joint_5coef']['baseline_mm']:.3f} mm "
-        f"({lap['default_joint_5coef']['baseline_err_pct']:+.2f} %), RMS "
-        f"{lap['default_joint_5coef']['rms_px']:.3f} px | |",
+        *(
+            f"| laparoscope 9 pairs, `calibrate stereo` {label} | fx left "
+            f"{err(v['left'], 'fx')}, right {err(v['right'], 'fx')}; baseline "
+            f"{v['baseline_mm']:.3f} mm ({v['baseline_err_pct']:+.2f} %), RMS {v['rms_px']:.3f} px"
+            f" | authors {lap['authors']['baseline_mm']} mm; targets 1 % / 2 % |"
+            for label, v in (
+                ("default (mono intrinsics, then R, T)", lap["cli_default"]),
+                ("`--joint` (all refined jointly)", lap["cli_joint"]),
+                ("`--fix-k3`", lap["cli_fix_k3"]),
+            )
+        ),
     ]
 
 

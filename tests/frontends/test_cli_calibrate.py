@@ -183,6 +183,25 @@ def test_stereo_on_opencv_set(tmp_path):
         assert _read(out, key).shape in ((3, 3), (3, 4))
 
 
+@pytest.mark.slow
+def test_stereo_default_on_laparoscope_set_meets_the_authors_calibration(tmp_path):
+    """The README's laparoscope row "default" is what the command's defaults give: focal lengths
+    within 1 % and the baseline within 2 % of the authors' calibration (read back by OpenCV)."""
+    d = require_data("calib", "laparoscope-stereo-chessboard")
+    left = sorted((d / "left").glob("*.png"))
+    right = [d / "right" / f.name.replace("left", "right") for f in left]
+    out = tmp_path / "STEREO.yaml"
+    args = ["stereo", *map(str, left), "--right", *map(str, right), "--board", "14x10"]
+    r = runner.invoke(app, [*args, "--square", "3", "--out", str(out), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    ref = load_calibration(d)
+    K1, K2, T = _read(out, "K1"), _read(out, "K2"), _read(out, "T")
+    assert _read(out, "unit") == "mm"
+    np.testing.assert_allclose(K1[[0, 1], [0, 1]], ref.left.K[[0, 1], [0, 1]], rtol=0.01)
+    np.testing.assert_allclose(K2[[0, 1], [0, 1]], ref.right.K[[0, 1], [0, 1]], rtol=0.01)
+    np.testing.assert_allclose(np.linalg.norm(T) * 1e-3, ref.baseline, rtol=0.02)
+
+
 def test_errors_are_one_line_and_name_files(board_images, tmp_path):
     blank = [tmp_path / "a.png", tmp_path / "b.png"]
     for f in blank:
