@@ -226,7 +226,6 @@ def laparoscope() -> dict:
             p = np.loadtxt(str(pts) + ".points.txt")
             gaps.append(np.linalg.norm(p[:, None] - det.image_points[None], axis=2).min(axis=1))
     gaps = np.concatenate(gaps)
-    names = [f.name for f in files]
     out: dict = {
         "pairs_found": int(
             sum(a is not None and b is not None for a, b in zip(left, right, strict=True))
