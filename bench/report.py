@@ -1,6 +1,6 @@
-"""Markdown tables of the measured figures from bench/results/*.json (pasted into the README).
+"""The measured figures as markdown tables, from bench/results/*.json, into docs/figures.md.
 
-Run: python -m bench.report
+Run: python -m bench.report (after `make bench`); it also prints the page.
 """
 
 from __future__ import annotations
@@ -9,6 +9,14 @@ import json
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+FIGURES = Path(__file__).resolve().parents[1] / "docs" / "figures.md"
+HEADER = """# Measured figures
+
+Reproduce them with `make bench`, which writes `bench/results/*.json`; `python -m bench.report`
+writes this page from those files. The machine has 2 cores and no GPU, and each peer is timed in
+the same run. Other jobs may share the machine while these are measured (the load average is
+recorded in the JSON files), so the times are upper bounds.
+"""
 
 
 def _load(name: str) -> dict | None:
@@ -597,7 +605,9 @@ def main() -> str:
         d = _load(name)
         if d is not None:
             parts.append(f"### {title}\n\n" + "\n".join(fn(d)))
-    text = "\n\n".join(parts)
+    text = HEADER + "\n" + "\n\n".join(parts) + "\n"
+    FIGURES.parent.mkdir(parents=True, exist_ok=True)
+    FIGURES.write_text(text)
     print(text)
     return text
 

@@ -1,4 +1,5 @@
-"""`make bench`: every benchmark in one run; each writes bench/results/<name>.json."""
+"""`make bench`: every benchmark in one run; each writes bench/results/<name>.json, then
+docs/figures.md is written from them (bench.report)."""
 
 from __future__ import annotations
 
@@ -46,6 +47,9 @@ def main(argv: list[str] | None = None) -> int:
             }
             print(f"!! {name} failed: {e}", flush=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    from bench import report
+
+    report.main()  # docs/figures.md from the JSON just written
     return 1 if failed else 0
 
 
