@@ -188,6 +188,71 @@ def rectify_rig(rig: StereoRig, alpha: float = 0.0) -> Rectification:
     )
 
 
+def check_camera(cam: CameraModel, path: object = None, name: str = "K") -> None:
+    """Raise unless a camera model is usable: finite K and D, positive focal lengths, K's last
+    row (0, 0, 1), a positive image size.
+
+    Args:
+        cam: the camera. path: the calibration file, named in the message.
+        name: what the camera's K is called in that file (K1, K2, cam0.intrinsics ...).
+
+    Raises:
+        CalibrationError: naming the value and what was expected.
+    """
+    K = np.asarray(cam.K, dtype=np.float64)
+    D = np.asarray(cam.D, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise CalibrationError(
+            f"{name} is not a finite 3x3 matrix ({np.asarray(cam.K).tolist()}): expected "
+            "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels",
+            path=path,
+        )
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise CalibrationError(
+            f"{name} has focal lengths fx = {K[0, 0]:g}, fy = {K[1, 1]:g}: expected both > 0 "
+            "(pixels)",
+            path=path,
+        )
+    if K[2].tolist() != [0.0, 0.0, 1.0]:
+        raise CalibrationError(
+            f"{name} has last row {K[2].tolist()}: expected [0, 0, 1] (an intrinsic matrix)",
+            path=path,
+        )
+    if not np.isfinite(D).all():
+        raise CalibrationError(
+            f"the distortion coefficients of {name} are not finite ({D.tolist()})", path=path
+        )
+    if not (int(cam.width) > 0 and int(cam.height) > 0):
+        raise CalibrationError(
+            f"image size {cam.width}x{cam.height}: expected a positive width and height",
+            path=path,
+        )
+
+
+def check_rig(rig: StereoRig, path: object = None) -> None:
+    """Raise unless a stereo rig is usable: both cameras (check_camera), a finite rotation R and
+    a finite, non-zero baseline T.
+
+    Args:
+        rig: the rig. path: the calibration file, named in the message.
+
+    Raises:
+        CalibrationError: naming the value and what was expected.
+    """
+    check_camera(rig.left, path, "K1")
+    check_camera(rig.right, path, "K2")
+    R = np.asarray(rig.R, dtype=np.float64)
+    T = np.ravel(np.asarray(rig.T, dtype=np.float64))
+    if not np.isfinite(R).all() or not np.isfinite(T).all():
+        raise CalibrationError(
+            f"R or T is not finite (R = {R.tolist()}, T = {T.tolist()})", path=path
+        )
+    if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise CalibrationError(f"R is not a rotation matrix: {R.tolist()}", path=path)
+    if not np.linalg.norm(T) > 0:
+        raise CalibrationError("T is zero: no stereo baseline", path=path)
+
+
 def pose_inverse(T: F64) -> F64:
     """Inverse of a 4x4 rigid transform."""
     R = T[:3, :3]

@@ -46,7 +46,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from engine.camera import pose_inverse
+from engine.camera import check_camera, check_rig, pose_inverse
 from engine.errors import CalibrationError, InputError
 from engine.masks import check_mask
 from engine.types import F64, CameraModel, StereoRig
@@ -119,7 +119,7 @@ def load_camera(
         k2 = _first_key(data, ("K2", "M2"))
         if k2 is not None and _first_key(data, ("R",)) is None:
             size = _mapping_size(data, p, image_size)
-            return _camera(data[k2], data.get("D2"), size, p, _model_of(data, p))
+            return _camera(data[k2], data.get("D2"), size, p, _model_of(data, p), k2)
     calib = load_calibration(p, image_size)
     if isinstance(calib, StereoRig):
         return calib.left if side == "left" else calib.right
@@ -368,9 +368,7 @@ def _from_mapping(data: dict[str, Any], p: Path, image_size: ImageSize | None) -
         )
     k1 = _first_key(data, ("K1", "M1", "camera_matrix", "camera_K"))
     if k1 is None:
-        raise CalibrationError(
-            f"missing key K1 (or M1, camera_matrix, camera_K); expected {_OPENCV_EXPECTED}", path=p
-        )
+        raise CalibrationError(_missing_keys_message(data), path=p)
     d1 = {
         "K1": "D1",
         "M1": "D1",
@@ -379,12 +377,12 @@ def _from_mapping(data: dict[str, Any], p: Path, image_size: ImageSize | None) -
     }
     size = _mapping_size(data, p, image_size)
     model = _model_of(data, p)
-    left = _camera(data[k1], data.get(d1[k1]), size, p, model)
+    left = _camera(data[k1], data.get(d1[k1]), size, p, model, k1)
     k2 = _first_key(data, ("K2", "M2"))
     has_rt = "R" in data or "T" in data
     if k2 is None:
         if has_rt:
-            raise CalibrationError("has R/T but no K2 (or M2) for the right camera", path=p)
+            raise CalibrationError(_missing_keys_message(data), path=p)
         return left
     if not has_rt:
         log.warning("%s: intrinsics only (no R, T): returning the left camera", p)
@@ -397,10 +395,28 @@ def _from_mapping(data: dict[str, Any], p: Path, image_size: ImageSize | None) -
         raise CalibrationError(
             f"missing or bad key unit ({unit!r}): expected 'mm' or 'm', the unit of T", path=p
         )
-    right = _camera(data[k2], data.get("D2"), size, p, model)
+    right = _camera(data[k2], data.get("D2"), size, p, model, k2)
     R = _matrix(data["R"], (3, 3), "R", p)
     T = _matrix(data["T"], (3,), "T", p) * _UNIT_TO_M[unit]
     return _rig(left, right, R, T, p)
+
+
+def _missing_keys_message(data: Mapping[str, Any]) -> str:
+    """Which OpenCV keys a mapping lacks (the stereo set when it has any stereo key), and the
+    keys it has instead."""
+    has = {k for k in data if data[k] is not None}
+    groups = [
+        ("K1", "M1", "camera_matrix", "camera_K"),
+        ("D1", "distortion_coefficients", "camera_D"),
+    ]
+    if has & {"K2", "M2", "D2", "R", "T"}:
+        groups += [("K2", "M2"), ("D2",), ("R",), ("T",), ("unit",)]
+    groups.append(("image_width", "camera_width", "image_size"))
+    groups.append(("image_height", "camera_height", "image_size"))
+    missing = [g[0] for g in groups if not has & set(g)]
+    found = ", ".join(sorted(has)) or "none"
+    word = "key" if len(missing) == 1 else "keys"
+    return f"missing {word} {', '.join(missing)} (keys found: {found}); expected {_OPENCV_EXPECTED}"
 
 
 def _mapping_size(data: Mapping[str, Any], p: Path, image_size: ImageSize | None) -> ImageSize:
@@ -447,9 +463,11 @@ def _matrix(value: Any, shape: tuple[int, ...], name: str, p: Path) -> F64:
     return np.ascontiguousarray(a.reshape(shape))
 
 
-def _camera(K: Any, D: Any, size: ImageSize, p: Path, model: str = "pinhole") -> CameraModel:
-    """Build a CameraModel, checking K and the distortion length."""
-    Km = _matrix(K, (3, 3), "K", p)
+def _camera(
+    K: Any, D: Any, size: ImageSize, p: Path, model: str = "pinhole", name: str = "K"
+) -> CameraModel:
+    """Build a CameraModel, checking K (called `name` in the file) and the distortion length."""
+    Km = _matrix(K, (3, 3), name, p)
     if D is None:
         Dv = np.zeros(4 if model == "fisheye" else 5)
     else:
@@ -464,23 +482,18 @@ def _camera(K: Any, D: Any, size: ImageSize, p: Path, model: str = "pinhole") ->
             f"{Dv.size} distortion coefficients for a {model} camera (expected one of {allowed})",
             path=p,
         )
-    if Km[0, 0] <= 0 or Km[1, 1] <= 0 or Km[2, 2] != 1.0:
-        raise CalibrationError(f"K is not an intrinsic matrix: {Km.tolist()}", path=p)
-    w, h = size
-    if w <= 0 or h <= 0:
-        raise CalibrationError(f"bad image size {w}x{h}", path=p)
-    return CameraModel(K=Km, D=Dv, width=int(w), height=int(h), model=model)
+    cam = CameraModel(K=Km, D=Dv, width=int(size[0]), height=int(size[1]), model=model)
+    check_camera(cam, p, name)
+    return cam
 
 
 def _rig(left: CameraModel, right: CameraModel, R: F64, T: F64, p: Path) -> StereoRig:
-    """Build a StereoRig, checking that R is a rotation and the baseline is not zero."""
+    """Build a StereoRig, checking that R is a rotation and the baseline is finite, not zero."""
     R = np.ascontiguousarray(R, dtype=np.float64)
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-        raise CalibrationError(f"R is not a rotation matrix: {R.tolist()}", path=p)
     T = np.ascontiguousarray(np.ravel(T), dtype=np.float64)
-    if not np.linalg.norm(T) > 0:
-        raise CalibrationError("T is zero: no stereo baseline", path=p)
-    return StereoRig(left=left, right=right, R=R, T=T)
+    rig = StereoRig(left=left, right=right, R=R, T=T)
+    check_rig(rig, p)
+    return rig
 
 
 def _from_kalibr(data: dict[str, Any], p: Path) -> Calibration:
@@ -514,7 +527,7 @@ def _kalibr_camera(c: Mapping[str, Any], name: str, p: Path) -> CameraModel:
     fu, fv, pu, pv = _matrix(c["intrinsics"], (4,), f"{name}.intrinsics", p)
     K = np.array([[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]])
     w, h = _matrix(c["resolution"], (2,), f"{name}.resolution", p).astype(int)
-    return _camera(K, c[dist_key], (int(w), int(h)), p, _KALIBR_MODELS[dm])
+    return _camera(K, c[dist_key], (int(w), int(h)), p, _KALIBR_MODELS[dm], f"{name}.intrinsics")
 
 
 def _from_euroc(data: dict[str, Any], p: Path) -> CameraModel:
@@ -646,7 +659,9 @@ def _from_middlebury(text: str, p: Path, image_size: ImageSize | None) -> Stereo
         size = (int(fields["width"]), int(fields["height"]))
     else:
         size = _size_from_images(p.parent, image_size, p)
-    left, right = (_camera(K, None, size, p) for K in Ks)
+    left, right = (
+        _camera(K, None, size, p, name=k) for K, k in zip(Ks, ("cam0", "cam1"), strict=True)
+    )
     # Rectified rig: the right camera sits at +baseline on x, so x_right = x_left - (B, 0, 0).
     T = np.array([-float(fields["baseline"]) * _UNIT_TO_M["mm"], 0.0, 0.0])
     return _rig(left, right, np.eye(3), T, p)
@@ -659,7 +674,8 @@ def _from_kitti(text: str, p: Path, image_size: ImageSize | None) -> StereoRig:
         raise CalibrationError("missing key P1 (KITTI calib.txt)", path=p)
     P0, P1 = (np.array(rows[k].split(), float).reshape(3, 4) for k in ("P0", "P1"))
     size = _size_from_images(p.parent, image_size, p)
-    left, right = _camera(P0[:, :3], None, size, p), _camera(P1[:, :3], None, size, p)
+    left = _camera(P0[:, :3], None, size, p, name="P0")
+    right = _camera(P1[:, :3], None, size, p, name="P1")
     T = np.linalg.solve(P1[:, :3], P1[:, 3]) - np.linalg.solve(P0[:, :3], P0[:, 3])
     return _rig(left, right, np.eye(3), T, p)
 
@@ -690,7 +706,9 @@ def _size_from_images(d: Path, image_size: ImageSize | None, p: Path) -> ImageSi
             log.warning("%s: images beside it have several sizes %s", p, sorted(sizes))
         return size
     raise CalibrationError(
-        "the file has no image size and no image was found beside it: pass image_size=(w, h)",
+        "no image size: the file states none and no image was found beside it (expected "
+        "image_width and image_height in an OpenCV YAML, or one image of the calibrated size "
+        "beside the file)",
         path=p,
     )
 

@@ -484,12 +484,79 @@ def test_bad_distortion_length_and_rotation(tmp_path):
         load_calibration(p)
 
 
+@pytest.mark.parametrize(
+    ("key", "index", "value", "message"),
+    [
+        ("K1", (0, 0), float("nan"), r"K1 is not a finite 3x3 matrix \(\[\[nan"),
+        ("K2", (1, 2), float("inf"), "K2 is not a finite 3x3 matrix"),
+        ("K1", (1, 1), -501.0, "K1 has focal lengths fx = 500, fy = -501: expected both > 0"),
+        ("K1", (0, 0), 0.0, "K1 has focal lengths fx = 0, fy = 501"),
+        ("K2", (2, 2), 0.0, r"K2 has last row \[0.0, 0.0, 0.0\]: expected \[0, 0, 1\]"),
+        ("D1", (2,), float("nan"), "the distortion coefficients of K1 are not finite"),
+        ("T", (0,), float("nan"), "R or T is not finite"),
+        ("R", (0, 0), float("nan"), "R or T is not finite"),
+    ],
+)
+def test_non_finite_or_impossible_values_are_refused(tmp_path, key, index, value, message):
+    d = _json_calib()
+    a = np.array(d[key], dtype=np.float64)
+    a = a.reshape(3, 3) if len(index) == 2 else a.ravel()
+    a[index] = value
+    d[key] = a.tolist()
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(d))  # NaN and Infinity as JSON extensions, as Python writes them
+    with pytest.raises(CalibrationError, match=message) as e:
+        load_calibration(p)
+    assert str(e.value).startswith(f"{p}: ")
+
+
+def test_nan_in_opencv_yaml_is_refused(tmp_path):
+    """OpenCV writes a NaN as .Nan; the reader must not pass it on to the engine."""
+    p = tmp_path / "c.yaml"
+    K = np.array([[np.nan, 0, 320], [0, 500, 240], [0, 0, 1]])
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_WRITE)
+    fs.write("K1", K)
+    fs.write("image_width", 640)
+    fs.write("image_height", 480)
+    fs.release()
+    assert ".Nan" in p.read_text()
+    with pytest.raises(CalibrationError, match="K1 is not a finite 3x3 matrix"):
+        load_calibration(p)
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_WRITE)
+    fs.write("K1", np.nan_to_num(K, nan=500.0))
+    fs.write("image_width", 0)
+    fs.write("image_height", 480)
+    fs.release()
+    with pytest.raises(CalibrationError, match="image size 0x480: expected a positive"):
+        load_calibration(p)
+
+
+def test_wrong_keys_name_every_missing_key(tmp_path):
+    d = _json_calib()
+    d["KK1"], d["DD1"] = d.pop("K1"), d.pop("D1")
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError) as e:
+        load_calibration(p)
+    msg = str(e.value)
+    assert msg.startswith(f"{p}: missing keys K1, D1 (keys found: D2, DD1, K2, KK1, R, T, ")
+    d = {"foo": 1}
+    p.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match=r"missing keys K1, D1, image_width, image_height "):
+        load_calibration(p)
+    d = _json_calib()
+    del d["K2"]
+    p.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match=r"missing key K2 \(keys found: D1, D2, K1, R, T"):
+        load_calibration(p)
+
+
 def test_no_image_size_anywhere(tmp_path):
     p = tmp_path / "K.txt"
     np.savetxt(p, np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]))
-    with pytest.raises(CalibrationError, match="image_size") as e:
+    with pytest.raises(CalibrationError, match="no image size") as e:
         load_calibration(p)
-    assert str(p) in str(e.value)
+    assert str(p) in str(e.value) and "image_size=" not in str(e.value)  # no Python argument
     assert load_calibration(p, image_size=(640, 480)).size == (640, 480)
 
 
