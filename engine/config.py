@@ -35,6 +35,9 @@ class TrackingConfig(_Stage):
     specular_threshold: int = Field(245, description="grey level above which pixels are highlights")
     auto_mask: bool = Field(True, description="detect the valid region from the dark border")
     max_depth_m: float | None = Field(None, description="ignore features beyond (None: no limit)")
+    max_black_frames: int = Field(
+        25, description="frames without trackable features before a first keyframe: refused"
+    )
 
 
 class KeyframeConfig(_Stage):
@@ -183,7 +186,6 @@ class MonoConfig(_Stage):
     init_min_flow_px: float = Field(6.0, description="median flow before trying to initialise")
     init_min_parallax_deg: float = 1.0
     init_min_inliers: int = 60
-    max_black_frames: int = Field(25, description="frames without features before refusing")
     tri_min_parallax_deg: float = Field(1.0, description="candidate becomes a landmark above")
     align_first_view: bool = Field(
         True,

@@ -94,7 +94,7 @@ def valid_region_mask(
     # Keep the largest connected lit component (drops overlays and noise in the border).
     n, labels, stats, _ = cv2.connectedComponentsWithStats(lit, connectivity=8)
     if n <= 1:
-        log.warning("valid_region_mask: no pixel above %d: nothing is lit", threshold)
+        log.info("valid_region_mask: no pixel above %d: nothing is lit", threshold)
         return np.zeros(acc.shape, np.uint8)
     biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     mask = np.where(labels == biggest, 255, 0).astype(np.uint8)

@@ -178,6 +178,7 @@ class Engine:
         self.n_at_kf = 0
         self.frames_since_kf = 0
         self.tracking_losses = 0
+        self.featureless = 0  # consecutive frames with no map to track and none to start one
         self.fused_keyframes = 0
         self.loop_closer: StereoLoopCloser | None = None  # stereo/RGB-D loop closure (Engine)
         self.loops: list[dict] = []  # accepted loop closures
@@ -202,7 +203,9 @@ class Engine:
         # 1. Prepare: rectify the pair (stereo) and take the grey image.
         left, right = self._prepare(frame)
         if self.mask is None and self.cfg.tracking.auto_mask:
-            self.mask = self._prepare_mask(valid_region_mask(frame.image))
+            lit = valid_region_mask(frame.image)
+            if lit.any():  # a black frame shows no aperture: the next lit one is asked
+                self.mask = self._prepare_mask(lit)
         grey = trk.to_grey(left)
         t1 = time.perf_counter()
         timings["prepare"] = 1e3 * (t1 - t0)
@@ -243,9 +246,36 @@ class Engine:
         due, T_kf_curr = self._keyframe_due()
         if due:
             keyframe, kf_poses = self._make_keyframe(frame, left, right, grey, T_kf_curr, timings)
+        # 4b. No map to track and too few features to start one (a black or blank frame): lost.
+        if keyframe is None and not len(self.map.track_ids):
+            self._featureless_frame(frame, tracked)
+            tracked = False
+        else:
+            self.featureless = 0
         return self._end_step(
-            frame, grey, left, tracked, keyframe, kf_poses, n_inliers, timings, t0
+            frame,
+            grey,
+            left,
+            tracked,
+            keyframe,
+            kf_poses,
+            n_inliers,
+            timings,
+            t0,
+            record=self.last_kf is not None,  # before a first keyframe a frame has no pose
         )
+
+    def _featureless_frame(self, frame: Frame, tracked: bool) -> None:
+        """Count a lost frame without features; refuse a source that starts with too many."""
+        if tracked:
+            self.tracking_losses += 1
+        self.featureless += 1
+        if self.featureless == 1 and self.kf_times:  # before a map: the error below, or none
+            log.warning(
+                "frame %d: no trackable features (frames are lost until one has)", frame.index
+            )
+        if not self.kf_times and self.featureless >= self.cfg.tracking.max_black_frames:
+            raise trk.no_features_error(self.featureless, frame.index)
 
     def _keyframe_due(self) -> tuple[bool, np.ndarray]:
         """Whether the current frame becomes a keyframe (overlap, parallax relative to the scene
@@ -398,6 +428,8 @@ class Engine:
         ok &= z > 0
         if cfg.max_depth_m is not None:
             ok &= z < cfg.max_depth_m
+        if not len(ids) and int(ok.sum()) < cfg.pnp_min_inliers:
+            return None, None  # too few landmarks to start a map on (no frame could be posed)
         if ok.any():
             self.scene_depth = float(np.median(z[ok]))
         # 5b. New landmarks from the matched new features.

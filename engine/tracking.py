@@ -16,6 +16,7 @@ import numpy.typing as npt
 
 from engine.camera import pose_inverse, project, transform_points
 from engine.config import KeyframeConfig, TrackingConfig
+from engine.errors import TrackingError
 from engine.types import F64
 
 F32 = npt.NDArray[np.float32]
@@ -25,6 +26,16 @@ I64 = npt.NDArray[np.int64]
 def to_grey(image: np.ndarray) -> np.ndarray:
     """uint8 grey from a BGR or grey image."""
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+def no_features_error(frames: int, frame_index: int) -> TrackingError:
+    """The error of a source that showed no trackable features in its first `frames` frames
+    (TrackingConfig.max_black_frames; both engines refuse such a source the same way)."""
+    return TrackingError(
+        f"no trackable features in {frames} frames (black, blank or textureless images; check "
+        "the source and the mask)",
+        frame=frame_index,
+    )
 
 
 def detect_features(

@@ -207,7 +207,8 @@ class MonoEngine(Engine):
             )
         image = self._warp(frame.image)
         if self.mask is None and self.cfg.tracking.auto_mask:
-            self.mask = valid_region_mask(image)
+            lit = valid_region_mask(image)
+            self.mask = lit if lit.any() else None  # a black frame: the next lit one is asked
         grey = self._track_image(trk.to_grey(image))
         t1 = time.perf_counter()
         timings["prepare"] = 1e3 * (t1 - t0)
@@ -258,12 +259,8 @@ class MonoEngine(Engine):
             uv0 = self._detect(grey, image, np.zeros((0, 2), np.float32), mc.max_features)
             if len(uv0) < 8:
                 self._black += 1
-                if self._black >= mc.max_black_frames and not self.kf_times:
-                    raise TrackingError(
-                        f"no trackable features in {self._black} frames (black, blank or "
-                        "textureless images; check the source and the mask)",
-                        frame=frame.index,
-                    )
+                if self._black >= self.cfg.tracking.max_black_frames and not self.kf_times:
+                    raise trk.no_features_error(self._black, frame.index)
                 self._init = None
                 return None, None
             self._black = 0

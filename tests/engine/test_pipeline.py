@@ -9,7 +9,7 @@ import pytest
 
 from engine.camera import pose_inverse, project_distorted, transform_points
 from engine.config import Config
-from engine.errors import FrameError, InputError
+from engine.errors import FrameError, InputError, TrackingError
 from engine.eval.trajectory import evaluate
 from engine.pipeline import Engine
 from engine.types import Frame
@@ -105,3 +105,49 @@ def test_bad_frames_are_named():
         eng.step(Frame(index=8, timestamp=0.0, image=good))
     with pytest.raises(InputError, match="stereo calibration"):
         Engine(Config.load(None, "stereo"), src.calibration.left)
+
+
+def _black(index: int, t: float) -> Frame:
+    z = np.zeros((480, 640, 3), np.uint8)
+    return Frame(index=index, timestamp=t, image=z, right=z)
+
+
+def test_black_frames_are_lost_not_a_crash():
+    """Black frames before the scene: lost, no keyframe, no pose; the auto mask waits for the
+    first lit frame; world = the first tracked camera. Black frames mid-run: lost, then the
+    engine tracks again."""
+    src = RecordingSource(DEFAULT_RECORDING)
+    cfg = Config.load(None, "stereo")
+    cfg.run.async_backend = False
+    eng = Engine(cfg, src.calibration)
+    real = list(itertools.islice(src, 40))
+    dt = real[1].timestamp - real[0].timestamp
+    head = [eng.step(_black(i, real[0].timestamp - (6 - i) * dt)) for i in range(6)]
+    assert not any(r.tracked or r.keyframe is not None for r in head)
+    assert eng.tracking_losses == 6 and not eng.kf_times and not eng.frame_refs
+    body = [eng.step(f) for f in real[:30]]
+    assert all(r.tracked for r in body) and body[0].keyframe is not None
+    t, P = eng.trajectory()
+    tg, Pg = src.ground_truth()
+    np.testing.assert_allclose(t, tg[:30])  # the black frames have no pose
+    T0 = pose_inverse(Pg[0])  # world = camera of the first lit frame
+    err = [np.linalg.norm(P[i][:3, 3] - (T0 @ Pg[i])[:3, 3]) for i in range(30)]
+    assert max(err) < 0.0005
+    # A black gap mid-run: every black frame is lost and makes no keyframe; tracking resumes.
+    gap = [eng.step(_black(100 + i, real[29].timestamp + (i + 1) * dt / 8)) for i in range(4)]
+    assert not any(r.tracked or r.keyframe is not None for r in gap)
+    tail = [eng.step(f) for f in real[30:]]
+    assert tail[0].keyframe is not None and all(r.tracked for r in tail[1:])
+    assert eng.tracking_losses == 10
+
+
+def test_a_source_that_never_shows_features_is_refused():
+    src = RecordingSource(DEFAULT_RECORDING)
+    cfg = Config.load(None, "stereo")
+    cfg.run.async_backend = False
+    eng = Engine(cfg, src.calibration)
+    n = cfg.tracking.max_black_frames
+    for i in range(n - 1):
+        assert not eng.step(_black(i, i / 25)).tracked
+    with pytest.raises(TrackingError, match=f"frame {n - 1}: no trackable features in {n} frames"):
+        eng.step(_black(n - 1, (n - 1) / 25))
