@@ -31,7 +31,7 @@ sysdeps:
 setup: sysdeps $(STAMP)
 
 demo: setup
-	$(VENV)/bin/endofuse run --out $(OUT) --rerun $(OUT)/demo.rrd
+	$(VENV)/bin/endofuse run --out $(OUT) --overwrite --rerun $(OUT)/demo.rrd
 	$(VENV)/bin/endofuse eval traj $(OUT)/trajectory.tum recordings/default/groundtruth.tum --align se3
 
 test: setup

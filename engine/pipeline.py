@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from engine import tracking as trk
+from engine import units
 from engine.camera import Rectification, pose_inverse, rectify_rig, unproject
 from engine.config import Config, FusionConfig
 from engine.depth.stereo import depth_from_stereo, make_stereo_matcher
@@ -116,6 +117,9 @@ class Engine:
         calibration: a StereoRig for stereo, a CameraModel for RGB-D.
         mask: optional uint8 valid-region mask (255 valid) in the raw left image.
     """
+
+    # Stereo (the rig's baseline) and RGB-D (the sensor's depth) are metric; see engine/units.py.
+    length_unit: str = units.METRES
 
     def __init__(
         self, cfg: Config, calibration: StereoRig | CameraModel, mask: np.ndarray | None = None
@@ -629,14 +633,14 @@ class Engine:
         """The cameras of the keyframe images (rectified left for stereo), JSON-ready.
 
         K is the images' undistorted pinhole; T_world_image maps image-camera coordinates to world
-        (latest estimates); metres.
+        (latest estimates); in length_unit (metres, or a mono run's arbitrary unit).
         """
         w, h = self.size
         return {
             "K": self.K.tolist(),
             "width": w,
             "height": h,
-            "unit": "m",
+            "unit": self.length_unit,
             "convention": "T_world_image: world-from-camera of the saved image, OpenCV axes",
             "keyframes": [
                 {

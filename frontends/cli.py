@@ -71,7 +71,13 @@ def run(
     fps: Annotated[
         float | None, typer.Option(help="frame rate for sources without timestamps")
     ] = None,
-    out: Annotated[Path, typer.Option(help="run directory")] = Path("out/run"),
+    out: Annotated[
+        Path,
+        typer.Option(help="run directory (new or empty, or an earlier run's with --overwrite)"),
+    ] = Path("out/run"),
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="clear the earlier run in --out first")
+    ] = False,
     rerun: Annotated[
         Path | None, typer.Option("--rerun", help="save a Rerun recording (.rrd)")
     ] = None,
@@ -90,14 +96,17 @@ def run(
     ] = False,
 ) -> None:
     """Track, build keyframes, compute dense depth and fuse a mesh; write the run directory."""
+    from engine import units
     from engine.config import Config
     from engine.pipeline import Engine
     from frontends.calib_io import save_calibration
     from frontends.rerun_sink import open_sink
-    from frontends.runner import Runner
+    from frontends.runner import Runner, check_run_dir, clear_run_dir
     from frontends.sources.registry import open_source
 
     try:
+        # Refuse a reused --out before any work; clear it (if asked) only once the inputs are good.
+        stale = check_run_dir(out, overwrite, inputs=(source, right, calib, mask, config))
         src = open_source(
             source,
             right=right,
@@ -118,6 +127,8 @@ def run(
             engine = MonoEngine(cfg, cam, mask=getattr(src, "mask", None))
         else:
             engine = Engine(cfg, src.calibration, mask=getattr(src, "mask", None))
+        if stale:
+            clear_run_dir(out)
         out.mkdir(parents=True, exist_ok=True)
         save_calibration(src.calibration, out / "calibration.yaml")
         sink = open_sink(rerun, spawn=spawn, serve=serve)
@@ -134,11 +145,14 @@ def run(
         s = runner.run()
     except EndofuseError as e:
         _fail(e)
-    fps_ = s.frames / s.wall_s if s.wall_s else 0
+    scale = "" if s.length_unit == units.METRES else " (arbitrary scale: no known_scale_m)"
     typer.echo(
         f"{s.status}: {s.frames} frames, {s.keyframes} keyframes, {s.tracking_losses} "
-        f"tracking losses, {s.dropped_frames} dropped, {fps_:.1f} fps -> {out}"
+        f"tracking losses, {s.dropped_frames} dropped, {s.fps:.1f} fps over the whole run "
+        f"({s.wall_s:.1f} s) -> {out}{scale}"
     )
+    rates = ", ".join(f"{k} {v:.1f}" for k, v in s.stage_fps().items())
+    typer.echo(f"fps each stage alone allows: {rates}")
     if texture and s.status == "complete":
         from texture.run import main as texture_main
 

@@ -2,7 +2,9 @@
 checkpoints and the run directory. (DESIGN puts Runner in engine/pipeline.py; it lives here because
 it does file I/O, which engine/ never does.)
 
-Run directory (all lengths in metres, poses world-from-camera, world = the first frame's camera):
+Run directory (lengths in metres, or in the arbitrary unit of a monocular run without a known
+scale, which every file then states: engine/units.py; poses world-from-camera, world = the first
+frame's camera):
   trajectory.tum   every frame            keyframes.tum   keyframes (latest estimates)
   mesh.ply         fused TSDF mesh        run.json        counts, timings, fps, peak RSS, units
   points.ply       fused surface points   config.toml     resolved config
@@ -14,7 +16,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import resource
+import shutil
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -24,8 +28,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from engine import units
 from engine.config import Config
-from engine.errors import EndofuseError
+from engine.errors import EndofuseError, InputError, TrackingError
 from engine.pipeline import Engine
 from engine.sinks import NullSink, Sink
 from frontends.atomic import write_text
@@ -34,6 +39,71 @@ from frontends.sources.base import FrameSource
 from frontends.trajectory_io import write_tum
 
 log = logging.getLogger(__name__)
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+RUN_MARKERS = ("run.json", "config.toml")  # a folder holding one was written by a run
+
+
+def check_run_dir(
+    out: str | os.PathLike, overwrite: bool = False, inputs: tuple[object, ...] = ()
+) -> bool:
+    """Refuse to mix a run with an earlier one's files (stale keyframes/, textured/, .rrd).
+
+    Args:
+        out: the run directory. overwrite: the user asked to clear an earlier run there.
+        inputs: the run's input paths (source, calibration, mask, config ...; None or names
+            that are not paths are skipped): never cleared, nor a folder that holds one.
+
+    Returns:
+        Whether out must be cleared (clear_run_dir) before the run writes into it.
+
+    Raises:
+        InputError: out is a file; out is not empty and overwrite is false; or overwrite is
+            true but out is not a run directory (no RUN_MARKERS file), a symbolic link, or is
+            (or holds) the filesystem root, the home or working folder, the project or an input.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError("--out is a file; expected a run folder", path=out)
+    if not out.is_dir() or not any(out.iterdir()):
+        return False
+    if not overwrite:
+        raise InputError(
+            "the run folder is not empty (an earlier run's files would mix with this run's): "
+            "pass --overwrite to clear it, or choose another --out",
+            path=out,
+        )
+    if out.is_symlink():
+        raise InputError("--overwrite does not clear a symbolic link; name the folder", path=out)
+    real = out.resolve()
+    guarded = [
+        ("the filesystem root", Path(real.anchor)),
+        ("the home folder", Path.home()),
+        ("the working folder", Path.cwd()),
+        ("the project", PROJECT_ROOT),
+    ]
+    guarded += [("an input of this run", Path(str(p))) for p in inputs if p is not None]
+    for what, p in guarded:
+        if p.exists() and (real == p.resolve() or real in p.resolve().parents):
+            raise InputError(
+                f"--overwrite refuses to clear a folder that is or holds {what}", path=out
+            )
+    if not any((out / m).is_file() for m in RUN_MARKERS):
+        raise InputError(
+            f"not a run folder (no {' or '.join(RUN_MARKERS)}): --overwrite clears only an "
+            "earlier run's folder; choose an empty or new --out",
+            path=out,
+        )
+    return True
+
+
+def clear_run_dir(out: str | os.PathLike) -> None:
+    """Delete everything inside a run folder that check_run_dir accepted (links, not targets)."""
+    for entry in Path(out).iterdir():
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
 
 
 def peak_rss_mb() -> float:
@@ -49,7 +119,9 @@ class RunSummary:
     keyframes: int = 0
     dropped_frames: int = 0
     tracking_losses: int = 0
-    wall_s: float = 0.0
+    wall_s: float = 0.0  # the whole run: frames, draining depth and fusion, outputs written
+    stream_s: float = 0.0  # until the last frame was stepped (back-end work may be pending)
+    length_unit: str = units.METRES
     stage_ms: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     status: str = "running"
     error: str | None = None
@@ -58,14 +130,29 @@ class RunSummary:
     mesh_triangles: int = 0
     loops: int = 0
 
+    @property
+    def fps(self) -> float:
+        """Frames per second over the whole run (wall_s)."""
+        return self.frames / self.wall_s if self.wall_s > 0 else 0.0
+
+    def stage_fps(self) -> dict[str, float]:
+        """Per stage: frames / the stage's total time, the frame rate it alone would allow."""
+        return {
+            name: self.frames / (sum(v) / 1e3) if sum(v) > 0 else 0.0
+            for name, v in self.stage_ms.items()
+        }
+
     def to_json(self, mode: str, source: str) -> dict:
         stages = {}
+        rates = self.stage_fps()
         for name, v in self.stage_ms.items():
             a = np.asarray(v, dtype=np.float64)
             stages[name] = {
                 "mean_ms": round(float(a.mean()), 3),
                 "p95_ms": round(float(np.percentile(a, 95)), 3),
                 "count": len(a),
+                "total_ms": round(float(a.sum()), 3),
+                "fps": round(rates[name], 2),
             }
         return {
             "source": source,
@@ -78,16 +165,22 @@ class RunSummary:
             "tracking_losses": self.tracking_losses,
             "loops": self.loops,
             "wall_s": round(self.wall_s, 3),
-            "fps": round(self.frames / self.wall_s, 2) if self.wall_s > 0 else 0.0,
+            "fps": round(self.fps, 2),
+            "stream_s": round(self.stream_s, 3),
+            "stream_fps": round(self.frames / self.stream_s, 2) if self.stream_s > 0 else 0.0,
             "stages": stages,
             "peak_rss_mb": round(peak_rss_mb(), 1),
             "rss_mb_at_frame": self.rss_mb_at,
             "mesh": {"vertices": self.mesh_vertices, "triangles": self.mesh_triangles},
             "units": {
-                "length": "m",
+                "length": self.length_unit,
+                "scale": "metric" if self.length_unit == units.METRES else units.ARBITRARY_NOTE,
                 "time": "s",
                 "poses": "T_world_cam (world = first camera)",
                 "timings": "ms",
+                "fps": "fps = frames / wall_s (the whole run: depth, fusion and outputs "
+                "included); stream_fps = frames / stream_s (until the last frame was stepped); "
+                "a stage's fps = frames / its total_ms (the rate that stage alone allows)",
             },
         }
 
@@ -123,7 +216,8 @@ class Runner:
         self.progress = progress
         self.save_keyframes = save_keyframes
         self.source_name = source_name
-        self.summary = RunSummary()
+        self.summary = RunSummary(length_unit=engine.length_unit)
+        self._t_start = 0.0
 
     def run(self) -> RunSummary:
         """Run to the end of the source (or max_frames, Ctrl-C, or an input error).
@@ -139,7 +233,7 @@ class Runner:
         if self.max_frames is not None:
             total = min(total or self.max_frames, self.max_frames)
         bar = tqdm(total=total, unit="frame", disable=not self.progress, dynamic_ncols=True)
-        t_start = time.perf_counter()
+        t_start = self._t_start = time.perf_counter()
         s = self.summary
         error: EndofuseError | None = None
         try:
@@ -154,6 +248,8 @@ class Runner:
                         lost=s.tracking_losses,
                         fps=f"{s.frames / (time.perf_counter() - t_start):.1f}",
                     )
+            if s.frames and not self.engine.frame_refs:
+                raise TrackingError(self._no_pose_message(), path=self.source_name or None)
             s.status = "complete"
         except KeyboardInterrupt:
             s.status = "interrupted"
@@ -164,13 +260,23 @@ class Runner:
             error = e
         finally:
             bar.close()
-            s.wall_s = time.perf_counter() - t_start
+            s.stream_s = s.wall_s = time.perf_counter() - t_start
             s.dropped_frames = int(getattr(self.source, "dropped", 0))
             self._finish()
             self.sink.close()
         if error is not None:
             raise error
         return s
+
+    def _no_pose_message(self) -> str:
+        n = self.summary.frames
+        msg = "the one frame got no pose" if n == 1 else f"none of the {n} frames got a pose"
+        if self.engine.mode == "mono":
+            msg += (
+                ": the monocular map never initialised (it needs two or more frames of a moving "
+                "camera with enough parallax and features)"
+            )
+        return msg
 
     def _one(self, frame) -> None:
         s = self.summary
@@ -191,6 +297,7 @@ class Runner:
             pts = self.engine.map.world_points(np.array(sorted(self.engine.map.positions)))
             self.sink.on_map(pts, None)
             if s.keyframes % self.cfg.run.checkpoint_every_keyframes == 0:
+                s.stream_s = s.wall_s = time.perf_counter() - self._t_start
                 self._write_trajectories()
                 write_text(
                     self.out / "run.json",
@@ -204,15 +311,17 @@ class Runner:
     def _write_trajectories(self) -> None:
         if not self.engine.frame_refs:
             return
+        unit = self.engine.length_unit
+        words = units.unit_words(unit, note=True)
         t, P = self.engine.trajectory()
-        write_tum(self.out / "trajectory.tum", t, P, header="every frame; metres")
+        write_tum(self.out / "trajectory.tum", t, P, header=f"every frame; {words}", unit=unit)
         tk, Pk = self.engine.keyframe_trajectory()
-        write_tum(self.out / "keyframes.tum", tk, Pk, header="keyframes; metres")
+        write_tum(self.out / "keyframes.tum", tk, Pk, header=f"keyframes; {words}", unit=unit)
         # Mono maps never merged into the first one: their frames in their own world each.
         for m in getattr(self.engine, "map_ids", list)()[1:]:
             t, P = self.engine.trajectory(map_id=m)
-            header = f"every frame of map {m} (its own world, not merged); metres"
-            write_tum(self.out / f"trajectory_map{m}.tum", t, P, header=header)
+            header = f"every frame of map {m} (its own world, not merged); {words}"
+            write_tum(self.out / f"trajectory_map{m}.tum", t, P, header=header, unit=unit)
 
     def _finish(self) -> None:
         s = self.summary
@@ -227,6 +336,7 @@ class Runner:
             self.engine.finish()
             for k, v in self.engine.backend.ms.items():
                 s.stage_ms[k].extend(v)
+            unit = units.unit_comment(self.engine.length_unit)
             V, F, C = self.engine.extract_mesh()
             s.mesh_vertices, s.mesh_triangles = len(V), len(F)
             if len(V):
@@ -235,7 +345,7 @@ class Runner:
                     V,
                     F,
                     C,
-                    comments=("unit metres", "endofuse TSDF mesh, world = first camera"),
+                    comments=(unit, "endofuse TSDF mesh, world = first camera"),
                 )
                 self.sink.on_mesh(V, F, C)
             P, PC = self.engine.extract_points()
@@ -244,11 +354,12 @@ class Runner:
                     self.out / "points.ply",
                     P,
                     colors=PC,
-                    comments=("unit metres", "endofuse fused TSDF surface points, world"),
+                    comments=(unit, "endofuse fused TSDF surface points, world"),
                 )
         except Exception as e:  # a failed mesh must not lose the trajectories already written
             log.error("mesh extraction failed: %s", e)
             s.error = (s.error or "") + f" mesh extraction failed: {e}"
+        s.wall_s = time.perf_counter() - self._t_start
         write_text(
             self.out / "run.json",
             json.dumps(s.to_json(self.engine.mode, self.source_name), indent=2),

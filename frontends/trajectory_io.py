@@ -22,16 +22,26 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
+from engine import units
 from engine.errors import InputError
 from engine.types import F64
 from frontends.atomic import atomic_open
 
 logger = logging.getLogger(__name__)
 
-TUM_HEADER = (
-    "timestamp tx ty tz qx qy qz qw | T_world_cam (world-from-camera), "
-    "timestamp in seconds, translation in metres, unit quaternion scalar-last"
-)
+
+def tum_header(unit: str = units.METRES) -> str:
+    """The convention line of a TUM file this module writes (without the leading "# ").
+
+    Args:
+        unit: the translations' length unit (engine/units.py: metres or arbitrary).
+    """
+    return (
+        "timestamp tx ty tz qx qy qz qw | T_world_cam (world-from-camera), "
+        f"timestamp in seconds, translation in {units.unit_words(unit)}, "
+        "unit quaternion scalar-last"
+    )
+
 
 # Tolerances for accepting a pose read from a file (printed values carry few digits).
 _QUAT_NORM_TOL = 0.1
@@ -183,15 +193,20 @@ def read_tum(path: str | os.PathLike) -> tuple[F64, F64]:
 
 
 def write_tum(
-    path: str | os.PathLike, timestamps: npt.ArrayLike, poses: npt.ArrayLike, header: str = ""
+    path: str | os.PathLike,
+    timestamps: npt.ArrayLike,
+    poses: npt.ArrayLike,
+    header: str = "",
+    unit: str = units.METRES,
 ) -> Path:
     """Write a TUM trajectory atomically (temp file in the same folder, then ``os.replace``).
 
     Args:
         path: destination file.
         timestamps: (N,) seconds.
-        poses: (N, 4, 4) T_world_cam in metres.
+        poses: (N, 4, 4) T_world_cam in metres (or the arbitrary unit of a monocular run).
         header: optional extra comment line written after the convention line.
+        unit: the translations' unit, stated in the convention line (engine/units.py).
 
     Returns:
         The written path.
@@ -204,7 +219,7 @@ def write_tum(
             f"expected N timestamps and (N, 4, 4) poses, got {t.shape} and {P.shape}", path=path
         )
     q = matrix_to_quat_xyzw(P[:, :3, :3]) if len(P) else np.zeros((0, 4))
-    lines = [f"# {TUM_HEADER}\n"]
+    lines = [f"# {tum_header(unit)}\n"]
     if header:
         lines.extend(f"# {h}\n" for h in header.splitlines())
     # repr() of a float64 is the shortest text that reads back to the same value.

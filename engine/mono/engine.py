@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from engine import tracking as trk
+from engine import units
 from engine.camera import pose_inverse
 from engine.config import Config, MonoConfig
 from engine.errors import CalibrationError, FrameError, InputError, TrackingError
@@ -98,6 +99,8 @@ class MonoEngine(Engine):
         self.mcfg = mono or cfg.mono
         self.cam = cam
         self.known_scale = known_scale if known_scale is not None else self.mcfg.known_scale_m
+        # Without a known scale nothing in a monocular run is metric (engine/units.py).
+        self.length_unit = units.METRES if self.known_scale is not None else units.ARBITRARY
         # Working image: undistorted pinhole, longest side <= max_width.
         s = min(1.0, self.mcfg.max_width / max(cam.width, cam.height))
         w, h = int(round(cam.width * s)), int(round(cam.height * s))
@@ -1215,7 +1218,8 @@ class MonoEngine(Engine):
         if self.kf_times:
             self._submit_depth(max(self.kf_times))
         elif self._black or self._init is not None:
-            log.warning("monocular map never initialised (no parallax or no features)")
+            # The Runner refuses a run without any pose (one clear error); no second line here.
+            log.info("monocular map never initialised (no parallax or no features)")
         super().finish()
 
     # ------------------------------------------------------------------ maps

@@ -1,0 +1,154 @@
+"""The run directory contract of frontends/runner.py: a mono run without a known scale says so in
+every output, and a reused run folder is refused (or cleared, safely, when asked)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from engine import units
+from engine.camera import project_distorted
+from engine.config import Config
+from engine.errors import InputError
+from engine.eval.trajectory import align_trajectory
+from engine.mono.engine import MonoEngine
+from engine.types import CameraModel
+from frontends.runner import PROJECT_ROOT, Runner, check_run_dir, clear_run_dir
+from frontends.sources.synthetic import SyntheticStereoSource
+
+
+def _ply_header(path: Path) -> list[str]:
+    data = path.read_bytes()
+    return data[: data.index(b"end_header")].decode("ascii").splitlines()
+
+
+@pytest.fixture(scope="module")
+def mono_run(tmp_path_factory):
+    """A mono run (no known_scale_m) of a rendered scene with ground truth, through the Runner."""
+    src = SyntheticStereoSource(
+        seed=1, n_frames=40, mono=True, width=320, height=240, atlas_width=1024
+    )
+    cfg = Config.load(None, "mono")
+    out = tmp_path_factory.mktemp("mono") / "run"
+    s = Runner(MonoEngine(cfg, src.calibration), src, out, cfg, progress=False).run()
+    assert s.status == "complete" and s.keyframes >= 2 and s.mesh_vertices > 500
+    return src, out
+
+
+def test_mono_run_states_an_arbitrary_scale_everywhere(mono_run):
+    from evo.tools import file_interface
+
+    src, out = mono_run
+    run = json.loads((out / "run.json").read_text())
+    assert run["units"]["length"] == units.ARBITRARY
+    assert "known_scale_m" in run["units"]["scale"] and "not metres" in run["units"]["scale"]
+    cams = json.loads((out / "keyframes" / "cameras.json").read_text())
+    assert cams["unit"] == units.ARBITRARY
+    for name in ("trajectory.tum", "keyframes.tum"):
+        head = (out / name).read_text().splitlines()[:2]
+        assert "translation in arbitrary units (not metres)" in head[0], head
+        assert "metres" not in head[0].replace("not metres", ""), head
+        assert "known_scale_m" in head[1], head
+    for name in ("mesh.ply", "points.ply"):
+        comments = [h for h in _ply_header(out / name) if h.startswith("comment unit")]
+        assert comments == [f"comment {units.unit_comment(units.ARBITRARY)}"], comments
+    # The values are what the labels say: the unit is the first keyframe baseline (evo reads it)...
+    kf = file_interface.read_tum_trajectory_file(str(out / "keyframes.tum"))
+    np.testing.assert_allclose(np.linalg.norm(kf.positions_xyz[1]), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.array(kf.poses_se3[0]), np.eye(4), atol=1e-6)
+    # ... far from a metre: the Sim(3) that fits the trajectory to the truth scales it by ~2 mm.
+    traj = file_interface.read_tum_trajectory_file(str(out / "trajectory.tum"))
+    tg, G = src.ground_truth()
+    idx = np.round(traj.timestamps * src.fps).astype(int)
+    G_rel = np.linalg.inv(G[idx[0]]) @ G[idx]  # world = the first frame's camera, as the run's
+    _, _, _, s = align_trajectory(np.array(traj.poses_se3), G_rel, "sim3")
+    assert 1e-4 < s < 1e-2, s
+    # The mesh and points are in the trajectory's unit: scaled by the same s they lie at the
+    # true depth of the first frame (within a factor 1.5: a 40-frame mono map, not a metric one).
+    assert idx[0] == 0 and round(cams["keyframes"][0]["timestamp"] * src.fps) == 0
+    gt = src.depth(0)
+    for geo in (
+        np.asarray(o3d.io.read_triangle_mesh(str(out / "mesh.ply")).vertices),
+        np.asarray(o3d.io.read_point_cloud(str(out / "points.ply")).points),
+    ):
+        uv = np.round(project_distorted(src.calibration, geo)).astype(int)
+        size = (src.calibration.width, src.calibration.height)
+        ok = (geo[:, 2] > 0) & np.all((uv >= 0) & (uv < size), axis=1)
+        ratio = np.nanmedian(geo[ok, 2] * s / gt[uv[ok, 1], uv[ok, 0]])
+        assert ok.sum() > 300 and 1 / 1.5 < ratio < 1.5, (ok.sum(), ratio)
+
+
+def test_a_known_scale_makes_a_mono_run_metric():
+    K = np.array([[300.0, 0.0, 160.0], [0.0, 300.0, 120.0], [0.0, 0.0, 1.0]])
+    cam = CameraModel(K=K, D=np.zeros(5), width=320, height=240)
+    cfg = Config.load(None, "mono")
+    assert MonoEngine(cfg, cam).length_unit == units.ARBITRARY
+    cfg.mono.known_scale_m = 0.002
+    eng = MonoEngine(cfg, cam)
+    assert eng.length_unit == units.METRES and eng.keyframe_cameras()["unit"] == "m"
+
+
+def _run_folder(path: Path, *names: str) -> Path:
+    path.mkdir(parents=True)
+    (path / "keyframes").mkdir()
+    (path / "keyframes" / "kf_000000.png").write_bytes(b"old")
+    for n in names:
+        (path / n).write_text("old")
+    return path
+
+
+def test_check_run_dir_refuses_a_reused_folder(tmp_path):
+    assert check_run_dir(tmp_path / "new") is False
+    (tmp_path / "empty").mkdir()
+    assert check_run_dir(tmp_path / "empty") is False
+    old = _run_folder(tmp_path / "old", "run.json")
+    with pytest.raises(InputError, match="not empty.*--overwrite"):
+        check_run_dir(old)
+    assert check_run_dir(old, overwrite=True) is True
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(InputError, match="is a file"):
+        check_run_dir(tmp_path / "file", overwrite=True)
+
+
+def test_overwrite_clears_only_an_earlier_run(tmp_path, monkeypatch):
+    # Not a run folder (no run.json / config.toml): never cleared.
+    mine = _run_folder(tmp_path / "thesis", "chapter1.tex")
+    with pytest.raises(InputError, match="not a run folder"):
+        check_run_dir(mine, overwrite=True)
+    # The project itself, the working folder and their parents, even holding a run's files.
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(InputError, match="the project"):
+        check_run_dir(PROJECT_ROOT, overwrite=True)
+    run = _run_folder(tmp_path / "work" / "run", "config.toml")
+    monkeypatch.chdir(run)
+    for d in (run, run.parent):
+        (d / "config.toml").write_text("old")
+        with pytest.raises(InputError, match="the working folder"):
+            check_run_dir(d, overwrite=True)
+    monkeypatch.chdir(tmp_path)
+    # A folder holding an input of the run (here the source images).
+    (run / "frames").mkdir()
+    with pytest.raises(InputError, match="an input of this run"):
+        check_run_dir(run, overwrite=True, inputs=(str(run / "frames"), None, "0"))
+    # A symbolic link to a run folder is not followed.
+    os.symlink(run, tmp_path / "link")
+    with pytest.raises(InputError, match="symbolic link"):
+        check_run_dir(tmp_path / "link", overwrite=True)
+
+
+def test_clear_run_dir_removes_links_not_their_targets(tmp_path):
+    keep = tmp_path / "keep"
+    keep.mkdir()
+    (keep / "data.txt").write_text("precious")
+    run = _run_folder(tmp_path / "run", "run.json", "run.rrd")
+    os.symlink(keep, run / "linked_dir")
+    os.symlink(keep / "data.txt", run / "linked_file")
+    assert check_run_dir(run, overwrite=True)
+    clear_run_dir(run)
+    assert run.is_dir() and list(run.iterdir()) == []
+    assert (keep / "data.txt").read_text() == "precious"
