@@ -227,3 +227,59 @@ def test_ctrl_c_keeps_the_outputs_so_far(tmp_path: Path):
     t, _ = read_tum(out / "trajectory.tum")
     assert len(t) == run["frames"]
     assert (out / "mesh.ply").is_file()
+
+
+def test_reused_out_is_refused_and_overwrite_clears_it(tmp_path: Path, run_dir: Path, recording):
+    # The folder of an earlier, longer run: its keyframes, run.rrd and a textured/ of it.
+    out = tmp_path / "reused"
+    shutil.copytree(run_dir, out)
+    (out / "textured").mkdir()
+    (out / "textured" / "model.obj").write_text("stale")
+    before = (out / "run.json").read_bytes()
+    args = ("run", str(recording), "--max-frames", "1", "--out", str(out), "--no-progress")
+    p = _cli(*args, check=False)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert lines[0].startswith(f"endofuse: error: {out}: ") and "--overwrite" in lines[0]
+    assert (out / "run.json").read_bytes() == before
+    p = _cli(*args, "--overwrite")
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "complete" and run["frames"] == 1 and run["keyframes"] == 1
+    assert [f.name for f in (out / "keyframes").glob("*.png")] == ["kf_000000.png"]
+    cams = json.loads((out / "keyframes" / "cameras.json").read_text())
+    assert [k["file"] for k in cams["keyframes"]] == ["kf_000000.png"]
+    assert not (out / "textured").exists() and not (out / "run.rrd").exists()
+    t, _ = read_tum(out / "trajectory.tum")
+    assert len(t) == 1
+    # fps is over the whole run: the one keyframe's depth and fusion (on the one back-end worker)
+    # are inside wall_s; the frame loop (stream_s) holds the engine's step; each stage's fps is
+    # frames over its own total time.
+    st = run["stages"]
+    assert run["wall_s"] * 1e3 >= st["depth"]["total_ms"] + st["fusion"]["total_ms"]
+    assert st["total"]["total_ms"] <= run["stream_s"] * 1e3 + 1 and run["stream_s"] <= run["wall_s"]
+    np.testing.assert_allclose(run["fps"], 1 / run["wall_s"], rtol=0.01)
+    for name, v in st.items():
+        np.testing.assert_allclose(v["fps"], 1 / (v["total_ms"] / 1e3), rtol=0.01, err_msg=name)
+    printed = float(p.stdout.split(" fps over the whole run")[0].rsplit(" ", 1)[1])
+    assert abs(printed - run["fps"]) <= 0.051, p.stdout
+
+
+def test_mono_on_one_image_is_a_one_line_error(tmp_path: Path, recording: Path):
+    import cv2
+
+    from frontends.calib_io import save_calibration
+    from frontends.sources.recording import RecordingSource
+
+    src = RecordingSource(recording)
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), next(iter(src)).image)
+    save_calibration(src.calibration.left, tmp_path / "cam.yaml")
+    out = tmp_path / "one"
+    p = _cli("run", str(image), "--mode", "mono", "--calib", str(tmp_path / "cam.yaml"),
+             "--out", str(out), "--no-progress", check=False)  # fmt: skip
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert lines[0].startswith(f"endofuse: error: {image}: ") and "no pose" in lines[0]
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "error" and run["frames"] == 1 and "never initialised" in run["error"]
+    assert not (out / "trajectory.tum").exists()
