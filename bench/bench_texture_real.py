@@ -209,7 +209,9 @@ def _set_figures(label: str, run: Path, wall: float, tex: dict, views: dict) -> 
         "run_stage_ms": {k: v["mean_ms"] for k, v in rj["stages"].items()},
         "faces": c["faces"],
         "texels": int(np.prod(c["atlas_size"]) * c["atlases"]),
-        "texels_per_mm": c["texels_per_mm"],
+        # A mono run without known_scale_m has no millimetres: its density is per scene unit.
+        "texels_per_mm": c.get("texels_per_mm"),
+        "texels_per_unit": c.get("texels_per_unit"),
         "faces_without_view": c["faces_without_view"],
         "texture_seconds": {k: t["seconds"] for k, t in tex.items()},
         "texture_wall_s": {k: t["wall_s"] for k, t in tex.items()},

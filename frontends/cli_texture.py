@@ -37,6 +37,13 @@ def texture(
         float | None,
         typer.Option(help="texels per millimetre (default: the images' resolution on the surface)"),
     ] = None,
+    texels_per_unit: Annotated[
+        float | None,
+        typer.Option(
+            help="texels per unit of the run's length (a metre, or the arbitrary unit of a mono "
+            "run without known_scale_m), instead of --texel-mm"
+        ),
+    ] = None,
     color_correction: Annotated[
         bool,
         typer.Option(
@@ -69,6 +76,8 @@ def texture(
             raise InputError(f"--faces must be positive, got {faces}")
         if texel_mm is not None and texel_mm <= 0:
             raise InputError(f"--texel-mm must be positive, got {texel_mm}")
+        if texels_per_unit is not None and texels_per_unit <= 0:
+            raise InputError(f"--texels-per-unit must be positive, got {texels_per_unit}")
         sink = None
         if rerun is not None:
             from frontends.rerun_sink import RerunSink
@@ -80,6 +89,7 @@ def texture(
                 surface_kind=surface,
                 faces=faces,
                 texel_mm=texel_mm,
+                texels_per_unit=texels_per_unit,
                 color_correction=color_correction,
                 seam_blend=seam_blend,
                 sink=sink,
@@ -93,10 +103,16 @@ def texture(
     fig = json.loads((out / "texture.json").read_text())
     jump = fig["border_color_jump_before"]
     after = fig["border_color_jump_after"]
+    # A run of arbitrary scale (mono without known_scale_m) states its density per scene unit.
+    density = (
+        f"{fig['texels_per_mm']} texels/mm"
+        if "texels_per_mm" in fig
+        else f"{fig['texels_per_unit']} texels per scene unit (arbitrary scale)"
+    )
     typer.echo(
         f"textured {fig['faces']} faces from {fig['keyframes']} keyframes: "
         f"{fig['charts']} charts, {fig['atlases']} atlas(es) "
-        f"{fig['atlas_size'][0]}x{fig['atlas_size'][1]} at {fig['texels_per_mm']} texels/mm, "
+        f"{fig['atlas_size'][0]}x{fig['atlas_size'][1]} at {density}, "
         f"border jump {jump}"
         + ("" if after is None else f" -> {after}")
         + f", {fig['seconds_total']} s -> {out}"

@@ -1,6 +1,7 @@
 """Export of the textured model: OBJ + MTL + PNG atlases, GLB (trimesh), PLY with vertex colours.
 
-Every file is written atomically (temporary file, then rename); lengths are metres.
+Every file is written atomically (temporary file, then rename); lengths are metres, or the
+arbitrary unit of a monocular run, which the OBJ and PLY headers then state (engine/units.py).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import numpy as np
 import PIL.Image
 import trimesh
 
+from engine import units
 from engine.errors import InputError
 from frontends.atomic import atomic_open
 from frontends.ply import write_ply
@@ -46,12 +48,14 @@ def write_obj(
     atlas: Atlas,
     images: list[np.ndarray],
     name: str = "model",
+    unit: str = units.METRES,
 ) -> list[Path]:
     """Write NAME.obj, NAME.mtl and NAME_atlas_K.png (one material per atlas).
 
     Args:
-        out_dir: folder. vertices: (M, 3) metres. faces: (F, 3). atlas: the UVs.
+        out_dir: folder. vertices: (M, 3) in unit. faces: (F, 3). atlas: the UVs.
         images: the baked atlases (BGR). name: file stem.
+        unit: the length unit, stated in the OBJ header (engine/units.py).
 
     Returns:
         The written paths (obj, mtl, pngs).
@@ -68,7 +72,7 @@ def write_obj(
     # One texture coordinate per wedge; faces index vertices and wedges (1-based).
     fv, fw = faces + 1, atlas.wedge_faces + 1
     with atomic_open(out_dir / f"{name}.obj", "w") as f:
-        f.write(f"# endofuse textured model; unit metres\nmtllib {name}.mtl\n")
+        f.write(f"# endofuse textured model; {units.unit_comment(unit)}\nmtllib {name}.mtl\n")
         f.write(("v %.7g %.7g %.7g\n" * len(vertices)) % tuple(vertices.ravel()))
         f.write(("vt %.7f %.7f\n" * len(atlas.wedge_uv)) % tuple(atlas.wedge_uv.ravel()))
         for k in range(len(images)):
@@ -133,11 +137,18 @@ def vertex_colors_from_atlas(
     return np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
 
 
-def write_vertex_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, rgb: np.ndarray) -> Path:
-    """Write the mesh with RGB vertex colours as binary PLY (metres), atomically.
+def write_vertex_ply(
+    path: Path,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    rgb: np.ndarray,
+    unit: str = units.METRES,
+) -> Path:
+    """Write the mesh with RGB vertex colours as binary PLY, atomically.
 
     Args:
-        path: target file. vertices: (M, 3). faces: (F, 3). rgb: (M, 3) uint8.
+        path: target file. vertices: (M, 3) in unit. faces: (F, 3). rgb: (M, 3) uint8.
+        unit: the length unit, stated in a header comment (engine/units.py).
 
     Returns:
         The path.
@@ -147,5 +158,5 @@ def write_vertex_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, rgb: n
         vertices,
         faces,
         colors=rgb,
-        comments=("unit metres", "endofuse textured model, vertex colours"),
+        comments=(units.unit_comment(unit), "endofuse textured model, vertex colours"),
     )

@@ -2,6 +2,10 @@
 
 Stages: load -> surface (TSDF mesh or Poisson of the fused points) -> view scoring and selection
 -> colour correction and seam levelling (texture/color.py) -> charts and atlas bake -> export.
+
+Lengths are the run's (keyframes/cameras.json "unit"): metres, or the arbitrary unit of a
+monocular run without a known scale (engine/units.py), where the texel density is then per scene
+unit and the exported OBJ/PLY headers say so.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from engine import units
 from engine.errors import InputError
 from frontends.atomic import write_text
 from texture import atlas as atlas_mod
@@ -26,6 +31,29 @@ log = logging.getLogger(__name__)
 
 SURFACES = ("tsdf", "poisson")
 SEAM_STRIP_TEXELS = 12.0  # width of the Poisson-blended strip along region borders
+# cameras.json "unit" -> metres per unit (an arbitrary-scale run stays in its own unit).
+UNIT_SCALE = {"m": 1.0, "mm": 1e-3, units.ARBITRARY: 1.0}
+
+
+def length_unit(run_dir: Path) -> str:
+    """The length unit of a run directory's geometry, from keyframes/cameras.json.
+
+    Args:
+        run_dir: a run directory written by `endofuse run`.
+
+    Returns:
+        units.METRES, or units.ARBITRARY for a monocular run without a known scale.
+    """
+    cams = Path(run_dir) / "keyframes" / "cameras.json"
+    try:
+        unit = json.loads(cams.read_text()).get("unit", "m")
+    except (OSError, ValueError, AttributeError) as e:
+        raise InputError(f"unreadable cameras file ({e!r})", path=cams) from e
+    if unit not in UNIT_SCALE:
+        raise InputError(
+            f"unknown unit {unit!r}; expected one of {', '.join(UNIT_SCALE)}", path=cams
+        )
+    return units.ARBITRARY if unit == units.ARBITRARY else units.METRES
 
 
 def load_views(run_dir: Path) -> views_mod.Views:
@@ -48,7 +76,7 @@ def load_views(run_dir: Path) -> views_mod.Views:
         meta = json.loads(cams.read_text())
         K = np.asarray(meta["K"], dtype=np.float64)
         entries = meta["keyframes"]
-        scale = {"m": 1.0, "mm": 1e-3}[meta.get("unit", "m")]
+        scale = UNIT_SCALE[meta.get("unit", "m")]
     except (ValueError, KeyError, TypeError) as e:
         raise InputError(
             f"malformed cameras file ({e!r}); expected K, unit, keyframes", path=cams
@@ -148,6 +176,7 @@ def main(
     chart_method: str = "projection",
     max_atlas: int = 8192,
     seam_blend: bool = True,
+    texels_per_unit: float | None = None,
 ) -> Path:
     """Texture the surface of a run and write RUN_DIR/textured/.
 
@@ -156,7 +185,7 @@ def main(
         surface_kind: "tsdf" (the run's mesh) or "poisson" (Poisson of the fused points).
         faces: decimate to at most this many faces (None: keep).
         texel_mm: texels per millimetre of surface (None: the median resolution of the chosen
-            images on the surface).
+            images on the surface); a run of arbitrary scale has no millimetres: it refuses it.
         color_correction: run the colour correction and seam levelling of texture/color.py.
         sink: optional observer with on_texture(**kw) (e.g. the Rerun sink): it gets the regions
             mesh coloured by chosen view (name "regions"), the gain fields (images
@@ -167,6 +196,8 @@ def main(
         max_atlas: largest atlas side in texels.
         seam_blend: with colour correction, Poisson-blend a strip of SEAM_STRIP_TEXELS texels
             along the region borders in the atlas (local seam levelling, texture/atlas.bake).
+        texels_per_unit: texels per unit of the run's length (a metre, or the arbitrary unit of
+            a monocular run); instead of texel_mm.
 
     Returns:
         The textured/ folder.
@@ -186,6 +217,15 @@ def main(
 
     # Load the keyframes and the surface.
     views = load_views(run_dir)
+    unit = length_unit(run_dir)
+    if texel_mm is not None and texels_per_unit is not None:
+        raise InputError("give texels per mm or texels per unit, not both", path=run_dir)
+    if texel_mm is not None and unit != units.METRES:
+        raise InputError(
+            f"texels per mm need a metric run; this one has an {units.ARBITRARY_NOTE}: give "
+            "texels per unit (--texels-per-unit) instead",
+            path=run_dir,
+        )
     lap("load_views")
     s = load_surface(run_dir, surface_kind, views.centers, poisson_depth)
     if faces is not None:
@@ -224,9 +264,12 @@ def main(
     lap("color_correction")
     # Charts and bake.
     ppm = atlas_mod.pixels_per_metre(v, f, labels, views)
+    # Texels per unit of length (per metre for a metric run).
     texels_per_m = (
         texel_mm * 1000.0
         if texel_mm is not None
+        else texels_per_unit
+        if texels_per_unit is not None
         else float(np.nanmedian(ppm))
         if np.isfinite(ppm).any()
         else 10000.0
@@ -254,18 +297,22 @@ def main(
         )
         lap("rerun")
     # Export.
-    written = export.write_obj(out, v, f, at, images)
+    written = export.write_obj(out, v, f, at, images, unit=unit)
     glb = export.write_glb(out / "model.glb", v, f, at, images)
     rgb = export.vertex_colors_from_atlas(len(v), f, at, images)
-    export.write_vertex_ply(out / "model_vertex_colors.ply", v, f, rgb)
+    export.write_vertex_ply(out / "model_vertex_colors.ply", v, f, rgb, unit=unit)
     export.write_vertex_ply(
-        out / "regions.ply", v[f.ravel()], np.arange(3 * len(f)).reshape(-1, 3), reg[fv]
+        out / "regions.ply", v[f.ravel()], np.arange(3 * len(f)).reshape(-1, 3), reg[fv], unit=unit
     )
     lap("export")
     n_views = len(views.images)
     share = np.bincount(labels[labels >= 0], minlength=n_views) / max(len(f), 1)
+    # Densities per mm of a metric run, per scene unit of an arbitrary-scale one.
+    per, to_per = ("mm", 1e-3) if unit == units.METRES else ("unit", 1.0)
+    px = float(np.nanmedian(ppm)) * to_per if np.isfinite(ppm).any() else None
     figures = {
-        "unit": "m",
+        "unit": unit,
+        "scale": "metric" if unit == units.METRES else units.ARBITRARY_NOTE,
         "surface": surface_kind,
         "faces": int(len(f)),
         "vertices": int(len(v)),
@@ -273,10 +320,8 @@ def main(
         "charts": at.n_charts,
         "atlases": at.n_atlases,
         "atlas_size": [at.width, at.height],
-        "texels_per_mm": round(at.texels_per_m / 1000.0, 4),
-        "image_px_per_mm_median": (
-            round(float(np.nanmedian(ppm)) / 1000.0, 4) if np.isfinite(ppm).any() else None
-        ),
+        f"texels_per_{per}": round(at.texels_per_m * to_per, 4),
+        f"image_px_per_{per}_median": None if px is None else round(px, 4),
         "faces_without_view": int((labels < 0).sum()),
         "regions": int(len(np.unique(views_mod.label_regions(labels, pairs)[0]))),
         "share_of_faces_per_view": {

@@ -53,6 +53,9 @@ def test_main_writes_the_textured_model(tmp_path):
     ):
         assert (out / name).is_file(), name
     assert fig["faces"] == len(f)
+    assert fig["unit"] == "m" and (out / "model.obj").read_text().startswith(
+        "# endofuse textured model; unit metres\n"
+    )
     share = sum(fig["share_of_faces_per_view"].values())
     np.testing.assert_allclose(share, 1 - fig["faces_without_view"] / len(f), atol=1e-3)
     # Default density: the images' resolution on the surface (FOCAL px over 3.5 cm).
@@ -150,3 +153,47 @@ def test_cli_rerun_recording(tmp_path):
         uv = np.asarray(last(f"/world/texture/{name}", "Mesh3D:vertex_texcoords"))
         assert uv.shape[1] == 2 and uv.min() >= 0 and uv.max() <= 1
     assert not np.array_equal(atlas, atlas_raw)
+
+
+def _ply_header(path) -> list[str]:
+    data = path.read_bytes()
+    return data[: data.index(b"end_header")].decode("ascii").splitlines()
+
+
+def test_arbitrary_scale_run_states_its_density_per_scene_unit(tmp_path):
+    import open3d as o3d
+
+    from engine import units
+
+    v, f = make_run_dir(tmp_path)
+    cams_file = tmp_path / "keyframes" / "cameras.json"
+    cams = json.loads(cams_file.read_text())
+    cams["unit"] = units.ARBITRARY  # as a mono run without known_scale_m writes it
+    cams_file.write_text(json.dumps(cams))
+    # Texels per mm mean nothing without millimetres: one line, exit 2.
+    r = CliRunner().invoke(app, [str(tmp_path), "--texel-mm", "2"])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "texels per mm need a metric run" in r.output and "--texels-per-unit" in r.output
+    out = run.main(tmp_path, color_correction=False)
+    fig = json.loads((out / "texture.json").read_text())
+    assert fig["unit"] == units.ARBITRARY and "known_scale_m" in fig["scale"]
+    assert not any("_mm" in k for k in fig), sorted(fig)
+    # The images' resolution on the surface per scene unit: FOCAL px over 0.035 units.
+    np.testing.assert_allclose(fig["texels_per_unit"], FOCAL / 0.035, rtol=0.1)
+    np.testing.assert_allclose(fig["image_px_per_unit_median"], FOCAL / 0.035, rtol=0.1)
+    # Every exported header says so; the geometry stays in the run's unit (the plane z = 0.05).
+    for name in ("model_vertex_colors.ply", "regions.ply"):
+        assert f"comment {units.unit_comment(units.ARBITRARY)}" in _ply_header(out / name)
+        m = o3d.io.read_triangle_mesh(str(out / name))
+        np.testing.assert_allclose(np.asarray(m.vertices)[:, 2], 0.05, atol=1e-6)
+    obj = out / "model.obj"
+    assert obj.read_text().splitlines()[0].endswith(units.unit_comment(units.ARBITRARY))
+    np.testing.assert_allclose(trimesh.load(obj, force="mesh").vertices[:, 2], 0.05, atol=1e-6)
+    r = CliRunner().invoke(
+        app, [str(tmp_path), "--no-color-correction", "--texels-per-unit", "2500"]
+    )
+    assert r.exit_code == 0 and "2500.0 texels per scene unit (arbitrary scale)" in r.output
+    fig = json.loads((out / "texture.json").read_text())
+    assert fig["texels_per_unit"] == 2500.0
+    atlas = cv2.imread(str(out / "model_atlas_0.png"))
+    assert list(atlas.shape[1::-1]) == fig["atlas_size"]
