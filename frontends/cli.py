@@ -48,6 +48,15 @@ def _fail(e: EndofuseError) -> None:
     raise typer.Exit(2)
 
 
+def _latency_words(latency: dict[str, float] | None) -> str:
+    if latency is None:
+        return ""
+    return (
+        f", capture-to-pose latency p50 {latency['p50_ms']:.0f} / p95 {latency['p95_ms']:.0f} / "
+        f"max {latency['max_ms']:.0f} ms"
+    )
+
+
 @app.command()
 def run(
     source: Annotated[
@@ -90,7 +99,9 @@ def run(
     config: Annotated[
         Path | None, typer.Option(help="TOML config (missing keys: defaults)")
     ] = None,
-    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+    progress: Annotated[
+        bool, typer.Option(help="show a progress bar (only when stderr is a terminal)")
+    ] = True,
     texture: Annotated[
         bool, typer.Option("--texture", help="texture the fused mesh at the end (RUN_DIR/textured)")
     ] = False,
@@ -139,7 +150,7 @@ def run(
             cfg,
             sink=sink,
             max_frames=max_frames or cfg.run.max_frames,
-            progress=progress,
+            progress=progress and sys.stderr.isatty(),
             source_name=str(source or "default recording"),
         )
         s = runner.run()
@@ -149,7 +160,8 @@ def run(
     typer.echo(
         f"{s.status}: {s.frames} frames, {s.keyframes} keyframes, {s.tracking_losses} "
         f"tracking losses, {s.dropped_frames} dropped, {s.fps:.1f} fps over the whole run "
-        f"({s.wall_s:.1f} s) -> {out}{scale}"
+        f"({s.wall_s:.1f} s){_latency_words(s.latency())} -> {out}{scale}"
+        + (f"; {s.end_reason}" if s.end_reason else "")
     )
     rates = ", ".join(f"{k} {v:.1f}" for k, v in s.stage_fps().items())
     typer.echo(f"fps each stage alone allows: {rates}")
@@ -263,6 +275,11 @@ def eval_disparity(
 
 def main() -> None:
     """Console-script entry point."""
+    from frontends.terminal import keep_native_stderr_off_terminal, silence_opencv
+
+    # libpng, FFmpeg, OpenCV and Rust messages stay off the terminal (DEBUG log); before logging.
+    keep_native_stderr_off_terminal()
+    silence_opencv()
     logging.basicConfig(
         level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
     )

@@ -129,6 +129,21 @@ class RunSummary:
     mesh_vertices: int = 0
     mesh_triangles: int = 0
     loops: int = 0
+    end_reason: str | None = None  # why the source ended (a live stream: ended, went quiet)
+    latency_ms: list[float] = field(default_factory=list)  # live: capture to pose, per frame
+
+    def latency(self) -> dict[str, float] | None:
+        """Capture-to-pose latency of a live run (p50, p95, max in ms), else None."""
+        if not self.latency_ms:
+            return None
+        a = np.asarray(self.latency_ms, dtype=np.float64)
+        p50, p95 = np.percentile(a, [50, 95])
+        return {
+            "p50_ms": round(float(p50), 1),
+            "p95_ms": round(float(p95), 1),
+            "max_ms": round(float(a.max()), 1),
+            "count": len(a),
+        }
 
     @property
     def fps(self) -> float:
@@ -162,6 +177,8 @@ class RunSummary:
             "frames": self.frames,
             "keyframes": self.keyframes,
             "dropped_frames": self.dropped_frames,
+            "end_reason": self.end_reason,
+            "latency": self.latency(),
             "tracking_losses": self.tracking_losses,
             "loops": self.loops,
             "wall_s": round(self.wall_s, 3),
@@ -178,6 +195,8 @@ class RunSummary:
                 "time": "s",
                 "poses": "T_world_cam (world = first camera)",
                 "timings": "ms",
+                "latency": "live sources: from the reader thread's capture of a frame to its "
+                "pose (Engine.step returned), queue wait included; dropped frames have none",
                 "fps": "fps = frames / wall_s (the whole run: depth, fusion and outputs "
                 "included); stream_fps = frames / stream_s (until the last frame was stepped); "
                 "a stage's fps = frames / its total_ms (the rate that stage alone allows)",
@@ -251,10 +270,13 @@ class Runner:
             if s.frames and not self.engine.frame_refs:
                 raise TrackingError(self._no_pose_message(), path=self.source_name or None)
             s.status = "complete"
+            s.end_reason = getattr(self.source, "end_reason", None)
         except KeyboardInterrupt:
             s.status = "interrupted"
             log.warning("interrupted: writing the outputs computed so far")
         except EndofuseError as e:
+            if e.path is None and self.source_name:  # an engine error: name the source
+                e = type(e)(e.message, path=self.source_name, frame=e.frame)
             s.status = "error"
             s.error = str(e)
             error = e
@@ -281,6 +303,9 @@ class Runner:
     def _one(self, frame) -> None:
         s = self.summary
         r = self.engine.step(frame)
+        origin = getattr(self.source, "clock_origin", None)  # live: capture time = origin + t
+        if origin is not None:
+            s.latency_ms.append(1e3 * (time.monotonic() - origin - frame.timestamp))
         s.frames += 1
         for k, v in r.timings_ms.items():
             s.stage_ms[k].append(v)

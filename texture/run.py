@@ -140,6 +140,19 @@ def load_surface(
     raise InputError(f"unknown surface {kind!r}; expected one of {', '.join(SURFACES)}")
 
 
+def _keep_faces(
+    s: surface.Surface, faces: np.ndarray, keep: np.ndarray
+) -> tuple[surface.Surface, np.ndarray]:
+    """The surface with only the kept faces (of `faces`, its oriented faces) and the vertices
+    they use: (surface, its oriented faces renumbered)."""
+    used = np.zeros(len(s.vertices), bool)
+    used[faces[keep].ravel()] = True
+    new_index = np.cumsum(used) - 1
+    colors = None if s.vertex_colors is None else s.vertex_colors[used]
+    kept = surface.Surface(s.vertices[used], new_index[s.faces[keep]], colors)
+    return kept, new_index[faces[keep]]
+
+
 def _region_colors(labels: np.ndarray) -> np.ndarray:
     """(F, 3) uint8 RGB: a distinct colour per chosen view (grey where none)."""
     # One colour per label value, then a lookup (cvtColor's SIMD body and scalar tail round
@@ -232,8 +245,23 @@ def main(
         s = surface.decimate(s, faces)
     v, f = s.vertices, views_mod.orient_faces(s.vertices, s.faces, views.centers)
     lap("surface")
-    # Score the views and choose one per face.
+    # Score the views; drop the faces no view sees from the front unoccluded (fusion artefacts
+    # behind the observed surface); choose a view per face.
     samples = views_mod.score_views(v, f, views)
+    n_hidden = 0
+    hidden = views_mod.hidden_faces(samples, len(f))
+    if hidden.all():
+        raise InputError(
+            f"none of the {len(f)} faces of the surface faces a keyframe unoccluded: expected "
+            "keyframe poses in the surface's world frame",
+            path=run_dir / "keyframes" / "cameras.json",
+        )
+    if hidden.any():
+        n_hidden = int(hidden.sum())
+        log.info("%d of %d faces face no keyframe unoccluded: removed", n_hidden, len(f))
+        s, f = _keep_faces(s, f, ~hidden)
+        v = s.vertices
+        samples = views_mod.keep_faces(samples, ~hidden)
     pairs, edges = views_mod.face_adjacency(f)
     labels = views_mod.select_views(samples, len(f), pairs)
     lap("view_selection")
@@ -323,6 +351,7 @@ def main(
         f"texels_per_{per}": round(at.texels_per_m * to_per, 4),
         f"image_px_per_{per}_median": None if px is None else round(px, 4),
         "faces_without_view": int((labels < 0).sum()),
+        "faces_hidden_removed": n_hidden,
         "regions": int(len(np.unique(views_mod.label_regions(labels, pairs)[0]))),
         "share_of_faces_per_view": {
             str(views.ids[i]): round(float(share[i]), 5) for i in range(n_views)

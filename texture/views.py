@@ -2,8 +2,13 @@
 
 Samples on the surface are scored against every keyframe image (distance, viewing angle, local
 sharpness, distance to the image border), with visibility by ray casting and specular highlights
-kept out of the data term; each face takes its best image, then a Potts MRF (ICM sweeps on the
-face adjacency graph) and isolated-region removal make regions large enough for the atlas.
+kept out of the data term. Visibility allows for the reconstruction's own roughness: the facing and
+angle tests use normals smoothed over a few rings of the mesh (a marching-cubes face tilts by tens
+of degrees), and a ray hit within a few edge lengths of the sample's tangent plane is the sample's
+own surface, not an occluder. Faces that face no view unoccluded are hidden (fusion artefacts
+behind the observed surface, see hidden_faces). Each face takes its best image, then a Potts MRF
+(ICM sweeps on the face adjacency graph) and isolated-region removal make regions large enough for
+the atlas.
 Conventions: see texture/README.md (metres, world frame, BGR uint8, pixel centres at integers).
 """
 
@@ -59,6 +64,7 @@ class Samples:
     seen: np.ndarray  # (V, N) bool geometric visibility (in image, facing, not occluded)
     visible: np.ndarray  # (V, N) bool seen and not on a specular highlight
     score: np.ndarray  # (V, N) float32; 0 where not seen, x specular_penalty on highlights
+    front: np.ndarray | None = None  # (V, N) bool lit, facing, unoccluded (any angle)
 
 
 @dataclass(frozen=True)
@@ -67,7 +73,11 @@ class ScoreParams:
 
     angle_power: exponent on cos(angle between view direction and normal), on top of the
         projected-area term (distance^-2 * cos).
-    max_angle_deg: views more oblique than this do not see the sample.
+    max_angle_deg: views more oblique than this do not see the sample (the data term already
+        ranks oblique views low; this only keeps projections away from degenerate: the walls
+        of a tube seen along its axis, as an endoscope does, are seen at 80-88 deg).
+    normal_rings: the facing and angle tests use face normals smoothed over this many rings of
+        vertex neighbours (smooth_face_normals).
     border_px: the border weight ramps from 0 at the valid region's edge to 1 at this distance.
     margin_px: samples closer than this to the edge are not seen (bilinear bake needs room).
     sharpness_floor: the sharpness weight is ((E + e0) / (E_max + e0)) ** sharpness_power,
@@ -80,18 +90,22 @@ class ScoreParams:
     sharpness_power: < 1 as the matching is isotropic while an oblique view compresses the
         texture in one direction only (which raises its E).
     specular_penalty: factor on the score of a view whose projection is on a highlight.
-    occlusion_tol: a ray hit closer than (1 - tol) * distance to the sample occludes it.
+    occlusion_tol: a ray hit occludes the sample when it lies more than this many median edge
+        lengths of the mesh in front of the sample's tangent plane (the ray hits the sample's
+        own rough surface first otherwise: a TSDF mesh wrinkles by about a voxel, its edges are
+        about a voxel long).
     """
 
     angle_power: float = 1.0
-    max_angle_deg: float = 80.0
+    max_angle_deg: float = 88.0
+    normal_rings: int = 6
     border_px: float = 24.0
     margin_px: float = 2.0
     sharpness_floor: float = 0.1
     sharpness_levels: int = 4
     sharpness_power: float = 0.5
     specular_penalty: float = 1e-3
-    occlusion_tol: float = 2e-3
+    occlusion_tol: float = 2.0
 
 
 def make_views(
@@ -149,6 +163,44 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     n = np.cross(b - a, c - a)
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return n / np.maximum(length, 1e-30)
+
+
+def smooth_face_normals(vertices: np.ndarray, faces: np.ndarray, rings: int) -> np.ndarray:
+    """Face normals averaged over the mesh: area-weighted vertex normals summed over `rings`
+    rings of vertex neighbours, then over each face's corners.
+
+    The neighbourhood follows the mesh's edges, so the two sides of a thin sheet (close in
+    space, not connected) do not mix.
+
+    Args:
+        vertices: (M, 3). faces: (F, 3). rings: neighbour rings (0: vertex normals only).
+
+    Returns:
+        (F, 3) float64 unit normals (zero where the neighbourhood's normals cancel).
+    """
+    n_v = len(vertices)
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    area_n = np.cross(b - a, c - a)  # length = twice the face's area
+    corners = faces.ravel()
+    owner = np.repeat(np.arange(len(faces)), 3)
+    to_vertex = coo_matrix((np.ones(len(corners)), (corners, owner)), shape=(n_v, len(faces)))
+    vn = to_vertex.tocsr() @ area_n
+    if rings > 0:
+        e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+        e = np.concatenate([e, e[:, ::-1], np.repeat(np.arange(n_v), 2).reshape(-1, 2)])
+        ring = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_v, n_v)).tocsr()
+        ring.data[:] = 1.0  # each neighbour (and the vertex itself) once
+        for _ in range(rings):
+            vn = ring @ vn
+            vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
+    n = vn[faces].sum(axis=1)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+
+
+def median_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """The median edge length of a mesh (its resolution: about a voxel for a TSDF mesh)."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    return float(np.median(np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)))
 
 
 def orient_faces(vertices: np.ndarray, faces: np.ndarray, centers: np.ndarray) -> np.ndarray:
@@ -241,6 +293,9 @@ def score_views(
 
     Only the (view, sample) pairs that pass the cheap tests (in front, facing the camera, inside
     the lit region) are ray cast and scored; the dense (V, N) arrays are filled at the end.
+    Facing and viewing angle are those of the smoothed normal (smooth_face_normals, over
+    params.normal_rings rings); a ray hit occludes the sample when it lies more than
+    params.occlusion_tol median edge lengths in front of the sample's tangent plane.
 
     Args:
         vertices: (M, 3) metres, world. faces: (F, 3), normals facing the cameras
@@ -249,13 +304,15 @@ def score_views(
         params: data-term weights (defaults: ScoreParams()).
 
     Returns:
-        Samples with one sample per face (samples.face = arange(F)).
+        Samples with one sample per face (samples.face = arange(F)), normals the smoothed ones,
+        front set.
     """
     p = params or ScoreParams()
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     pts = np.ascontiguousarray(v[f].mean(axis=1))
-    nrm = np.ascontiguousarray(face_normals(v, f))
+    nrm = np.ascontiguousarray(smooth_face_normals(v, f, p.normal_rings))
+    tol = p.occlusion_tol * median_edge_length(v, f)
     n_views, n = len(views.images), len(pts)
     K = np.ascontiguousarray(views.K, dtype=np.float64)
     # Distance to the edge of the lit region (or the image border), shared by all views.
@@ -267,19 +324,23 @@ def score_views(
     depth = np.zeros((n_views, n), np.float32)
     z_row = np.empty(n, np.float64)
     per_view = []
+    front = np.zeros((n_views, n), bool)
     cos_min = float(np.cos(np.deg2rad(p.max_angle_deg)))
     for i, T in enumerate(views.T_world_image):
         # Project the samples into view i; keep those in front, facing it, in the lit region.
         R, t = np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3])
-        idx, g = _project_cull(pts, nrm, R, t, K, border, float(p.margin_px), cos_min, z_row)
+        idx, g = _project_cull(pts, nrm, R, t, K, border, float(p.margin_px), 0.0, z_row)
         depth[i] = z_row
         x, y, dist, cos = g.T
-        # Occlusion: the first hit along the camera ray must be the sample itself.
+        # Occlusion: no hit along the camera ray more than tol in front of the sample's tangent
+        # plane (the ray meets that plane (dist - t_hit) * cos before it).
         if len(idx):
             d = ((pts[idx] - t) / dist[:, None]).astype(np.float32)
             rays = np.concatenate([np.broadcast_to(t.astype(np.float32), d.shape), d], axis=1)
             t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-            ok = t_hit >= dist * (1.0 - p.occlusion_tol)
+            ok = (dist - t_hit) * cos <= tol
+            front[i, idx[ok]] = True
+            ok &= cos > cos_min
             idx, x, y, dist, cos = idx[ok], x[ok], y[ok], dist[ok], cos[ok]
         xi, yi = np.rint(x).astype(np.int64), np.rint(y).astype(np.int64)
         spec = views.specular[i][yi, xi]
@@ -331,7 +392,51 @@ def score_views(
         seen[i, idx] = True
         visible[i, idx] = ~spec
         score[i, idx] = sc / norm
-    return Samples(pts, nrm, np.arange(n, dtype=np.int64), uv_all, depth, seen, visible, score)
+    return Samples(
+        pts, nrm, np.arange(n, dtype=np.int64), uv_all, depth, seen, visible, score, front
+    )
+
+
+def hidden_faces(samples: Samples, n_faces: int) -> np.ndarray:
+    """Faces that face no view unoccluded (Samples.front false for every view and sample).
+
+    Every face of a surface fused from the keyframes' own depth faces some keyframe unoccluded;
+    the others are artefacts behind the observed surface (closed bubbles and folds of a TSDF
+    where keyframes' depth disagree by more than its truncation, the unseen back of a Poisson
+    surface) and no image can texture them.
+
+    Args:
+        samples: scored samples (score_views). n_faces: F.
+
+    Returns:
+        (F,) bool, True where the face is hidden from every view.
+    """
+    if samples.front is None:
+        raise InputError("samples carry no front mask: score them with score_views")
+    faces_front = np.zeros(n_faces, bool)
+    faces_front[samples.face[samples.front.any(axis=0)]] = True
+    return ~faces_front
+
+
+def keep_faces(samples: Samples, keep: np.ndarray) -> Samples:
+    """The samples of the kept faces, with face indices renumbered over the kept faces.
+
+    Args:
+        samples: scored samples. keep: (F,) bool over the faces.
+
+    Returns:
+        Samples whose face indices follow the faces kept (in order).
+    """
+    new_index = np.cumsum(keep) - 1
+    sel = keep[samples.face]
+    cols = {k: getattr(samples, k)[:, sel] for k in ("uv", "depth", "seen", "visible", "score")}
+    return Samples(
+        points=samples.points[sel],
+        normals=samples.normals[sel],
+        face=new_index[samples.face[sel]],
+        front=None if samples.front is None else samples.front[:, sel],
+        **cols,
+    )
 
 
 def face_adjacency(faces: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:

@@ -6,17 +6,21 @@ the OLDEST queued frame is dropped and `dropped` counts it; `Frame.index` is the
 so dropped frames show as gaps.
 
 How a stream stops (FFmpeg cannot tell a clean end of a network stream from a connection that
-died: both are a prompt end of data), the rule is:
+died: both are a prompt end of data; UDP and RTP have no end at all, the sender just stops), the
+rule is:
 
-- no frame for `stall_timeout_s` (the sender hangs, the network blocks): StreamError "stream
-  stalled", `stopped_reason = "stalled"`;
 - the data ends promptly (EOF, connection closed, sender killed): `stopped_reason = "ended"`;
-  the frames still queued are yielded, then iteration ends normally for a URL (`on_end="stop"`)
-  and raises StreamError for a device index (`on_end="raise"`: a camera never ends cleanly).
-  Pass `on_end="raise"` for a URL that must never end;
-- the stream opens but never delivers a frame, or cannot be opened: StreamError naming it;
+- no frame for `stall_timeout_s` after frames were delivered (a UDP/RTP sender stopped, or it
+  hangs): `stopped_reason = "quiet"`;
+- either way the frames still queued are yielded, then iteration ends normally for a URL
+  (`on_end="stop"`), with `end_reason` saying why, and raises StreamError for a device index
+  (`on_end="raise"`: a camera never ends cleanly; "stream stalled" after the timeout). Pass
+  `on_end="raise"` for a URL that must never end;
+- the stream opens but never delivers a frame (within `stall_timeout_s` of the first
+  iteration), or cannot be opened: StreamError naming it;
 - `close()` stops the thread: `stopped_reason = "closed"`.
-Frames yielded before any of these are kept by the caller.
+Frames yielded before any of these are kept by the caller. A frame was captured at
+`clock_origin + frame.timestamp` on the `time.monotonic()` clock (for capture-to-pose latency).
 """
 
 from __future__ import annotations
@@ -96,6 +100,7 @@ class LiveSource:
         self.dropped = 0
         self.received = 0
         self.stopped_reason: str | None = None
+        self.end_reason: str | None = None  # why iteration ended normally, for the user
         self._queue: deque[Frame] = deque()
         self._cond = threading.Condition()
         self._stop = threading.Event()
@@ -123,7 +128,7 @@ class LiveSource:
         self._size = (w, h) if w > 0 and h > 0 else None
         if self._size is not None and layout is not None:
             self._size = check_layout_size(w, h, layout, self.url)
-        self._t0 = time.monotonic()
+        self._t0 = self.clock_origin = time.monotonic()
 
     def __len__(self) -> int:
         return 0
@@ -211,22 +216,38 @@ class LiveSource:
 
     def _raise_or_end(self, reason: str | None) -> None:
         """Apply the documented stop rule when the queue is empty."""
-        if reason is None or reason == "stalled":
-            self._finish("stalled")
-            self._stop.set()
-            raise StreamError(
-                f"stream stalled: no frame for {self.stall_timeout_s:g} s "
-                f"({self.received} frames received, {self.dropped} dropped)",
-                path=self.url,
-            )
         if reason == "error":
             raise StreamError(f"stream reader failed: {self._error}", path=self.url)
+        counts = f"{self.received} frames received, {self.dropped} dropped"
+        if reason in (None, "stalled"):
+            self._stop.set()
+            if self.received == 0:
+                self._finish("stalled")
+                raise StreamError(
+                    f"stream opened but delivered no frame in {self.stall_timeout_s:g} s",
+                    path=self.url,
+                )
+            if self.on_end == "raise":
+                self._finish("stalled")
+                raise StreamError(
+                    f"stream stalled: no frame for {self.stall_timeout_s:g} s ({counts})",
+                    path=self.url,
+                )
+            # Quiet after it delivered frames: the sender stopped (UDP/RTP never say so).
+            with self._cond:
+                self.stopped_reason = "quiet"
+            self.end_reason = (
+                f"the stream went quiet: no frame for {self.stall_timeout_s:g} s ({counts})"
+            )
+            log.info("%s: %s", self.url, self.end_reason)
+            return
         if reason == "ended":
             if self.received == 0:
                 raise StreamError("stream opened but delivered no frame", path=self.url)
             msg = f"stream ended after {self.received} frames ({self.dropped} dropped)"
             if self.on_end == "raise":
                 raise StreamError(msg + "; a live source is not expected to end", path=self.url)
+            self.end_reason = msg
             log.info("%s: %s", self.url, msg)
 
     def close(self, timeout_s: float = 2.0) -> None:

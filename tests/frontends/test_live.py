@@ -8,6 +8,7 @@ corresponding frame of in.avi. Every server is killed in fixture teardown.
 
 from __future__ import annotations
 
+import re
 import shutil
 import signal
 import socket
@@ -158,21 +159,39 @@ def test_slow_consumer_drops_oldest_and_stays_bounded(clip: Path, serve) -> None
     assert seen == sorted(seen)
 
 
-def test_stalled_stream_raises_after_timeout(clip: Path, serve) -> None:
+def test_quiet_stream_ends_after_timeout(clip: Path, serve) -> None:
+    """A stream that goes quiet after it delivered frames has ended (a UDP sender that stops
+    looks the same): iteration ends, saying why."""
     url, proc = serve(clip)
     src = LiveSource(url, queue_size=4, stall_timeout_s=1.5)
     kept = []
     t_last = None
+    for f in src:
+        kept.append(f)
+        t_last = time.monotonic()
+        if len(kept) == 5:
+            proc.send_signal(signal.SIGSTOP)  # the sender hangs, the connection stays open
+    waited = time.monotonic() - t_last
+    assert src.stopped_reason == "quiet" and len(kept) >= 5
+    assert src.end_reason == (
+        f"the stream went quiet: no frame for 1.5 s ({src.received} frames received, "
+        f"{src.dropped} dropped)"
+    )
+    assert waited >= 1.5  # not before the stall timeout (a lower bound, not a timing claim)
+    # Capture times are on the monotonic clock: every kept frame was captured before now.
+    assert all(src.clock_origin < src.clock_origin + f.timestamp < time.monotonic() for f in kept)
+
+
+def test_stalled_stream_raises_when_end_is_an_error(clip: Path, serve) -> None:
+    url, proc = serve(clip)
+    src = LiveSource(url, queue_size=4, stall_timeout_s=1.5, on_end="raise")
+    kept = []
     with pytest.raises(StreamError, match=r"stream stalled: no frame for 1.5 s") as e:
         for f in src:
             kept.append(f)
-            t_last = time.monotonic()
             if len(kept) == 5:
-                proc.send_signal(signal.SIGSTOP)  # the sender hangs, the connection stays open
-    waited = time.monotonic() - t_last
-    assert e.value.path == url and src.stopped_reason == "stalled"
-    assert len(kept) >= 5
-    assert waited >= 1.5  # not before the stall timeout (a lower bound, not a timing claim)
+                proc.send_signal(signal.SIGSTOP)
+    assert e.value.path == url and src.stopped_reason == "stalled" and len(kept) >= 5
 
 
 def test_killed_stream_ends_and_keeps_frames(clip: Path, serve) -> None:
@@ -252,3 +271,68 @@ def test_endofuse_run_ingests_a_live_stereo_stream(serve, tmp_path: Path) -> Non
     assert run["dropped_frames"] == 0 and run["frames"] == n
     assert run["keyframes"] >= 2
     assert (out / "mesh.ply").is_file() and (out / "trajectory.tum").is_file()
+
+
+def test_endofuse_run_ends_cleanly_when_a_udp_sender_stops(tmp_path: Path) -> None:
+    """`endofuse run udp://...`: an MPEG-TS sender on loopback sends the recording packed side
+    by side, then stops (UDP never says so). The run ends complete, exit 0, saying why, with
+    the capture-to-pose latency and the dropped frames in run.json and the final line."""
+    import json
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    rec = root / "recordings" / "default"
+    n = 40
+    packed = tmp_path / "sbs.avi"
+    cmd = [
+        FFMPEG, "-y", "-loglevel", "error",
+        "-i", str(rec / "left.mp4"), "-i", str(rec / "right.mp4"), "-filter_complex", "hstack",
+        "-frames:v", str(n), "-c:v", "mjpeg", "-q:v", "2", str(packed),
+    ]  # fmt: skip
+    subprocess.run(cmd, check=True, timeout=60)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "udp_run"
+    run = subprocess.Popen(
+        [sys.executable, "-m", "frontends.cli", "run", f"udp://127.0.0.1:{port}", "--layout",
+         "side-by-side", "--calib", str(rec / "calib.yaml"), "--out", str(out)],
+        cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        # Send once the run listens on the port (UDP sent before is lost).
+        deadline = time.monotonic() + 60
+        while not any(
+            c.laddr.port == port for c in psutil.Process(run.pid).net_connections(kind="udp")
+        ):
+            assert run.poll() is None, run.communicate()[1]
+            assert time.monotonic() < deadline, "endofuse never opened the UDP port"
+            time.sleep(0.05)
+        send = [
+            FFMPEG, "-loglevel", "error", "-re", "-i", str(packed), "-c:v", "mpeg2video",
+            "-q:v", "2", "-g", "1", "-f", "mpegts", f"udp://127.0.0.1:{port}?pkt_size=1316",
+        ]  # fmt: skip
+        subprocess.run(send, check=True, timeout=60)  # the sender stops here
+        stdout, stderr = run.communicate(timeout=300)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait(timeout=10)
+    assert run.returncode == 0, stderr
+    assert stderr == ""  # nothing from FFmpeg's UDP/MPEG-TS demuxer on the terminal
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "complete" and info["error"] is None
+    # Ended (the data stopped) or went quiet (no frame for the stall timeout): said either way.
+    assert re.fullmatch(
+        r"stream ended after \d+ frames \(\d+ dropped\)|the stream went quiet: no frame for 5 s "
+        r"\(\d+ frames received, \d+ dropped\)",
+        info["end_reason"],
+    ), info["end_reason"]
+    assert info["frames"] >= 5 and info["frames"] + info["dropped_frames"] <= n
+    lat = info["latency"]
+    assert lat["count"] == info["frames"]
+    assert 0 < lat["p50_ms"] <= lat["p95_ms"] <= lat["max_ms"]
+    line = stdout.splitlines()[0]
+    assert line.startswith(f"complete: {info['frames']} frames, ")
+    assert f"{info['dropped_frames']} dropped" in line and line.endswith(info["end_reason"])
+    assert f"p50 {lat['p50_ms']:.0f} / p95 {lat['p95_ms']:.0f} / max {lat['max_ms']:.0f} ms" in line
