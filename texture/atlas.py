@@ -26,6 +26,9 @@ from texture.views import Views, bilinear_sample, face_adjacency, label_regions,
 log = logging.getLogger(__name__)
 
 FREE_CELL = 3.0  # texels per lattice cell of the faces no view sees
+# Chart triangles below this area (texels^2, in the float32 uvs xatlas gets) go to the lattice:
+# xatlas leaves degenerate ones out of every chart and misplaces the corners they share.
+MIN_CHART_AREA = 1e-3
 
 
 @dataclass(frozen=True)
@@ -94,8 +97,11 @@ def _group_median(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
     return 0.5 * (values[lo] + values[hi])
 
 
-def _projection_uv_mesh(vertices, faces, labels, views, texels_per_m):
-    """Chart UVs in texel units: (F, 3, 2) corners and (F, 3) uv-vertex indices."""
+def _projection_uv_mesh(vertices, faces, labels, views, texels_per_m, in_lattice):
+    """Chart UVs in texel units from 0: (F, 3, 2) corners, (F, 3) uv-vertex indices and (F,)
+    chart ids. The faces in_lattice ((F,) bool: at least the unlabelled ones) are laid out in
+    the lattice chart (the last id), beside the others; which faces those are changes neither
+    the scale nor the uvs of the other charts."""
     n_faces = len(faces)
     corner_uv = np.zeros((n_faces, 3, 2))
     pairs, _ = face_adjacency(faces)
@@ -105,6 +111,8 @@ def _projection_uv_mesh(vertices, faces, labels, views, texels_per_m):
     # Labelled regions: the image projection, one scale per region (connected label component).
     lab_faces = np.nonzero(labels >= 0)[0]
     _, region = np.unique(comp[lab_faces], return_inverse=True)
+    chart = np.full(n_faces, region.max() + 1 if len(lab_faces) else 0, np.int64)
+    chart[lab_faces] = region
     med = np.ones(n_faces)
     if len(lab_faces):
         med[lab_faces] = _group_median(np.nan_to_num(ppm[lab_faces], nan=1.0), region)[region]
@@ -112,22 +120,83 @@ def _projection_uv_mesh(vertices, faces, labels, views, texels_per_m):
         sel = lab_faces[labels[lab_faces] == i]
         px = project(views, int(i), tri[sel].reshape(-1, 3)).reshape(-1, 3, 2)
         corner_uv[sel] = px * (texels_per_m / np.maximum(med[sel], 1e-30))[:, None, None]
+    x_free = 0.0
+    if len(lab_faces):
+        corner_uv[lab_faces] -= corner_uv[lab_faces].reshape(-1, 2).min(axis=0)
+        x_free = np.ceil(corner_uv[lab_faces, :, 0].max()) + 2 * FREE_CELL
     # UV vertices of the regions: one per (mesh vertex, region).
-    keys = comp[lab_faces].repeat(3) * (int(faces.max()) + 1) + faces[lab_faces].ravel()
+    charted = np.nonzero(~in_lattice)[0]
+    keys = comp[charted].repeat(3) * (int(faces.max()) + 1) + faces[charted].ravel()
     _, inv = np.unique(keys, return_inverse=True)
     uv_index = np.zeros((n_faces, 3), np.int64)
-    uv_index[lab_faces] = inv.reshape(-1, 3)
-    # Unlabelled faces (vertex colours): one lattice chart, a half cell of FREE_CELL texels each.
-    free = np.nonzero(labels < 0)[0]
+    uv_index[charted] = inv.reshape(-1, 3)
+    # Unlabelled faces (vertex colours) and degenerate chart triangles: one lattice chart, a
+    # half cell of FREE_CELL texels each (where a labelled face is still baked from its view).
+    free = np.nonzero(in_lattice)[0]
     if len(free):
         q = int(np.ceil(np.sqrt(len(free))))
         r, c = np.divmod(np.arange(len(free)), q)
         lattice = np.stack([r * (q + 1) + c, r * (q + 1) + c + 1, (r + 1) * (q + 1) + c], axis=1)
         uv_index[free] = lattice + (inv.max() + 1 if len(inv) else 0)
-        corner_uv[free, :, 0] = np.stack([c, c + 1, c], axis=1) * FREE_CELL
+        corner_uv[free, :, 0] = x_free + np.stack([c, c + 1, c], axis=1) * FREE_CELL
         corner_uv[free, :, 1] = np.stack([r, r, r + 1], axis=1) * FREE_CELL
+        chart[free] = chart.max() + 1
     _, uv_index = np.unique(uv_index, return_inverse=True)
-    return corner_uv, uv_index.reshape(n_faces, 3)
+    return corner_uv, uv_index.reshape(n_faces, 3), chart
+
+
+def _left_out(a: xatlas.Atlas, n_faces: int) -> np.ndarray:
+    """(F,) bool: the faces xatlas did not place whole into one chart of one atlas."""
+    _, idx, _ = a[0]
+    if len(idx) != n_faces:
+        raise InputError(f"xatlas returned {len(idx)} faces for {n_faces}")
+    atlas_of, chart_of = (x.astype(np.int64)[idx] for x in a.get_mesh_vertex_assignment(0))
+    return (
+        (atlas_of[:, 0] >= a.atlas_count)
+        | (chart_of[:, 0] >= a.chart_count)
+        | (chart_of != chart_of[:, :1]).any(axis=1)
+        | (atlas_of != atlas_of[:, :1]).any(axis=1)
+    )
+
+
+def _pack_projection_charts(vertices, faces, labels, views, texels_per_m, max_size, po):
+    """The projection charts packed by xatlas (po: its pack options) -> xatlas.Atlas."""
+
+    def chart_uvs(in_lattice):
+        # The uv mesh as xatlas gets it (float32 texels), its charts and triangle areas.
+        corner_uv, uv_index, chart = _projection_uv_mesh(
+            vertices, faces, labels, views, texels_per_m, in_lattice
+        )
+        uvs = np.zeros((int(uv_index.max()) + 1, 2), np.float32)
+        uvs[uv_index.ravel()] = corner_uv.reshape(-1, 2)
+        tri = uvs[uv_index].astype(np.float64)
+        area = 0.5 * np.abs(_cross2(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+        return uvs, uv_index, chart, area
+
+    po.texels_per_unit = 1.0
+    in_lattice = labels < 0
+    for _ in range(2):
+        uvs, uv_index, chart, area = chart_uvs(in_lattice)
+        # Degenerate chart triangles (faces seen edge-on or of no area) go to the lattice.
+        flat = ~in_lattice & (area < MIN_CHART_AREA)
+        if flat.any():
+            in_lattice |= flat
+            uvs, uv_index, chart, area = chart_uvs(in_lattice)
+        # One xatlas material per chart: xatlas joins charts that merely touch or overlap at a
+        # uv (the charts of several images, the lattice), and packs the joint ones overlapping.
+        a = xatlas.Atlas()
+        a.add_uv_mesh(uvs, uv_index.astype(np.uint32), chart.astype(np.uint32)[:, None])
+        # One atlas sized to fit, unless the charts need more than about half of the largest.
+        if area.sum() > 0.5 * max_size**2:
+            po.resolution = int(max_size)
+        a.generate(xatlas.ChartOptions(), po)
+        # Faces xatlas left out all the same (its own degeneracy test): to the lattice, again.
+        left_out = _left_out(a, len(faces))
+        if not left_out.any():
+            return a
+        log.warning("xatlas left %d faces uncharted; packing again", int(left_out.sum()))
+        in_lattice |= left_out
+    raise InputError(f"xatlas left {int(left_out.sum())} of {len(faces)} faces uncharted")
 
 
 def make_atlas(
@@ -157,25 +226,14 @@ def make_atlas(
         raise InputError(f"texel density must be positive, got {texels_per_m} per metre")
     if len(faces) == 0:
         raise InputError("cannot make an atlas of a mesh with no faces")
-    a = xatlas.Atlas()
     po = xatlas.PackOptions()
     # xatlas' bilinear option is slow (4.3 s against 0.3 s for 35k faces): the gap between
     # charts (padding) and the baker's own padding keep bilinear lookups inside a chart.
     po.padding, po.bilinear = int(padding), False
     if method == "projection":
-        corner_uv, uv_index = _projection_uv_mesh(vertices, faces, labels, views, texels_per_m)
-        uvs = np.zeros((int(uv_index.max()) + 1, 2))
-        uvs[uv_index.ravel()] = corner_uv.reshape(-1, 2)
-        uvs -= uvs.min(axis=0)
-        a.add_uv_mesh(uvs.astype(np.float32), uv_index.astype(np.uint32))
-        area = (
-            0.5
-            * np.abs(
-                _cross2(corner_uv[:, 1] - corner_uv[:, 0], corner_uv[:, 2] - corner_uv[:, 0])
-            ).sum()
-        )
-        po.texels_per_unit = 1.0
+        a = _pack_projection_charts(vertices, faces, labels, views, texels_per_m, max_size, po)
     elif method == "xatlas":
+        a = xatlas.Atlas()
         a.add_mesh(vertices.astype(np.float32), faces.astype(np.uint32))
         tri = vertices[faces]
         area = (
@@ -184,27 +242,28 @@ def make_atlas(
             * texels_per_m**2
         )
         po.texels_per_unit = float(texels_per_m)
+        # One atlas sized to fit, unless the charts need more than about half of the largest.
+        if area > 0.5 * max_size**2:
+            po.resolution = int(max_size)
+        a.generate(xatlas.ChartOptions(), po)
+        left_out = _left_out(a, len(faces))
+        if left_out.any():
+            raise InputError(f"xatlas left {int(left_out.sum())} of {len(faces)} faces uncharted")
     else:
         raise InputError(f"unknown chart method {method!r}; expected projection or xatlas")
-    # One atlas sized to fit, unless the charts need more than about half of the largest one.
-    if area > 0.5 * max_size**2:
-        po.resolution = int(max_size)
-    a.generate(xatlas.ChartOptions(), po)
-    vmap, idx, uv = a[0]
-    if len(idx) != len(faces):
-        raise InputError(f"xatlas returned {len(idx)} faces for {len(faces)}")
+    _, idx, uv = a[0]
     atlas_of_vertex, _ = a.get_mesh_vertex_assignment(0)
     idx = idx.astype(np.int64)
-    wedge_uv = uv.astype(np.float64)
+    # A wedge is one (xatlas vertex, mesh vertex) pair: an xatlas vertex of the projection
+    # method's lattice chart is a corner of several unrelated faces (different mesh vertices at
+    # one uv), so it cannot stand for one mesh vertex (a GLB built on that was all slivers).
+    keys = idx.ravel() * len(vertices) + faces.ravel()
+    keys, wedge_faces = np.unique(keys, return_inverse=True)
+    wedge_uv = uv[keys // len(vertices)].astype(np.float64)
     wedge_uv[:, 1] = 1.0 - wedge_uv[:, 1]
-    if method == "projection":
-        # xatlas maps uv-mesh vertices; turn them back into mesh vertices.
-        uv_to_vertex = np.zeros(len(uvs), np.int64)
-        uv_to_vertex[uv_index.ravel()] = faces.ravel()
-        vmap = uv_to_vertex[vmap.astype(np.int64)]
     return Atlas(
-        vmap=vmap.astype(np.int64),
-        wedge_faces=idx,
+        vmap=keys % len(vertices),
+        wedge_faces=wedge_faces.reshape(-1, 3),
         wedge_uv=wedge_uv,
         atlas_index=atlas_of_vertex[idx[:, 0]].astype(np.int64),
         width=int(a.width),
@@ -217,15 +276,18 @@ def make_atlas(
 
 @nb.njit(cache=True)
 def _rasterise(tex, atlas_index, face_map, bary, best, gutter):  # pragma: no cover - numba
-    n_faces = tex.shape[0]
-    h, w = face_map.shape[1], face_map.shape[2]
+    n_faces = min(tex.shape[0], atlas_index.shape[0])
+    n_at, h, w = face_map.shape[0], face_map.shape[1], face_map.shape[2]
     for f in range(n_faces):
         a = atlas_index[f]
         x0, y0 = tex[f, 0, 0], tex[f, 0, 1]
         x1, y1 = tex[f, 1, 0], tex[f, 1, 1]
         x2, y2 = tex[f, 2, 0], tex[f, 2, 1]
         den = (y1 - y2) * (x0 - x2) + (x2 - x1) * (y0 - y2)
-        if abs(den) < 1e-12:
+        # Never write out of bounds: no page, or no finite triangle, no texels.
+        if a < 0 or a >= n_at or not np.isfinite(den) or abs(den) < 1e-12:
+            continue
+        if not (np.isfinite(x0 + x1 + x2) and np.isfinite(y0 + y1 + y2)):
             continue
         # Texel heights of the corners over their opposite edges (barycentric -> texels).
         h0 = abs(den) / max(np.hypot(x2 - x1, y2 - y1), 1e-12)
@@ -396,6 +458,12 @@ def bake(
         atlas.n_atlases images, each (height, width, 3) uint8 BGR.
     """
     n_at, h, w = atlas.n_atlases, atlas.height, atlas.width
+    off_page = (atlas.atlas_index < 0) | (atlas.atlas_index >= n_at)
+    if len(atlas.atlas_index) != len(faces) or off_page.any():
+        raise InputError(
+            f"atlas does not fit the mesh: {len(atlas.atlas_index)} faces for {len(faces)}, "
+            f"{int(off_page.sum())} on none of its {n_at} pages"
+        )
     face_map = np.full((n_at, h, w), -1, np.int32)
     bary = np.zeros((n_at, h, w, 2), np.float32)
     tex = texel_coords(atlas)

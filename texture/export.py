@@ -98,7 +98,7 @@ def write_glb(
     scene = trimesh.Scene()
     for k, im in enumerate(images):
         sel = np.nonzero(atlas.atlas_index == k)[0]
-        used, tri = np.unique(atlas.wedge_faces[sel], return_inverse=True)
+        used, tri = np.unique(atlas.wedge_faces[sel].ravel(), return_inverse=True)
         vidx, uv, tri = atlas.vmap[used], atlas.wedge_uv[used], tri.reshape(-1, 3)
         tex = PIL.Image.fromarray(np.ascontiguousarray(im[..., ::-1]))
         mesh = trimesh.Trimesh(

@@ -2,16 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
+import logging
+
 import cv2
 import numpy as np
 import open3d as o3d
 import pytest
 import trimesh
+from scipy.ndimage import map_coordinates
 
 from engine.errors import InputError
-from tests.texture.test_views import albedo, grid_plane, look_at, views_of
+from engine.types import CameraModel
+from tests.texture.test_views import H, K, W, albedo, grid_plane, look_at, render, views_of
 from texture import atlas as atlas_mod
 from texture import export
+from texture.render import MeshRaycaster, render_atlas
 from texture.surface import Surface, check_surface
 from texture.views import face_adjacency, score_views, select_views
 
@@ -134,3 +140,162 @@ def test_chart_borders_match_the_albedo(baked):
     no_gutter = atlas_mod.bake(v, f, labels, at, baked["views"], gutter=0.0)
     # Without the gutter the lookups mix in the padding (measured: mean 2.6, p99 18 here).
     assert err.mean() < 0.5 * border_error(no_gutter).mean()
+
+
+def _albedo_rgb(v: np.ndarray) -> np.ndarray:
+    """The albedo at the vertices as uint8 RGB (vertex colours of the faces no view sees)."""
+    return np.clip(albedo(v)[:, ::-1] + 0.5, 0, 255).astype(np.uint8)
+
+
+def _sample(images, at: atlas_mod.Atlas, faces: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Bilinear BGR colours of the atlas at barycentric points b (n, 3) of faces (n,)."""
+    uv = np.einsum("nk,nkc->nc", b, at.uv[faces])
+    yx = np.stack([(1 - uv[:, 1]) * at.height - 0.5, uv[:, 0] * at.width - 0.5])
+    col = np.zeros((len(faces), 3))
+    for k, im in enumerate(images):
+        sel = at.atlas_index[faces] == k
+        for c in range(3):
+            col[sel, c] = map_coordinates(im[..., c].astype(float), yx[:, sel], order=1)
+    return col
+
+
+@pytest.fixture(scope="module")
+def baked_lattice(tmp_path_factory):
+    """The plane of `baked` with a third of it seen by no view (vertex colours: the lattice
+    chart, whose texture coordinates are shared by unrelated faces), textured and exported."""
+    v, f = grid_plane(24, 0.02, 0.05)
+    poses = [look_at((0.0, 0, 0.015), (0.0, 0, 0.05))]
+    views = views_of(v, f, poses)
+    labels = np.where(v[f].mean(axis=1)[:, 0] > 0.003, -1, 0)
+    at = atlas_mod.make_atlas(v, f, labels, views, 5000.0)
+    images = atlas_mod.bake(v, f, labels, at, views, vertex_colors=_albedo_rgb(v))
+    out = tmp_path_factory.mktemp("export_lattice")
+    export.write_obj(out, v, f, at, images)
+    export.write_glb(out / "model.glb", v, f, at, images)
+    return dict(v=v, f=f, labels=labels, atlas=at, images=images, out=out, pose=poses[0])
+
+
+def test_glb_matches_obj(baked_lattice):
+    """The GLB (read by trimesh) against the OBJ (read by open3d): the same corner positions
+    and texture coordinates face by face, no stretched edges, and the same rendered image."""
+    b = baked_lattice
+    v, f = b["v"], b["f"]
+    assert (b["labels"] < 0).mean() > 0.25
+    scene = trimesh.load(b["out"] / "model.glb", force="scene")
+    (glb,) = scene.geometry.values()
+    obj = o3d.io.read_triangle_mesh(str(b["out"] / "model.obj"), True)
+    obj_v, obj_f = np.asarray(obj.vertices), np.asarray(obj.triangles)
+    obj_uv = np.asarray(obj.triangle_uvs).reshape(-1, 3, 2)
+    # Face by face (both list the faces of one atlas in mesh order): corners and uvs.
+    assert len(glb.faces) == len(obj_f) == len(f)
+    np.testing.assert_allclose(glb.vertices[glb.faces], v[f], atol=1e-7)
+    np.testing.assert_allclose(obj_v[obj_f], v[f], atol=1e-7)
+    np.testing.assert_allclose(glb.visual.uv[glb.faces], obj_uv, atol=1e-6)
+    # Edge lengths: the grid's (0.83 mm sides, 1.18 mm diagonals), none stretched.
+    e = glb.edges_unique_length
+    np.testing.assert_allclose([e.min(), e.max()], [0.02 / 24, np.sqrt(2) * 0.02 / 24], rtol=1e-5)
+    # Rendered at the camera: the GLB with its own texture, the OBJ with its atlas PNG.
+    cam = CameraModel(K, np.zeros(5), W, H)
+    glb_tex = np.asarray(glb.visual.material.baseColorTexture.convert("RGB"))[..., ::-1]
+    obj_tex = np.asarray(obj.textures[0])[::-1, :, ::-1]  # open3d: bottom row first
+    glb_hits = MeshRaycaster(glb.vertices, glb.faces).cast(cam, b["pose"])
+    obj_hits = MeshRaycaster(obj_v, obj_f).cast(cam, b["pose"])
+    glb_img, glb_mask = render_atlas(glb_hits, glb.visual.uv[glb.faces], glb_tex.copy())
+    obj_img, obj_mask = render_atlas(obj_hits, obj_uv, obj_tex.copy())
+    assert glb_mask.mean() > 0.5 and np.array_equal(glb_mask, obj_mask)
+    # The same wherever both rays hit the same face (all but the odd ray on an edge: the OBJ's
+    # vertices are rounded to 7 digits, the GLB's to float32).
+    same = glb_mask & (glb_hits.face == obj_hits.face)
+    assert same.sum() > 0.99 * glb_mask.sum()
+    assert np.abs(glb_img.astype(float) - obj_img.astype(float))[same].max() <= 1.0
+    # Both show the albedo, the unseen third too (its vertex colours, linearly interpolated;
+    # measured: mean 3.1, p99 31 grey levels, the lattice chart's faces bleeding into each
+    # other at their corners).
+    err = np.abs(glb_img.astype(float) - render(v, f, b["pose"]))[glb_mask]
+    assert err.mean() < 4.0 and np.percentile(err, 99) < 40.0
+
+
+def _with_slivers(v, f, n, rng):
+    """The mesh with n zero-area faces added, each on a new vertex in the middle of an edge
+    of a face (corner 0, so xatlas has nothing else to place it by): marching-cubes slivers."""
+    pick = rng.choice(len(f), n, replace=False)
+    a, b = f[pick, 0], f[pick, 1]
+    p = np.arange(len(v), len(v) + n)
+    return np.concatenate([v, 0.5 * (v[a] + v[b])]), np.concatenate([f, np.stack([p, a, b], 1)])
+
+
+def _check_placed(v, f, labels, at, images, tpm):
+    """Every face on a page, its corners its own vertices, no chart triangle blown up, and the
+    atlas showing the albedo at the faces' centres (slivers included)."""
+    assert at.atlas_index.min() >= 0 and at.atlas_index.max() < at.n_atlases
+    np.testing.assert_array_equal(at.vmap[at.wedge_faces], f)
+    px = at.uv * [at.width, at.height]
+    area = 0.5 * np.abs(atlas_mod._cross2(px[:, 1] - px[:, 0], px[:, 2] - px[:, 0]))
+    tri = v[f]
+    a3 = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    # A chart triangle is its face at the density, or a lattice half cell (4.5 texels), as
+    # xatlas scaled them (by 1.001 here; an uncharted face's corners were 100s of texels apart).
+    assert np.all(area <= 1.5 * np.maximum(a3 * tpm**2, 0.5 * atlas_mod.FREE_CELL**2))
+    # The albedo at the centres of the seen faces (the pixels within 0.3 mm of the plane's
+    # border mix in the background).
+    centre = tri.mean(axis=1)
+    seen = np.nonzero((labels >= 0) & (np.abs(centre[:, :2]).max(axis=1) < 0.0097))[0]
+    col = _sample(images, at, seen, np.full((len(seen), 3), 1 / 3))
+    err = np.abs(col - albedo(centre[seen]))
+    assert err.mean() < 3.0 and np.percentile(err, 99) < 15.0
+    return seen, err
+
+
+def test_large_mesh_with_degenerate_faces_bakes():
+    """About 205k faces with 300 zero-area slivers among them (7-Scenes: xatlas left them out
+    of every chart, their pages read 2^32 - 1, and the baker wrote out of bounds: SIGSEGV)."""
+    rng = np.random.default_rng(3)
+    v, f = grid_plane(320, 0.02, 0.05)
+    v, f = _with_slivers(v, f, 300, rng)
+    pose = look_at((0.0, 0, 0.015), (0.0, 0, 0.05))
+    views = views_of(v, f, [pose])
+    labels = np.where(v[f].mean(axis=1)[:, 0] > 0.006, -1, 0)
+    tpm = 40000.0  # 5 texels per face, as on the 7-Scenes model
+    at = atlas_mod.make_atlas(v, f, labels, views, tpm)
+    assert len(f) > 200_000 and at.n_atlases == 1
+    images = atlas_mod.bake(v, f, labels, at, views, vertex_colors=_albedo_rgb(v))
+    seen, err = _check_placed(v, f, labels, at, images, tpm)
+    # The slivers (the last 300 faces, in the lattice chart) too: baked from the view.
+    sliver = seen >= len(f) - 300
+    assert sliver.sum() > 200 and err[sliver].mean() < 3.0
+
+
+def test_faces_xatlas_leaves_out_are_packed_again(monkeypatch, caplog):
+    """With no degeneracy test of ours, xatlas leaves the slivers out; they are found (their
+    corners in no chart) and packed again in the lattice chart."""
+    monkeypatch.setattr(atlas_mod, "MIN_CHART_AREA", -1.0)
+    v, f = grid_plane(24, 0.02, 0.05)
+    v, f = _with_slivers(v, f, 20, np.random.default_rng(4))
+    pose = look_at((0.0, 0, 0.015), (0.0, 0, 0.05))
+    views = views_of(v, f, [pose])
+    labels = np.zeros(len(f), np.int64)
+    with caplog.at_level(logging.WARNING, logger="texture.atlas"):
+        at = atlas_mod.make_atlas(v, f, labels, views, 5000.0)
+    assert "faces uncharted; packing again" in caplog.text  # 8 of the 20 slivers here
+    images = atlas_mod.bake(v, f, labels, at, views)
+    _check_placed(v, f, labels, at, images, 5000.0)
+
+
+def test_rasteriser_never_writes_out_of_bounds(baked):
+    """Faces on no page (2^32 - 1 or -1, as xatlas reports uncharted vertices) or with
+    non-finite corners get no texels; the others are rasterised as before. The baker refuses
+    an atlas whose faces lie on no page."""
+    tex = np.array([[[1.0, 1.0], [9.0, 1.0], [1.0, 9.0]]] * 4)
+    tex[3, 1, 0] = np.nan
+    page = np.array([0, 2**32 - 1, -1, 0], np.int64)
+    face_map = np.full((1, 12, 12), -1, np.int32)
+    bary = np.zeros((1, 12, 12, 2), np.float32)
+    best = np.full((1, 12, 12), -np.inf, np.float32)
+    atlas_mod._rasterise(tex, page, face_map, bary, best, 0.0)
+    # Face 0 alone: the texels of its triangle (x + y <= 10 from (1, 1)), nothing else.
+    y, x = np.mgrid[:12, :12]
+    inside = (x >= 1) & (y >= 1) & (x + y <= 10)
+    np.testing.assert_array_equal(face_map[0], np.where(inside, 0, -1))
+    at = dataclasses.replace(baked["atlas"], atlas_index=baked["atlas"].atlas_index + 2**32 - 1)
+    with pytest.raises(InputError, match="on none of its 1 pages"):
+        atlas_mod.bake(baked["v"], baked["f"], baked["labels"], at, baked["views"])
