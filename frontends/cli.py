@@ -217,14 +217,21 @@ def eval_traj(
     out: Annotated[Path | None, typer.Option(help="JSON output (default: EST.eval.json)")] = None,
 ) -> None:
     """ATE RMSE and RPE of EST against GT, associated by timestamp."""
+    from engine import units
     from engine.eval.trajectory import evaluate
     from frontends.atomic import write_text
-    from frontends.trajectory_io import read_tum
+    from frontends.trajectory_io import read_tum, tum_unit
 
     try:
         if align not in ("se3", "sim3", "none"):
             raise InputError(f"--align must be se3, sim3 or none, not {align!r}")
         te, Pe = read_tum(est)
+        if align != "sim3" and tum_unit(est) == units.ARBITRARY:
+            raise InputError(
+                f"the estimate has an arbitrary scale (mono without known_scale_m): an ATE in "
+                f"metres needs --align sim3, not {align}",
+                path=est,
+            )
         tg, Pg = read_tum(gt)
         res = evaluate(te, Pe, tg, Pg, align=align, max_diff=max_diff)
     except EndofuseError as e:

@@ -192,6 +192,24 @@ def read_tum(path: str | os.PathLike) -> tuple[F64, F64]:
     return mat[:, 0].copy(), poses_from_tq(mat[:, 1:4], mat[:, 4:8])
 
 
+def tum_unit(path: str | os.PathLike) -> str:
+    """The length unit a TUM file states in its first line, as write_tum writes it.
+
+    Args:
+        path: a TUM file.
+
+    Returns:
+        units.ARBITRARY when the convention line says arbitrary units, else units.METRES (files
+        of other tools say nothing: TUM is metres).
+    """
+    try:
+        with open(path, encoding="utf-8-sig") as f:
+            first = f.readline().strip()
+    except (OSError, UnicodeDecodeError):
+        return units.METRES
+    return units.ARBITRARY if first == f"# {tum_header(units.ARBITRARY)}" else units.METRES
+
+
 def write_tum(
     path: str | os.PathLike,
     timestamps: npt.ArrayLike,

@@ -3,6 +3,8 @@ round trips, and bad files that must name the file and line."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -198,3 +200,36 @@ def test_bad_pose_file_and_times(tmp_path):
         tio.read_kitti(p, times)
     with pytest.raises(InputError, match=r"missing.txt: trajectory file not found"):
         tio.read_tum(tmp_path / "missing.txt")
+
+
+def test_tum_states_an_arbitrary_unit_and_eval_asks_for_sim3(tmp_path):
+    from typer.testing import CliRunner
+
+    from engine import units
+    from frontends.cli import app
+
+    rng = np.random.default_rng(2)
+    n = 30
+    t = np.arange(n) * 0.04
+    P = np.tile(np.eye(4), (n, 1, 1))
+    P[:, :3, :3] = tio.quat_xyzw_to_matrix(rng.normal(size=(n, 4)))
+    P[:, :3, 3] = np.cumsum(rng.normal(scale=0.002, size=(n, 3)), axis=0)
+    gt = tio.write_tum(tmp_path / "gt.tum", t, P)
+    est = P.copy()
+    est[:, :3, 3] *= 400.0  # a mono run's unit: 2.5 mm
+    est_file = tio.write_tum(tmp_path / "est.tum", t, est, unit=units.ARBITRARY)
+    assert tio.tum_unit(gt) == units.METRES and tio.tum_unit(est_file) == units.ARBITRARY
+    first = est_file.read_text().splitlines()[0]
+    assert "translation in arbitrary units (not metres)" in first and "in metres" not in first
+    (tmp_path / "other.txt").write_text("0 0 0 0 0 0 0 1\n")  # another tool's file: metres
+    assert tio.tum_unit(tmp_path / "other.txt") == units.METRES
+    t2, P2 = tio.read_tum(est_file)
+    np.testing.assert_allclose(P2, est, atol=1e-12)
+    # An ATE in metres of an arbitrary-scale estimate needs the Sim(3) alignment.
+    r = CliRunner().invoke(app, ["eval", "traj", str(est_file), str(gt), "--align", "se3"])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "arbitrary scale" in r.output and "--align sim3" in r.output
+    r = CliRunner().invoke(app, ["eval", "traj", str(est_file), str(gt), "--align", "sim3"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "est.eval.json").read_text())
+    assert res["n_matched"] == n and res["ate"]["rmse"] < 1e-9
