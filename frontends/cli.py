@@ -92,6 +92,18 @@ def run(
     ] = None,
     spawn: Annotated[bool, typer.Option(help="open a Rerun viewer")] = False,
     serve: Annotated[bool, typer.Option(help="serve the Rerun web viewer")] = False,
+    host: Annotated[
+        str,
+        typer.Option(
+            help="--serve: address to bind (default loopback only; 0.0.0.0 exposes the video "
+            "to the network)"
+        ),
+    ] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="--serve: web viewer port")] = 9090,
+    grpc_port: Annotated[
+        int | None,
+        typer.Option(help="--serve: Rerun gRPC (data) port [default: 9876, 9877 with --spawn]"),
+    ] = None,
     max_frames: Annotated[int | None, typer.Option(help="stop after N frames")] = None,
     live_queue: Annotated[
         int, typer.Option(help="live sources: frames buffered before the oldest is dropped")
@@ -142,7 +154,9 @@ def run(
             clear_run_dir(out)
         out.mkdir(parents=True, exist_ok=True)
         save_calibration(src.calibration, out / "calibration.yaml")
-        sink = open_sink(rerun, spawn=spawn, serve=serve)
+        sink = open_sink(
+            rerun, spawn=spawn, serve=serve, host=host, web_port=port, grpc_port=grpc_port
+        )
         runner = Runner(
             engine,
             src,

@@ -28,8 +28,14 @@ Entity tree:
 
 from __future__ import annotations
 
+import atexit
 import functools
+import ipaddress
 import logging
+import socket
+import subprocess
+import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -97,6 +103,71 @@ def _guarded(method: _F) -> _F:
             return None
 
     return wrapper  # type: ignore[return-value]
+
+
+def is_loopback(host: str) -> bool:
+    """Whether a bind address keeps a server on this machine (127.0.0.0/8, ::1, localhost)."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to any interface
+
+
+def _url_host(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
+
+
+def _start_web_viewer(host: str, port: int, connect_to: str) -> subprocess.Popen:
+    """The rerun CLI's web viewer bound to host:port, pointed at the gRPC server connect_to.
+
+    rerun 0.41's in-process `serve_web_viewer` always binds 0.0.0.0; the CLI's `--bind` does
+    not. The child dies with this process (atexit; PR_SET_PDEATHSIG on Linux too).
+
+    Raises:
+        RuntimeError: the viewer exited or did not listen within 20 s.
+    """
+    import rerun_cli
+
+    exe = Path(rerun_cli.__file__).with_name("rerun")
+    cmd = [str(exe), "--serve-web", "--bind", host, "--web-viewer-port", str(port), connect_to]
+    proc = subprocess.Popen(
+        cmd,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+    )
+    atexit.register(_stop, proc)
+    local = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the rerun web viewer exited with code {proc.returncode}")
+        try:
+            with socket.create_connection((local, port), timeout=0.5):
+                return proc
+        except OSError:
+            time.sleep(0.1)
+    _stop(proc)
+    raise RuntimeError(f"the rerun web viewer did not listen on {host}:{port}")
+
+
+def _die_with_parent() -> None:  # pragma: no cover (runs in the child)
+    import ctypes
+    import signal
+
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
 
 
 def make_blueprint() -> rrb.Blueprint:
@@ -200,12 +271,15 @@ class RerunSink:
     Args:
         path: save the recording to this .rrd file (parent directories are created).
         spawn: start a native viewer and stream to it.
-        serve: host a gRPC server and a web viewer (the URL is logged at INFO level).
+        serve: host a gRPC server and a web viewer (the URL is logged at INFO level), bound to
+            `host` (loopback by default: live patient video must not reach the network unasked;
+            a warning when it is not loopback).
         application_id: the Rerun application id.
         image_stride: log the camera image and features every N frames (poses every frame).
         jpeg_quality: JPEG quality for images, or None to log raw images (large files).
         web_port: port of the web viewer when serving.
         grpc_port: port of the gRPC server when serving (default 9876, 9877 when also spawning).
+        host: the address both servers bind to when serving.
     """
 
     def __init__(
@@ -218,6 +292,7 @@ class RerunSink:
         jpeg_quality: int | None = 85,
         web_port: int = 9090,
         grpc_port: int | None = None,
+        host: str = "127.0.0.1",
     ) -> None:
         self._warned: set[str] = set()
         self.path = Path(path) if path is not None else None
@@ -226,6 +301,7 @@ class RerunSink:
         self.serving = serve
         self.stream = rr.RecordingStream(application_id)
         self.web_url: str | None = None
+        self.web_viewer: subprocess.Popen | None = None
         self._K: npt.NDArray[np.float64] | None = None
         self._size: tuple[int, int] | None = None
         self._time: tuple[int, float] | None = None
@@ -244,7 +320,14 @@ class RerunSink:
                 rr.spawn(connect=False)
                 sinks.append(rr.GrpcSink())
             if serve:
-                server = rr.GrpcServerSink(port=grpc_port or (9877 if spawn else 9876))
+                if not is_loopback(host):
+                    log.warning(
+                        "serving the Rerun viewer on %s: anyone who can reach this machine can "
+                        "watch the video (bind 127.0.0.1, the default, to keep it local)",
+                        host,
+                    )
+                grpc_port = grpc_port or (9877 if spawn else 9876)
+                server = rr.GrpcServerSink(bind_ip=host, port=grpc_port)
                 sinks.append(server)
         except Exception:
             log.warning(
@@ -253,11 +336,12 @@ class RerunSink:
         if sinks:
             self.stream.set_sinks(*sinks)
         if server is not None:
-            # The server binds all interfaces; a local browser connects through localhost.
-            uri = server.uri.replace("0.0.0.0", "127.0.0.1")
+            # A browser on this machine reaches a server bound to all interfaces via loopback.
+            local = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+            uri = f"rerun+http://{_url_host(local)}:{grpc_port}/proxy"
             try:
-                rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
-                self.web_url = f"http://localhost:{web_port}/?url={uri}"
+                self.web_viewer = _start_web_viewer(host, web_port, uri)
+                self.web_url = f"http://{_url_host(local)}:{web_port}/?url={uri}"
                 log.info("rerun web viewer at %s", self.web_url)
             except Exception:
                 log.warning(

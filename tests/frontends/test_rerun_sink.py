@@ -13,6 +13,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import psutil
 import pytest
 import rerun as rr
 
@@ -398,3 +399,82 @@ def test_on_texture_named_meshes_and_images(tmp_path: Path) -> None:
     np.testing.assert_array_equal(tex.reshape(4, 5, 3), atlas[..., ::-1])  # stored as RGB
     # Without a name the mesh goes to the textured-mesh entity.
     assert len(temporal["/" + rs.TEXTURED]) == 1
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _listening(pid: int) -> dict[int, str]:
+    """port -> address of every listening TCP socket and bound UDP socket of a process tree."""
+    root = psutil.Process(pid)
+    found = {}
+    for p in [root, *root.children(recursive=True)]:
+        for c in p.net_connections(kind="inet"):
+            if c.status == psutil.CONN_LISTEN or (c.status == psutil.CONN_NONE and not c.raddr):
+                found[c.laddr.port] = c.laddr.ip
+    return found
+
+
+def test_serve_listens_on_loopback_only(tmp_path: Path) -> None:
+    """`endofuse run --serve`: a real run on free ports; every socket the process and its
+    children listen on is 127.0.0.1/::1, the web viewer answers there, Ctrl-C ends it all."""
+    import signal
+    import urllib.request
+
+    root = Path(__file__).resolve().parents[2]
+    web, grpc = _free_port(), _free_port()
+    cmd = [
+        sys.executable, "-m", "frontends.cli", "run", "--max-frames", "3", "--serve",
+        "--port", str(web), "--grpc-port", str(grpc), "--out", str(tmp_path / "run"),
+    ]  # fmt: skip
+    p = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = []
+        for line in p.stdout:  # the run, then "serving ...", then it waits for Ctrl-C
+            lines.append(line)
+            if line.startswith("serving"):
+                break
+        assert lines and lines[-1] == (
+            f"serving the Rerun web viewer at http://127.0.0.1:{web}/?url=rerun+http://"
+            f"127.0.0.1:{grpc}/proxy; Ctrl-C to stop\n"
+        ), "".join(lines)
+        found = _listening(p.pid)
+        assert {web, grpc} <= set(found), found
+        assert set(found.values()) <= {"127.0.0.1", "::1"}, found
+        html = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read()
+        assert b"rerun" in html.lower() and b"<html" in html.lower()
+        children = psutil.Process(p.pid).children(recursive=True)
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=30) == 0
+        assert p.stderr.read() == ""  # no warning: loopback is not exposed
+        psutil.wait_procs(children, timeout=10)
+        assert not any(c.is_running() for c in children)  # the web viewer went with it
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(timeout=10)
+
+
+def test_serving_beyond_loopback_warns(caplog: pytest.LogCaptureFixture) -> None:
+    import os
+
+    assert rs.is_loopback("127.0.0.1") and rs.is_loopback("::1") and rs.is_loopback("localhost")
+    assert not rs.is_loopback("0.0.0.0") and not rs.is_loopback("192.168.1.5")
+    assert not rs.is_loopback("scope.example.org")
+    web, grpc = _free_port(), _free_port()
+    with caplog.at_level(logging.WARNING, logger="frontends.rerun_sink"):
+        sink = rs.RerunSink(serve=True, host="0.0.0.0", web_port=web, grpc_port=grpc)
+    try:
+        assert any(
+            "serving the Rerun viewer on 0.0.0.0: anyone who can reach this machine" in r.message
+            for r in caplog.records
+        )
+        assert _listening(os.getpid()).get(web) == "0.0.0.0"  # --host is what is bound
+    finally:
+        rs._stop(sink.web_viewer)
+        sink.stream.disconnect()
