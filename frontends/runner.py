@@ -293,6 +293,8 @@ class Runner:
     def _no_pose_message(self) -> str:
         n = self.summary.frames
         msg = "the one frame got no pose" if n == 1 else f"none of the {n} frames got a pose"
+        if getattr(self.engine, "featureless", 0) >= n:
+            return msg + ": no trackable features in any (black, blank or textureless images?)"
         if self.engine.mode == "mono":
             msg += (
                 ": the monocular map never initialised (it needs two or more frames of a moving "

@@ -72,7 +72,10 @@ def test_all_black_frames_are_one_line(tmp_path: Path) -> None:
     msg = one_error_line(
         endofuse_run(tmp_path / "black", "--calib", REC / "calib.yaml", "--out", out)
     )
-    assert msg == f"{tmp_path / 'black'}: none of the 8 frames got a pose"
+    assert msg == (
+        f"{tmp_path / 'black'}: none of the 8 frames got a pose: no trackable features in any "
+        "(black, blank or textureless images?)"
+    )
     import json
 
     info = json.loads((out / "run.json").read_text())
