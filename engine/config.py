@@ -70,6 +70,12 @@ class LoopConfig(_Stage):
     enabled: bool = True
     vocabulary_words: int = Field(1024, description="binary words of the bag-of-words vocabulary")
     train_after_keyframes: int = Field(20, description="keyframes the vocabulary is trained on")
+    train_join_keyframes: int = Field(
+        5,
+        ge=0,
+        description="the vocabulary trained beside tracking is used from this many keyframes "
+        "after its training started (waited for when late; run.deterministic only)",
+    )
     min_score: float = Field(0.1, description="bag-of-words L1 score of a loop candidate")
     candidates: int = Field(12, description="best bag-of-words candidates matched")
     verify_candidates: int = Field(
@@ -205,6 +211,12 @@ class MonoConfig(_Stage):
         True,
         description="windowed BA in a child process beside tracking (when the back-end is async)",
     )
+    ba_join_frames: int = Field(
+        5,
+        ge=0,
+        description="a BA solved beside tracking is applied this many frames after it was posed "
+        "(tracking waits when it is late; run.deterministic only, else when ready)",
+    )
     pixel_sigma: float = 1.0
     huber_k: float = 1.345
     outlier_px: float = Field(4.0, description="BA: observations reprojecting farther are removed")
@@ -270,6 +282,13 @@ class RunConfig(_Stage):
 
     mode: Literal["stereo", "rgbd", "mono"] = "stereo"
     async_backend: bool = Field(True, description="dense depth and fusion on a worker thread")
+    deterministic: bool = Field(
+        True,
+        description="apply the workers' results (windowed BA, vocabulary, depth reports) at fixed "
+        "frames, waiting for them when late: a recording gives the same outputs whatever the "
+        "machine's load; live sources run with false (applied when ready: less latency, "
+        "load-dependent results, said in run.json)",
+    )
     checkpoint_every_keyframes: int = 20
     max_frames: int | None = None
 

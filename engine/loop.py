@@ -169,12 +169,16 @@ class StereoLoopCloser:
 
     Args:
         cfg: the loop stage config. K: 3x3 intrinsics of the (rectified) keyframe images.
-        threaded: train the vocabulary on a worker thread (False: at once, deterministic).
+        threaded: train the vocabulary on a worker thread (False: at once).
+        deterministic: a threaded training is joined cfg.train_join_keyframes keyframes after it
+            started (waited for when late), not when it happens to be ready: the keyframe from
+            which loops are searched does not depend on the machine's load.
     """
 
-    def __init__(self, cfg: LoopConfig, K: F64, threaded: bool = True):
+    def __init__(self, cfg: LoopConfig, K: F64, threaded: bool = True, deterministic: bool = True):
         self.cfg = cfg
         self.threaded = threaded
+        self.deterministic = deterministic
         self.K = np.asarray(K, dtype=np.float64)
         self.orb = cv2.ORB_create(nfeatures=1)
         self._bf = cv2.BFMatcher(cv2.NORM_HAMMING)
@@ -182,6 +186,7 @@ class StereoLoopCloser:
         self.index: PlaceIndex | None = None
         self._voc = Vocabulary(cfg.vocabulary_words)
         self._training: Future | None = None
+        self._train_join = 0  # keyframes (len(places)) at which a deterministic run joins it
         self.places: dict[int, Place] = {}
         self.loops: list[dict] = []  # accepted loops: candidate, keyframe, T (T_cand_kf), ...
         self._last_loop = -(10**9)
@@ -239,12 +244,14 @@ class StereoLoopCloser:
 
     def _train_index(self) -> None:
         """Train the vocabulary on the first keyframes, off the tracking thread when threaded
-        (numpy releases the GIL); once it is ready, index every keyframe but the newest (the
-        caller adds it)."""
+        (numpy releases the GIL); once it is ready (deterministic: at its join keyframe, waited
+        for), index every keyframe but the newest (the caller adds it)."""
         if self._training is None:
             if len(self.places) < self.cfg.train_after_keyframes:
                 return
             docs = [self.places[k].desc for k in sorted(self.places)]
+            lag = self.cfg.train_join_keyframes if self.threaded else 0
+            self._train_join = len(self.places) + lag
             args = (np.vstack(docs), [len(d) for d in docs])
             if self.threaded:
                 pool = ThreadPoolExecutor(1, thread_name_prefix="endofuse-vocabulary")
@@ -253,9 +260,12 @@ class StereoLoopCloser:
             else:
                 self._training = Future()
                 self._training.set_result(self._voc.train(*args))
-        if not self._training.done():
+        if self.deterministic:
+            if len(self.places) < self._train_join:
+                return
+        elif not self._training.done():
             return
-        self._training.result()  # raises what the training raised
+        self._training.result()  # waits when late; raises what the training raised
         self.index = PlaceIndex(self._voc)
         for k in sorted(self.places)[:-1]:
             self.index.add(k, self.places[k].desc)

@@ -38,6 +38,7 @@ from engine.types import CameraModel, DepthMap, Frame, Keyframe, StepResult, Ste
 log = logging.getLogger(__name__)
 
 RGBD_VIRTUAL_BASELINE_M = 0.08  # RGB-D depth enters the stereo factors as a virtual rectified pair
+DEPTH_REPORT_KEYFRAMES = 2  # a deterministic run reports a keyframe's depth this many later
 
 
 @dataclass
@@ -50,6 +51,7 @@ class _Pending:
     reported: bool = False
     fused: Future | None = None
     units: float = 1.0  # the keyframe's map scale when its depth was posed (see Engine._units)
+    report_at: int = 0  # keyframes made when a deterministic run reports its depth (waiting)
 
 
 @dataclass
@@ -160,7 +162,9 @@ class Engine:
         )
         self._init_state(scene_depth=0.05)
         if cfg.loop.enabled:
-            self.loop_closer = StereoLoopCloser(cfg.loop, self.K, cfg.run.async_backend)
+            self.loop_closer = StereoLoopCloser(
+                cfg.loop, self.K, cfg.run.async_backend, cfg.run.deterministic
+            )
             # Compact keyframe depth maps for re-fusion with corrected poses after a loop.
             self._kept = {} if cfg.loop.reintegrate else None
 
@@ -177,6 +181,10 @@ class Engine:
         self.frame_refs: list[tuple[float, int, np.ndarray]] = []  # (t, kf id, T_kf_rect_frame)
         self.pending: list[_Pending] = []
         self.backend = _Backend(threaded=self.cfg.run.async_backend)
+        # Deterministic: the workers' results are taken at fixed frames (waiting when late), so
+        # a recording gives the same outputs whatever the load; else when ready (live sources).
+        self.deterministic = self.cfg.run.deterministic
+        self.steps = 0  # frames stepped so far (the clock of those fixed frames)
         self._fused_unreported: list[_Pending] = []
         self.last_kf: int | None = None
         self.n_at_kf = 0
@@ -314,6 +322,7 @@ class Engine:
     ) -> StepResult:
         """The common end of a step: remember the frame's pose relative to its keyframe (unless
         record is False), keep its grey image, report finished depth, build the StepResult."""
+        self.steps += 1
         if record:
             self.frame_refs.append(
                 (
@@ -343,11 +352,25 @@ class Engine:
         )
 
     def _finished_depth(self) -> tuple[Keyframe | None, DepthMap | None]:
-        for p in self.pending + self._fused_unreported:
-            if not p.reported and p.depth.done():
+        """The oldest keyframe depth not reported yet that is due: finished (live), or whose
+        report keyframe has come (deterministic, waiting for it). A failed (None) depth is
+        passed over."""
+        waiting = sorted(
+            (p for p in self.pending + self._fused_unreported if not p.reported),
+            key=lambda p: p.keyframe.id,
+        )
+        for p in waiting:
+            due = len(self.kf_times) >= p.report_at if self.deterministic else p.depth.done()
+            if due:
                 p.reported = True
-                return p.keyframe, p.depth.result()
+                if p.depth.result() is not None:
+                    return p.keyframe, p.depth.result()
         return None, None
+
+    def _report_at(self) -> int:
+        """When the depth posed now is reported in a deterministic run: at the second keyframe
+        from now (back-pressure waits about as long already)."""
+        return len(self.kf_times) + DEPTH_REPORT_KEYFRAMES
 
     def _prepare(self, frame: Frame) -> tuple[np.ndarray, np.ndarray | None]:
         w, h = self.size
@@ -491,7 +514,7 @@ class Engine:
         # 5e. Dense depth of the keyframe (on the back-end worker).
         depth = self.backend.submit("depth", self._dense_depth, frame, left, right)
         # 5f. Fuse the keyframes whose poses have left the optimisation window (worker, in order).
-        self.pending.append(_Pending(keyframe, depth, left))
+        self.pending.append(_Pending(keyframe, depth, left, report_at=self._report_at()))
         self._fuse_settled(set(self.graph.window))
         timings["backend_submit"] = 1e3 * (time.perf_counter() - t2)
         return keyframe, {k: self.T_world_cam(T) for k, T in poses.items()}

@@ -141,6 +141,8 @@ def run(
             live_queue=live_queue,
         )
         cfg = Config.load(config, mode or src.mode)
+        if getattr(src, "live", False):
+            cfg.run.deterministic = False  # latency first; it drops frames when behind anyway
         if src.calibration is None:
             raise InputError("the source has no calibration: pass --calib FILE", path=source)
         if cfg.run.mode == "mono":

@@ -41,6 +41,14 @@ from frontends.trajectory_io import write_tum
 log = logging.getLogger(__name__)
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
+DETERMINISTIC_NOTE = (
+    "recorded source: the workers' results are applied at fixed frames, so the same recording "
+    "and config give the same trajectories on this machine whatever its load"
+)
+NONDETERMINISTIC_NOTE = (
+    "live source (or run.deterministic false): the workers' results are applied when ready and "
+    "frames are dropped when behind, so the outputs depend on the machine's load"
+)
 RUN_MARKERS = ("run.json", "config.toml")  # a folder holding one was written by a run
 
 
@@ -122,6 +130,7 @@ class RunSummary:
     wall_s: float = 0.0  # the whole run: frames, draining depth and fusion, outputs written
     stream_s: float = 0.0  # until the last frame was stepped (back-end work may be pending)
     length_unit: str = units.METRES
+    deterministic: bool = True  # the same recording gives the same outputs whatever the load
     stage_ms: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     status: str = "running"
     error: str | None = None
@@ -181,6 +190,8 @@ class RunSummary:
             "latency": self.latency(),
             "tracking_losses": self.tracking_losses,
             "loops": self.loops,
+            "deterministic": self.deterministic,
+            "determinism": DETERMINISTIC_NOTE if self.deterministic else NONDETERMINISTIC_NOTE,
             "wall_s": round(self.wall_s, 3),
             "fps": round(self.fps, 2),
             "stream_s": round(self.stream_s, 3),
@@ -235,7 +246,10 @@ class Runner:
         self.progress = progress
         self.save_keyframes = save_keyframes
         self.source_name = source_name
-        self.summary = RunSummary(length_unit=engine.length_unit)
+        live = getattr(source, "live", False)
+        self.summary = RunSummary(
+            length_unit=engine.length_unit, deterministic=engine.deterministic and not live
+        )
         self._t_start = 0.0
 
     def run(self) -> RunSummary:

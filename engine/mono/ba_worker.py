@@ -4,8 +4,9 @@ GTSAM holds the GIL while it optimises (measured: a Python thread beside a 0.7 s
 LevenbergMarquardtOptimizer.optimize() gets ~3 % of its free run), so a worker *thread* would stall
 tracking for the whole BA. Like ORB-SLAM's local-mapping thread, the BA runs instead in a child
 process (`python -m engine.mono.ba_worker`, started once per run) that reads pickled problems on
-stdin and writes the results on stdout; tracking goes on meanwhile and applies the result when it
-is ready. One problem at a time; if the process cannot start or dies, the BA runs in the caller.
+stdin and writes the results on stdout; tracking goes on meanwhile and applies the result at a
+fixed later frame (MonoEngine: deterministic runs wait for it there) or, live, when it is ready.
+One problem at a time; if the process cannot start or dies, the BA runs in the caller.
 """
 
 from __future__ import annotations
@@ -76,6 +77,12 @@ class BAWorker:
         self._lock = threading.Lock()
         self._reader: threading.Thread | None = None
         self._ended: subprocess.Popen | None = None  # the child whose output the reader saw end
+
+    def start(self) -> None:
+        """Start the child process now (it imports gtsam meanwhile) rather than at the first
+        problem; nothing when problems run in the caller."""
+        if not self.in_process:
+            self._start()
 
     def _start(self) -> bool:
         if self._proc is not None:

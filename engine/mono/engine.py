@@ -70,6 +70,7 @@ class _BAJob:
     T_kf_before: np.ndarray  # that keyframe's pose when the problem was posed
     n_loops: int  # loops closed by then (a later loop makes the result stale)
     next_id: int = -1  # the map's next landmark id then (later ones were made since)
+    join_at: int = 0  # the step (Engine.steps) a deterministic run applies it at, waiting
 
 
 class MonoEngine(Engine):
@@ -161,6 +162,7 @@ class MonoEngine(Engine):
         # Windowed BA beside tracking (a child process: gtsam holds the GIL while it solves).
         in_process = not (self.mcfg.ba_process and cfg.run.async_backend)
         self.ba_worker = BAWorker(in_process=in_process)
+        self.ba_worker.start()  # the child imports gtsam while the map initialises
         self._ba_job: _BAJob | None = None
         self._ba_due = False
         self.ba_solves = 0
@@ -223,9 +225,10 @@ class MonoEngine(Engine):
             keyframe, kf_poses = self._initialise(frame, image, grey)
             tracked = self.initialised
         else:
-            # 2b. A BA finished beside tracking is applied; track landmarks and candidates (KLT),
-            # pose by PnP, relocalise when lost.
-            self._ba_collect(wait=False)
+            # 2b. A BA solved beside tracking is applied (deterministic: at its join frame,
+            # waiting for it; else when ready); track landmarks and candidates (KLT), pose by
+            # PnP, relocalise when lost.
+            self._ba_collect(wait=False, timings=timings)
             tracked, n_inl = self._track(frame, image, grey)
             if self._emit is not None:
                 keyframe, self._emit = self._emit, None
@@ -237,7 +240,7 @@ class MonoEngine(Engine):
                     keyframe, kf_poses = self._make_keyframe(frame, image, grey, timings)
         t2 = time.perf_counter()
         timings["track"] = 1e3 * (t2 - t1) - sum(
-            timings.get(k, 0.0) for k in ("ba", "loop", "backend_submit")
+            timings.get(k, 0.0) for k in ("ba", "ba_wait", "loop", "backend_submit")
         )
         # 4. Frame bookkeeping, finished depth and the StepResult (shared with Engine).
         record = self.initialised and tracked  # lost frames have no pose
@@ -672,8 +675,21 @@ class MonoEngine(Engine):
         problem, window, obs, lms = self._ba_problem(None, None)
         fut = self.ba_worker.submit(problem)
         T = self.kf_rect_poses[kf].copy()
-        self._ba_job = _BAJob(fut, kf, window, obs, lms, T, len(self.loops), self.map.next_id)
+        self._ba_job = _BAJob(
+            fut, kf, window, obs, lms, T, len(self.loops), self.map.next_id, self._join_at(problem)
+        )
         self._ba_collect(wait=False)  # solved already when in process
+
+    def _join_at(self, problem: dict) -> int:
+        """The step a deterministic run applies a BA posed now at: ba_join_frames later (0 in
+        process: solved already), more for a bigger problem (the BA after a loop) in proportion
+        to its keyframes x iterations over a windowed BA's."""
+        if self.ba_worker.in_process:
+            return self.steps
+        mc = self.mcfg
+        work = len(problem["poses"]) * problem["iterations"]
+        scale = max(1.0, work / (2 * mc.window_keyframes * mc.ba_iterations))
+        return self.steps + int(np.ceil(mc.ba_join_frames * scale))
 
     def _ba_discard(self) -> None:
         """Drop the BA being solved (posed before a loop correction moved the map)."""
@@ -685,18 +701,26 @@ class MonoEngine(Engine):
             except RuntimeError:
                 pass
 
-    def _ba_collect(self, wait: bool) -> None:
-        """Apply a finished BA: the window's keyframes and landmarks take the solution, the
-        keyframes made since and the current pose follow the newest keyframe's correction."""
+    def _ba_collect(self, wait: bool, timings: dict[str, float] | None = None) -> None:
+        """Apply a BA that is due (wait: now, waiting for it; else deterministic: at its join
+        step, waiting; live: when finished): the window's keyframes and landmarks take the
+        solution, the keyframes made since and the current pose follow the newest keyframe's
+        correction. timings: gets "ba_wait", the ms tracking waited for it."""
         job = self._ba_job
-        if job is None or (not wait and not job.future.done()):
+        if job is None:
+            return
+        due = self.steps >= job.join_at if self.deterministic else job.future.done()
+        if not (wait or due):
             return
         self._ba_job = None
+        t0 = time.perf_counter()
         try:
             result = job.future.result()
         except RuntimeError as e:
             log.warning("windowed BA at keyframe %d failed (%s): estimates kept", job.kf, e)
             result = None
+        if timings is not None:
+            timings["ba_wait"] = 1e3 * (time.perf_counter() - t0)
         if result is not None and len(self.loops) == job.n_loops:
             D = result[0][job.kf] @ pose_inverse(job.T_kf_before)
             m = self.kf_map[job.kf]
@@ -1147,8 +1171,9 @@ class MonoEngine(Engine):
             T = self.kf_rect_poses[kf].copy()
             lms = {j for _, j, _, _ in obs}
             self._ba_job = _BAJob(
-                fut, kf, window, obs, lms, T, len(self.loops) + 1, self.map.next_id
-            )
+                fut, kf, window, obs, lms, T, len(self.loops) + 1, self.map.next_id,
+                self._join_at(problem),
+            )  # fmt: skip
             return
         poses, points, _ = windowed_ba(**problem)
         self.kf_rect_poses.update(poses)
@@ -1171,7 +1196,9 @@ class MonoEngine(Engine):
         f = self.kf_frames.pop(kf, None)
         keyframe = Keyframe(kf, f.index if f else -1, self.kf_times[kf], T, imgs[kf])
         depth = self.backend.submit("depth", self._mono_depth, imgs[kf], T, views)
-        self.pending.append(_Pending(keyframe, depth, imgs[kf], units=self._units(kf)))
+        self.pending.append(
+            _Pending(keyframe, depth, imgs[kf], units=self._units(kf), report_at=self._report_at())
+        )
 
     def _mono_depth(self, image: np.ndarray, T: np.ndarray, views: list) -> DepthMap | None:
         if not views:
@@ -1200,14 +1227,6 @@ class MonoEngine(Engine):
     def _rescale(self, kf: int, s: float) -> None:
         """A Sim(3) correction scaled keyframe kf's neighbourhood by s (its depth follows)."""
         self._kf_scale[kf] = self._kf_scale.get(kf, 1.0) * s
-
-    def _finished_depth(self):
-        for p in self.pending + self._fused_unreported:
-            if not p.reported and p.depth.done():
-                p.reported = True
-                if p.depth.result() is not None:
-                    return p.keyframe, p.depth.result()
-        return None, None
 
     def finish(self) -> None:
         """The last BA, dense depth of the last keyframe, fuse everything waiting, wait for the

@@ -58,6 +58,10 @@ def parse_device(source: str | int) -> int | None:
 class LiveSource:
     """Frames from a live device or stream URL via a bounded, drop-oldest queue."""
 
+    # A live run takes the workers' results when ready (less latency) and drops frames when
+    # behind: its outputs depend on the machine's load (Engine.deterministic, run.json).
+    live = True
+
     def __init__(
         self,
         source: str | int,

@@ -271,6 +271,10 @@ def test_endofuse_run_ingests_a_live_stereo_stream(serve, tmp_path: Path) -> Non
     assert run["dropped_frames"] == 0 and run["frames"] == n
     assert run["keyframes"] >= 2
     assert (out / "mesh.ply").is_file() and (out / "trajectory.tum").is_file()
+    # A live run takes the workers' results when ready: it says its outputs depend on the load
+    # (a recorded run says the opposite: tests/engine/test_determinism.py).
+    assert run["deterministic"] is False and "live source" in run["determinism"]
+    assert "deterministic = false" in (out / "config.toml").read_text()
 
 
 def test_endofuse_run_ends_cleanly_when_a_udp_sender_stops(tmp_path: Path) -> None:
