@@ -8,13 +8,18 @@ the simulator's true parameters. Targets: a plane at 15-45 mm (5 mm steps), the 
 28.77 mm). Peers timed in the same run: OpenCV SimpleBlobDetector (dot centres) and Open3D
 segment_plane (plane fit).
 
-Run: python -m bench.bench_dots [out_dir]
+The simulator's beam model is selectable (--beams): the ideal pixel grid through the projector's
+distortion (bench_dots.json) or a grating's beams at equal angles or equal direction-cosine
+steps (bench_dots_<beams>.json), with the grid turned by --grid-angle degrees.
+
+Run: python -m bench.bench_dots [out_dir] [--beams grid|equal_angle|direction_cosine]
+[--grid-angle DEG]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -136,6 +141,7 @@ def dot_stats(rig_true: ds.DotRig, target: ds.Target, shot: ds.DotShot, m, irreg
         "max_off_own_surface_mm": round(float(own.max()) * 1e3, 4) if len(own) else None,
         "over_0.5mm_own_surface": int(np.sum(own > 0.5 * MM)),
         "creased_flagged": int(crease.sum()),
+        "ambiguous_group_dots": int(m.summary()["ambiguous group"]),
         "over_0.5mm_own_surface_not_creased": int(np.sum((own > 0.5 * MM) & ~crease)),
         "mean_depth_error_pct": round(100 * float(np.mean(rel)), 4) if len(rel) else None,
     }
@@ -600,13 +606,17 @@ def _span(steps: list[dict], key: str, spot_test: bool = True, variant: str = ""
     return [min(g[0] for g in got), max(g[1] for g in got)] if got else [np.nan, np.nan]
 
 
-def main(out_dir: Path | None = None) -> dict:
-    """Run the benchmark; write bench/results/bench_dots.json and print the table."""
+def main(
+    out_dir: Path | None = None, beams: str = "grid", grid_angle: float = ds.GRID_ANGLE_DEG
+) -> dict:
+    """Run the benchmark on the simulator's beam model `beams` with its grid turned by
+    grid_angle degrees; write bench/results/bench_dots.json (the ideal grid) or
+    bench_dots_<beams>.json and print the table."""
     out_dir = Path(out_dir) if out_dir else Path(__file__).resolve().parent / "results"
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     noise = ds.DotNoise()
-    rig_true = ds.default_rig()
+    rig_true = ds.default_rig(beams=beams, grid_angle_deg=grid_angle)
     cam, proj, cam_e3 = calibrate(rig_true, noise)
     rig = proj.rig
     planes = [
@@ -703,13 +713,16 @@ def main(out_dir: Path | None = None) -> dict:
         "off_surface_step_shots_crease_corrected": _pool(
             [o for s in steps for o in s["crease_corrected_off_surface_shots"]]
         ),
+        "ambiguous_group_dots_first_shots": sum(s["ambiguous_group_dots"] for s in scans),
     }
     result = {
         "simulation": {
             "noise": asdict(noise),
             "camera": "768x576, 50 deg, k1 -0.32 k2 0.12",
             "projector": "32x32 dots over 35 deg, 512x512 virtual image, k1 -0.28 "
-            "k2 0.10, grid at 11 deg",
+            f"k2 0.10, grid at {grid_angle:g} deg",
+            "beams": beams,
+            "grid_angle_deg": grid_angle,
             "baseline_mm": 2.0,
             "dot_gain": "uniform 0.55-1.0",
             "supersampling": 2,
@@ -719,6 +732,9 @@ def main(out_dir: Path | None = None) -> dict:
             "camera_fx": round(cam.camera.fx, 3),
             "true_fx": round(rig_true.camera.fx, 3),
             "projector_rms_px": round(proj.rms_px, 4),
+            "projector_inverse_camera_rms_px": round(proj.model_rms_px, 4),
+            "projector_per_dot_rays": proj.per_dot,
+            "projector_residual_scale_px": round(rig.calib_sigma_px, 4),
             "projector_centre_mm": np.round(rig.projector_centre / MM, 4).tolist(),
             "true_projector_centre_mm": np.round(rig_true.projector_centre / MM, 4).tolist(),
             "grid_angle_deg": round(proj.grid_angle_deg, 4),
@@ -732,7 +748,8 @@ def main(out_dir: Path | None = None) -> dict:
         "peers": peers(rig_true, rig, noise),
         "seconds": round(time.perf_counter() - t0, 1),
     }
-    (out_dir / "bench_dots.json").write_text(json.dumps(result, indent=2, default=float))
+    name = "bench_dots.json" if beams == "grid" else f"bench_dots_{beams}.json"
+    (out_dir / name).write_text(json.dumps(result, indent=2, default=float))
     print(f"{'figure':40s} {'published':>28s}  ours")
     for k, v in ours.items():
         print(f"{k:40s} {PUBLISHED.get(k, ''):>28s}  {v}")
@@ -740,4 +757,9 @@ def main(out_dir: Path | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]) if len(sys.argv) > 1 else None)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out_dir", nargs="?", type=Path)
+    ap.add_argument("--beams", choices=ds.BEAMS, default="grid")
+    ap.add_argument("--grid-angle", type=float, default=ds.GRID_ANGLE_DEG)
+    a = ap.parse_args()
+    main(a.out_dir, a.beams, a.grid_angle)

@@ -344,6 +344,7 @@ def dots(d: dict) -> list[str]:
         *_riser_bound_row(d),
         f"| cylinder point-to-surface | {p['cylinder_point_to_surface_pct']} % | "
         f"{o['cylinder_point_to_surface_pct']:.3f} % | |",
+        *_projector_rows(d),
         f"| calibration 3-D error camera / projector | {p['calib_3d_error_camera_pct']} / "
         f"{p['calib_3d_error_projector_pct']} % | {o['calib_3d_error_camera_pct']:.4f} / "
         f"{o['calib_3d_error_projector_pct']:.4f} % | |",
@@ -361,10 +362,29 @@ def dots(d: dict) -> list[str]:
         *(_step_row(st) for st in d.get("steps", [])),
         f"\nDot classes. {d.get('visible_definition', '')}",
         f"\nRig calibrated from rendered images by `calibrate camera --stage-z` and `calibrate "
-        f"projector`. Simulation: dot spot sigma {n['spot_sigma_px']} px, blur {n['blur_px']} px, "
+        f"projector`. Beams: {d['simulation'].get('beams', 'grid')}, the grid at "
+        f"{d['simulation'].get('grid_angle_deg', 11.0):g} deg. "
+        f"Simulation: dot spot sigma {n['spot_sigma_px']} px, blur {n['blur_px']} px, "
         f"read noise {n['read_noise']} DN, shot noise {n['shot']} sqrt(signal), dark field "
         f"{n['dark']} DN, {n['glints']} glints, {d['simulation']['dot_gain']} dot gain.",
         *_dot_peers(d.get("peers")),
+    ]
+
+
+def _projector_rows(d: dict) -> list[str]:
+    """The projector calibration's residual about the rig's rays and about the inverse camera
+    alone, and the dots rejected as ambiguous groups (runs from before these were recorded
+    have neither)."""
+    c, o = d["calibration"], d["ours"]
+    if "projector_inverse_camera_rms_px" not in c:
+        return []
+    rays = "per-dot rays" if c["projector_per_dot_rays"] else "inverse camera"
+    return [
+        f"| projector calibration RMS (screens): the rig's rays ({rays}) / an inverse camera "
+        f"alone | | {c['projector_rms_px']:.4f} / {c['projector_inverse_camera_rms_px']:.4f} px "
+        "| noise level |",
+        f"| dots rejected as an ambiguous group (first shots of all targets) | | "
+        f"{o['ambiguous_group_dots_first_shots']} | |",
     ]
 
 
@@ -594,6 +614,11 @@ def main() -> str:
         ("Memory", "bench_memory", memory),
         ("Calibration", "bench_calibration", calibration),
         ("Projected dot matrix (simulated rig)", "bench_dots", dots),
+        (
+            "Projected dot matrix, a grating's equal-angle beams (simulated rig)",
+            "bench_dots_equal_angle",
+            dots,
+        ),
         ("Texture", "bench_texture", texture),
         ("Texture speed", "bench_texture_speed", texture_speed),
         ("Texture on real data", "bench_texture_real", texture_real),

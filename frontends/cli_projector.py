@@ -1,4 +1,5 @@
-"""`endofuse calibrate projector`: the dot projector as an inverse camera, written as RIG.yaml.
+"""`endofuse calibrate projector`: the dot projector's rays (per dot, or an inverse camera where
+that explains the screens as well), written as RIG.yaml.
 
 The lead mounts this app's `projector` command under `endofuse calibrate`.
 """
@@ -100,9 +101,11 @@ def projector(
         f"projector: f {res.rig.projector.fx:.3f} px, centre {c} {unit}, grid at "
         f"{res.grid_angle_deg:.3f} deg to the baseline"
     )
+    rays = "per-dot rays" if res.per_dot else "inverse camera"
     typer.echo(
-        f"RMS {res.rms_px:.4f} px, 3-D reprojection error {100 * res.error_3d:.4f} % over "
-        f"{res.n_points} dots -> {out}"
+        f"{rays}: RMS {res.rms_px:.4f} px (inverse camera alone {res.model_rms_px:.4f} px), "
+        f"residual scale {res.rig.calib_sigma_px:.4f} px, 3-D reprojection error "
+        f"{100 * res.error_3d:.4f} % over {res.n_points} dots -> {out}"
     )
 
 

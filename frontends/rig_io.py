@@ -4,7 +4,9 @@ Keys: camera_K, camera_D, camera_width, camera_height; projector_K, projector_D,
 projector_width, projector_height (the projector's virtual image plane, in which the dot centres
 lie); R, T (projector-from-camera: x_p = R x_c + T); unit ('mm' or 'm', applies to T); dots
 (N x 2 dot centres in projector pixels, row-major over the matrix), dot_rows, dot_cols.
-Readers return metres.
+Each dot's ray is its own (the dots need not lie on a grid), so a calibration of per-dot rays
+through one centre is stored by the same keys. Optional: calib_sigma_px, the projector
+calibration's residual scale (projector pixels; older files lack it). Readers return metres.
 """
 
 from __future__ import annotations
@@ -69,6 +71,8 @@ def save_rig(path: str | os.PathLike, rig: ActiveRig, unit: str = "mm") -> Path:
     fs.write("dots", np.asarray(rig.dots, float))
     fs.write("dot_rows", int(rig.dot_rows))
     fs.write("dot_cols", int(rig.dot_cols))
+    if rig.calib_sigma_px is not None:
+        fs.write("calib_sigma_px", float(rig.calib_sigma_px))
     fs.release()
     data = tmp.read_bytes()
     tmp.unlink()
@@ -134,6 +138,9 @@ def load_rig(path: str | os.PathLike) -> ActiveRig:
                 f"dot_cols = {rows}x{cols} = {rows * cols}",
                 path=p,
             )
+        sigma = fs.getNode("calib_sigma_px")
+        if not sigma.empty() and not (sigma.isReal() and np.isfinite(sigma.real())):
+            raise CalibrationError("calib_sigma_px is not a number", path=p)
         return ActiveRig(
             camera=camera,
             projector=projector,
@@ -142,6 +149,7 @@ def load_rig(path: str | os.PathLike) -> ActiveRig:
             dots=dots.reshape(-1, 2),
             dot_rows=rows,
             dot_cols=cols,
+            calib_sigma_px=None if sigma.empty() else float(sigma.real()),
         )
     finally:
         fs.release()

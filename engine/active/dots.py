@@ -11,8 +11,13 @@ nearest camera neighbours are matched consistently with it: each neighbour's pro
 sit at the grid offset predicted from the camera displacement (the neighbour assumed at the same
 depth); otherwise the next-nearest candidate is tried, and this repeats until no assignment
 changes. Dots without a consistent candidate, and all but the most consistent claimant of a
-projector dot, are rejected (a mismatch is worse than a missing dot). Triangulation: the closest
-point between the camera ray and the projector ray, keeping the gap as a quality figure.
+projector dot, are rejected (a mismatch is worse than a missing dot). A group of linked matches
+that agrees with itself is tested as a whole against the same group shifted by any grid step:
+the shift leaves every neighbour consistent, so only the group's distances from its epipolar
+lines, in units of the calibrated residual scale, tell the two apart; a group that the lines do
+not prefer over every shift by a clear margin is rejected and reported as ambiguous, not
+guessed. Triangulation: the closest point between the camera ray and the projector ray, keeping
+the gap as a quality figure.
 
 Metres; OpenCV camera frame; x_p = R x_c + T.
 """
@@ -323,6 +328,11 @@ class MatchConfig:
     whose centre lies farther from its epipolar segment than the matched dots' median distance
     plus line_k robust sigmas of it is rejected: its centre is biased across the line (a glint
     on the dot, a merged or cut blob), and so along it, which is its depth; 0 keeps all.
+    group_k: a group of linked matches is kept only if, shifted by any grid step (shift_cols,
+    shift_rows at most) that keeps at least half of it on the matrix, its squared distances
+    from its epipolar segments grow by more than group_k^2 in units of the residual scale
+    (the rig's calibrated scale combined with the scan's own robust spread across the lines);
+    otherwise it is ambiguous and rejected; 0 keeps all.
     """
 
     z_min: float = 0.012
@@ -336,6 +346,9 @@ class MatchConfig:
     iterations: int = 20
     min_island: int = 6
     line_k: float = 15.0
+    group_k: float = 5.0
+    shift_cols: int = 9
+    shift_rows: int = 2
 
 
 # The reasons a found dot is not matched, as DotMatches.summary counts them: its status, and
@@ -347,6 +360,7 @@ REJECTION_REASONS = (
     "off surface",
     "small group",
     "off epipolar line",
+    "ambiguous group",
 )
 
 
@@ -368,6 +382,10 @@ class DotMatches:
     estimated from the blobs. small_group: N dots whose match was consistent with its neighbours
     but in a group of fewer than MatchConfig.min_island (status INCONSISTENT). off_line: N dots
     whose centre lay too far from its epipolar segment (MatchConfig.line_k; INCONSISTENT).
+    ambiguous: N dots of a group the epipolar lines do not tell from a grid-step shift of it
+    (MatchConfig.group_k; INCONSISTENT). groups: one entry per ambiguous group: its dots, the
+    shift (columns, rows) nearest to it and the growth of its squared line distances under that
+    shift (residual-scale units; negative: the shift fits the lines better).
     """
 
     cam_uv: F64
@@ -385,6 +403,8 @@ class DotMatches:
     spot_sigma_px: float | None = None
     small_group: npt.NDArray[np.bool_] | None = None
     off_line: npt.NDArray[np.bool_] | None = None
+    ambiguous: npt.NDArray[np.bool_] | None = None
+    groups: tuple[dict, ...] = ()
 
     @property
     def matched(self) -> npt.NDArray[np.bool_]:
@@ -399,6 +419,8 @@ class DotMatches:
         out["off surface"] = 0 if self.off_surface is None else int(self.off_surface.sum())
         out["small group"] = 0 if self.small_group is None else int(self.small_group.sum())
         out["off epipolar line"] = 0 if self.off_line is None else int(self.off_line.sum())
+        out["ambiguous group"] = 0 if self.ambiguous is None else int(self.ambiguous.sum())
+        out["ambiguous groups"] = list(self.groups)
         out["found"] = int(len(self.status))
         out["rejected"] = out["found"] - out["matched"]
         stats = {
@@ -437,20 +459,91 @@ def _grid_basis(rig: ActiveRig) -> F64:
     return np.linalg.inv(B)
 
 
-def _islands(
-    nb: npt.NDArray[np.int64], link: npt.NDArray[np.bool_], ok: npt.NDArray[np.bool_], least: int
-) -> npt.NDArray[np.bool_]:
-    """Accepted matches in groups of fewer than `least` (N mask). Two accepted matches are
-    joined where one finds the other a consistent neighbour (link[i, j]: dot i's neighbour
-    nb[i, j] sits at the grid offset i's depth predicts); groups are the connected components."""
+def _groups(
+    nb: npt.NDArray[np.int64], link: npt.NDArray[np.bool_], ok: npt.NDArray[np.bool_]
+) -> tuple[npt.NDArray[np.int64], F64]:
+    """Groups of accepted matches: (N group label, each label's count of accepted matches).
+    Two accepted matches are joined where one finds the other a consistent neighbour
+    (link[i, j]: dot i's neighbour nb[i, j] sits at the grid offset i's depth predicts); groups
+    are the connected components."""
     n = len(ok)
     i, j = np.nonzero(link & (nb >= 0) & ok[:, None])
     b = nb[i, j]
     keep = ok[b]
     A = coo_matrix((np.ones(int(keep.sum())), (i[keep], b[keep])), shape=(n, n)).tocsr()
     _, lab = connected_components(A, directed=False)
-    size = np.bincount(lab, weights=ok.astype(float))
-    return ok & (size[lab] < least)
+    return lab, np.bincount(lab, weights=ok.astype(float))
+
+
+def _pair_segment_distance(p: F64, a: F64, b: F64) -> F64:
+    """Distances of points p (...x2) from segments a->b (...x2, broadcast with p)."""
+    ab = b - a
+    L2 = np.maximum(np.sum(ab * ab, axis=-1), 1e-30)
+    s = np.clip(np.sum((p - a) * ab, axis=-1) / L2, 0.0, 1.0)
+    return np.linalg.norm(p - (a + s[..., None] * ab), axis=-1)
+
+
+def _ambiguous_groups(
+    rig: ActiveRig,
+    ok: npt.NDArray[np.bool_],
+    lab: npt.NDArray[np.int64],
+    proj: npt.NDArray[np.int64],
+    a: F64,
+    b: F64,
+    d0: F64,
+    cfg: MatchConfig,
+) -> tuple[npt.NDArray[np.bool_], tuple[dict, ...]]:
+    """The accepted matches whose group the epipolar lines do not tell from a grid-step shift
+    of it (N mask), and a record of each such group (MatchConfig.group_k).
+
+    Each group's assigned dots are moved by every shift (dc, dr); the growth of the group's
+    squared distances (pixels) from its dots' epipolar segments, over the residual scale
+    squared, must exceed group_k^2 for every shift that keeps half the group on the matrix. The
+    scale: the rig's calibrated residual (None: unknown, not used) and the scan's robust spread
+    of its matches' signed distances across their lines, in quadrature."""
+    fp, cols, rows = rig.projector.fx, rig.dot_cols, rig.dot_rows
+    idx = np.flatnonzero(ok)
+    ab = b[idx] - a[idx]
+    q = rig.dot_normalised[proj[idx]] - a[idx]
+    signed = (ab[:, 0] * q[:, 1] - ab[:, 1] * q[:, 0]) / np.linalg.norm(ab, axis=1) * fp
+    cal = rig.calib_sigma_px or 0.0
+    scale = float(np.hypot(cal, robust_sigma(signed)))
+    dc, dr = np.meshgrid(
+        np.arange(-cfg.shift_cols, cfg.shift_cols + 1),
+        np.arange(-cfg.shift_rows, cfg.shift_rows + 1),
+    )
+    shifts = np.column_stack([dc.ravel(), dr.ravel()])
+    shifts = shifts[np.any(shifts != 0, axis=1)]
+    c, r = proj[idx] % cols, proj[idx] // cols
+    sc, sr = c[:, None] + shifts[:, 0], r[:, None] + shifts[:, 1]  # M x S shifted dots
+    inside = (sc >= 0) & (sc < cols) & (sr >= 0) & (sr < rows)
+    alt = np.where(inside, sr * cols + sc, 0)
+    dist = _pair_segment_distance(rig.dot_normalised[alt], a[idx, None], b[idx, None]) * fp
+    grow = np.where(inside, dist**2 - d0[idx, None] ** 2, 0.0) / max(scale, 1e-9) ** 2
+    g = lab[idx]
+    ug, gi = np.unique(g, return_inverse=True)
+    total = np.zeros((len(ug), len(shifts)))
+    count = np.zeros((len(ug), len(shifts)))
+    np.add.at(total, gi, grow)
+    np.add.at(count, gi, inside)
+    size = np.bincount(gi, minlength=len(ug))
+    total = np.where(count >= 0.5 * size[:, None], total, np.inf)
+    worst = np.argmin(total, axis=1)
+    margin = total[np.arange(len(ug)), worst]
+    bad = margin <= cfg.group_k**2
+    out = np.zeros(len(ok), bool)
+    out[idx] = bad[gi]
+    groups = tuple(
+        {
+            "dots": int(size[k]),
+            "shift": [int(v) for v in shifts[worst[k]]],
+            "margin": round(float(margin[k]), 2),
+        }
+        for k in np.flatnonzero(bad)
+    )
+    if groups:
+        log.debug("match_dots: %d ambiguous groups (scale %.3f px)", len(groups), scale)
+    return out, groups
 
 
 def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = None) -> DotMatches:
@@ -552,9 +645,18 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
     status[~valid[:, 0]] = NO_CANDIDATE
     ok = (choice >= 0) & acc[rows, ch]
     small = np.zeros(n, bool)
-    if cfg.min_island > 1 and ok.any():
-        small = _islands(nb, links[rows, ch], ok, cfg.min_island)
-        ok &= ~small
+    ambiguous, groups = np.zeros(n, bool), ()
+    if ok.any():
+        lab, size = _groups(nb, links[rows, ch], ok)
+        if cfg.min_island > 1:
+            small = ok & (size[lab] < cfg.min_island)
+            ok &= ~small
+        # A group shifted by a grid step stays self-consistent: only its lines tell.
+        if cfg.group_k > 0 and ok.sum() >= 10:
+            ambiguous, groups = _ambiguous_groups(
+                rig, ok, lab, np.where(ok, cand[rows, ch], -1), a, b, cdist[rows, ch], cfg
+            )
+            ok &= ~ambiguous
     off_line = np.zeros(n, bool)
     if cfg.line_k > 0 and ok.sum() >= 10:
         e = cdist[rows, ch]
@@ -595,6 +697,8 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
         epipolar_uv=epi_uv,
         small_group=small,
         off_line=off_line,
+        ambiguous=ambiguous,
+        groups=groups,
     )
 
 

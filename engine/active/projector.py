@@ -9,6 +9,20 @@ principal point, radial distortion k1 k2 k3 and the pose R, T, by Levenberg-Marq
 start. Finally the projector frame is rolled so that the baseline lies along its x axis and the
 grid is turned by the same angle: the grid's angle against the baseline is reported.
 
+That inverse camera only approximates a real grating: a grating spreads its beams at equal
+angles or at equal direction-cosine steps, not on a pixel grid, and the fit of a 32x32 matrix to
+a pixel grid then leaves about 1 px (the one-grid-step mismatches follow). So each dot's ray is
+then fitted directly from its own screen points (`fit_dot_rays`): every ray through one common
+projector centre, each dot's direction the mean of its points' directions from that centre, the
+centre by least squares over all the points. The rig keeps the inverse camera's K, D and frame
+(its pixels stay the projector's), and places each dot where its own ray meets that image, so a
+rig of per-dot rays is the same ActiveRig (and rig file) as before. A dot seen on fewer than
+`min_screens` screens takes the inverse camera's ray moved by its fitted neighbours' deviation
+from it (extrapolated over the matrix). Where the inverse camera explains the screens as well as
+the per-dot rays (an F test on the two residuals, MODEL_F), it is kept: the same rays up to the
+noise, from 12 parameters instead of two per dot. The residual of the screen dots about the
+rays kept, in projector pixels, is the calibration's residual scale (ActiveRig.calib_sigma_px).
+
 3-D reprojection error: each channel's rays meet the known planes; the error is the mean of
 |dx/r| and |dy/r| over the points (dx, dy in the channel's frame, r the distance to its centre).
 """
@@ -18,7 +32,7 @@ from __future__ import annotations
 import logging
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -33,6 +47,8 @@ from engine.errors import CalibrationError
 from engine.types import F64, CameraModel
 
 log = logging.getLogger(__name__)
+
+MODEL_F = 1.5  # the inverse camera is kept while its F ratio to the per-dot rays is below this
 
 
 @dataclass(frozen=True)
@@ -49,9 +65,13 @@ class ScreenDots:
 class ProjectorCalibration:
     """Result of `calibrate_projector`.
 
-    rig: the ActiveRig. rms_px: RMS reprojection error in projector pixels. error_3d: the
-    projection channel's 3-D reprojection error (fraction). grid_angle_deg: the grid's angle
-    against the baseline. n_points: dots used. per_screen: dots and 3-D error of each screen.
+    rig: the ActiveRig. rms_px: RMS reprojection error of the screen dots in projector pixels,
+    about the rig's rays. model_rms_px: the same about the inverse camera's
+    ideal grid (the parametric model alone). error_3d: the projection channel's 3-D reprojection
+    error (fraction). grid_angle_deg: the grid's angle against the baseline. n_points: dots used.
+    per_screen: dots and 3-D error of each screen. n_model_rays: dots whose ray is not their
+    own fit (seen on too few screens, or all when the inverse camera is kept). per_dot: the rig
+    holds per-dot rays (False: the inverse camera explained the screens as well).
     """
 
     rig: ActiveRig
@@ -60,6 +80,9 @@ class ProjectorCalibration:
     grid_angle_deg: float
     n_points: int
     per_screen: tuple[tuple[int, float], ...]
+    model_rms_px: float = float("nan")
+    n_model_rays: int = 0
+    per_dot: bool = True
 
 
 def stage_plane(T_stage_cam: F64, stage_z: float) -> tuple[F64, float]:
@@ -226,6 +249,84 @@ def _dlt(X: F64, uv: F64) -> F64:
     return np.concatenate([[f, K[0, 2], K[1, 2], 0, 0, 0], cv2.Rodrigues(R)[0].ravel(), t])
 
 
+def fit_dot_rays(
+    index: npt.ArrayLike, points: F64, n_dots: int, centre: F64, min_screens: int = 2
+) -> tuple[F64, F64, npt.NDArray[np.bool_]]:
+    """Per-dot rays through one common centre, fitted to the dots' 3-D screen points.
+
+    Each dot's direction is the normalised mean of its points' unit directions from the centre
+    (it minimises their chordal angular distances to it); the centre minimises those distances
+    over all the points (Levenberg-Marquardt, the directions eliminated at each step).
+
+    Args:
+        index: N dot index of each point (row-major over the matrix). points: Nx3 camera-frame
+            points. n_dots: the matrix's dots. centre: a start for the common centre (3,).
+        min_screens: fewest points of a dot for its own ray.
+
+    Returns:
+        (centre (3,), n_dots x 3 unit directions (NaN where not fitted), n_dots mask of the
+        fitted dots).
+
+    Raises:
+        CalibrationError: no dot seen on min_screens screens.
+    """
+    idx = np.asarray(index, np.int64)
+    counts = np.bincount(idx, minlength=n_dots)
+    fitted = counts >= min_screens
+    use = fitted[idx]
+    if not use.any():
+        raise CalibrationError(f"no dot is seen on {min_screens} or more screens")
+    i, X = idx[use], points[use]
+
+    def directions(c: F64) -> tuple[F64, F64]:
+        u = X - c
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        acc = np.zeros((n_dots, 3))
+        np.add.at(acc, i, u)
+        with np.errstate(invalid="ignore"):
+            return u, acc / np.linalg.norm(acc, axis=1, keepdims=True)
+
+    def residual(c: F64) -> F64:
+        u, d = directions(c)
+        return (u - d[i]).ravel()
+
+    res = least_squares(residual, np.asarray(centre, float), method="lm", x_scale=1e-3)
+    c = res.x
+    d = directions(c)[1]
+    d[~fitted] = np.nan
+    return c, d, fitted
+
+
+def _extrapolated(dots: F64, model_dots: F64, fitted: npt.NDArray[np.bool_], cols: int) -> F64:
+    """The dots not fitted (seen on too few screens) moved from the inverse camera's positions
+    by the per-dot rays' deviation from it, extrapolated over the matrix: a plane in the (col,
+    row) indices fitted to the deviations of the 8 nearest fitted dots (the deviation of a
+    grating from the inverse camera is smooth over the matrix)."""
+    g = np.column_stack([np.arange(len(dots)) % cols, np.arange(len(dots)) // cols]).astype(float)
+    dev = dots - model_dots
+    fi = np.flatnonzero(fitted)
+    out = dots.copy()
+    _, nn = cKDTree(g[fi]).query(g[~fitted], k=min(8, len(fi)))
+    for k, row in zip(np.flatnonzero(~fitted), np.atleast_2d(nn), strict=True):
+        A = np.column_stack([np.ones(len(row)), g[fi[row]] - g[k]])
+        coef = np.linalg.lstsq(A, dev[fi[row]], rcond=None)[0]
+        out[k] = model_dots[k] + coef[0]
+    return out
+
+
+def _projector_pixels(rig: ActiveRig, X: F64) -> F64:
+    """Projector pixels of camera-frame points through the rig's projector model."""
+    xp = X @ rig.R.T + np.ravel(rig.T)
+    uv, _ = cv2.projectPoints(
+        (xp / xp[:, 2:]).reshape(-1, 1, 3),
+        np.zeros(3),
+        np.zeros(3),
+        rig.projector.K,
+        np.asarray(rig.projector.D, float),
+    )
+    return uv.reshape(-1, 2)
+
+
 def calibrate_projector(
     camera: CameraModel,
     T_stage_cam: F64,
@@ -238,8 +339,9 @@ def calibrate_projector(
     pitch_px: float | None = None,
     names: Sequence[str] | None = None,
     extract: ExtractConfig | None = None,
+    min_screens: int = 2,
 ) -> ProjectorCalibration:
-    """Calibrate the dot projector as an inverse camera.
+    """Calibrate the dot projector: an inverse camera, then each dot's own ray.
 
     Args:
         camera: the calibrated camera. T_stage_cam: the camera's pose in the stage frame.
@@ -247,6 +349,8 @@ def calibrate_projector(
         dot_rows, dot_cols: the dot matrix. size: the projector's virtual image (width, height).
         pitch_px: the ideal grid pitch in that image (default: the matrix spans 70 % of it).
         names: image names for messages. extract: dot extraction parameters.
+        min_screens: fewest screens a dot must be seen on for its own ray (fewer: the
+            inverse camera's ray).
 
     Returns:
         The ProjectorCalibration.
@@ -283,7 +387,7 @@ def calibrate_projector(
     if not res.success:
         raise CalibrationError(f"projector fit failed: {res.message}")
     p = res.x
-    rms = float(np.sqrt(np.mean(np.sum((_project(p, X)[0] - uv) ** 2, axis=1))))
+    model_rms = float(np.sqrt(np.mean(np.sum((_project(p, X)[0] - uv) ** 2, axis=1))))
     R0 = cv2.Rodrigues(p[6:9])[0]
     T0 = p[9:12]
     # Roll the projector frame so the camera centre (T) lies on its -x axis: baseline along x.
@@ -292,7 +396,7 @@ def calibrate_projector(
     K = np.array([[p[0], 0, p[1]], [0, p[0], p[2]], [0, 0, 1.0]])
     dots = (grid - p[1:3]) @ Rz[:2, :2].T + p[1:3]
     proj = CameraModel(K=K, D=np.array([p[3], p[4], 0, 0, p[5]]), width=size[0], height=size[1])
-    rig = ActiveRig(
+    model = ActiveRig(
         camera=camera,
         projector=proj,
         R=Rz @ R0,
@@ -301,6 +405,29 @@ def calibrate_projector(
         dot_rows=dot_rows,
         dot_cols=dot_cols,
     )
+    # Per-dot rays through one centre, from the inverse camera's start; each placed in its image.
+    index = np.concatenate([s.index for s in screens])
+    n = dot_rows * dot_cols
+    c, d, fitted = fit_dot_rays(index, X, n, model.projector_centre, min_screens)
+    d[~fitted] = projector_rays(model, np.flatnonzero(~fitted))[1]
+    rig = replace(model, T=-model.R @ c)
+    rig = replace(rig, dots=_projector_pixels(rig, c + d))
+    if (~fitted).any():
+        rig = replace(rig, dots=_extrapolated(rig.dots, model.dots, fitted, dot_cols))
+    e = _projector_pixels(rig, X) - rig.dots[index]
+    ss, ss_model = float(np.sum(e**2)), float(np.sum((_project(p, X)[0] - uv) ** 2))
+    dof = max(2 * len(X) - 2 * int(fitted.sum()) - 3, 1)
+    # The inverse camera where it explains the screens as well as the per-dot rays do (F test:
+    # its extra residual per extra degree of freedom within MODEL_F of the noise): fewer
+    # parameters, the same rays up to the noise.
+    extra = max(2 * int(fitted.sum()) + 3 - 12, 1)
+    f_ratio = ((ss_model - ss) / extra) / max(ss / dof, 1e-30)
+    per_dot = bool(f_ratio > MODEL_F)
+    if not per_dot:
+        rig, e = model, _project(p, X)[0] - uv
+        dof = max(2 * len(X) - 12, 1)
+    rms = float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+    rig = replace(rig, calib_sigma_px=float(np.sqrt(np.sum(e**2) / dof)))
     # 3-D error of the projection channel: its rays meet the screen planes.
     per, est_all, ref_all = [], [], []
     o, _ = projector_rays(rig)
@@ -314,10 +441,15 @@ def calibrate_projector(
     angle = float(np.degrees(np.arctan2(np.sin(rho), np.cos(rho))))
     angle = (angle + 45.0) % 90.0 - 45.0  # the grid's angle, modulo its quarter-turn symmetry
     log.info(
-        "projector: RMS %.3f px, 3-D error %.3f %%, grid at %.2f deg to the baseline",
+        "projector: %s rays, RMS %.4f px (%.3f px about the inverse camera, F %.2f), 3-D "
+        "error %.4f %%, grid at %.2f deg to the baseline, %d dots extrapolated",
+        "per-dot" if per_dot else "inverse-camera",
         rms,
+        model_rms,
+        f_ratio,
         100 * e3,
         angle,
+        int((~fitted).sum()),
     )
     return ProjectorCalibration(
         rig=rig,
@@ -326,4 +458,7 @@ def calibrate_projector(
         grid_angle_deg=angle,
         n_points=len(X),
         per_screen=tuple(per),
+        model_rms_px=model_rms,
+        n_model_rays=int((~fitted).sum()) if per_dot else n,
+        per_dot=per_dot,
     )

@@ -7,7 +7,7 @@ projector maps camera coordinates as x_p = R @ x_c + T.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -25,6 +25,10 @@ class ActiveRig:
     camera/projector: CameraModel (the projector's is its virtual image plane). R, T:
     projector-from-camera (x_p = R x_c + T, T in metres). dots: (rows*cols)x2 dot centres in
     projector pixels, row-major over the matrix. dot_rows/dot_cols: the matrix size.
+    Each dot's ray is its own: the dots need not lie on any grid (a grating's beams do not), so a
+    rig of per-dot rays through one centre is this same model. calib_sigma_px: the calibration's
+    residual scale (1 sigma, projector pixels, of a screen dot about its ray); None when unknown
+    (an older rig file).
     """
 
     camera: CameraModel
@@ -34,6 +38,7 @@ class ActiveRig:
     dots: F64
     dot_rows: int
     dot_cols: int
+    calib_sigma_px: float | None = field(default=None, kw_only=True)
 
     def __post_init__(self) -> None:
         n = self.dot_rows * self.dot_cols

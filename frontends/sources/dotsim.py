@@ -3,8 +3,16 @@
 The rig follows the published miniaturised 3-D endoscope: both channels have a 50 deg full view
 and strong wide-angle (barrel) radial distortion; the camera is 768x576; the projector casts a
 32x32 dot matrix (a quarter of a 64x64 grating's output, whose 0.145 deg pitch the projection
-optics magnify so that the matrix spans about 35 deg) into a dark field. The dots lie on an ideal
-grid in the projector's virtual image plane (512x512 px), turned by 11 deg against the baseline.
+optics magnify so that the matrix spans about 35 deg) into a dark field, turned by 11 deg against
+the baseline (3-12 deg selectable). The beam model is selectable (BEAMS):
+- "grid": the dots lie on an ideal grid in the projector's distorted virtual image plane
+  (512x512 px), i.e. an ideal pixel grid seen through the projection lens's distortion;
+- "equal_angle": a grating spreading its beams at equal angles, x/z = tan(i da), y/z = tan(j da);
+- "direction_cosine": a diffraction grating's equal direction-cosine steps, dx = i s, dy = j s,
+  dz = sqrt(1 - dx^2 - dy^2);
+the two grating models optionally with the projection lens's radial distortion on top (the
+beams enter the lens at those directions and leave it distorted). Each model's step is set so
+that the matrix spans 35 deg as it leaves the projector.
 
 Rendering is analytic ray casting: each camera pixel (2x2 supersampled) is unprojected through
 the true distorted camera, hits the first target primitive (finite planes, cylinders), is tested
@@ -28,6 +36,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 import numpy.typing as npt
+from scipy.optimize import brentq
+from scipy.spatial import cKDTree
 
 from engine.active.rays import ActiveRig
 from engine.camera import undistort_points
@@ -42,6 +52,7 @@ DOT_ROWS = DOT_COLS = 32
 GRATING_PITCH_DEG = 0.145
 MATRIX_SPAN_DEG = 35.0
 GRID_ANGLE_DEG = 11.0
+BEAMS = ("grid", "equal_angle", "direction_cosine")
 STAGE_Z_CAMERA = (19.75 * MM, 24.75 * MM)
 STAGE_Z_SCREENS = tuple(z * MM for z in (16.0, 22.0, 28.0, 34.0, 40.0, 46.0))
 BOARD = (15, 11)  # inner corners (cols, rows)
@@ -68,24 +79,62 @@ def _focal_for_view(half_width_px: float, k1: float, k2: float) -> float:
 class DotRig(ActiveRig):
     """The simulator's true rig: an ActiveRig (camera, projector, R, T, dots) plus what only the
     simulation knows. T_stage_cam: the camera's pose in the stage frame. dot_gain: per-dot
-    brightness factor. grid_angle_deg, grid_pitch_px: the true dot grid in the projector image.
+    brightness factor. grid_angle_deg: the grid's turn against the baseline. grid_pitch_px: the
+    ideal grid's pitch in the projector image ("grid"), the grating's step otherwise (radians of
+    angle for "equal_angle", of direction cosine for "direction_cosine"). beams: the beam model.
     """
 
     T_stage_cam: F64
     dot_gain: F64
     grid_angle_deg: float
     grid_pitch_px: float
+    beams: str = "grid"
 
 
-def default_rig(seed: int = 0) -> DotRig:
+def _grating_xy(beams: str, step: float, rows: int, cols: int, angle_deg: float) -> F64:
+    """Normalised directions (x/z, y/z) of a grating's beams, row-major, turned by angle_deg
+    about the projector axis: equal angles (tan(i da), tan(j da)) or equal direction-cosine
+    steps (i s, j s, sqrt(1 - (i s)^2 - (j s)^2))."""
+    jj, ii = np.mgrid[0:rows, 0:cols]
+    i, j = (ii.ravel() - (cols - 1) / 2) * step, (jj.ravel() - (rows - 1) / 2) * step
+    if beams == "equal_angle":
+        d = np.column_stack([np.tan(i), np.tan(j), np.ones_like(i)])
+    else:
+        d = np.column_stack([i, j, np.sqrt(1 - i**2 - j**2)])
+    d = d @ _rot("z", angle_deg).T
+    return d[:, :2] / d[:, 2:]
+
+
+def _ray_xy(cam: CameraModel, xy: F64) -> F64:
+    """Normalised directions of the rays leaving a lens whose virtual image points are K [xy 1]
+    (the lens's distortion applied on top of the beams entering it)."""
+    return undistort_points(cam, np.asarray(xy) * [cam.fx, cam.fy] + [cam.cx, cam.cy])
+
+
+def default_rig(
+    seed: int = 0,
+    beams: str = "grid",
+    grid_angle_deg: float = GRID_ANGLE_DEG,
+    distortion: bool = True,
+) -> DotRig:
     """The simulated endoscope with its true parameters.
 
     Args:
         seed: random seed for the per-dot brightness.
+        beams: the beam model (BEAMS): "grid" (an ideal pixel grid through the distorted
+            projector image), "equal_angle" or "direction_cosine" (a grating's beams).
+        grid_angle_deg: the dot grid's turn against the baseline.
+        distortion: the grating models' beams pass the projection lens's radial distortion
+            (without it the projector is distortion-free); "grid" always has it.
 
     Returns:
         The DotRig.
+
+    Raises:
+        ValueError: an unknown beam model.
     """
+    if beams not in BEAMS:
+        raise ValueError(f"beams {beams!r}: expected one of {', '.join(BEAMS)}")
     w, h = CAMERA_SIZE
     kc = (-0.32, 0.12)
     fc = _focal_for_view(w / 2, *kc)
@@ -96,7 +145,7 @@ def default_rig(seed: int = 0) -> DotRig:
         height=h,
     )
     pw, ph = PROJECTOR_SIZE
-    kp = (-0.28, 0.10)
+    kp = (-0.28, 0.10) if distortion or beams == "grid" else (0.0, 0.0)
     fp = _focal_for_view(pw / 2, *kp)
     projector = CameraModel(
         K=np.array([[fp, 0, pw / 2 - 0.5 + 3.0], [0, fp, ph / 2 - 0.5 - 2.0], [0, 0, 1]]),
@@ -104,13 +153,23 @@ def default_rig(seed: int = 0) -> DotRig:
         width=pw,
         height=ph,
     )
-    # Grid pitch: the matrix's outer dots at +-span/2 through the distorted projector optics.
     t = np.tan(np.radians(MATRIX_SPAN_DEG / 2))
-    half = fp * t * (1 + kp[0] * t**2 + kp[1] * t**4)
-    pitch = half / ((DOT_COLS - 1) / 2)
-    jj, ii = np.mgrid[0:DOT_ROWS, 0:DOT_COLS]
-    g = np.stack([ii - (DOT_COLS - 1) / 2, jj - (DOT_ROWS - 1) / 2], -1).reshape(-1, 2) * pitch
-    dots = g @ _rot("z", GRID_ANGLE_DEG)[:2, :2].T + np.array([pw / 2 - 0.5, ph / 2 - 0.5])
+    if beams == "grid":
+        # Grid pitch: the matrix's outer dots at +-span/2 through the distorted projector optics.
+        half = fp * t * (1 + kp[0] * t**2 + kp[1] * t**4)
+        pitch = half / ((DOT_COLS - 1) / 2)
+        jj, ii = np.mgrid[0:DOT_ROWS, 0:DOT_COLS]
+        g = np.stack([ii - (DOT_COLS - 1) / 2, jj - (DOT_ROWS - 1) / 2], -1).reshape(-1, 2) * pitch
+        dots = g @ _rot("z", grid_angle_deg)[:2, :2].T + np.array([pw / 2 - 0.5, ph / 2 - 0.5])
+    else:
+        # Grating step: the middle row's outer beam leaves the lens at span/2 off its axis.
+        def outer(step: float) -> float:
+            xy = _grating_xy(beams, step, 1, DOT_COLS, 0.0)[-1:]
+            return float(np.hypot(*_ray_xy(projector, xy)[0]) - t)
+
+        pitch = brentq(outer, 1e-4, 0.03)
+        xy = _grating_xy(beams, pitch, DOT_ROWS, DOT_COLS, grid_angle_deg)
+        dots = xy * [fp, fp] + projector.K[:2, 2]
     # Projector 2 mm to the right of the camera, toed in to meet its axis at ~30 mm, slightly
     # rolled and tilted.
     R = _rot("z", 0.4) @ _rot("x", 0.3) @ _rot("y", 3.8)
@@ -131,8 +190,9 @@ def default_rig(seed: int = 0) -> DotRig:
         dot_cols=DOT_COLS,
         T_stage_cam=T_stage_cam,
         dot_gain=rng.uniform(0.55, 1.0, DOT_ROWS * DOT_COLS),
-        grid_angle_deg=GRID_ANGLE_DEG,
+        grid_angle_deg=float(grid_angle_deg),
         grid_pitch_px=float(pitch),
+        beams=beams,
     )
 
 
@@ -323,6 +383,12 @@ def _pixel_rays(K_bytes: bytes, D_bytes: bytes, w: int, h: int, ss: int) -> F64:
     return r / np.linalg.norm(r, axis=1, keepdims=True)
 
 
+@lru_cache(maxsize=8)
+def _dot_tree(dots_bytes: bytes) -> cKDTree:
+    """A k-d tree of the dots' projector pixels (Nx2 float64, as bytes)."""
+    return cKDTree(np.frombuffer(dots_bytes).reshape(-1, 2))
+
+
 def camera_rays(cam: CameraModel, ss: int = 2) -> F64:
     """Cached unit rays of the camera's pixel subsamples (row-major pixels, then subsamples)."""
     return _pixel_rays(
@@ -465,15 +531,11 @@ def render_dots(
     lit = _lit(rig, target, X)
     X, nrm_h = X[lit], nrm[hit][lit]
     sel = np.flatnonzero(hit)[lit]
-    # Projector pixel of each lit point and its nearest dot on the ideal grid.
+    # Projector pixel of each lit point and its nearest dot (any beam model).
     xp = X @ rig.R.T + rig.T
     uvp = distort(rig.projector, xp[:, :2] / xp[:, 2:])
-    rot = _rot("z", rig.grid_angle_deg)[:2, :2]
-    centre = np.array([rig.projector.width / 2 - 0.5, rig.projector.height / 2 - 0.5])
-    g = (uvp - centre) @ rot / rig.grid_pitch_px + [(rig.dot_cols - 1) / 2, (rig.dot_rows - 1) / 2]
-    gi = np.clip(np.rint(g), 0, [rig.dot_cols - 1, rig.dot_rows - 1]).astype(int)
-    k = gi[:, 1] * rig.dot_cols + gi[:, 0]
-    d2 = np.sum((uvp - rig.dots[k]) ** 2, axis=1)
+    d, k = _dot_tree(rig.dots.tobytes()).query(uvp)
+    d2 = d**2
     # Radiometry: spot profile, dot gain, Lambert at the surface and 1/d^2 from the projector.
     to_p = rig.projector_centre - X
     dist = np.linalg.norm(to_p, axis=1)

@@ -220,8 +220,9 @@ def test_a_small_patch_that_agrees_only_with_itself_is_not_matched(
     shot = ds.render_dots(rig, target, noise, seed=seed)
     worst = {}
     for least in (0, MatchConfig().min_island):
-        # line_k=0: without the epipolar-line test, which catches some of these aliases too.
-        cfg = MatchConfig(z_max=z_max, min_island=least, line_k=0.0)
+        # line_k=0, group_k=0: without the epipolar-line and the group-shift tests, which
+        # catch some of these aliases too.
+        cfg = MatchConfig(z_max=z_max, min_island=least, line_k=0.0, group_k=0.0)
         _, m, _ = scan(shot.image, rig, match=cfg)
         worst[least] = ds.surface_distance(target, m.points[m.matched]).max()
     assert worst[0] > 2 * MM  # the alias is there without the group test
