@@ -4,8 +4,8 @@ Samples on the surface are scored against every keyframe image (distance, viewin
 sharpness, distance to the image border), with visibility by ray casting and specular highlights
 kept out of the data term. Visibility allows for the reconstruction's own roughness: the facing and
 angle tests use normals smoothed over a few rings of the mesh (a marching-cubes face tilts by tens
-of degrees), and a ray hit within a few edge lengths of the sample's tangent plane is the sample's
-own surface, not an occluder. Faces that face no view unoccluded are hidden (fusion artefacts
+of degrees), and a ray hit within a few edge lengths before the sample is the sample's own
+surface, not an occluder. Faces that face no view unoccluded are hidden (fusion artefacts
 behind the observed surface, see hidden_faces). Each face takes its best image, then a Potts MRF
 (ICM sweeps on the face adjacency graph) and isolated-region removal make regions large enough for
 the atlas.
@@ -91,9 +91,8 @@ class ScoreParams:
         texture in one direction only (which raises its E).
     specular_penalty: factor on the score of a view whose projection is on a highlight.
     occlusion_tol: a ray hit occludes the sample when it lies more than this many median edge
-        lengths of the mesh in front of the sample's tangent plane (the ray hits the sample's
-        own rough surface first otherwise: a TSDF mesh wrinkles by about a voxel, its edges are
-        about a voxel long).
+        lengths of the mesh before the sample along the ray (a nearer hit is the sample's own
+        rough surface: a TSDF mesh wrinkles by about a voxel, its edges are about a voxel long).
     """
 
     angle_power: float = 1.0
@@ -295,7 +294,7 @@ def score_views(
     the lit region) are ray cast and scored; the dense (V, N) arrays are filled at the end.
     Facing and viewing angle are those of the smoothed normal (smooth_face_normals, over
     params.normal_rings rings); a ray hit occludes the sample when it lies more than
-    params.occlusion_tol median edge lengths in front of the sample's tangent plane.
+    params.occlusion_tol median edge lengths before it.
 
     Args:
         vertices: (M, 3) metres, world. faces: (F, 3), normals facing the cameras
@@ -332,13 +331,12 @@ def score_views(
         idx, g = _project_cull(pts, nrm, R, t, K, border, float(p.margin_px), 0.0, z_row)
         depth[i] = z_row
         x, y, dist, cos = g.T
-        # Occlusion: no hit along the camera ray more than tol in front of the sample's tangent
-        # plane (the ray meets that plane (dist - t_hit) * cos before it).
+        # Occlusion: no hit along the camera ray more than tol before the sample.
         if len(idx):
             d = ((pts[idx] - t) / dist[:, None]).astype(np.float32)
             rays = np.concatenate([np.broadcast_to(t.astype(np.float32), d.shape), d], axis=1)
             t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-            ok = (dist - t_hit) * cos <= tol
+            ok = dist - t_hit <= tol
             front[i, idx[ok]] = True
             ok &= cos > cos_min
             idx, x, y, dist, cos = idx[ok], x[ok], y[ok], dist[ok], cos[ok]
