@@ -298,7 +298,7 @@ def eval_disparity(
 
 def main() -> None:
     """Console-script entry point."""
-    from frontends.terminal import keep_native_stderr_off_terminal, silence_opencv
+    from frontends.terminal import crash_line, keep_native_stderr_off_terminal, silence_opencv
 
     # libpng, FFmpeg, OpenCV and Rust messages stay off the terminal (DEBUG log); before logging.
     keep_native_stderr_off_terminal()
@@ -306,7 +306,11 @@ def main() -> None:
     logging.basicConfig(
         level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
     )
-    app()
+    try:
+        app()
+    except Exception as e:  # a bug, not bad input: one line here, the traceback in a file
+        typer.echo(f"endofuse: internal error: {crash_line(e)}", err=True)
+        raise SystemExit(3) from None
 
 
 if __name__ == "__main__":

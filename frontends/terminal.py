@@ -55,3 +55,22 @@ def _drain(fd: int) -> None:
         for line in pipe:
             if line.strip():
                 log.debug("%s", line.rstrip())
+
+
+def crash_line(exc: BaseException) -> str:
+    """Write an unexpected exception's traceback to a file; the one line that tells the user.
+
+    Args:
+        exc: the exception being handled (a bug: bad input raises an EndofuseError instead).
+
+    Returns:
+        "TypeName: first line of the message (traceback in FILE; please report it)".
+    """
+    import tempfile
+    import traceback
+
+    fd, path = tempfile.mkstemp(prefix="endofuse-crash-", suffix=".txt")
+    with os.fdopen(fd, "w") as f:
+        f.write("".join(traceback.format_exception(exc)))
+    first = (str(exc).strip().splitlines() or [""])[0]
+    return f"{type(exc).__name__}: {first} (traceback in {path}; please report it)"

@@ -122,3 +122,28 @@ def test_truncated_video_is_one_line_without_ffmpeg(tmp_path: Path) -> None:
     args = ("--calib", REC / "calib.yaml", "--mode", "mono", "--out", tmp_path / "run")
     msg = one_error_line(endofuse_run(cut, *args))
     assert msg.startswith(f"{cut}: frame ") and "video stopped decoding after" in msg
+
+
+def test_an_internal_error_is_one_line_with_the_traceback_in_a_file() -> None:
+    """A bug (not bad input) still gives one line, exit 3; the traceback goes to a file."""
+    code = (
+        "import frontends.cli as cli\n"
+        "def boom():\n"
+        "    raise ValueError('attempt to get argmin of an empty sequence\\nsecond line')\n"
+        "cli.app = boom\n"
+        "cli.main()\n"
+    )
+    p = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    lines = p.stderr.splitlines()
+    assert p.returncode == 3 and len(lines) == 1, p.stderr
+    head = "endofuse: internal error: ValueError: attempt to get argmin of an empty sequence "
+    assert lines[0].startswith(head + "(traceback in ") and lines[0].endswith("; please report it)")
+    report = Path(lines[0].removeprefix(head + "(traceback in ").split(";")[0])
+    try:
+        text = report.read_text()
+        assert text.startswith("Traceback (most recent call last):")
+        assert "in boom" in text and text.rstrip().endswith("second line")
+    finally:
+        report.unlink()
