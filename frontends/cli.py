@@ -95,8 +95,8 @@ def run(
     host: Annotated[
         str,
         typer.Option(
-            help="--serve: address to bind (default loopback only; 0.0.0.0 exposes the video "
-            "to the network)"
+            help="--serve, --spawn: address the viewer servers bind (default loopback only; "
+            "0.0.0.0 exposes the video to the network)"
         ),
     ] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="--serve: web viewer port")] = 9090,

@@ -32,6 +32,7 @@ import atexit
 import functools
 import ipaddress
 import logging
+import os
 import socket
 import subprocess
 import sys
@@ -77,6 +78,7 @@ LOG = "log"
 FRAME_TIMELINE = "frame"
 TIME_TIMELINE = "time"
 
+SPAWN_PORT = 9876  # the native viewer's gRPC port (rerun's default); --serve's is the next one
 FRUSTA_WINDOW = 50  # frusta are drawn for the newest keyframes only (bounded cost)
 TRAJ_BLOCK = 64  # frames per trajectory strip: each frame re-logs at most this many points
 DEPTH_UNIT_M = 1e-4  # depth is stored as uint16 PNG in units of 0.1 mm (max 6.55 m)
@@ -119,39 +121,70 @@ def _url_host(host: str) -> str:
     return f"[{host}]" if ":" in host else host
 
 
-def _start_web_viewer(host: str, port: int, connect_to: str) -> subprocess.Popen:
-    """The rerun CLI's web viewer bound to host:port, pointed at the gRPC server connect_to.
+def _local(host: str) -> str:
+    """Where a client on this machine reaches a server bound to host (all interfaces: loopback)."""
+    return "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
 
-    rerun 0.41's in-process `serve_web_viewer` always binds 0.0.0.0; the CLI's `--bind` does
-    not. The child dies with this process (atexit; PR_SET_PDEATHSIG on Linux too).
+
+def _proxy_url(host: str, port: int) -> str:
+    return f"rerun+http://{_url_host(_local(host))}:{port}/proxy"
+
+
+def spawn_viewer(host: str, port: int, extra_args: tuple[str, ...] = ()) -> str:
+    """A native Rerun viewer whose gRPC server binds host:port (rr.spawn's binds 0.0.0.0); an
+    open viewer already listening there is reused. It is detached: the window outlives the run.
+
+    Args:
+        host: bind address. port: its gRPC port. extra_args: more rerun CLI arguments.
+
+    Returns:
+        The URL to stream to (rr.GrpcSink).
+    """
+    url = _proxy_url(host, port)
+    if not _accepts(_local(host), port):
+        args = ["--bind", host, "--port", str(port), "--expect-data-soon", *extra_args]
+        _start_rerun(args, host, port, detach=True)
+    return url
+
+
+def _accepts(host: str, port: int) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+def _start_rerun(args: list[str], host: str, port: int, detach: bool = False) -> subprocess.Popen:
+    """The rerun CLI (the one of the installed rerun-sdk) with args, once it listens on
+    host:port. Not detached, it dies with this process (atexit; PR_SET_PDEATHSIG on Linux).
 
     Raises:
-        RuntimeError: the viewer exited or did not listen within 20 s.
+        RuntimeError: it exited or did not listen within 20 s.
     """
     import rerun_cli
 
     exe = Path(rerun_cli.__file__).with_name("rerun")
-    cmd = [str(exe), "--serve-web", "--bind", host, "--web-viewer-port", str(port), connect_to]
     proc = subprocess.Popen(
-        cmd,
+        [str(exe), *args],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
-        preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+        env={**os.environ, "RERUN_APP_ONLY": "true"},  # as rr.spawn: no analytics opt-in
+        start_new_session=detach,
+        preexec_fn=None if detach or not sys.platform.startswith("linux") else _die_with_parent,
     )
-    atexit.register(_stop, proc)
-    local = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+    if not detach:
+        atexit.register(_stop, proc)
     deadline = time.monotonic() + 20.0
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise RuntimeError(f"the rerun web viewer exited with code {proc.returncode}")
-        try:
-            with socket.create_connection((local, port), timeout=0.5):
-                return proc
-        except OSError:
-            time.sleep(0.1)
+            raise RuntimeError(f"rerun {args[0]} exited with code {proc.returncode}")
+        if _accepts(_local(host), port):
+            return proc
+        time.sleep(0.1)
     _stop(proc)
-    raise RuntimeError(f"the rerun web viewer did not listen on {host}:{port}")
+    raise RuntimeError(f"rerun {args[0]} did not listen on {host}:{port}")
 
 
 def _die_with_parent() -> None:  # pragma: no cover (runs in the child)
@@ -270,7 +303,7 @@ class RerunSink:
 
     Args:
         path: save the recording to this .rrd file (parent directories are created).
-        spawn: start a native viewer and stream to it.
+        spawn: start a native viewer (its server bound to `host`, port 9876) and stream to it.
         serve: host a gRPC server and a web viewer (the URL is logged at INFO level), bound to
             `host` (loopback by default: live patient video must not reach the network unasked;
             a warning when it is not loopback).
@@ -279,7 +312,8 @@ class RerunSink:
         jpeg_quality: JPEG quality for images, or None to log raw images (large files).
         web_port: port of the web viewer when serving.
         grpc_port: port of the gRPC server when serving (default 9876, 9877 when also spawning).
-        host: the address both servers bind to when serving.
+        host: the address every server of the run binds to (the spawned viewer's, the served
+            gRPC server and web viewer).
     """
 
     def __init__(
@@ -316,37 +350,35 @@ class RerunSink:
         server = None
         try:
             # A viewer that cannot start must not stop the run: warn and keep the other sinks.
+            if (spawn or serve) and not is_loopback(host):
+                log.warning(
+                    "serving the Rerun viewer on %s: anyone who can reach this machine can "
+                    "watch the video (bind 127.0.0.1, the default, to keep it local)",
+                    host,
+                )
             if spawn:
-                rr.spawn(connect=False)
-                sinks.append(rr.GrpcSink())
+                sinks.append(rr.GrpcSink(spawn_viewer(host, SPAWN_PORT)))
             if serve:
-                if not is_loopback(host):
-                    log.warning(
-                        "serving the Rerun viewer on %s: anyone who can reach this machine can "
-                        "watch the video (bind 127.0.0.1, the default, to keep it local)",
-                        host,
-                    )
-                grpc_port = grpc_port or (9877 if spawn else 9876)
+                grpc_port = grpc_port or (SPAWN_PORT + 1 if spawn else SPAWN_PORT)
                 server = rr.GrpcServerSink(bind_ip=host, port=grpc_port)
                 sinks.append(server)
-        except Exception:
-            log.warning(
-                "could not start the rerun viewer (spawn=%s serve=%s)", spawn, serve, exc_info=True
-            )
+        except Exception as e:  # one line; the traceback at DEBUG
+            log.warning("could not start the rerun viewer (spawn=%s serve=%s): %s", spawn, serve, e)
+            log.debug("rerun viewer start", exc_info=True)
         if sinks:
             self.stream.set_sinks(*sinks)
         if server is not None:
-            # A browser on this machine reaches a server bound to all interfaces via loopback.
-            local = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
-            uri = f"rerun+http://{_url_host(local)}:{grpc_port}/proxy"
+            uri = _proxy_url(host, grpc_port)
             try:
-                self.web_viewer = _start_web_viewer(host, web_port, uri)
-                self.web_url = f"http://{_url_host(local)}:{web_port}/?url={uri}"
+                # rerun 0.41's in-process serve_web_viewer always binds 0.0.0.0; the CLI's --bind
+                # does not. The child dies with this process.
+                args = ["--serve-web", "--bind", host, "--web-viewer-port", str(web_port), uri]
+                self.web_viewer = _start_rerun(args, host, web_port)
+                self.web_url = f"http://{_url_host(_local(host))}:{web_port}/?url={uri}"
                 log.info("rerun web viewer at %s", self.web_url)
-            except Exception:
-                log.warning(
-                    "could not start the rerun web viewer on port %d", web_port, exc_info=True
-                )
+            except Exception as e:
+                log.warning("could not start the rerun web viewer on port %d: %s", web_port, e)
+                log.debug("rerun web viewer start", exc_info=True)
 
     # -- helpers ---------------------------------------------------------------------------
 

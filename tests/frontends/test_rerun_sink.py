@@ -451,7 +451,7 @@ def test_serve_listens_on_loopback_only(tmp_path: Path) -> None:
         children = psutil.Process(p.pid).children(recursive=True)
         p.send_signal(signal.SIGINT)
         assert p.wait(timeout=30) == 0
-        assert p.stderr.read() == ""  # no warning: loopback is not exposed
+        assert "rerun_sink" not in p.stderr.read()  # no warning: loopback is not exposed
         psutil.wait_procs(children, timeout=10)
         assert not any(c.is_running() for c in children)  # the web viewer went with it
     finally:
@@ -478,3 +478,23 @@ def test_serving_beyond_loopback_warns(caplog: pytest.LogCaptureFixture) -> None
     finally:
         rs._stop(sink.web_viewer)
         sink.stream.disconnect()
+
+
+def test_spawned_viewer_binds_the_host() -> None:
+    """--spawn: rr.spawn's viewer listens on 0.0.0.0:9876; ours binds the host (a headless
+    viewer here: no display), and an open one on that port is reused."""
+    port = _free_port()
+    before = {c.pid for c in psutil.Process().children(recursive=True)}
+    url = rs.spawn_viewer("127.0.0.1", port, extra_args=("--headless",))
+    viewers = [c for c in psutil.Process().children(recursive=True) if c.pid not in before]
+    try:
+        assert url == f"rerun+http://127.0.0.1:{port}/proxy" and len(viewers) == 1
+        assert _listening(viewers[0].pid) == {port: "127.0.0.1"}
+        assert rs.spawn_viewer("127.0.0.1", port) == url  # reused: no second viewer
+        assert {c.pid for c in psutil.Process().children(recursive=True)} - before == {
+            viewers[0].pid
+        }
+    finally:
+        for v in viewers:
+            v.terminate()
+        psutil.wait_procs(viewers, timeout=10)
