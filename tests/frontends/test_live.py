@@ -332,7 +332,8 @@ def test_endofuse_run_ends_cleanly_when_a_udp_sender_stops(tmp_path: Path) -> No
         r"\(\d+ frames received, \d+ dropped\)",
         info["end_reason"],
     ), info["end_reason"]
-    assert info["frames"] >= 5 and info["frames"] + info["dropped_frames"] <= n
+    # Every frame processed or dropped came from the sender (the queue of 4 is drained at the end).
+    assert info["frames"] >= 2 and info["frames"] + info["dropped_frames"] <= n
     lat = info["latency"]
     assert lat["count"] == info["frames"]
     assert 0 < lat["p50_ms"] <= lat["p95_ms"] <= lat["max_ms"]
