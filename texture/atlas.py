@@ -29,6 +29,10 @@ FREE_CELL = 3.0  # texels per lattice cell of the faces no view sees
 # Chart triangles below this area (texels^2, in the float32 uvs xatlas gets) go to the lattice:
 # xatlas leaves degenerate ones out of every chart and misplaces the corners they share.
 MIN_CHART_AREA = 1e-3
+# Chart triangles whose longest side is over this many times that of the face at the texel
+# density go to the lattice too: a face seen edge-on, alone in its region, is scaled to a
+# needle (sinus-35: 3287 texels long, 1.2 texels^2, making the atlas 3692 texels wide).
+MAX_CHART_STRETCH = 8.0
 
 
 @dataclass(frozen=True)
@@ -163,7 +167,8 @@ def _pack_projection_charts(vertices, faces, labels, views, texels_per_m, max_si
     """The projection charts packed by xatlas (po: its pack options) -> xatlas.Atlas."""
 
     def chart_uvs(in_lattice):
-        # The uv mesh as xatlas gets it (float32 texels), its charts and triangle areas.
+        # The uv mesh as xatlas gets it (float32 texels), its charts, its triangles' areas
+        # and stretch (longest side over the face's at the density).
         corner_uv, uv_index, chart = _projection_uv_mesh(
             vertices, faces, labels, views, texels_per_m, in_lattice
         )
@@ -171,17 +176,21 @@ def _pack_projection_charts(vertices, faces, labels, views, texels_per_m, max_si
         uvs[uv_index.ravel()] = corner_uv.reshape(-1, 2)
         tri = uvs[uv_index].astype(np.float64)
         area = 0.5 * np.abs(_cross2(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
-        return uvs, uv_index, chart, area
+        side = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+        side3 = np.linalg.norm(tri3 - np.roll(tri3, 1, axis=1), axis=2).max(axis=1)
+        return uvs, uv_index, chart, area, side / np.maximum(side3 * texels_per_m, 1e-30)
+
+    tri3 = vertices[faces]
 
     po.texels_per_unit = 1.0
     in_lattice = labels < 0
     for _ in range(2):
-        uvs, uv_index, chart, area = chart_uvs(in_lattice)
-        # Degenerate chart triangles (faces seen edge-on or of no area) go to the lattice.
-        flat = ~in_lattice & (area < MIN_CHART_AREA)
-        if flat.any():
-            in_lattice |= flat
-            uvs, uv_index, chart, area = chart_uvs(in_lattice)
+        uvs, uv_index, chart, area, stretch = chart_uvs(in_lattice)
+        # Degenerate or needle chart triangles (faces of no area, seen edge-on) to the lattice.
+        bad = ~in_lattice & ((area < MIN_CHART_AREA) | (stretch > MAX_CHART_STRETCH))
+        if bad.any():
+            in_lattice |= bad
+            uvs, uv_index, chart, area, _ = chart_uvs(in_lattice)
         # One xatlas material per chart: xatlas joins charts that merely touch or overlap at a
         # uv (the charts of several images, the lattice), and packs the joint ones overlapping.
         a = xatlas.Atlas()

@@ -299,3 +299,32 @@ def test_rasteriser_never_writes_out_of_bounds(baked):
     at = dataclasses.replace(baked["atlas"], atlas_index=baked["atlas"].atlas_index + 2**32 - 1)
     with pytest.raises(InputError, match="on none of its 1 pages"):
         atlas_mod.bake(baked["v"], baked["f"], baked["labels"], at, baked["views"])
+
+
+def test_face_seen_edge_on_goes_to_the_lattice(baked):
+    """A face seen at a grazing 0.04 degrees, alone in its region, scaled to the texel density
+    would be a needle (and the atlas as wide): it goes to the lattice chart, and the atlas
+    stays the plane's size."""
+    v, f, views = baked["v"], baked["f"], baked["views"]
+    labels = np.zeros(len(f), np.int64)
+    plain = atlas_mod.make_atlas(v, f, labels, views, 5000.0)
+    # In the plane y = 0.02 mm, 0.02 mm from view 0's optical centre (0.04 degrees at 31 mm).
+    tri = np.array([[-0.004, 2e-5, 0.045], [-0.004, 2e-5, 0.047], [-0.003, 2e-5, 0.046]])
+    v2 = np.concatenate([v, tri])
+    f2 = np.concatenate([f, [[len(v), len(v) + 1, len(v) + 2]]])
+    at = atlas_mod.make_atlas(v2, f2, np.zeros(len(f2), np.int64), views, 5000.0)
+    # The chart it would get: its projection, scaled to its 3D area.
+    px = atlas_mod.project(views, 0, tri)
+    a2 = 0.5 * abs(atlas_mod._cross2(px[1] - px[0], px[2] - px[0]))
+    a3 = 0.5 * np.linalg.norm(np.cross(tri[1] - tri[0], tri[2] - tri[0]))
+    chart = px * np.sqrt(a3 / a2)
+    side = np.linalg.norm(chart - np.roll(chart, 1, axis=0), axis=1).max()
+    side3 = np.linalg.norm(tri - np.roll(tri, 1, axis=0), axis=1).max()
+    assert side / side3 > 16  # the needle it would be: 21 times the face's side
+    uv = at.uv[-1] * [at.width, at.height]
+    np.testing.assert_allclose(
+        0.5 * abs(atlas_mod._cross2(uv[1] - uv[0], uv[2] - uv[0])),
+        0.5 * atlas_mod.FREE_CELL**2,
+        rtol=0.05,
+    )
+    assert at.width * at.height < 1.2 * plain.width * plain.height
