@@ -644,13 +644,15 @@ class Engine:
         None)."""
         if self.tsdf is None:
             return np.zeros((0, 3)), np.zeros((0, 3), np.int64), None
-        return self.tsdf.extract_mesh()
+        return canonical_mesh(*self.tsdf.extract_mesh())
 
     def extract_points(self) -> tuple[np.ndarray, np.ndarray | None]:
         """Fused surface points so far: (Nx3 world metres, Nx3 RGB uint8 or None)."""
         if self.tsdf is None:
             return np.zeros((0, 3)), None
-        return self.tsdf.extract_points()
+        P, C = self.tsdf.extract_points()
+        order = _canonical_order(P, C)
+        return P[order], None if C is None else C[order]
 
     def keyframe_cameras(self) -> dict:
         """The cameras of the keyframe images (rectified left for stereo), JSON-ready.
@@ -694,3 +696,32 @@ class Engine:
         ts = np.array([self.kf_times[k] for k in ids], dtype=np.float64)
         poses = np.array([self.T_world_cam(self.kf_rect_poses[k]) for k in ids]).reshape(-1, 4, 4)
         return ts, poses
+
+
+def _canonical_order(P: np.ndarray, C: np.ndarray | None) -> np.ndarray:
+    """The order sorting points by x, then y, then z (then colour)."""
+    keys = [P[:, 2], P[:, 1], P[:, 0]]
+    return np.lexsort(keys if C is None else [*C.T[::-1], *keys])
+
+
+def canonical_mesh(
+    V: np.ndarray, F: np.ndarray, C: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The same mesh in an order that depends only on its geometry: vertices sorted by position
+    (see _canonical_order), each triangle started at its lowest vertex (orientation kept), the
+    triangles sorted. Open3D's hash map numbers the TSDF blocks in an order that depends on its
+    threads' timing, so the same volume is meshed in another order each run.
+
+    Args:
+        V: Nx3 vertices. F: Mx3 triangles (indices into V). C: Nx3 vertex colours or None.
+
+    Returns:
+        (V, F, C) reordered.
+    """
+    order = _canonical_order(V, C)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    G = rank[np.asarray(F, np.int64)].reshape(-1, 3)
+    G = np.take_along_axis(G, (np.argmin(G, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
+    G = G[np.lexsort(G.T[::-1])]
+    return V[order], G, None if C is None else C[order]

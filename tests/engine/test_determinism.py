@@ -1,7 +1,8 @@
 """A recorded source gives the same outputs whatever the machine's load: the workers' results (the
-back-end thread, the BA child process, the vocabulary training) are applied at fixed frames. Each
-recording runs twice, the second time beside CPU-bound processes on every core, and the two
-trajectory.tum files must be byte-identical. (The live side, run.json saying a live run is not
+back-end thread, the BA child process, the vocabulary training) are applied at fixed frames, and
+the fused mesh is written in an order set by its geometry. Each recording runs twice, the second
+time beside CPU-bound processes on every core, and the two runs' trajectory.tum, keyframes.tum,
+mesh.ply and points.ply must be byte-identical. (The live side, run.json saying a live run is not
 deterministic, is tested with a real stream in tests/frontends/test_live.py.)"""
 
 from __future__ import annotations
@@ -10,15 +11,21 @@ import json
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
+import trimesh
 
-from engine.config import Config
+from engine.config import Config, LoopConfig
+from engine.loop import StereoLoopCloser
 from engine.mono.engine import MonoEngine
+from engine.mono.place import Vocabulary
+from engine.pipeline import canonical_mesh
 from frontends.runner import Runner
 from frontends.sources.synthetic import SyntheticStereoSource
 
@@ -39,7 +46,12 @@ def machine_loaded() -> Iterator[None]:
             p.wait(timeout=10)
 
 
-def _same_trajectories(a: Path, b: Path) -> None:
+def _same_outputs(a: Path, b: Path) -> None:
+    """The two runs' trajectories (and fused mesh and points) are byte-identical."""
+    for name in ("mesh.ply", "points.ply"):
+        ma, mb = trimesh.load(a / name, process=False), trimesh.load(b / name, process=False)
+        assert len(ma.vertices) > 100 and np.array_equal(ma.vertices, mb.vertices), name
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
     for name in ("trajectory.tum", "keyframes.tum"):
         ta, tb = (a / name).read_bytes(), (b / name).read_bytes()
         if ta != tb:
@@ -70,7 +82,7 @@ def test_default_recording_gives_the_same_trajectory_under_load(tmp_path: Path) 
         runs.append(out)
     tum = np.loadtxt(runs[0] / "trajectory.tum", ndmin=2)  # t tx ty tz qx qy qz qw, metres
     assert len(tum) == 80 and np.linalg.norm(tum[-1, 1:4] - tum[0, 1:4]) > 1e-3  # it moved
-    _same_trajectories(*runs)
+    _same_outputs(*runs)
 
 
 class _Frames(list):
@@ -108,4 +120,54 @@ def test_mono_recording_gives_the_same_trajectory_under_load(mono_recording, tmp
         b = _mono_run(mono_recording, tmp_path / "b")
     assert not a.ba_worker.in_process and a.ba_solves >= 5 and a.ba_solves == b.ba_solves
     assert len(a.kf_times) == len(b.kf_times) >= 10
-    _same_trajectories(tmp_path / "a", tmp_path / "b")
+    _same_outputs(tmp_path / "a", tmp_path / "b")
+
+
+@pytest.mark.parametrize("train_s", [0.0, 1.5])
+def test_vocabulary_is_joined_at_a_fixed_keyframe_however_long_it_trains(monkeypatch, train_s):
+    """The stereo loop closer trains its vocabulary on a thread from the train_after-th keyframe
+    and uses it from train_join keyframes later: not sooner when the training is instant, not
+    later when it is slow (it is waited for), so loop search starts at the same keyframe."""
+    train = Vocabulary.train
+
+    def timed_train(self, *args):
+        time.sleep(train_s)
+        return train(self, *args)
+
+    monkeypatch.setattr(Vocabulary, "train", timed_train)
+    rng = np.random.default_rng(0)
+    grey = cv2.GaussianBlur(rng.integers(0, 256, (240, 320), dtype=np.uint8), (0, 0), 1.5)
+    uv = rng.uniform((40, 40), (280, 200), (150, 2))
+    P = np.c_[rng.normal(0, 0.01, (150, 2)), np.full(150, 0.05)]  # metres, camera frame
+    K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+    lc = StereoLoopCloser(LoopConfig(train_after_keyframes=4, train_join_keyframes=3), K)
+    assert lc.threaded and lc.deterministic
+    indexed = []
+    for k in range(9):
+        lc.add_keyframe(k, grey, uv, P, np.arange(150) + 1000 * k)
+        indexed.append(lc.index is not None)
+    # Trained from keyframe 3 (the 4th), joined at keyframe 6 (3 later), every earlier indexed.
+    assert indexed == [False] * 6 + [True] * 3
+    assert sorted(lc.index.vectors) == list(range(9))
+
+
+def test_canonical_mesh_orders_a_mesh_by_its_geometry_alone() -> None:
+    """A mesh and the same mesh with its vertices, triangles and each triangle's corners in
+    another order (as Open3D's hash map gives them) come out identical, the same surface."""
+    box = trimesh.creation.icosphere(subdivisions=2)
+    V, F = np.asarray(box.vertices), np.asarray(box.faces)
+    C = (np.abs(V) * 255).astype(np.uint8)
+    rng = np.random.default_rng(3)
+    perm = rng.permutation(len(V))
+    inv = np.argsort(perm)
+    F2 = inv[F][rng.permutation(len(F))]  # vertex k of the copy is V[perm[k]]
+    F2 = np.roll(F2, 1, axis=1)  # corners rotated: orientation kept
+    a, b = canonical_mesh(V, F, C), canonical_mesh(V[perm], F2, C[perm])
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    # The same surface: triangle corners as points, outward normals, vertex colours follow.
+    out = trimesh.Trimesh(a[0], a[1], process=False)
+    assert out.is_watertight and out.is_winding_consistent and out.volume > 0
+    np.testing.assert_allclose(out.volume, box.volume, rtol=1e-12)
+    np.testing.assert_array_equal(a[2], (np.abs(a[0]) * 255).astype(np.uint8))
+    assert np.all(np.diff(a[0][:, 0]) >= 0)  # sorted by x first
