@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import open3d as o3d
+import pytest
 import trimesh
 
 from frontends.ply import write_ply
@@ -171,3 +172,26 @@ def test_run_drops_hidden_faces_and_textures_the_rest(tmp_path):
     assert not grey.any()
     m = trimesh.load(out / "model.obj", process=False, force="mesh")
     np.testing.assert_allclose(m.vertices[:, 2], 0.05, atol=1e-9)
+
+
+def test_run_whose_keyframes_see_no_face_is_a_clear_error(tmp_path):
+    """Keyframe poses that look away from the surface (every face hidden): one InputError naming
+    cameras.json, and the CLI prints it as one line with a non-zero exit."""
+    from typer.testing import CliRunner
+
+    from engine.errors import InputError
+    from frontends.cli_texture import app
+
+    make_run_dir(tmp_path)
+    cams_file = tmp_path / "keyframes" / "cameras.json"
+    cams = json.loads(cams_file.read_text())
+    for kf in cams["keyframes"]:
+        kf["T_world_image"] = look_at((0, 0, 0.1), (0, 0, 0.2)).tolist()  # the plane behind
+    cams_file.write_text(json.dumps(cams))
+    with pytest.raises(InputError, match="faces a keyframe unoccluded") as e:
+        run.main(tmp_path)
+    assert "cameras.json" in str(e.value)
+    r = CliRunner().invoke(app, [str(tmp_path)])
+    assert r.exit_code != 0
+    assert "faces a keyframe unoccluded" in r.output
+    assert "Traceback" not in r.output
