@@ -13,7 +13,7 @@ distortion (bench_dots.json) or a grating's beams at equal angles or equal direc
 steps (bench_dots_<beams>.json), with the grid turned by --grid-angle degrees.
 
 Run: python -m bench.bench_dots [out_dir] [--beams grid|equal_angle|direction_cosine]
-[--grid-angle DEG]
+[--grid-angle DEG] [--shots N]
 """
 
 from __future__ import annotations
@@ -607,11 +607,15 @@ def _span(steps: list[dict], key: str, spot_test: bool = True, variant: str = ""
 
 
 def main(
-    out_dir: Path | None = None, beams: str = "grid", grid_angle: float = ds.GRID_ANGLE_DEG
+    out_dir: Path | None = None,
+    beams: str = "grid",
+    grid_angle: float = ds.GRID_ANGLE_DEG,
+    shots: int = SHOTS,
 ) -> dict:
     """Run the benchmark on the simulator's beam model `beams` with its grid turned by
-    grid_angle degrees; write bench/results/bench_dots.json (the ideal grid) or
-    bench_dots_<beams>.json and print the table."""
+    grid_angle degrees, `shots` noise seeds per step rotation and for the cylinders; write
+    bench/results/bench_dots.json (the ideal grid) or bench_dots_<beams>.json and print the
+    table."""
     out_dir = Path(out_dir) if out_dir else Path(__file__).resolve().parent / "results"
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -622,8 +626,10 @@ def main(
     planes = [
         plane_case(rig_true, rig, z * MM, noise, 100 + i) for i, z in enumerate(range(15, 50, 5))
     ]
-    steps = [step_case(rig_true, rig, r, noise, 200 + i) for i, r in enumerate((0, 20, 40, 60))]
-    cyl = cylinder_case(rig_true, rig, noise, 300)
+    steps = [
+        step_case(rig_true, rig, r, noise, 200 + i, shots) for i, r in enumerate((0, 20, 40, 60))
+    ]
+    cyl = cylinder_case(rig_true, rig, noise, 300, shots)
     scans = planes + steps + [cyl]
     ours = {
         "plane_distance_error_pct_max": max(p["distance_error_pct"] for p in planes),
@@ -668,7 +674,7 @@ def main(
             cyl["large"]["diameter_mean_mm"],
             cyl["large"]["diameter_std_mm"],
         ],
-        "shots_per_target": SHOTS,
+        "shots_per_target": shots,
         "burst_frames": BURST,
         "burst_step_common_normal_angle_deg_range": _span(
             [s["burst"] for s in steps], "common_normal_angle_range_deg"
@@ -761,5 +767,6 @@ if __name__ == "__main__":
     ap.add_argument("out_dir", nargs="?", type=Path)
     ap.add_argument("--beams", choices=ds.BEAMS, default="grid")
     ap.add_argument("--grid-angle", type=float, default=ds.GRID_ANGLE_DEG)
+    ap.add_argument("--shots", type=int, default=SHOTS, help="noise seeds per step rotation")
     a = ap.parse_args()
-    main(a.out_dir, a.beams, a.grid_angle)
+    main(a.out_dir, a.beams, a.grid_angle, a.shots)

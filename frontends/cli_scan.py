@@ -110,6 +110,8 @@ def dots(
             "matched": summary["matched"],
             "rejected": summary["rejected"] + int(irregular.sum()),
             "rejected_by_reason": {k: summary[k] for k in REJECTION_REASONS},
+            # Groups of matches the epipolar lines could not tell from a grid-step shift.
+            "ambiguous_groups": summary["ambiguous groups"],
             "ray_gap_m": summary["gap_m"],
             "spot_sigma_px": m.spot_sigma_px,
         }

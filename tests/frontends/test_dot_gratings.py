@@ -96,6 +96,9 @@ def test_a_grating_rig_calibrated_from_its_images_scans_within_the_published_bou
     plane = ds.plane_target(40 * MM)
     P, rep = _scan(rig_true, plane, rig_file, tmp_path, seed=3)
     assert rep["matched"] > 800, rep
+    assert rep["rejected_by_reason"]["ambiguous group"] == sum(
+        g["dots"] for g in rep["ambiguous_groups"]
+    )
     out = _cli("fit", "plane", tmp_path / plane.name / "points.ply")
     n = np.array(json.loads(re.search(r"normal (\[[^]]*\])", out).group(1)))
     dist = float(re.search(r"distance ([0-9.]+) mm", out).group(1))
