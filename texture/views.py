@@ -400,8 +400,8 @@ def hidden_faces(samples: Samples, n_faces: int) -> np.ndarray:
 
     Every face of a surface fused from the keyframes' own depth faces some keyframe unoccluded;
     the others are artefacts behind the observed surface (closed bubbles and folds of a TSDF
-    where keyframes' depth disagree by more than its truncation, the unseen back of a Poisson
-    surface) and no image can texture them.
+    where the keyframes' depth maps disagree, the unseen back of a Poisson surface) and no
+    image can texture them.
 
     Args:
         samples: scored samples (score_views). n_faces: F.
