@@ -264,10 +264,35 @@ class FusionConfig(_Stage):
     sdf_trunc_voxels: float = 4.0
     block_resolution: int = 8
     block_count: int = Field(4000, description="initial hash-map capacity (it grows)")
-    max_depth_m: float | None = Field(None, description="None: 2.5 x first keyframe's median depth")
+    max_depth_m: float | None = Field(
+        None, description="None: 2.5 x first keyframe's median depth, or its 99.9th percentile"
+    )
     min_confidence: float = 0.2
     depth_stride: int = 1
-    min_weight: float = 1.0
+    min_weight: float = Field(
+        1.0,
+        description="accumulated confidence a voxel needs to be meshed, when enough views saw it",
+    )
+    min_view_weight: float = Field(
+        0.5,
+        ge=0.0,
+        description="per view that could see a voxel: a voxel seen by few views needs only "
+        "min(min_weight, min_view_weight x views), so one keyframe's confident depth gives its "
+        "surface; min_view_weight >= min_weight: min_weight alone (Open3D's fixed threshold)",
+    )
+    footprint_fill: float = Field(
+        1.0,
+        ge=0.0,
+        description="a voxel whose pixel has no depth reads the nearest valid pixel within this "
+        "share of its footprint (voxel size in pixels at its depth); 0: its pixel only (Open3D)",
+    )
+    fill_weight: float = Field(
+        0.1,
+        gt=0.0,
+        le=1.0,
+        description="weight of such a neighbour's reading, and the share of a view it counts "
+        "as, against the voxel's own pixel's",
+    )
     integrate_color: bool = Field(
         True, description="keep an RGB average per voxel (vertex colours)"
     )

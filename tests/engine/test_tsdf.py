@@ -128,9 +128,12 @@ def test_sphere_mesh_on_surface_and_complete() -> None:
     assert len(verts) > 1000 and len(tris) > 1000
     assert colors is None  # no colour image was given
     err = np.abs(np.linalg.norm(verts - SPHERE_C, axis=1) - SPHERE_R)
-    # accuracy: mean < 0.3 voxel, max < 1 voxel
+    # accuracy: mean < 0.3 voxel, 99 % < 0.75 voxel, max < 1.25 voxel (a voxel reads a valid
+    # pixel within its footprint, so at a limb the surface reaches up to a voxel past the
+    # silhouette: max 1.08 voxel measured, 0.60 reading the voxel's own pixel only)
     assert err.mean() < 0.3 * VOXEL, err.mean() / VOXEL
-    assert err.max() < 1.0 * VOXEL, err.max() / VOXEL
+    assert np.percentile(err, 99) < 0.75 * VOXEL, np.percentile(err, 99) / VOXEL
+    assert err.max() < 1.25 * VOXEL, err.max() / VOXEL
     # completeness: > 95 % of the observed true surface has a vertex within 1 voxel
     pts = np.concatenate(samples)
     dist, _ = cKDTree(verts).query(pts)
@@ -158,6 +161,101 @@ def test_tensor_backend_matches_numba() -> None:
     # colours are stored RGB: the BGR (10, 120, 250) image gives (250, 120, 10)
     np.testing.assert_allclose(ca, np.tile([250, 120, 10], (len(ca), 1)), atol=1)
     np.testing.assert_allclose(cb, np.tile([250, 120, 10], (len(cb), 1)), atol=1)
+
+
+def test_tensor_backend_matches_numba_across_holes_and_border() -> None:
+    # two views of the holey plane filling the image: neighbours' readings, past-the-border
+    # voxels and view counts all take part (poses off the voxel grid: no pixel-centre ties)
+    poses = []
+    for t, axis in (([0.0003, 0.0007, -0.0002], [0, 1, 0]), ([0.004, -0.002, 0.001], [1, 0, 0])):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = _rot(np.array(axis, float), 1.0), t
+        poses.append(T)
+    meshes = []
+    for backend in ("numba", "tensor"):
+        vol = TsdfVolume(_cfg(backend=backend))
+        for seed, T in enumerate(poses):
+            depth = _holey_plane(seed)[1]
+            vol.integrate(DepthMap(depth, _full_conf(depth, 0.7), K), T)
+        meshes.append(vol.extract_mesh())
+    (va, ta, _), (vb, tb, _) = meshes
+    assert len(va) > 1000 and len(ta) == len(tb)
+    np.testing.assert_allclose(np.sort(va, 0), np.sort(vb, 0), atol=1e-3 * VOXEL)
+
+
+def _render_mesh(verts: np.ndarray, tris: np.ndarray, T_world_depth: np.ndarray) -> np.ndarray:
+    """z-depth of a mesh seen from a depth frame, by Open3D's ray caster (NaN where it misses)."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3c.Tensor(verts.astype(np.float32)), o3c.Tensor(tris.astype(np.uint32)))
+    c, d = _rays(T_world_depth)
+    rays = np.concatenate([np.broadcast_to(c, d.shape), d], -1).reshape(-1, 6)
+    t = scene.cast_rays(o3c.Tensor(rays.astype(np.float32)))["t_hit"].numpy().reshape(H, W)
+    return np.where(np.isfinite(t), t, np.nan)  # the rays' z is 1: t is the z-depth
+
+
+# A tilted plane filling the view 6 cm away: a voxel spans about 5 px there
+NEAR_N = np.array([0.25, -0.15, 1.0]) / np.linalg.norm([0.25, -0.15, 1.0])
+NEAR_H = 0.06 * NEAR_N[2]
+
+
+def _holey_plane(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The near plane's exact depth, and that depth with holes as stereo leaves them: every
+    third row, a fifth of the pixels at random, and a few blobs of up to 3 px radius."""
+    truth = _render_plane(np.eye(4), NEAR_N, NEAR_H)
+    rng = np.random.default_rng(seed)
+    holes = rng.random((H, W)) < 0.2
+    holes[::3] = True
+    blobs = np.zeros((H, W), np.uint8)
+    for x, y in rng.integers(0, (W, H), size=(25, 2)):
+        cv2.circle(blobs, (int(x), int(y)), int(rng.integers(1, 4)), 1, -1)
+    return truth, np.where(holes | (blobs > 0), np.nan, truth).astype(np.float32)
+
+
+def test_single_view_gives_its_surface() -> None:
+    truth, d = _holey_plane()
+    valid = np.isfinite(d)
+    conf = _full_conf(d, 0.6)  # confident, but below min_weight (1.0)
+    covered = {}
+    for name, kw in {
+        "adaptive": {},
+        "fixed": dict(min_view_weight=1.0, footprint_fill=0.0),
+    }.items():
+        vol = TsdfVolume(_cfg(**kw))
+        vol.integrate(DepthMap(d, conf, K), np.eye(4))
+        verts, tris, _ = vol.extract_mesh()
+        z = _render_mesh(verts, tris, np.eye(4)) if len(tris) else np.full((H, W), np.nan)
+        covered[name] = np.isfinite(z) & valid
+        if name == "adaptive":
+            err = np.abs(z - truth)[covered[name]]
+    # one view's confident depth gives its surface, holes spanned
+    assert covered["adaptive"].sum() / valid.sum() > 0.97, covered["adaptive"].sum() / valid.sum()
+    # on the true plane: median within 0.05 voxel, 99 % within 0.3 voxel
+    assert np.median(err) < 0.05 * VOXEL and np.percentile(err, 99) < 0.3 * VOXEL, (
+        np.median(err) / VOXEL,
+        np.percentile(err, 99) / VOXEL,
+    )
+    # a fixed min_weight over the voxel's own pixel (Open3D's way) meshes almost none of it
+    assert covered["fixed"].sum() / valid.sum() < 0.05
+
+
+def test_views_without_depth_raise_the_weight_needed() -> None:
+    truth, _ = _holey_plane()
+    conf = _full_conf(truth, 0.6)
+    patch = np.zeros((H, W), bool)
+    patch[30:90, 50:110] = True
+    second = np.where(patch, np.nan, truth).astype(np.float32)
+    vol = TsdfVolume(_cfg())
+    vol.integrate(DepthMap(truth, conf, K), np.eye(4))
+    vol.integrate(DepthMap(second, conf, K), np.eye(4))
+    verts, tris, _ = vol.extract_mesh()
+    hit = np.isfinite(_render_mesh(verts, tris, np.eye(4)))
+    inner = np.zeros((H, W), bool)
+    inner[36:84, 56:104] = True  # the patch less a voxel's footprint
+    outer = ~cv2.dilate(patch.astype(np.uint8), np.ones((13, 13), np.uint8)).astype(bool)
+    # both views saw the patch, one gave it depth (weight 0.6 of the 1.0 two views need): no
+    # surface; around it both gave depth (1.2): surface, up to the image border
+    assert hit[inner].mean() < 0.02, hit[inner].mean()
+    assert hit[outer].mean() > 0.98, hit[outer].mean()
 
 
 def _plane_setup() -> tuple[np.ndarray, np.ndarray, float]:
@@ -208,7 +306,7 @@ def test_rotated_depth_frame_is_honoured() -> None:
     v_plain, _, _ = vol_plain.extract_mesh(1.0)
     err = np.abs(np.linalg.norm(v_rot - SPHERE_C, axis=1) - SPHERE_R)
     assert len(v_rot) > 500
-    assert err.mean() < 0.3 * VOXEL and err.max() < VOXEL
+    assert err.mean() < 0.3 * VOXEL and err.max() < 1.25 * VOXEL  # limbs: see the sphere test
     # same surface as the unrotated view, where both saw it
     dist, _ = cKDTree(v_plain).query(v_rot)
     assert np.median(dist) < 0.5 * VOXEL
@@ -262,7 +360,9 @@ def test_real_7scenes_matches_open3d_vbg() -> None:
     ours = TsdfVolume(cfg)
     # Open3D truncates u, v to pick the pixel where we round to the nearest (OpenCV) pixel
     # centre; shifting cx, cy by -0.5 px emulates its lookup, which must then match it exactly
-    ours_o3d_px = TsdfVolume(cfg)
+    # with Open3D's sampling (the voxel's pixel only) and its one threshold for every voxel
+    o3d_like = {"footprint_fill": 0.0, "min_view_weight": 3.5}
+    ours_o3d_px = TsdfVolume(cfg.model_copy(update=o3d_like))
     K7_o3d_px = K7 - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
     peer = o3d.t.geometry.VoxelBlockGrid(
         ("tsdf", "weight", "color"), (o3c.float32,) * 3, (1, 1, 3), voxel, 8, 4000
