@@ -257,9 +257,14 @@ def test_reused_out_is_refused_and_overwrite_clears_it(tmp_path: Path, run_dir: 
     st = run["stages"]
     assert run["wall_s"] * 1e3 >= st["depth"]["total_ms"] + st["fusion"]["total_ms"]
     assert st["total"]["total_ms"] <= run["stream_s"] * 1e3 + 1 and run["stream_s"] <= run["wall_s"]
-    np.testing.assert_allclose(run["fps"], 1 / run["wall_s"], rtol=0.01)
+
+    # Within the roundings: fps to 0.01, wall_s to 1 ms, total_ms to 1 us.
+    def within(fps: float, seconds: float, step: float) -> bool:
+        return 1 / (seconds + step) - 0.0051 <= fps <= 1 / max(seconds - step, 1e-9) + 0.0051
+
+    assert within(run["fps"], run["wall_s"], 5e-4), run
     for name, v in st.items():
-        np.testing.assert_allclose(v["fps"], 1 / (v["total_ms"] / 1e3), rtol=0.01, err_msg=name)
+        assert within(v["fps"], v["total_ms"] / 1e3, 5e-7), (name, v)
     printed = float(p.stdout.split(" fps over the whole run")[0].rsplit(" ", 1)[1])
     assert abs(printed - run["fps"]) <= 0.051, p.stdout
 
