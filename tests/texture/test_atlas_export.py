@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
+import subprocess
+import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -14,6 +18,7 @@ from scipy.ndimage import map_coordinates
 
 from engine.errors import InputError
 from engine.types import CameraModel
+from tests.conftest import ROOT, require_data
 from tests.texture.test_views import H, K, W, albedo, grid_plane, look_at, render, views_of
 from texture import atlas as atlas_mod
 from texture import export
@@ -175,44 +180,77 @@ def baked_lattice(tmp_path_factory):
     return dict(v=v, f=f, labels=labels, atlas=at, images=images, out=out, pose=poses[0])
 
 
-def test_glb_matches_obj(baked_lattice):
-    """The GLB (read by trimesh) against the OBJ (read by open3d): the same corner positions
-    and texture coordinates face by face, no stretched edges, and the same rendered image."""
-    b = baked_lattice
-    v, f = b["v"], b["f"]
-    assert (b["labels"] < 0).mean() > 0.25
-    scene = trimesh.load(b["out"] / "model.glb", force="scene")
-    (glb,) = scene.geometry.values()
-    obj = o3d.io.read_triangle_mesh(str(b["out"] / "model.obj"), True)
+def _glb_against_obj(out: Path, cam: CameraModel, pose: np.ndarray) -> tuple:
+    """out/model.glb (read by trimesh) against out/model.obj (read by open3d), one atlas: the
+    same corner positions and texture coordinates face by face, no edge of the GLB longer than
+    the OBJ's longest, and the same image rendered at a camera (pose: world-from-camera).
+
+    Returns:
+        The GLB's corners (F, 3, 3), its edge lengths, its render and the render's mask.
+    """
+    (glb,) = trimesh.load(out / "model.glb", force="scene").geometry.values()
+    obj = o3d.io.read_triangle_mesh(str(out / "model.obj"), True)
     obj_v, obj_f = np.asarray(obj.vertices), np.asarray(obj.triangles)
     obj_uv = np.asarray(obj.triangle_uvs).reshape(-1, 3, 2)
-    # Face by face (both list the faces of one atlas in mesh order): corners and uvs.
-    assert len(glb.faces) == len(obj_f) == len(f)
-    np.testing.assert_allclose(glb.vertices[glb.faces], v[f], atol=1e-7)
-    np.testing.assert_allclose(obj_v[obj_f], v[f], atol=1e-7)
+    # Face by face (both list the faces of an atlas in mesh order); the OBJ's coordinates are
+    # rounded to 7 digits, the GLB's to float32.
+    corners, obj_corners = glb.vertices[glb.faces], obj_v[obj_f]
+    np.testing.assert_allclose(corners, obj_corners, atol=1e-6 * np.abs(obj_v).max())
     np.testing.assert_allclose(glb.visual.uv[glb.faces], obj_uv, atol=1e-6)
-    # Edge lengths: the grid's (0.83 mm sides, 1.18 mm diagonals), none stretched.
-    e = glb.edges_unique_length
-    np.testing.assert_allclose([e.min(), e.max()], [0.02 / 24, np.sqrt(2) * 0.02 / 24], rtol=1e-5)
-    # Rendered at the camera: the GLB with its own texture, the OBJ with its atlas PNG.
-    cam = CameraModel(K, np.zeros(5), W, H)
+    obj_edges = np.linalg.norm(obj_corners - np.roll(obj_corners, 1, axis=1), axis=2)
+    assert glb.edges_unique_length.max() <= obj_edges.max() * (1 + 1e-5)
+    # Rendered: the GLB with its own texture, the OBJ with its atlas PNG.
     glb_tex = np.asarray(glb.visual.material.baseColorTexture.convert("RGB"))[..., ::-1]
     obj_tex = np.asarray(obj.textures[0])[::-1, :, ::-1]  # open3d: bottom row first
-    glb_hits = MeshRaycaster(glb.vertices, glb.faces).cast(cam, b["pose"])
-    obj_hits = MeshRaycaster(obj_v, obj_f).cast(cam, b["pose"])
+    glb_hits = MeshRaycaster(glb.vertices, glb.faces).cast(cam, pose)
+    obj_hits = MeshRaycaster(obj_v, obj_f).cast(cam, pose)
     glb_img, glb_mask = render_atlas(glb_hits, glb.visual.uv[glb.faces], glb_tex.copy())
     obj_img, obj_mask = render_atlas(obj_hits, obj_uv, obj_tex.copy())
-    assert glb_mask.mean() > 0.5 and np.array_equal(glb_mask, obj_mask)
-    # The same wherever both rays hit the same face (all but the odd ray on an edge: the OBJ's
-    # vertices are rounded to 7 digits, the GLB's to float32).
+    assert glb_mask.mean() > 0.3 and np.array_equal(glb_mask, obj_mask)
+    # The same wherever both rays hit the same face (all but the odd ray on an edge).
     same = glb_mask & (glb_hits.face == obj_hits.face)
     assert same.sum() > 0.99 * glb_mask.sum()
     assert np.abs(glb_img.astype(float) - obj_img.astype(float))[same].max() <= 1.0
-    # Both show the albedo, the unseen third too (its vertex colours, linearly interpolated;
-    # measured: mean 3.1, p99 31 grey levels, the lattice chart's faces bleeding into each
-    # other at their corners).
-    err = np.abs(glb_img.astype(float) - render(v, f, b["pose"]))[glb_mask]
+    return corners, glb.edges_unique_length, glb_img, glb_mask
+
+
+def test_glb_matches_obj(baked_lattice):
+    """The GLB against the OBJ (_glb_against_obj) and the model: the grid's corners and edges,
+    rendered as the albedo."""
+    b = baked_lattice
+    v, f = b["v"], b["f"]
+    assert (b["labels"] < 0).mean() > 0.25
+    cam = CameraModel(K, np.zeros(5), W, H)
+    corners, edges, img, mask = _glb_against_obj(b["out"], cam, b["pose"])
+    np.testing.assert_allclose(corners, v[f], atol=1e-7)
+    # Edge lengths: the grid's (0.83 mm sides, 1.18 mm diagonals), none stretched.
+    side = 0.02 / 24
+    np.testing.assert_allclose([edges.min(), edges.max()], [side, np.sqrt(2) * side], rtol=1e-5)
+    # The albedo, the unseen third too (its vertex colours, linearly interpolated; measured:
+    # mean 3.1, p99 31 grey levels, the lattice chart's faces bleeding into each other at
+    # their corners).
+    err = np.abs(img.astype(float) - render(v, f, b["pose"]))[mask]
     assert err.mean() < 4.0 and np.percentile(err, 99) < 40.0
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_real_glb_is_the_obj(tmp_path):
+    """sinus-35 (mono, 20 frames) run and textured through the CLI: model.glb is model.obj
+    (_glb_against_obj, rendered at the middle keyframe). It was a burst of slivers."""
+    sinus = require_data("mono-endo", "sinus-35")
+    run = tmp_path / "run"
+    for args in (
+        ["run", str(sinus), "--mode", "mono", "--max-frames", "20", "--out", str(run)],
+        ["texture", str(run)],
+    ):
+        p = subprocess.run([sys.executable, "-m", "frontends.cli", *args], cwd=ROOT,
+                           capture_output=True, text=True, timeout=900)  # fmt: skip
+        assert p.returncode == 0, p.stderr
+    cams = json.loads((run / "keyframes" / "cameras.json").read_text())
+    cam = CameraModel(np.asarray(cams["K"]), np.zeros(5), cams["width"], cams["height"])
+    pose = np.asarray(cams["keyframes"][len(cams["keyframes"]) // 2]["T_world_image"])
+    _glb_against_obj(run / "textured", cam, pose)
 
 
 def _with_slivers(v, f, n, rng):
