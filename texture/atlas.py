@@ -2,7 +2,8 @@
 
 Charts: each connected region of one chosen view is projected into that view's image and scaled
 to the requested texel density (so a chart is the image patch the region was seen in, as in
-mvs-texturing); faces no view sees (baked from vertex colours) share one lattice chart.
+mvs-texturing); faces no view sees (baked from vertex colours) share one lattice chart, and so
+do faces whose chart triangle would be degenerate or a needle (baked from their view there).
 xatlas packs the charts (`method="projection"`, the default), or computes charts and packs
 them itself (`method="xatlas"`, 12.6 s for a 35k-face mesh here, so for small meshes only).
 Bake: every texel inside a face is lifted to its 3D point (barycentric), projected into the
