@@ -212,10 +212,11 @@ class MonoConfig(_Stage):
         description="windowed BA in a child process beside tracking (when the back-end is async)",
     )
     ba_join_frames: int = Field(
-        5,
+        8,
         ge=0,
         description="a BA solved beside tracking is applied this many frames after it was posed "
-        "(tracking waits when it is late; run.deterministic only, else when ready)",
+        "(tracking waits when it is late; run.deterministic only, else when ready). 8 frames at "
+        "30 fps, 267 ms, are over a windowed BA's p95 at 640x480 (~220 ms)",
     )
     pixel_sigma: float = 1.0
     huber_k: float = 1.345
