@@ -206,8 +206,9 @@ def _glb_against_obj(out: Path, cam: CameraModel, pose: np.ndarray) -> tuple:
     obj_hits = MeshRaycaster(obj_v, obj_f).cast(cam, pose)
     glb_img, glb_mask = render_atlas(glb_hits, glb.visual.uv[glb.faces], glb_tex.copy())
     obj_img, obj_mask = render_atlas(obj_hits, obj_uv, obj_tex.copy())
-    assert glb_mask.mean() > 0.3 and np.array_equal(glb_mask, obj_mask)
-    # The same wherever both rays hit the same face (all but the odd ray on an edge).
+    # The same wherever both rays hit the same face (all but the odd ray on an edge: a few
+    # of them miss one model and hit the other, through a hole or at the silhouette).
+    assert glb_mask.mean() > 0.3 and (glb_mask != obj_mask).sum() < 1e-3 * glb_mask.sum()
     same = glb_mask & (glb_hits.face == obj_hits.face)
     assert same.sum() > 0.99 * glb_mask.sum()
     assert np.abs(glb_img.astype(float) - obj_img.astype(float))[same].max() <= 1.0
