@@ -34,6 +34,9 @@ MIN_CHART_AREA = 1e-3
 # density go to the lattice too: a face seen edge-on, alone in its region, is scaled to a
 # needle (sinus-35: 3287 texels long, 1.2 texels^2, making the atlas 3692 texels wide).
 MAX_CHART_STRETCH = 8.0
+# Lattice triangles are shrunk by this about their centres once packed: in the lattice, faces
+# meet at their corners, where bilinear lookups read the neighbours (unrelated colours).
+LATTICE_SHRINK = 0.5
 
 
 @dataclass(frozen=True)
@@ -165,7 +168,8 @@ def _left_out(a: xatlas.Atlas, n_faces: int) -> np.ndarray:
 
 
 def _pack_projection_charts(vertices, faces, labels, views, texels_per_m, max_size, po):
-    """The projection charts packed by xatlas (po: its pack options) -> xatlas.Atlas."""
+    """The projection charts packed by xatlas (po: its pack options): (xatlas.Atlas, (F,) bool
+    the faces in the lattice chart)."""
 
     def chart_uvs(in_lattice):
         # The uv mesh as xatlas gets it (float32 texels), its charts, its triangles' areas
@@ -203,7 +207,7 @@ def _pack_projection_charts(vertices, faces, labels, views, texels_per_m, max_si
         # Faces xatlas left out all the same (its own degeneracy test): to the lattice, again.
         left_out = _left_out(a, len(faces))
         if not left_out.any():
-            return a
+            return a, in_lattice
         log.warning("xatlas left %d faces uncharted; packing again", int(left_out.sum()))
         in_lattice |= left_out
     raise InputError(f"xatlas left {int(left_out.sum())} of {len(faces)} faces uncharted")
@@ -241,8 +245,11 @@ def make_atlas(
     # charts (padding) and the baker's own padding keep bilinear lookups inside a chart.
     po.padding, po.bilinear = int(padding), False
     if method == "projection":
-        a = _pack_projection_charts(vertices, faces, labels, views, texels_per_m, max_size, po)
+        a, in_lattice = _pack_projection_charts(
+            vertices, faces, labels, views, texels_per_m, max_size, po
+        )
     elif method == "xatlas":
+        in_lattice = np.zeros(len(faces), bool)
         a = xatlas.Atlas()
         a.add_mesh(vertices.astype(np.float32), faces.astype(np.uint32))
         tri = vertices[faces]
@@ -267,12 +274,19 @@ def make_atlas(
     # A wedge is one (xatlas vertex, mesh vertex) pair: an xatlas vertex of the projection
     # method's lattice chart is a corner of several unrelated faces (different mesh vertices at
     # one uv), so it cannot stand for one mesh vertex (a GLB built on that was all slivers).
-    keys = idx.ravel() * len(vertices) + faces.ravel()
-    keys, wedge_faces = np.unique(keys, return_inverse=True)
-    wedge_uv = uv[keys // len(vertices)].astype(np.float64)
+    keys = idx * len(vertices) + faces
+    corner_uv = uv[idx].astype(np.float64)
+    # Lattice triangles shrunk about their centres, with a wedge per corner.
+    if in_lattice.any():
+        centre = corner_uv[in_lattice].mean(axis=1, keepdims=True)
+        corner_uv[in_lattice] = centre + LATTICE_SHRINK * (corner_uv[in_lattice] - centre)
+        lattice_corners = np.arange(3 * int(in_lattice.sum())).reshape(-1, 3)
+        keys[in_lattice] = len(uv) * len(vertices) + lattice_corners
+    _, first, wedge_faces = np.unique(keys.ravel(), return_index=True, return_inverse=True)
+    wedge_uv = corner_uv.reshape(-1, 2)[first]
     wedge_uv[:, 1] = 1.0 - wedge_uv[:, 1]
     return Atlas(
-        vmap=keys % len(vertices),
+        vmap=faces.ravel()[first].astype(np.int64),
         wedge_faces=wedge_faces.reshape(-1, 3),
         wedge_uv=wedge_uv,
         atlas_index=atlas_of_vertex[idx[:, 0]].astype(np.int64),

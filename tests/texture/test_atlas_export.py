@@ -228,10 +228,10 @@ def test_glb_matches_obj(baked_lattice):
     side = 0.02 / 24
     np.testing.assert_allclose([edges.min(), edges.max()], [side, np.sqrt(2) * side], rtol=1e-5)
     # The albedo, the unseen third too (its vertex colours, linearly interpolated; measured:
-    # mean 3.1, p99 31 grey levels, the lattice chart's faces bleeding into each other at
-    # their corners).
+    # mean 2.3, p99 20 grey levels; 3.1 and 31 before the lattice triangles were shrunk apart,
+    # when bilinear lookups at their corners read their neighbours).
     err = np.abs(img.astype(float) - render(v, f, b["pose"]))[mask]
-    assert err.mean() < 4.0 and np.percentile(err, 99) < 40.0
+    assert err.mean() < 3.0 and np.percentile(err, 99) < 25.0
 
 
 @pytest.mark.slow
@@ -272,7 +272,7 @@ def _check_placed(v, f, labels, at, images, tpm):
     area = 0.5 * np.abs(atlas_mod._cross2(px[:, 1] - px[:, 0], px[:, 2] - px[:, 0]))
     tri = v[f]
     a3 = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    # A chart triangle is its face at the density, or a lattice half cell (4.5 texels), as
+    # A chart triangle is its face at the density, or in a lattice half cell (4.5 texels), as
     # xatlas scaled them (by 1.001 here; an uncharted face's corners were 100s of texels apart).
     assert np.all(area <= 1.5 * np.maximum(a3 * tpm**2, 0.5 * atlas_mod.FREE_CELL**2))
     # The albedo at the centres of the seen faces (the pixels within 0.3 mm of the plane's
@@ -363,7 +363,7 @@ def test_face_seen_edge_on_goes_to_the_lattice(baked):
     uv = at.uv[-1] * [at.width, at.height]
     np.testing.assert_allclose(
         0.5 * abs(atlas_mod._cross2(uv[1] - uv[0], uv[2] - uv[0])),
-        0.5 * atlas_mod.FREE_CELL**2,
+        0.5 * (atlas_mod.FREE_CELL * atlas_mod.LATTICE_SHRINK) ** 2,
         rtol=0.05,
     )
     assert at.width * at.height < 1.2 * plain.width * plain.height
