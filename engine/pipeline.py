@@ -547,22 +547,27 @@ class Engine:
         corrections and map merges rescale a monocular map; stereo is metric: 1)."""
         return 1.0
 
-    def _in_units(self, depth: DepthMap, units: float, kf: int) -> DepthMap:
-        """A depth map of keyframe kf computed when its map's scale was `units`, in today's."""
-        f = self._units(kf) / units
+    def _in_units(
+        self, depth: DepthMap, units: float, kf: int, now: float | None = None
+    ) -> DepthMap:
+        """A depth map of keyframe kf computed when its map's scale was `units`, in the scale
+        `now` (default: today's, self._units(kf))."""
+        f = (self._units(kf) if now is None else now) / units
         return depth if f == 1.0 else replace(depth, depth=depth.depth * np.float32(f))
 
-    def _integrate(self, p: _Pending, T_world_cam: np.ndarray) -> None:
-        """Fuse a settled keyframe (if it belongs in the volume now) and keep its depth for
-        re-fusion."""
+    def _integrate(self, p: _Pending, T_world_cam: np.ndarray, fusable: bool, units: float) -> None:
+        """Fuse a settled keyframe (if fusable: it belongs in the volume) and keep its depth for
+        re-fusion. Its pose, fusable and units (its map's scale) are read on the tracking thread
+        when the job is posed, not when the worker gets to it (a loop may have moved the map
+        since: the volume would depend on the worker's timing)."""
         if p.depth.result() is None:
             return
         k = p.keyframe.id
-        depth = self._in_units(p.depth.result(), p.units, k)
-        if self._fusable(k):
+        depth = self._in_units(p.depth.result(), p.units, k, now=units)
+        if fusable:
             self._fuse(depth, T_world_cam, p.color)
         if self._kept is not None:
-            self._keep(k, depth, p.color)
+            self._keep(k, depth, p.color, units)
 
     def _fuse(self, depth: DepthMap, T_world_cam: np.ndarray, color: np.ndarray) -> None:
         if self.tsdf is None:
@@ -570,16 +575,17 @@ class Engine:
         self.tsdf.integrate(depth, T_world_cam, color)
         self.fused_keyframes += 1
 
-    def _keep(self, kf_id: int, depth: DepthMap, color: np.ndarray) -> None:
-        """Keep a compact copy of a keyframe's depth (float16 depth, uint8 confidence, colour)
-        within the memory budget; beyond it re-fusion is given up (warned once)."""
+    def _keep(self, kf_id: int, depth: DepthMap, color: np.ndarray, units: float) -> None:
+        """Keep a compact copy of a keyframe's depth (float16 depth, uint8 confidence, colour;
+        depth in the map scale `units`) within the memory budget; beyond it re-fusion is given
+        up (warned once)."""
         item = (
             depth.depth.astype(np.float16),
             np.round(255 * np.clip(depth.confidence, 0, 1)).astype(np.uint8),
             color,
             depth.K,
             depth.R_cam_depth,
-            self._units(kf_id),
+            units,
         )
         self._kept_bytes += sum(a.nbytes for a in item[:3])
         if self._kept_bytes > 2**20 * self.cfg.loop.reintegrate_max_mb:
@@ -624,8 +630,10 @@ class Engine:
         self._fused_unreported = [p for p in self._fused_unreported if not p.reported]
         for p in self.pending:
             if everything or p.keyframe.id not in window:
-                T = self.T_world_cam(self.kf_rect_poses[p.keyframe.id])
-                p.fused = self.backend.submit("fusion", self._integrate, p, T)
+                k = p.keyframe.id
+                T = self.T_world_cam(self.kf_rect_poses[k])
+                args = (p, T, self._fusable(k), self._units(k))
+                p.fused = self.backend.submit("fusion", self._integrate, *args)
                 if not p.reported:
                     self._fused_unreported.append(p)
             else:
