@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import time
 from pathlib import Path
 
@@ -325,12 +326,17 @@ def main(
         )
         lap("rerun")
     # Export.
-    written = export.write_obj(out, v, f, at, images, unit=unit)
-    glb = export.write_glb(out / "model.glb", v, f, at, images)
+    # Written into a fresh folder swapped in whole at the end: no file of an earlier texturing
+    # is left beside these, and that one stays until this one is complete.
+    part = run_dir / ".textured.partial"
+    shutil.rmtree(part, ignore_errors=True)
+    part.mkdir()
+    written = export.write_obj(part, v, f, at, images, unit=unit)
+    glb = export.write_glb(part / "model.glb", v, f, at, images)
     rgb = export.vertex_colors_from_atlas(len(v), f, at, images)
-    export.write_vertex_ply(out / "model_vertex_colors.ply", v, f, rgb, unit=unit)
+    export.write_vertex_ply(part / "model_vertex_colors.ply", v, f, rgb, unit=unit)
     export.write_vertex_ply(
-        out / "regions.ply", v[f.ravel()], np.arange(3 * len(f)).reshape(-1, 3), reg[fv], unit=unit
+        part / "regions.ply", v[f.ravel()], np.arange(3 * len(f)).reshape(-1, 3), reg[fv], unit=unit
     )
     lap("export")
     n_views = len(views.images)
@@ -367,7 +373,8 @@ def main(
         "seconds_total": round(sum(secs.values()), 3),
         "files": [p.name for p in written] + [glb.name, "model_vertex_colors.ply", "regions.ply"],
     }
-    write_text(out / "texture.json", json.dumps(figures, indent=1) + "\n")
+    write_text(part / "texture.json", json.dumps(figures, indent=1) + "\n")
+    _swap_in(part, out)
     log.info(
         "textured %d faces from %d views in %.1f s -> %s",
         len(f),
@@ -376,5 +383,15 @@ def main(
         out,
     )
     if sink is not None:
-        sink.on_texture(path=glb)
+        sink.on_texture(path=out / glb.name)
     return out
+
+
+def _swap_in(new: Path, out: Path) -> None:
+    """Replace the folder `out` by `new` (two renames; the old one is removed after)."""
+    old = out.with_name(out.name + ".old")
+    shutil.rmtree(old, ignore_errors=True)
+    if out.exists():
+        out.rename(old)
+    new.rename(out)
+    shutil.rmtree(old, ignore_errors=True)

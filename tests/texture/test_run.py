@@ -197,3 +197,20 @@ def test_arbitrary_scale_run_states_its_density_per_scene_unit(tmp_path):
     assert fig["texels_per_unit"] == 2500.0
     atlas = cv2.imread(str(out / "model_atlas_0.png"))
     assert list(atlas.shape[1::-1]) == fig["atlas_size"]
+
+
+def test_texturing_again_leaves_no_file_of_the_earlier_texturing(tmp_path):
+    make_run_dir(tmp_path)
+    first = json.loads(
+        (run.main(tmp_path, texel_mm=40, max_atlas=256) / "texture.json").read_text()
+    )
+    assert first["atlases"] > 1  # several model_atlas_N.png
+    out = run.main(tmp_path)
+    fig = json.loads((out / "texture.json").read_text())
+    assert fig["atlases"] == 1
+    assert sorted(p.name for p in out.iterdir()) == sorted([*fig["files"], "texture.json"])
+    assert sorted(p.name for p in tmp_path.iterdir() if "textured" in p.name) == ["textured"]
+    # The model the folder holds is the new one: its one atlas page textures every face.
+    scene = trimesh.load(out / "model.obj")
+    meshes = list(scene.geometry.values()) if isinstance(scene, trimesh.Scene) else [scene]
+    assert sum(len(m.faces) for m in meshes) == fig["faces"]
