@@ -55,9 +55,17 @@ def texture(
         bool,
         typer.Option(
             "--seam-blend/--no-seam-blend",
-            help="local Poisson blending of a strip along region borders (with colour correction)",
+            help="local Poisson blending of a strip along region borders (with --albedo)",
         ),
     ] = True,
+    albedo: Annotated[
+        bool,
+        typer.Option(
+            "--albedo",
+            help="for a light that moves with the camera (scope tip): flatten it, one view per "
+            "face (default: blend the views, looks like the video)",
+        ),
+    ] = False,
     rerun: Annotated[
         Path | None,
         typer.Option(
@@ -92,6 +100,7 @@ def texture(
                 texels_per_unit=texels_per_unit,
                 color_correction=color_correction,
                 seam_blend=seam_blend,
+                albedo=albedo,
                 sink=sink,
             )
         finally:

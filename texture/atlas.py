@@ -452,6 +452,25 @@ def _face_colors(points, face, bary, labels, views, offsets) -> np.ndarray:
     return col
 
 
+def _blend_views(col, pts, f, lab, view_weights, views) -> None:
+    """col[n] = the view_weights[f[n]]-weighted mean of the views' colours at pts[n] (labelled
+    texels only; a texel of a face whose weights are all 0 keeps its label's colour)."""
+    w = view_weights[f]
+    acc = np.zeros((len(f), 3), np.float64)
+    wsum = np.zeros(len(f), np.float64)
+    for i in range(len(views.images)):
+        sel = np.nonzero((w[:, i] > 0) & (lab >= 0))[0]
+        if len(sel):
+            c = bilinear_sample(views.images[i], project(views, i, pts[sel]))
+            acc[sel] += w[sel, i, None] * c
+            wsum[sel] += w[sel, i]
+    ok = wsum > 0
+    col[ok] = (acc[ok] / wsum[ok, None]).astype(np.float32)
+    for i in np.unique(lab[~ok & (lab >= 0)]):
+        sel = np.nonzero(~ok & (lab == i))[0]
+        col[sel] = bilinear_sample(views.images[i], project(views, int(i), pts[sel]))
+
+
 def bake(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -463,6 +482,7 @@ def bake(
     pad_px: int = 3,
     seam_strip: float = 0.0,
     gutter: float = 1.5,
+    view_weights: np.ndarray | None = None,
 ) -> list[np.ndarray]:
     """Bake the chosen (corrected) images into the atlas.
 
@@ -508,10 +528,13 @@ def bake(
         # Texels grouped by label (one sort instead of a mask per label).
         order = np.argsort(lab, kind="stable")
         bounds = np.searchsorted(lab[order], np.arange(len(views.images) + 1))
-        for i in range(len(views.images)):
-            sel = order[bounds[i] : bounds[i + 1]]
-            if len(sel):
-                col[sel] = bilinear_sample(views.images[i], project(views, i, pts[sel]))
+        if view_weights is None:
+            for i in range(len(views.images)):
+                sel = order[bounds[i] : bounds[i + 1]]
+                if len(sel):
+                    col[sel] = bilinear_sample(views.images[i], project(views, i, pts[sel]))
+        else:
+            _blend_views(col, pts, f, lab, view_weights, views)
         # Seam offsets, interpolated over each face.
         if offsets is not None:
             col += np.einsum("nk,nkc->nc", b, offsets[f]).astype(np.float32)

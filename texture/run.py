@@ -32,6 +32,10 @@ log = logging.getLogger(__name__)
 
 SURFACES = ("tsdf", "poisson")
 SEAM_STRIP_TEXELS = 12.0  # width of the Poisson-blended strip along region borders
+# Views blended per face with weights (score / best score) ** VIEW_BLEND_POWER. Measured, MAE
+# after best gain at sinus-35 keyframe 5 / held-out frame 16 (vertex colours 7.90 / 8.02):
+# power 1: 8.21 / 8.55, 0.5: 7.61 / 7.93, 0.25: 7.32 / 7.62; one view per face: 16.8 / 17.2.
+VIEW_BLEND_POWER = 0.25
 # cameras.json "unit" -> metres per unit (an arbitrary-scale run stays in its own unit).
 UNIT_SCALE = {"m": 1.0, "mm": 1e-3, units.ARBITRARY: 1.0}
 
@@ -191,6 +195,7 @@ def main(
     max_atlas: int = 8192,
     seam_blend: bool = True,
     texels_per_unit: float | None = None,
+    albedo: bool = False,
 ) -> Path:
     """Texture the surface of a run and write RUN_DIR/textured/.
 
@@ -212,6 +217,15 @@ def main(
             along the region borders in the atlas (local seam levelling, texture/atlas.bake).
         texels_per_unit: texels per unit of the run's length (a metre, or the arbitrary unit of
             a monocular run); instead of texel_mm.
+        albedo: for a light that moves with the camera (an endoscope's tip light): estimate the
+            surface's albedo, i.e. flatten the light (fall-off, vignetting, incidence) with
+            texture/color.py's tip-light model, one view per face, seam levelling. Off (the
+            default): the model looks like the video (photoreal) under any light: every texel is
+            the score-weighted mean of the views that see its face (VIEW_BLEND_POWER), after the
+            colour correction's gains without a light model. Measured (bench_texture_real,
+            bench_texture): the blend matches held-out real frames better than the vertex
+            colours; the albedo estimate flattens the scope light on the synthetic recording but
+            matches real frames far worse (the real frames carry the light).
 
     Returns:
         The textured/ folder.
@@ -284,9 +298,10 @@ def main(
     if color_correction:
         from texture import color
 
-        gains = color.correct_colors(samples, labels, views)
+        gains = color.correct_colors(samples, labels, views, light="tip" if albedo else None)
         bake_views = views_mod.apply_gains(views, gains)
-        offsets = color.level_seams(v, f, labels, bake_views)
+        # Seam levelling evens out the borders of one-view regions; a blend has none.
+        offsets = color.level_seams(v, f, labels, bake_views) if albedo else None
         jump_after = views_mod.border_color_jump(
             v, f, labels, bake_views, offsets, pairs_edges=(pairs, edges)
         )
@@ -307,9 +322,10 @@ def main(
         v, f, labels, views, texels_per_m, max_size=max_atlas, method=chart_method
     )
     lap("atlas")
-    strip = SEAM_STRIP_TEXELS if color_correction and seam_blend else 0.0
+    strip = SEAM_STRIP_TEXELS if color_correction and seam_blend and albedo else 0.0
+    vw = None if albedo else views_mod.blend_weights(samples, len(f), VIEW_BLEND_POWER)
     images = atlas_mod.bake(
-        v, f, labels, at, bake_views, offsets, s.vertex_colors, seam_strip=strip
+        v, f, labels, at, bake_views, offsets, s.vertex_colors, seam_strip=strip, view_weights=vw
     )
     lap("bake")
     if sink is not None:
@@ -319,7 +335,7 @@ def main(
 
             fields = color.gain_fields(gains)
             sink.on_texture(images={f"gain/{views.ids[i]:06d}": g for i, g in enumerate(fields)})
-            raw = atlas_mod.bake(v, f, labels, at, views, None, s.vertex_colors)
+            raw = atlas_mod.bake(v, f, labels, at, views, None, s.vertex_colors, view_weights=vw)
             _log_textured(sink, "before_correction", v, at, raw)
         _log_textured(
             sink, "after_correction" if gains is not None else "before_correction", v, at, images
@@ -363,6 +379,8 @@ def main(
             str(views.ids[i]): round(float(share[i]), 5) for i in range(n_views)
         },
         "color_correction": bool(color_correction),
+        "albedo": bool(albedo),
+        "view_blend_power": None if albedo else VIEW_BLEND_POWER,
         "border_color_jump_before": round(jump_before, 3),
         "border_color_jump_after": None if jump_after is None else round(jump_after, 3),
         "seam_blend_texels": strip,

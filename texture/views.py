@@ -136,7 +136,12 @@ def make_views(
                 f"image {i}: expected {w}x{h}x3 uint8, got {im.shape} {im.dtype}", frame=i
             )
     spec = [specular_mask(im, dilate_px=specular_dilate_px) > 0 for im in images]
-    valid = valid_region_mask(list(images)) > 0
+    # The lit region's convex hull, less what lies outside the lit pixels themselves (holes
+    # filled): the hull bridges the straight cuts of a round aperture clipped by the sensor's
+    # edge, whose black slivers textured faces as black pinholes (sinus-35).
+    valid = (valid_region_mask(list(images)) > 0) & (
+        valid_region_mask(list(images), convex=False) > 0
+    )
     return Views(
         images=list(images),
         K=np.asarray(K, dtype=np.float64).reshape(3, 3),
@@ -575,6 +580,27 @@ def select_views(
             break
         labels = _absorb(labels, small, cost, indptr, indices)
     return labels
+
+
+def blend_weights(samples: Samples, n_faces: int, power: float) -> np.ndarray:
+    """(F, V) weights of the views in a face's blended colour: (score / the face's best score)
+    ** power where the view sees the face off any highlight (`visible`), else 0 (a face only
+    highlights see: its highlight views, scores x 1e-3). Face scores are the mean of its samples'.
+
+    Args:
+        samples: scored samples. n_faces: F. power: >= 0 (0: a plain mean over the views).
+    """
+    if power < 0:
+        raise InputError(f"blend power must be >= 0, got {power}")
+    V = samples.score.shape[0]
+    s = np.zeros((n_faces, V), np.float64)
+    np.add.at(s, samples.face, samples.score.T)
+    vis = np.zeros((n_faces, V), bool)
+    np.logical_or.at(vis, samples.face, samples.visible.T)
+    s = np.where(vis.any(axis=1, keepdims=True), np.where(vis, s, 0.0), s)
+    best = s.max(axis=1, keepdims=True) if V else np.zeros((n_faces, 1))
+    rel = np.divide(s, best, out=np.zeros_like(s), where=best > 0)
+    return np.where(rel > 0, rel**power, 0.0)
 
 
 def sample_colors(views: Views, samples: Samples) -> np.ndarray:
