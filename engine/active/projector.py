@@ -48,7 +48,11 @@ from engine.types import F64, CameraModel
 
 log = logging.getLogger(__name__)
 
-MODEL_F = 1.5  # the inverse camera is kept while its F ratio to the per-dot rays is below this
+# The inverse camera is kept while its F ratio to the per-dot rays is below this. On the ideal
+# grid calibrated from images the ratio is 1.7 (the per-dot rays also absorb the camera
+# calibration's error at the screens), and per-dot rays there gave the bench's burst of the
+# large cylinder 29.00 mm against 28.76 with the inverse camera; equal-angle beams give hundreds.
+MODEL_F = 4.0
 
 
 @dataclass(frozen=True)
