@@ -1,13 +1,15 @@
 """Texture benchmark: vertex colours vs best view vs the full method, against the known albedo.
 
 The embedded default recording (synthetic tube, seed 0: light at the scope tip with 1/r^2
-fall-off, vignetting, specular highlights, sensor noise) is run through `endofuse run`; its
-run directory is textured by texture/run.py twice, (b) without and (c) with colour correction
-and seam levelling; (a) is the run's TSDF mesh with its fused vertex colours. Each model is
-rendered (texture/render.py, ray casting through the true distorted left camera at the run's
-own estimated pose) into HELD-OUT frames (never keyframes) and compared with the truth: the
-unlit albedo of the same frame at its GT pose (StereoRenderer.render_albedo), with the
-camera's optics blur (Gaussian sigma 0.6 px) and gamma 1/2.2 applied, as 8-bit BGR.
+fall-off, vignetting, specular highlights, sensor noise) is run through `endofuse run`; its run
+directory is textured by texture/run.py with `albedo=True` (the light moves with the camera
+here), (b) without and (c) with colour correction and seam levelling, and (d) with the defaults
+(views blended per face, no light model: looks like the video, not the albedo); (a) is the
+run's TSDF mesh with its fused vertex colours. Each model is rendered (texture/render.py, ray
+casting through the true distorted left camera at the run's own estimated pose) into HELD-OUT
+frames (never keyframes) and compared with the truth: the unlit albedo of the same frame at its
+GT pose (StereoRenderer.render_albedo), with the camera's optics blur (Gaussian sigma 0.6 px)
+and gamma 1/2.2 applied, as 8-bit BGR.
 
 Photometric error (per method): over the pixels where the truth and all three renders show the
 surface (4 px image margin dropped), MAE = mean over pixels and channels of |g * R - A| in grey
@@ -271,12 +273,15 @@ def main(out_dir: Path | None = None) -> dict:
         t0 = time.perf_counter()
         run = _run_pipeline(Path(tmp))
         res["pipeline_s"] = round(time.perf_counter() - t0, 1)
-        # Texture the run twice: (b) no colour correction, (c) the full method.
+        # Texture the run: the albedo method (--albedo: the light here moves with the camera)
+        # as (b) one view per face without colour correction, (c0) without the strip blending,
+        # (c) in full; (d) the default (views blended, looks like the video).
         models, texture_json = {}, {}
         variants = (
-            ("b_best_view", {"color_correction": False}),
-            ("c0_no_seam_blend", {"seam_blend": False}),
-            ("c_full", {}),
+            ("b_best_view", {"color_correction": False, "albedo": True}),
+            ("c0_no_seam_blend", {"seam_blend": False, "albedo": True}),
+            ("c_full", {"albedo": True}),
+            ("d_default", {}),
         )
         for name, kw in variants:
             d = _variant(run, name)
@@ -320,6 +325,7 @@ def main(out_dir: Path | None = None) -> dict:
             masks.append(ok)
     photo = _photometric(renders, truths, masks)
     ratio = photo["c_full"]["mae_gain"] / photo["a_vertex_colours"]["mae_gain"]
+    ratio_d = photo["d_default"]["mae_gain"] / photo["a_vertex_colours"]["mae_gain"]
     rgb = seams["rgb"]
     mj = model_jumps
     res.update(
@@ -328,6 +334,7 @@ def main(out_dir: Path | None = None) -> dict:
             "pixels_compared": int(sum(m.sum() for m in masks)),
             "photometric": photo,
             "photometric_ratio_c_to_a": round(ratio, 3),
+            "photometric_ratio_d_to_a": round(ratio_d, 3),
             "seams": {k: v for k, v in seams.items() if not k.startswith("_")},
             "seams_model": mj,
             "texture_json": texture_json,
@@ -370,7 +377,9 @@ def main(out_dir: Path | None = None) -> dict:
     print(
         f"photometric MAE (global gain): a {photo['a_vertex_colours']['mae_gain']}, "
         f"b {photo['b_best_view']['mae_gain']}, c {photo['c_full']['mae_gain']}, "
-        f"peer {photo['peer']['mae_gain']} -> c/a {ratio:.3f}; border jump (model) b "
+        f"d {photo['d_default']['mae_gain']}, "
+        f"peer {photo['peer']['mae_gain']} -> c/a {ratio:.3f}, d/a {ratio_d:.3f}; "
+        f"border jump (model) b "
         f"{mj['b_best_view']} c0 {mj['c0_no_seam_blend']} c {mj['c_full']} -> c/b "
         f"{mj['ratio_c_to_b']} (edge mean {mj['edge_mean']['ratio_c_to_b']}); images: b "
         f"{rgb['blur0']['jump_b_best_view']} c {rgb['blur0']['jump_c_full']} "

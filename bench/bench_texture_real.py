@@ -3,15 +3,20 @@
 Sets (../shared/data):
 - sinus-35: `endofuse run --mode mono --texture`-style run (35 real sinus-endoscopy frames);
   held-out view: a non-keyframe frame at its tracked pose (trajectory.tum).
+- 7-Scenes redkitchen (RGB-D, first KITCHEN_FRAMES frames, room light), mesh decimated to
+  KITCHEN_FACES faces; held-out view: the non-keyframe frame nearest the middle at its tracked
+  pose, its own colour image.
 - Hamlyn f7 heart (frame 100) and an OpenCV stereo chessboard pair: one stereo frame each
   (`endofuse run`, the rig of the OpenCV set calibrated by `endofuse calibrate stereo` from its 13
   pairs); held-out view: the right camera's raw image at the rig's right-from-left pose.
 
-For each set: (a) the TSDF mesh's vertex colours, (b) the best view without colour correction,
-(c) the full method, rendered by ray casting (texture/render.py). Figures: coverage of the valid
-(lit) image area by the textured model; photometric MAE against the real held-out image over the
-pixels every method renders (valid region, no highlights), after each method's best global gain;
-faces, texels, seconds per stage. PNGs: real | (a) | (b) | (c) per view in bench/results/.
+For each set: (a) the TSDF mesh's vertex colours, (b) one view per face without colour
+correction, (c) the default method (views blended per face, gains without a light model),
+(d) `--albedo` (tip-light model flattened, one view per face, seam levelling), rendered by ray
+casting (texture/render.py). Figures: coverage of the valid (lit) image area by the textured
+model; photometric MAE against the real held-out image over the pixels every method renders
+(valid region, no highlights), after each method's best global gain; faces, texels, seconds
+per stage. PNGs: real | (a) | (b) | (c) | (d) per view in bench/results/.
 """
 
 from __future__ import annotations
@@ -27,17 +32,26 @@ import cv2
 import numpy as np
 
 from bench.bench_texture import _best_gain, _read_obj, _read_ply_colors, _variant
+from engine.errors import EndofuseError
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 SINUS = DATA / "mono-endo" / "sinus-35"
+KITCHEN = DATA / "rgbd" / "7scenes-redkitchen-150"
+KITCHEN_FRAMES = 60
+KITCHEN_FACES = 100000
 HAMLYN = DATA / "stereo-endo" / "hamlyn-f7-heart"
 OPENCV = DATA / "calib" / "opencv-stereo-chessboard"
 OPENCV_PAIR = "01"
 # One stereo frame per set: each voxel sees one observation, so mesh from a weight of 0.3.
 SINGLE_FRAME_TOML = "[fusion]\nmin_weight = 0.3\n"
-SINUS_FACES = 30000
-METHODS = ("a_vertex_colours", "b_best_view", "c_full")
+METHODS = ("a_vertex_colours", "b_best_view", "c_full", "d_albedo")
+# texture.run.main settings of the textured methods.
+VARIANTS = {
+    "b_best_view": {"color_correction": False, "albedo": True},
+    "c_full": {},
+    "d_albedo": {"albedo": True},
+}
 
 
 def _cli(*args: str) -> float:
@@ -49,14 +63,14 @@ def _cli(*args: str) -> float:
 
 
 def _texture(run: Path, surface: str = "tsdf", faces: int | None = None) -> tuple[dict, dict]:
-    """Texture the run twice ((b) no correction, (c) full): models and texture.json figures."""
+    """Texture the run once per VARIANTS entry: models and texture.json figures."""
     from texture import run as trun
 
     models, figures = {}, {}
-    for name, cc in (("b_best_view", False), ("c_full", True)):
+    for name, kw in VARIANTS.items():
         d = _variant(run, name)
         t0 = time.perf_counter()
-        tex = trun.main(d, surface_kind=surface, faces=faces, color_correction=cc)
+        tex = trun.main(d, surface_kind=surface, faces=faces, **kw)
         figures[name] = json.loads((tex / "texture.json").read_text())
         figures[name]["wall_s"] = round(time.perf_counter() - t0, 2)
         models[name] = _read_obj(tex / "model.obj")
@@ -130,9 +144,7 @@ def _set_sinus(tmp: Path, out_dir: Path) -> dict:
 
     run = tmp / "sinus" / "run"
     wall = _cli("run", str(SINUS), "--mode", "mono", "--out", str(run))
-    # At most SINUS_FACES faces: texture/color.py's cv2.remap lookup fails when one view sees
-    # more than 32767 samples.
-    models, tex = _texture(run, faces=SINUS_FACES)
+    models, tex = _texture(run)
     src = SinusSource(SINUS)
     frames = list(src)
     # The working image of the mono engine: the pinhole frame scaled to at most 960 px.
@@ -161,6 +173,38 @@ def _set_sinus(tmp: Path, out_dir: Path) -> dict:
         ),
     }  # fmt: skip
     return _set_figures("sinus-35 (mono)", run, wall, tex, views)
+
+
+def _set_kitchen(tmp: Path, out_dir: Path) -> dict:
+    """7-Scenes redkitchen RGB-D; held out: the non-keyframe frame nearest the middle."""
+    from engine.types import CameraModel
+    from frontends.trajectory_io import read_tum
+
+    run = tmp / "kitchen" / "run"
+    wall = _cli("run", str(KITCHEN), "--mode", "rgbd", "--max-frames", str(KITCHEN_FRAMES),
+                "--out", str(run))  # fmt: skip
+    models, tex = _texture(run, faces=KITCHEN_FACES)
+    cams = json.loads((run / "keyframes" / "cameras.json").read_text())
+    K, w, h = np.asarray(cams["K"]), cams["width"], cams["height"]
+    kf_t = {round(k["timestamp"], 6) for k in cams["keyframes"]}
+    ts, poses = read_tum(run / "trajectory.tum")
+    # 7-Scenes has no timestamps: the source gives frame i the time i / 30 s.
+    cand = [j for j, t in enumerate(ts) if round(float(t), 6) not in kf_t]
+    j = min(cand, key=lambda k: abs(k - len(ts) // 2))
+    held = int(round(float(ts[j]) * 30))
+    real = cv2.imread(str(KITCHEN / f"frame-{held:06d}.color.jpg"))
+    cam = CameraModel(K=K, D=np.zeros(5), width=w, height=h)
+    kcam, kT, kimg, kvalid, kid = _keyframe_view(run)
+    views = {
+        f"kitchen_kf{kid}": _view_figures(
+            f"kitchen_kf{kid}", kimg, kvalid, _render_all(run, models, kcam, kT), out_dir
+        ),
+        f"kitchen_heldout_frame{held:02d}": _view_figures(
+            f"kitchen_heldout_frame{held:02d}", real, np.ones((h, w), bool),
+            _render_all(run, models, cam, poses[j]), out_dir,
+        ),
+    }  # fmt: skip
+    return _set_figures("7-Scenes redkitchen (RGB-D)", run, wall, tex, views)
 
 
 def _set_stereo(
@@ -229,6 +273,8 @@ def main(out_dir: Path | None = None) -> dict:
         tmp = Path(tmp_s)
         if SINUS.is_dir():
             res["sets"]["sinus35"] = _set_sinus(tmp, out_dir)
+        if KITCHEN.is_dir():
+            res["sets"]["kitchen"] = _set_kitchen(tmp, out_dir)
         if HAMLYN.is_dir():
             res["sets"]["hamlyn"] = _set_stereo(
                 tmp, out_dir, "hamlyn", HAMLYN, sorted(HAMLYN.glob("*_R_*.png"))[0], None
@@ -247,15 +293,19 @@ def main(out_dir: Path | None = None) -> dict:
             calib_s = _cli(
                 "calibrate", "stereo", *map(str, lefts), "--right", *map(str, rights), *board
             )
-            res["sets"]["opencv"] = _set_stereo(
-                tmp, out_dir, "opencv", pair, OPENCV / f"right{OPENCV_PAIR}.jpg", rig
-            )
-            res["sets"]["opencv"]["calibrate_s"] = calib_s
+            try:
+                res["sets"]["opencv"] = _set_stereo(
+                    tmp, out_dir, "opencv", pair, OPENCV / f"right{OPENCV_PAIR}.jpg", rig
+                )
+                res["sets"]["opencv"]["calibrate_s"] = calib_s
+            except EndofuseError as e:
+                # A set the pipeline gives nothing to texture is a figure too, not the end.
+                res["sets"]["opencv"] = {"set": "opencv", "error": str(e), "views": {}}
     res["total_s"] = round(time.perf_counter() - t0, 1)
     (out_dir / "bench_texture_real.json").write_text(json.dumps(res, indent=2) + "\n")
     for key, s in res["sets"].items():
         for vname, v in s["views"].items():
-            print(f"{key} {vname}: coverage (c) {v['coverage']['c_full']:.3f}, MAE a/b/c "
+            print(f"{key} {vname}: coverage (c) {v['coverage']['c_full']:.3f}, MAE "
                   f"{v['photometric_mae_gain']}")  # fmt: skip
     return res
 

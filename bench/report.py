@@ -410,10 +410,17 @@ def texture(d: dict) -> list[str]:
         "| method (held-out frames vs the known albedo) | MAE (grey levels, best global gain) |",
         "|---|---|",
         f"| (a) vertex colours | {ph['a_vertex_colours']['mae_gain']:.2f} |",
-        f"| (b) best view, no correction | {ph['b_best_view']['mae_gain']:.2f} |",
-        f"| (c) full method | {ph['c_full']['mae_gain']:.2f} |",
+        f"| (b) `--albedo`, one view per face, no correction | {ph['b_best_view']['mae_gain']:.2f} |",
+        f"| (c) `--albedo`, full method | {ph['c_full']['mae_gain']:.2f} |",
+        *(
+            [f"| (d) default (views blended, no light model) | {ph['d_default']['mae_gain']:.2f} |"]
+            if "d_default" in ph
+            else []
+        ),
         f"| peer: Open3D colour-map optimisation | {ph['peer']['mae_gain']:.2f} |",
-        f"\n(c)/(a) = {d['photometric_ratio_c_to_a']:.3f} (target <= 0.5).",
+        f"\n(c)/(a) = {d['photometric_ratio_c_to_a']:.3f} (target <= 0.5). The default (d) keeps "
+        "the scope's light (it looks like the video); `--albedo` flattens a light that moves "
+        "with the camera.",
     ]
     mj = d.get("seams_model")
     if mj:
@@ -492,21 +499,26 @@ def mono(d: dict) -> list[str]:
 def texture_real(d: dict) -> list[str]:
     out = [
         "| set, view | coverage of the lit view (a / c) | MAE vs the real image: (a) vertex / "
-        "(b) best view / (c) full | faces | texture s |",
+        "(b) one view per face / (c) default / (d) `--albedo` | faces | texture s |",
         "|---|---|---|---|---|",
     ]
     for st in d["sets"].values():
+        if "error" in st:
+            out.append(f"| {st['set']} | - | not textured: {st['error']} | - | - |")
         for vname, v in st["views"].items():
             cov, mae = v["coverage"], v["photometric_mae_gain"]
             out.append(
                 f"| {st['set']}, {vname} | {cov['a_vertex_colours']:.2f} / {cov['c_full']:.2f} | "
-                f"{mae['a_vertex_colours']:.2f} / {mae['b_best_view']:.2f} / {mae['c_full']:.2f} | "
+                f"{mae['a_vertex_colours']:.2f} / {mae['b_best_view']:.2f} / {mae['c_full']:.2f} / "
+                f"{mae['d_albedo']:.2f} | "
                 f"{st['faces']} ({st['surface']}) | {_total(st.get('texture_wall_s'))} |"
             )
     out.append(
-        "\nRenders (real | a | b | c) are in `bench/results/texture_*.png`. (c) removes the scope's "
-        "light by design (it estimates albedo), so against a lit real image it scores worse than "
-        "(a), which keeps the light baked in."
+        "\nRenders (real | a | b | c | d) are in `bench/results/texture_*.png`. (c), the default, "
+        "blends the views that see a face (weights (score / best score) ** 0.25) and keeps the "
+        "light: it looks like the video. (d) removes the scope's light (it estimates albedo; "
+        "`--albedo`, for a light that moves with the camera), so against a lit real image it "
+        "scores worse than (a), which keeps the light baked in."
     )
     return out
 
