@@ -7,8 +7,9 @@ carries a confidence in [0, 1] and each observation adds that confidence as its 
 
 with sdf = clamp(d - z, -trunc, trunc) / trunc (d: the depth read at the voxel's projection,
 z: the voxel's depth along the depth frame's optical axis; voxels with d - z < -trunc are
-left untouched). A voxel whose pixel has no depth (a hole, or just past the image border)
-reads the nearest valid pixel within cfg.footprint_fill of its footprint (the voxel's size in
+left untouched). A voxel whose pixel has no depth (in a hole enclosed by valid pixels, or just
+past the image border; not past the depth map's outline) reads the nearest valid pixel
+within cfg.footprint_fill of its footprint (the voxel's size in
 pixels at its depth), at cfg.fill_weight of its weight, so sparse depth still reaches every
 voxel it covers while a voxel's own pixels dominate where other views give them.
 
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import logging
 
+import cv2
 import numba
 import numpy as np
 import numpy.typing as npt
@@ -240,7 +242,11 @@ class TsdfVolume:
             self.n_frames += 1
             return
         # allocate the blocks within the truncation band of every valid depth pixel
-        d_near, conf_near, gap = _nearest_valid(d, conf, float(self.cfg.footprint_fill))
+        # the fill's reach in pixels at the median depth (a voxel's footprint, times the fill)
+        reach_px = float(self.cfg.footprint_fill * K[0, 0] * self.voxel_size) / float(
+            np.median(d[d > 0])
+        )
+        d_near, conf_near, gap = _nearest_valid(d, conf, reach_px)
         K_t = o3c.Tensor(K)
         ext_t = o3c.Tensor(T_depth_world)
         block_coords = self.vbg.compute_unique_block_coordinates(
@@ -471,18 +477,25 @@ class TsdfVolume:
 
 
 def _nearest_valid(
-    d: npt.NDArray[np.float32], conf: npt.NDArray[np.float32], fill: float
+    d: npt.NDArray[np.float32], conf: npt.NDArray[np.float32], reach_px: float
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """Each pixel's nearest valid pixel (depth > 0): its depth, its confidence, and the
-    distance to it in pixels (0 where valid; _NO_DEPTH where no valid pixel is, or fill is 0)."""
+    distance to it in pixels (0 where valid; _NO_DEPTH where no valid pixel is, or reach_px is
+    0). Only holes enclosed by valid pixels get a distance: an invalid pixel outside the
+    closing of the valid mask by a disc of radius reach_px (beyond a depth map's outline, or
+    on the far side of a depth edge whose other side has no depth) reads nothing, so a
+    surface does not grow a skirt past its silhouette."""
     valid = d > 0
-    if valid.all() or fill <= 0:
+    if valid.all() or reach_px <= 0:
         return d, conf, np.where(valid, 0.0, _NO_DEPTH).astype(np.float32)
     dist, (iy, ix) = distance_transform_edt(~valid, return_indices=True)
+    r = int(np.ceil(reach_px))
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    enclosed = cv2.morphologyEx(valid.view(np.uint8), cv2.MORPH_CLOSE, disc).astype(bool)
     return (
         np.ascontiguousarray(d[iy, ix]),
         np.ascontiguousarray(conf[iy, ix]),
-        dist.astype(np.float32),
+        np.where(enclosed, dist, _NO_DEPTH).astype(np.float32),
     )
 
 

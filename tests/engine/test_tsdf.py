@@ -128,12 +128,12 @@ def test_sphere_mesh_on_surface_and_complete() -> None:
     assert len(verts) > 1000 and len(tris) > 1000
     assert colors is None  # no colour image was given
     err = np.abs(np.linalg.norm(verts - SPHERE_C, axis=1) - SPHERE_R)
-    # accuracy: mean < 0.3 voxel, 99 % < 0.75 voxel, max < 1.25 voxel (a voxel reads a valid
-    # pixel within its footprint, so at a limb the surface reaches up to a voxel past the
-    # silhouette: max 1.08 voxel measured, 0.60 reading the voxel's own pixel only)
+    # accuracy: mean < 0.3 voxel, 99 % < 0.75 voxel, max < 1 voxel (a voxel reads a valid pixel
+    # within its footprint only inside a hole of the depth map, so a limb grows no skirt past
+    # the silhouette)
     assert err.mean() < 0.3 * VOXEL, err.mean() / VOXEL
     assert np.percentile(err, 99) < 0.75 * VOXEL, np.percentile(err, 99) / VOXEL
-    assert err.max() < 1.25 * VOXEL, err.max() / VOXEL
+    assert err.max() < VOXEL, err.max() / VOXEL
     # completeness: > 95 % of the observed true surface has a vertex within 1 voxel
     pts = np.concatenate(samples)
     dist, _ = cKDTree(verts).query(pts)
@@ -306,7 +306,7 @@ def test_rotated_depth_frame_is_honoured() -> None:
     v_plain, _, _ = vol_plain.extract_mesh(1.0)
     err = np.abs(np.linalg.norm(v_rot - SPHERE_C, axis=1) - SPHERE_R)
     assert len(v_rot) > 500
-    assert err.mean() < 0.3 * VOXEL and err.max() < 1.25 * VOXEL  # limbs: see the sphere test
+    assert err.mean() < 0.3 * VOXEL and err.max() < VOXEL
     # same surface as the unrotated view, where both saw it
     dist, _ = cKDTree(v_plain).query(v_rot)
     assert np.median(dist) < 0.5 * VOXEL

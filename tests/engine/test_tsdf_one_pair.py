@@ -72,7 +72,7 @@ def _mesh_over_stereo(run: Path, pair: Path) -> tuple[float, float, float]:
 def _check(run: Path, pair: Path) -> None:
     covered, diff, med = _mesh_over_stereo(run, pair)
     # the target: the mesh covers >= 90 % of the stereo depth (before: 0.7 % Hamlyn,
-    # 18 % SCARED; measured 91.8 % and 92.3 %), and lies on it: median within 0.5 % of depth
+    # 18 % SCARED; measured 90.4 % and 92.3 %), and lies on it: median within 0.5 % of depth
     # (measured 0.28 % on both)
     assert covered >= 0.9, covered
     assert diff < 0.005 * med, (diff, med)
