@@ -200,12 +200,12 @@ def _model_jumps(run: Path, models: dict) -> dict:
     from texture.render import model_border_jump
 
     views = trun.load_views(run)
-    s = trun.load_surface(run, "tsdf", views.centers)
-    v, f = s.vertices, tv.orient_faces(s.vertices, s.faces, views.centers)
+    # The surface every variant exports (the run's mesh less the faces no keyframe sees).
+    v, f = next(iter(models.values()))[:2]
     labels = tv.select_views(tv.score_views(v, f, views), len(f), tv.face_adjacency(f)[0])
     res: dict = {"edge_mean": {}}
     for name, (mv, mf, uv, pages, page) in models.items():
-        # The OBJ is the same surface (vertices to the OBJ's printed precision, same faces).
+        # The OBJs are the same surface (vertices to the OBJ's printed precision, same faces).
         if not (np.array_equal(mf, f) and np.allclose(mv, v, atol=1e-6)):
             raise RuntimeError(f"{name}: exported OBJ does not match the run's surface")
         res[name] = round(model_border_jump(v, f, labels, uv, pages, page), 3)

@@ -157,3 +157,159 @@ def test_default_recording_texture_covers_the_fused_surface(tmp_path):
     _cli("run", "--max-frames", "120", "--out", str(run))
     _cli("texture", str(run))
     _check_texture_share(run)
+
+
+def _render_obj(obj: Path, K: np.ndarray, w: int, h: int, T: np.ndarray) -> tuple:
+    """The textured OBJ read by trimesh (atlas from its material), ray cast by open3d and its
+    atlas sampled bilinearly by OpenCV: (H, W, 3) float BGR and the hit mask."""
+    import cv2
+
+    scene = trimesh.load(obj, process=False)
+    geoms = list(scene.geometry.values()) if isinstance(scene, trimesh.Scene) else [scene]
+    verts, faces, uvs, pages, page = [], [], [], [], []
+    n = 0
+    for k, g in enumerate(geoms):
+        verts.append(np.asarray(g.vertices))
+        faces.append(np.asarray(g.faces) + n)
+        uvs.append(np.asarray(g.visual.uv))
+        pages.append(np.asarray(g.visual.material.image.convert("RGB"))[..., ::-1])
+        page.append(np.full(len(g.faces), k))
+        n += len(g.vertices)
+    V, F, UV, P = map(np.concatenate, (verts, faces, uvs, page))
+    hit, bary = _cast(V, F, K, w, h, T)
+    out = np.zeros((h, w, 3), np.float64)
+    m = hit >= 0
+    uv = np.einsum("nk,nkc->nc", bary[m], UV[F[hit[m]]])
+    for k, img in enumerate(pages):
+        sel = P[hit[m]] == k
+        ih, iw = img.shape[:2]
+        mx = (uv[sel, 0] * iw - 0.5).astype(np.float32)
+        my = ((1.0 - uv[sel, 1]) * ih - 0.5).astype(np.float32)
+        # cv2.remap maps are narrower than 32767: sample in chunks.
+        col = np.concatenate([
+            cv2.remap(img, mx[None, i:i + 30000], my[None, i:i + 30000], cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE)[0]
+            for i in range(0, len(mx), 30000)
+        ]) if len(mx) else np.zeros((0, 3))  # fmt: skip
+        rows = np.nonzero(m.ravel())[0][sel]
+        out.reshape(-1, 3)[rows] = col
+    return out, m
+
+
+def _cast(V, F, K, w, h, T) -> tuple[np.ndarray, np.ndarray]:
+    """open3d ray cast of a pinhole camera: (H, W) face hit (-1: none), (H, W, 3) barycentrics
+    of the face's corners."""
+    sc = o3d.t.geometry.RaycastingScene()
+    sc.add_triangles(V.astype(np.float32), F.astype(np.uint32))
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], -1)
+    dw = d.reshape(-1, 3) @ T[:3, :3].T
+    rays = np.concatenate([np.broadcast_to(T[:3, 3], dw.shape), dw], 1).astype(np.float32)
+    r = sc.cast_rays(o3d.core.Tensor(rays))
+    hit = r["primitive_ids"].numpy().astype(np.int64)
+    hit = np.where(hit < len(F), hit, -1).reshape(h, w)
+    b = r["primitive_uvs"].numpy().reshape(h, w, 2).astype(np.float64)
+    return hit, np.stack([1.0 - b[..., 0] - b[..., 1], b[..., 0], b[..., 1]], -1)
+
+
+def _render_ply(ply: Path, K, w, h, T) -> tuple:
+    """The run's vertex-coloured mesh.ply (open3d), ray cast: float BGR and the hit mask."""
+    mesh = o3d.io.read_triangle_mesh(str(ply))
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles, np.int64)
+    C = np.asarray(mesh.vertex_colors)[:, ::-1] * 255.0
+    hit, bary = _cast(V, F, K, w, h, T)
+    out = np.zeros((h, w, 3))
+    m = hit >= 0
+    out[m] = np.einsum("nk,nkc->nc", bary[m], C[F[hit[m]]])
+    return out, m
+
+
+def _mae_best_gain(real: np.ndarray, render: np.ndarray, mask: np.ndarray) -> float:
+    """Mean |g R - A| over the masked pixels and channels, g the R-weighted median of A / R
+    (the gain minimising it)."""
+    A, R = real[mask].astype(np.float64).ravel(), render[mask].ravel()
+    ok = R > 1.0
+    r, wt = A[ok] / R[ok], R[ok]
+    o = np.argsort(r)
+    g = r[o][np.searchsorted(np.cumsum(wt[o]), 0.5 * wt.sum())]
+    return float(np.mean(np.abs(g * R - A)))
+
+
+def _held_out_maes(run: Path, real: np.ndarray, lit: np.ndarray, T: np.ndarray) -> dict:
+    """Textured model.obj and the vertex-coloured mesh.ply against a real held-out image, over
+    the lit pixels both render, highlights (near-white, dilated) left out."""
+    import cv2
+
+    cams = json.loads((run / "keyframes" / "cameras.json").read_text())
+    K, w, h = np.asarray(cams["K"]), cams["width"], cams["height"]
+    tex, mt = _render_obj(run / "textured" / "model.obj", K, w, h, T)
+    vc, mv = _render_ply(run / "mesh.ply", K, w, h, T)
+    spec = cv2.dilate((real.min(axis=2) >= 235).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    common = mt & mv & lit & ~spec
+    # No black pinholes: a hit of the textured model is not black where the real image is lit.
+    pin = ((tex.max(axis=2) < 8) & mt & lit & (real.max(axis=2) > 40)).sum()
+    return {
+        "pixels": int(common.sum()),
+        "textured": _mae_best_gain(real, tex, common),
+        "vertex": _mae_best_gain(real, vc, common),
+        "pinholes": int(pin),
+        "lit_textured_px": int((mt & lit).sum()),
+    }
+
+
+def _held_out_pose(run: Path) -> tuple[int, np.ndarray]:
+    """(index, world-from-camera pose) of the tracked non-keyframe frame nearest the middle."""
+    from frontends.trajectory_io import read_tum
+
+    cams = json.loads((run / "keyframes" / "cameras.json").read_text())
+    kf_t = {round(k["timestamp"], 6) for k in cams["keyframes"]}
+    ts, poses = read_tum(run / "trajectory.tum")
+    cand = [j for j, t in enumerate(ts) if round(float(t), 6) not in kf_t]
+    j = min(cand, key=lambda k: abs(k - len(ts) // 2))
+    return int(round(float(ts[j]) * 30)), poses[j]
+
+
+def test_sinus_texture_matches_a_held_out_frame_as_well_as_vertex_colours(sinus_run):
+    """sinus-35 mono (20 frames), `endofuse texture` defaults, model.obj read by trimesh: at a
+    tracked frame that is no keyframe, the textured model's MAE against the real frame (best
+    gain) is at most 3 % above the vertex-coloured mesh's, with no black pinholes."""
+    import cv2
+
+    from frontends.sources.datasets_mono import SinusSource
+
+    sinus = require_data("mono-endo", "sinus-35")
+    _cli("texture", str(sinus_run))
+    held, T = _held_out_pose(sinus_run)
+    src = SinusSource(sinus)
+    frame = next(fr for i, fr in enumerate(src) if i == held)
+    cams = json.loads((sinus_run / "keyframes" / "cameras.json").read_text())
+    K, w, h = np.asarray(cams["K"]), cams["width"], cams["height"]
+    maps = cv2.initUndistortRectifyMap(src.calibration.K, src.calibration.D, None, K, (w, h),
+                                       cv2.CV_32FC1)  # fmt: skip
+    real = cv2.remap(frame.image, *maps, cv2.INTER_LINEAR)
+    lit = cv2.remap(src.mask, *maps, cv2.INTER_NEAREST) > 0
+    lit = cv2.erode(lit.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    r = _held_out_maes(sinus_run, real, lit, T)
+    assert r["pixels"] > 0.5 * lit.sum(), r
+    assert r["textured"] <= 1.03 * r["vertex"], r
+    assert r["pinholes"] <= 1e-4 * r["lit_textured_px"], r
+
+
+@pytest.mark.slow
+def test_7scenes_texture_matches_a_held_out_frame_as_well_as_vertex_colours(tmp_path):
+    """7-Scenes redkitchen RGB-D (30 frames, room light), `endofuse texture --faces 100000`: at
+    a tracked non-keyframe frame its own colour image is matched by the textured model at most
+    3 % worse than by the vertex-coloured mesh (MAE after best gain), no black pinholes."""
+    import cv2
+
+    kitchen = require_data("rgbd", "7scenes-redkitchen-150")
+    run = tmp_path / "run"
+    _cli("run", str(kitchen), "--mode", "rgbd", "--max-frames", "30", "--out", str(run))
+    _cli("texture", str(run), "--faces", "100000")
+    held, T = _held_out_pose(run)
+    real = cv2.imread(str(kitchen / f"frame-{held:06d}.color.jpg"))
+    lit = np.ones(real.shape[:2], bool)
+    r = _held_out_maes(run, real, lit, T)
+    assert r["pixels"] > 0.3 * lit.sum(), r
+    assert r["textured"] <= 1.03 * r["vertex"], r
+    assert r["pinholes"] <= 1e-4 * r["lit_textured_px"], r
