@@ -33,8 +33,9 @@ log = logging.getLogger(__name__)
 SURFACES = ("tsdf", "poisson")
 SEAM_STRIP_TEXELS = 12.0  # width of the Poisson-blended strip along region borders
 # Views blended per face with weights (score / best score) ** VIEW_BLEND_POWER. Measured, MAE
-# after best gain at sinus-35 keyframe 5 / held-out frame 16 (vertex colours 7.90 / 8.02):
-# power 1: 8.21 / 8.55, 0.5: 7.61 / 7.93, 0.25: 7.32 / 7.62; one view per face: 16.8 / 17.2.
+# after best gain at sinus-35 keyframe 5 / held-out frame 16 without colour correction (vertex
+# colours 7.90 / 8.02): power 1: 8.21 / 8.55, 0.5: 7.61 / 7.93, 0.25: 7.32 / 7.62; one view per
+# face: 15.3 / 16.1 (bench_texture_real).
 VIEW_BLEND_POWER = 0.25
 # cameras.json "unit" -> metres per unit (an arbitrary-scale run stays in its own unit).
 UNIT_SCALE = {"m": 1.0, "mm": 1e-3, units.ARBITRARY: 1.0}
