@@ -151,3 +151,41 @@ def test_strip_keeps_the_texture_gradients_and_the_interior(models):
 
         assert corr(2.0) > corr(8.0) > corr(STRIP + 4.0)
         assert corr(STRIP + 4.0) == 0.0
+
+
+def test_blended_bake_is_the_weighted_mean_of_the_views():
+    """The same plane and views, every face blended with weights (1, 0.25) (view_weights): the
+    atlas read back at plane points equals 0.8 x view 0 + 0.2 x view 1, i.e. the albedo colours
+    plus 0.2 OFFSET, on both halves and across the former seam (no seam left)."""
+    views, _ = _scene(n_views=2)
+    imgs = []
+    for v in range(2):
+        X, Y = _ray_plane(views.T_world_image[v])
+        img = 200.0 * _albedo(X, Y) + (OFFSET if v == 1 else 0.0)
+        imgs.append(np.clip(np.round(img), 0, 255).astype(np.uint8))
+    views = make_views(imgs, K, views.T_world_image)
+    g = np.linspace(-HALF, HALF, N)
+    X, Y = np.meshgrid(g, g)
+    verts = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], axis=1)
+    i, j = np.meshgrid(np.arange(N - 1), np.arange(N - 1), indexing="ij")
+    a = (i * N + j).ravel()
+    faces = np.concatenate([np.stack([a, a + 1, a + N + 1], 1), np.stack([a, a + N + 1, a + N], 1)])
+    labels = (verts[faces].mean(axis=1)[:, 0] > 0).astype(np.int64)
+    at = atlas_mod.make_atlas(verts, faces, labels, views, TPM)
+    w = np.tile([1.0, 0.25], (len(faces), 1))
+    page = atlas_mod.bake(verts, faces, labels, at, views, view_weights=w)[0]
+    rng = np.random.default_rng(3)
+    px, py = rng.uniform(-0.8 * HALF, 0.8 * HALF, (2, 400))
+    truth = 200.0 * _albedo(px, py) + 0.2 * OFFSET
+    for side in (0, 1):
+        got = _atlas_at(verts, faces, at, page, px, py, side)
+        sel = (px < 0) if side == 0 else (px >= 0)
+        err = np.abs(got[sel] - truth[sel])
+        assert np.median(err) <= 1.5 and np.percentile(err, 95) <= 4.0, np.percentile(err, 95)
+    # Across x = 0, both faces' texels agree (within rounding and bilinear texel spacing).
+    y0 = rng.uniform(-0.8 * HALF, 0.8 * HALF, 100)
+    x0 = np.zeros_like(y0)
+    jump = np.abs(
+        _atlas_at(verts, faces, at, page, x0, y0, 0) - _atlas_at(verts, faces, at, page, x0, y0, 1)
+    )
+    assert np.median(jump) <= 1.5, np.median(jump)
