@@ -492,6 +492,7 @@ def _ambiguous_groups(
     b: F64,
     d0: F64,
     cfg: MatchConfig,
+    noise: F64,
 ) -> tuple[npt.NDArray[np.bool_], tuple[dict, ...]]:
     """The accepted matches whose group the epipolar lines do not tell from a grid-step shift
     of it (N mask), and a record of each such group (MatchConfig.group_k).
@@ -499,15 +500,21 @@ def _ambiguous_groups(
     Each group's assigned dots are moved by every shift (dc, dr); the growth of the group's
     squared distances (pixels) from its dots' epipolar segments, over the residual scale
     squared, must exceed group_k^2 for every shift that keeps half the group on the matrix. The
-    scale: the rig's calibrated residual (None: unknown, not used) and the scan's robust spread
-    of its matches' signed distances across their lines, in quadrature."""
+    scale is each dot's own: the rig's calibrated residual (None: unknown, not used) and the
+    dot's centre noise, in quadrature. noise (N): each dot's relative centre noise (its
+    background noise over its peak); the scan's robust spread of its matches' signed distances
+    across their lines, each over its dot's noise, sets its unit. A dim dot's centre is several
+    times noisier than a bright one's: one scale for all would count a dim group's scatter as
+    evidence against a shift that runs almost along its lines (a grid turned a few degrees) and
+    keep a group one column off."""
     fp, cols, rows = rig.projector.fx, rig.dot_cols, rig.dot_rows
     idx = np.flatnonzero(ok)
     ab = b[idx] - a[idx]
     q = rig.dot_normalised[proj[idx]] - a[idx]
     signed = (ab[:, 0] * q[:, 1] - ab[:, 1] * q[:, 0]) / np.linalg.norm(ab, axis=1) * fp
     cal = rig.calib_sigma_px or 0.0
-    scale = float(np.hypot(cal, robust_sigma(signed)))
+    w = noise[idx] / max(float(np.median(noise[idx])), 1e-12)
+    scale = np.hypot(cal, robust_sigma(signed / w) * w)  # M: each dot's own, px
     dc, dr = np.meshgrid(
         np.arange(-cfg.shift_cols, cfg.shift_cols + 1),
         np.arange(-cfg.shift_rows, cfg.shift_rows + 1),
@@ -519,7 +526,9 @@ def _ambiguous_groups(
     inside = (sc >= 0) & (sc < cols) & (sr >= 0) & (sr < rows)
     alt = np.where(inside, sr * cols + sc, 0)
     dist = _pair_segment_distance(rig.dot_normalised[alt], a[idx, None], b[idx, None]) * fp
-    grow = np.where(inside, dist**2 - d0[idx, None] ** 2, 0.0) / max(scale, 1e-9) ** 2
+    grow = (
+        np.where(inside, dist**2 - d0[idx, None] ** 2, 0.0) / np.maximum(scale, 1e-9)[:, None] ** 2
+    )
     g = lab[idx]
     ug, gi = np.unique(g, return_inverse=True)
     total = np.zeros((len(ug), len(shifts)))
@@ -542,16 +551,25 @@ def _ambiguous_groups(
         for k in np.flatnonzero(bad)
     )
     if groups:
-        log.debug("match_dots: %d ambiguous groups (scale %.3f px)", len(groups), scale)
+        log.debug(
+            "match_dots: %d ambiguous groups (scale %.3f px median)", len(groups), np.median(scale)
+        )
     return out, groups
 
 
-def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = None) -> DotMatches:
+def match_dots(
+    rig: ActiveRig,
+    cam_uv: npt.ArrayLike,
+    cfg: MatchConfig | None = None,
+    noise: npt.ArrayLike | None = None,
+) -> DotMatches:
     """Match camera dots to projector dots and triangulate them.
 
     Args:
         rig: the calibrated active rig. cam_uv: Nx2 camera dot centres (pixels).
         cfg: correspondence parameters.
+        noise: N relative centre noise of each dot (`dot_noise`: background noise over peak),
+            for the group test's per-dot scale; None: all dots alike.
 
     Returns:
         The DotMatches, one entry per camera dot.
@@ -559,6 +577,9 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
     cfg = cfg or MatchConfig()
     uv = np.asarray(cam_uv, float).reshape(-1, 2)
     n, m = len(uv), len(rig.dots)
+    noise = np.ones(n) if noise is None else np.asarray(noise, float).reshape(-1)
+    if len(noise) != n or not np.all(np.isfinite(noise) & (noise > 0)):
+        raise FrameError(f"dot noise: expected {n} positive finite values, got {noise.shape}")
     cols = rig.dot_cols
     grid = np.column_stack([np.arange(m) % cols, np.arange(m) // cols])
     xc = undistort_points(rig.camera, uv) if n else np.zeros((0, 2))
@@ -654,7 +675,7 @@ def match_dots(rig: ActiveRig, cam_uv: npt.ArrayLike, cfg: MatchConfig | None = 
         # A group shifted by a grid step stays self-consistent: only its lines tell.
         if cfg.group_k > 0 and ok.sum() >= 10:
             ambiguous, groups = _ambiguous_groups(
-                rig, ok, lab, np.where(ok, cand[rows, ch], -1), a, b, cdist[rows, ch], cfg
+                rig, ok, lab, np.where(ok, cand[rows, ch], -1), a, b, cdist[rows, ch], cfg, noise
             )
             ok &= ~ambiguous
     off_line = np.zeros(n, bool)
@@ -755,6 +776,12 @@ BURST_SURFACE_TOL = 0.45e-3  # metres at one frame, over sqrt(frames); never und
 BURST_CREASE_TOL = 2.5  # a crease dot's tolerance, in units of the burst's surface tolerance
 
 
+def dot_noise(det: DotDetections) -> F64:
+    """Each blob's relative centre noise: the background noise over its peak (N). A centre's
+    error grows as the dot dims (read-noise-limited: as 1/peak); match_dots scales it."""
+    return max(float(det.noise), 1e-6) / np.maximum(np.asarray(det.peak, float), 1e-6)
+
+
 def burst_refine(frames: int) -> RefineConfig:
     """The second pass for the mean of a burst of `frames` frames. With the noise down by
     sqrt(frames), a dot more than BURST_SURFACE_TOL / sqrt(frames) (0.16 mm at 8 frames, at
@@ -809,7 +836,7 @@ def scan(
             "(is the projector on and the target in view?)"
         )
     irregular = irregular_blobs(det)
-    m = match_dots(rig, det.uv[~irregular], match)
+    m = match_dots(rig, det.uv[~irregular], match, dot_noise(det)[~irregular])
     # Second pass over the matched dots: shape correction, re-triangulation, surface check.
     mk = np.flatnonzero(m.matched)
     cov = None if det.cov is None else det.cov[~irregular][mk]

@@ -15,7 +15,14 @@ import open3d as o3d
 import pytest
 from typer.testing import CliRunner
 
-from engine.active.dots import MatchConfig, scan
+from engine.active.dots import (
+    MatchConfig,
+    dot_noise,
+    extract_dots,
+    irregular_blobs,
+    match_dots,
+    scan,
+)
 from engine.active.projector import fit_dot_rays
 from engine.errors import CalibrationError
 from frontends.cli import app
@@ -188,3 +195,37 @@ def test_a_group_shifted_by_one_grid_step_is_reported_not_accepted():
     shifts = [g["shift"] for g in s["ambiguous groups"]]
     assert shifts and all(abs(c) + abs(r) == 1 for c, r in shifts), shifts
     assert all(g["margin"] < MatchConfig().group_k ** 2 for g in s["ambiguous groups"])
+
+
+def test_a_dim_group_one_column_off_on_a_turned_step_is_reported_not_accepted():
+    # Issue 21's case: equal-angle beams, grid 3 deg off the baseline, the step turned 40 deg,
+    # seed 202. A group of dim dots (about a third of the median peak) on the far face settles
+    # one column off: the shift runs almost along their epipolar lines (a few hundredths to
+    # 0.3 px across them), and their centres scatter two to three times more than the bright
+    # dots'. Scored with one scale for all the dots, that scatter reads as evidence for the
+    # wrong column and the group is kept, millimetres off the step; scored with each dot's
+    # own centre noise it is ambiguous, rejected and reported.
+    rig = ds.default_rig(beams="equal_angle", grid_angle_deg=3.0)
+    target = ds.step_target(40)
+    shot = ds.render_dots(rig, target, seed=202)
+    det = extract_dots(shot.image)
+    irr = irregular_blobs(det)
+
+    def off_mm(m):
+        ok = m.matched
+        return ds.surface_distance(target, m.points[ok]) / MM, m.proj_index[ok], np.flatnonzero(ok)
+
+    # One scale for all the dots (match_dots without their noise): the shifted group is kept.
+    off, proj, rows = off_mm(match_dots(rig, det.uv[~irr]))
+    far = off > 2.0
+    assert far.sum() >= 5, off.max()
+    noise = dot_noise(det)[~irr]
+    assert np.median(noise[rows[far]]) > 1.5 * np.median(noise)  # the group is dim
+
+    _, m, _ = scan(shot.image, rig)
+    off, _, _ = off_mm(m)
+    s = m.summary()
+    assert off.max() < 2.0 and s["matched"] > 850, (off.max(), s["matched"])
+    assert s["ambiguous group"] >= far.sum(), s
+    shifts = [g["shift"] for g in s["ambiguous groups"]]
+    assert [1, 0] in shifts or [-1, 0] in shifts, shifts
