@@ -101,14 +101,16 @@ class _Backend:
 def resolve_fusion_scale(cfg: FusionConfig, depth: DepthMap) -> FusionConfig:
     """Fill an automatic voxel size / depth limit from a depth map: the voxel from its median
     depth, the limit 2.5 x that median, or farther to take in 99.9 % of the map (a keyframe's
-    own surface is fused whole, even the far background of a single stereo pair)."""
+    own surface is fused whole, even the far background of a single stereo pair), but at most
+    4 x the median (beyond it lie the small disparities' long tail of far outliers)."""
     upd: dict[str, float] = {}
     z = depth.depth[np.isfinite(depth.depth)]
     med = float(np.median(z)) if len(z) else 0.05
     if cfg.voxel_size_m is None:
         upd["voxel_size_m"] = med / 70.0
     if cfg.max_depth_m is None:
-        upd["max_depth_m"] = max(2.5 * med, float(np.percentile(z, 99.9)) if len(z) else 0.0)
+        far = float(np.percentile(z, 99.9)) if len(z) else 0.0
+        upd["max_depth_m"] = max(2.5 * med, min(far, 4.0 * med))
     if upd:
         log.info("fusion scale from the first keyframe (median depth %.4f m): %s", med, upd)
     return cfg.model_copy(update=upd)

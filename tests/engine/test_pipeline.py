@@ -11,8 +11,8 @@ from engine.camera import pose_inverse, project_distorted, transform_points
 from engine.config import Config
 from engine.errors import FrameError, InputError, TrackingError
 from engine.eval.trajectory import evaluate
-from engine.pipeline import Engine
-from engine.types import Frame
+from engine.pipeline import Engine, resolve_fusion_scale
+from engine.types import DepthMap, Frame
 from frontends.sources.recording import RecordingSource
 from frontends.sources.registry import DEFAULT_RECORDING
 
@@ -151,3 +151,23 @@ def test_a_source_that_never_shows_features_is_refused():
         assert not eng.step(_black(i, i / 25)).tracked
     with pytest.raises(TrackingError, match=f"frame {n - 1}: no trackable features in {n} frames"):
         eng.step(_black(n - 1, (n - 1) / 25))
+
+
+def test_fusion_depth_limit_takes_the_surface_not_the_far_outliers() -> None:
+    """The automatic depth limit reaches a keyframe's own far surface (99.9 % of its depth) but
+    not the long tail of far outliers small disparities give (a chessboard pair: 99th
+    percentile 31 m at a 1 m median made a Poisson surface of nothing)."""
+    rng = np.random.default_rng(0)
+    K = np.array([[500.0, 0, 160], [0, 500, 120], [0, 0, 1]])
+    near = rng.uniform(0.05, 0.19, (240, 320)).astype(np.float32)  # median 0.12, far end 1.6 x
+    cfg = Config().fusion
+    limit = resolve_fusion_scale(cfg, DepthMap(near, np.ones_like(near), K)).max_depth_m
+    assert limit >= np.percentile(near, 99.9) and limit == pytest.approx(2.5 * np.median(near))
+    wide = near.copy()
+    wide[:, :8] = np.linspace(0.2, 0.4, 240)[:, None]  # 2.5 % of the map at 1.7-3.3 x the median
+    limit = resolve_fusion_scale(cfg, DepthMap(wide, np.ones_like(wide), K)).max_depth_m
+    assert limit == pytest.approx(np.percentile(wide, 99.9))
+    tail = near.copy()
+    tail.ravel()[rng.choice(tail.size, tail.size // 50, replace=False)] = 40.0  # 2 % at 40 m
+    limit = resolve_fusion_scale(cfg, DepthMap(tail, np.ones_like(tail), K)).max_depth_m
+    assert limit == pytest.approx(4.0 * np.median(tail))
