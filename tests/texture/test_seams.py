@@ -47,8 +47,8 @@ def test_poisson_strip_is_a_linear_ramp_on_a_rectangle():
     np.testing.assert_allclose(out - img, expected, atol=1e-3)
 
 
-def _plane_model(seam_strip):
-    """The two-view plane, its grid mesh labelled by half, the atlas and the baked page."""
+def _plane_setup():
+    """The two-view plane (view 1 brighter by OFFSET), its grid mesh labelled by half, the atlas."""
     views, _ = _scene(n_views=2)
     imgs = []
     for v in range(2):
@@ -64,6 +64,12 @@ def _plane_model(seam_strip):
     faces = np.concatenate([np.stack([a, a + 1, a + N + 1], 1), np.stack([a, a + N + 1, a + N], 1)])
     labels = (verts[faces].mean(axis=1)[:, 0] > 0).astype(np.int64)
     at = atlas_mod.make_atlas(verts, faces, labels, views, TPM)
+    return views, verts, faces, labels, at
+
+
+def _plane_model(seam_strip):
+    """The two-view plane, its grid mesh labelled by half, the atlas and the baked page."""
+    views, verts, faces, labels, at = _plane_setup()
     page = atlas_mod.bake(verts, faces, labels, at, views, seam_strip=seam_strip)[0]
     return verts, faces, labels, at, page
 
@@ -157,21 +163,7 @@ def test_blended_bake_is_the_weighted_mean_of_the_views():
     """The same plane and views, every face blended with weights (1, 0.25) (view_weights): the
     atlas read back at plane points equals 0.8 x view 0 + 0.2 x view 1, i.e. the albedo colours
     plus 0.2 OFFSET, on both halves and across the former seam (no seam left)."""
-    views, _ = _scene(n_views=2)
-    imgs = []
-    for v in range(2):
-        X, Y = _ray_plane(views.T_world_image[v])
-        img = 200.0 * _albedo(X, Y) + (OFFSET if v == 1 else 0.0)
-        imgs.append(np.clip(np.round(img), 0, 255).astype(np.uint8))
-    views = make_views(imgs, K, views.T_world_image)
-    g = np.linspace(-HALF, HALF, N)
-    X, Y = np.meshgrid(g, g)
-    verts = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], axis=1)
-    i, j = np.meshgrid(np.arange(N - 1), np.arange(N - 1), indexing="ij")
-    a = (i * N + j).ravel()
-    faces = np.concatenate([np.stack([a, a + 1, a + N + 1], 1), np.stack([a, a + N + 1, a + N], 1)])
-    labels = (verts[faces].mean(axis=1)[:, 0] > 0).astype(np.int64)
-    at = atlas_mod.make_atlas(verts, faces, labels, views, TPM)
+    views, verts, faces, labels, at = _plane_setup()
     w = np.tile([1.0, 0.25], (len(faces), 1))
     page = atlas_mod.bake(verts, faces, labels, at, views, view_weights=w)[0]
     rng = np.random.default_rng(3)
