@@ -241,6 +241,17 @@ def test_unreachable_url_and_missing_device() -> None:
     assert e.value.path == "97"
 
 
+def _pack_side_by_side(rec: Path, n: int, packed: Path) -> Path:
+    """The first n frames of a recording's left and right videos side by side, as MJPEG."""
+    cmd = [
+        FFMPEG, "-y", "-loglevel", "error",
+        "-i", str(rec / "left.mp4"), "-i", str(rec / "right.mp4"), "-filter_complex", "hstack",
+        "-frames:v", str(n), "-c:v", "mjpeg", "-q:v", "2", str(packed),
+    ]  # fmt: skip
+    subprocess.run(cmd, check=True, timeout=60)
+    return packed
+
+
 def test_endofuse_run_ingests_a_live_stereo_stream(serve, tmp_path: Path) -> None:
     """`endofuse run URL` end to end: the default recording packed side by side, served as MJPEG."""
     import json
@@ -249,13 +260,7 @@ def test_endofuse_run_ingests_a_live_stereo_stream(serve, tmp_path: Path) -> Non
     root = Path(__file__).resolve().parents[2]
     rec = root / "recordings" / "default"
     n = 60
-    packed = tmp_path / "sbs.avi"
-    cmd = [
-        FFMPEG, "-y", "-loglevel", "error",
-        "-i", str(rec / "left.mp4"), "-i", str(rec / "right.mp4"), "-filter_complex", "hstack",
-        "-frames:v", str(n), "-c:v", "mjpeg", "-q:v", "2", str(packed),
-    ]  # fmt: skip
-    subprocess.run(cmd, check=True, timeout=60)
+    packed = _pack_side_by_side(rec, n, tmp_path / "sbs.avi")
     url, _ = serve(packed, loop=False)
     out = tmp_path / "live_run"
     p = subprocess.run(
@@ -287,13 +292,7 @@ def test_endofuse_run_ends_cleanly_when_a_udp_sender_stops(tmp_path: Path) -> No
     root = Path(__file__).resolve().parents[2]
     rec = root / "recordings" / "default"
     n = 40
-    packed = tmp_path / "sbs.avi"
-    cmd = [
-        FFMPEG, "-y", "-loglevel", "error",
-        "-i", str(rec / "left.mp4"), "-i", str(rec / "right.mp4"), "-filter_complex", "hstack",
-        "-frames:v", str(n), "-c:v", "mjpeg", "-q:v", "2", str(packed),
-    ]  # fmt: skip
-    subprocess.run(cmd, check=True, timeout=60)
+    packed = _pack_side_by_side(rec, n, tmp_path / "sbs.avi")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
