@@ -492,15 +492,16 @@ def _nearest_valid(
     dist, label = cv2.distanceTransformWithLabels(
         (~valid).view(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
     )
-    nearest = np.flatnonzero(valid)[label - 1]
     r = int(np.ceil(reach_px))
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    enclosed = cv2.morphologyEx(valid.view(np.uint8), cv2.MORPH_CLOSE, disc).astype(bool)
-    return (
-        d.ravel()[nearest],
-        conf.ravel()[nearest],
-        np.where(enclosed, dist, _NO_DEPTH).astype(np.float32),
-    )
+    enclosed = cv2.morphologyEx(valid.view(np.uint8), cv2.MORPH_CLOSE, disc).view(bool)
+    # only the enclosed hole pixels read a neighbour (valid pixels keep their own)
+    hole = np.flatnonzero(enclosed & ~valid)
+    nearest = np.flatnonzero(valid)[label.ravel()[hole] - 1]
+    d_near, conf_near = d.copy(), conf.copy()
+    d_near.ravel()[hole] = d.ravel()[nearest]
+    conf_near.ravel()[hole] = conf.ravel()[nearest]
+    return d_near, conf_near, np.where(enclosed, dist, _NO_DEPTH).astype(np.float32)
 
 
 def _rot4(R: npt.ArrayLike) -> F64:
