@@ -44,7 +44,6 @@ HAMLYN = DATA / "stereo-endo" / "hamlyn-f7-heart"
 OPENCV = DATA / "calib" / "opencv-stereo-chessboard"
 OPENCV_PAIR = "01"
 # One stereo frame per set: each voxel sees one observation, so mesh from a weight of 0.3.
-SINGLE_FRAME_TOML = "[fusion]\nmin_weight = 0.3\n"
 METHODS = ("a_vertex_colours", "b_best_view", "c_full", "d_albedo")
 # texture.run.main settings of the textured methods.
 VARIANTS = {
@@ -217,9 +216,8 @@ def _set_stereo(
     from frontends.trajectory_io import read_tum
 
     run = tmp / name / "run"
-    toml = tmp / "single_frame.toml"
-    toml.write_text(SINGLE_FRAME_TOML)
-    args = ["run", str(source), "--out", str(run), "--config", str(toml)]
+    # the default fusion weights adapt to a voxel's views: one pair needs no config
+    args = ["run", str(source), "--out", str(run)]
     wall = _cli(*args, *(["--calib", str(calib)] if calib else []))
     # One frame leaves the stereo holes in the TSDF mesh; the Poisson surface bridges them.
     models, tex = _texture(run, "poisson")
