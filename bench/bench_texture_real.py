@@ -136,10 +136,10 @@ def _keyframe_view(run: Path, index: int | None = None):
 
 def _set_sinus(tmp: Path, out_dir: Path) -> dict:
     """sinus-35 in mono mode; held out: the non-keyframe frame nearest the middle."""
+    from engine.io.trajectory import read_tum
     from engine.masks import valid_region_mask
     from engine.types import CameraModel
     from frontends.sources.datasets_mono import SinusSource
-    from frontends.trajectory_io import read_tum
 
     run = tmp / "sinus" / "run"
     wall = _cli("run", str(SINUS), "--mode", "mono", "--out", str(run))
@@ -176,8 +176,8 @@ def _set_sinus(tmp: Path, out_dir: Path) -> dict:
 
 def _set_kitchen(tmp: Path, out_dir: Path) -> dict:
     """7-Scenes redkitchen RGB-D; held out: the non-keyframe frame nearest the middle."""
+    from engine.io.trajectory import read_tum
     from engine.types import CameraModel
-    from frontends.trajectory_io import read_tum
 
     run = tmp / "kitchen" / "run"
     wall = _cli("run", str(KITCHEN), "--mode", "rgbd", "--max-frames", str(KITCHEN_FRAMES),
@@ -211,9 +211,9 @@ def _set_stereo(
 ) -> dict:
     """One stereo frame; held out: the raw right image at the rig's right-from-left pose."""
     from engine.camera import pose_inverse
+    from engine.io.trajectory import read_tum
     from engine.masks import valid_region_mask
     from frontends.calib_io import load_calibration
-    from frontends.trajectory_io import read_tum
 
     run = tmp / name / "run"
     # the default fusion weights adapt to a voxel's views: one pair needs no config

@@ -29,7 +29,7 @@ N_FACES = 200_000
 
 def _make_run(run: Path) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """Write keyframes, cameras.json and mesh.ply; return images, depths, K."""
-    from frontends.ply import write_ply
+    from engine.io.ply import write_ply
     from frontends.sources.synthetic import StereoRenderer, make_rig, make_scene, make_trajectory
     from texture.surface import Surface, decimate
 

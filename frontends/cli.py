@@ -235,8 +235,8 @@ def eval_traj(
     """ATE RMSE and RPE of EST against GT, associated by timestamp."""
     from engine import units
     from engine.eval.trajectory import evaluate
-    from frontends.atomic import write_text
-    from frontends.trajectory_io import read_tum, tum_unit
+    from engine.io.atomic import write_text
+    from engine.io.trajectory import read_tum, tum_unit
 
     try:
         if align not in ("se3", "sim3", "none"):
@@ -277,7 +277,7 @@ def eval_disparity(
     out: Annotated[Path | None, typer.Option(help="JSON output (default: EST.eval.json)")] = None,
 ) -> None:
     """EPE and bad-1/2/4 (holes count as errors) of EST against GT."""
-    from frontends.atomic import write_text
+    from engine.io.atomic import write_text
     from frontends.stereo_cmd import evaluate_disparity_files
 
     try:

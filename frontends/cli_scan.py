@@ -26,8 +26,8 @@ from engine.active.dots import (
 )
 from engine.active.dots import scan as scan_image
 from engine.errors import EndofuseError, InputError
-from frontends.atomic import write_text
-from frontends.ply import write_ply
+from engine.io.atomic import write_text
+from engine.io.ply import write_ply
 from frontends.rig_io import load_rig
 
 app = typer.Typer(help="Active-stereo scans.", no_args_is_help=True)

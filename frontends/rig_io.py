@@ -19,8 +19,8 @@ import numpy as np
 
 from engine.active.rays import ActiveRig
 from engine.errors import CalibrationError, InputError
+from engine.io.atomic import atomic_open
 from engine.types import CameraModel
-from frontends.atomic import atomic_open
 
 _UNIT_TO_M = {"mm": 1e-3, "m": 1.0}
 KEYS = (

@@ -31,12 +31,12 @@ from tqdm import tqdm
 from engine import units
 from engine.config import Config
 from engine.errors import EndofuseError, InputError, TrackingError
+from engine.io.atomic import write_text
+from engine.io.ply import write_ply
+from engine.io.trajectory import write_tum
 from engine.pipeline import Engine
 from engine.sinks import NullSink, Sink
-from frontends.atomic import write_text
-from frontends.ply import write_ply
 from frontends.sources.base import FrameSource
-from frontends.trajectory_io import write_tum
 
 log = logging.getLogger(__name__)
 

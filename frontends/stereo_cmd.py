@@ -12,10 +12,10 @@ from engine.config import Config
 from engine.depth.stereo import depth_from_stereo, make_stereo_matcher
 from engine.errors import InputError
 from engine.eval.disparity import disparity_metrics
+from engine.io.atomic import atomic_open
+from engine.io.pfm import read_pfm, write_pfm
+from engine.io.ply import write_ply
 from engine.types import StereoRig
-from frontends.atomic import atomic_open
-from frontends.pfm import read_pfm, write_pfm
-from frontends.ply import write_ply
 
 
 def read_image(path: Path) -> np.ndarray:

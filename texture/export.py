@@ -16,8 +16,8 @@ import trimesh
 
 from engine import units
 from engine.errors import InputError
-from frontends.atomic import atomic_open
-from frontends.ply import write_ply
+from engine.io.atomic import atomic_open
+from engine.io.ply import write_ply
 from texture.atlas import Atlas, texel_coords
 from texture.views import bilinear_sample
 

@@ -22,7 +22,7 @@ import open3d as o3d
 
 from engine import units
 from engine.errors import InputError
-from frontends.atomic import write_text
+from engine.io.atomic import write_text
 from texture import atlas as atlas_mod
 from texture import export, surface
 from texture import views as views_mod

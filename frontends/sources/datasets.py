@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from engine.errors import FrameError, InputError
+from engine.io.trajectory import poses_from_tq, read_tum
 from engine.types import CameraModel, Frame, StereoRig
 from frontends.sources.folder import PairedImageSource, list_images, natural_key, read_image
-from frontends.trajectory_io import poses_from_tq, read_tum
 
 log = logging.getLogger(__name__)
 

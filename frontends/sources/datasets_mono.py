@@ -15,9 +15,9 @@ import cv2
 import numpy as np
 
 from engine.errors import CalibrationError, FrameError, InputError
+from engine.io.trajectory import poses_from_tq, read_kitti, read_tum
 from engine.types import CameraModel, Frame
 from frontends.sources.folder import list_images, read_image
-from frontends.trajectory_io import poses_from_tq, read_kitti, read_tum
 
 log = logging.getLogger(__name__)
 

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from engine.errors import FrameError, InputError
+from engine.io.trajectory import read_tum
 from engine.types import CameraModel, Frame, StereoRig
 from frontends.sources.folder import ImageFolderSource, StereoFolderSource
 from frontends.sources.video import MonoVideoSource, StereoVideoSource
-from frontends.trajectory_io import read_tum
 
 log = logging.getLogger(__name__)
 

@@ -116,8 +116,8 @@ def test_fit_planes_cli_refits_with_crease_spots_from_a_scan(rig, tmp_path):
     # leaves 0.86 deg off comes within 0.3 deg of its true angle to the parallel faces.
     from typer.testing import CliRunner
 
+    from engine.io.ply import write_ply
     from frontends.cli_scan import _read_points, fit_app
-    from frontends.ply import write_ply
     from tests.conftest import scan_dots_cli
 
     shot = ds.render_dots(rig, ds.step_target(0.0), seed=260)

@@ -255,7 +255,7 @@ def _evo_figures(ref_file, est_file, align, rpe_kwargs):
 
 @pytest.mark.parametrize(("ref_name", "est_name", "align"), EVO_CASES)
 def test_against_evo(ref_name, est_name, align):
-    from frontends.trajectory_io import read_trajectory
+    from engine.io.trajectory import read_trajectory
 
     ref_file = require_data("trajectories", "evo-test", ref_name)
     est_file = require_data("trajectories", "evo-test", est_name)
@@ -280,7 +280,7 @@ def test_against_evo(ref_name, est_name, align):
 
 
 def test_rpe_variants_against_evo():
-    from frontends.trajectory_io import read_tum
+    from engine.io.trajectory import read_tum
 
     ref_file = require_data("trajectories", "evo-test", "freiburg1_xyz-groundtruth.txt")
     est_file = require_data("trajectories", "evo-test", "freiburg1_xyz-rgbdslam.txt")
@@ -307,7 +307,7 @@ def test_rpe_variants_against_evo():
 
 
 def test_one_to_one_differs_from_evo_only_at_repeated_stamps():
-    from frontends.trajectory_io import read_euroc_csv, read_tum
+    from engine.io.trajectory import read_euroc_csv, read_tum
 
     t_ref, _ = read_euroc_csv(require_data("trajectories", "evo-test", "V102_groundtruth.csv"))
     t_est, _ = read_tum(require_data("trajectories", "evo-test", "V102.txt"))

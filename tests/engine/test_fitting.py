@@ -150,8 +150,8 @@ def test_parallel_planes_share_the_normal_of_the_well_seen_face():
 def test_fit_planes_cli_prints_the_common_normal_separation(tmp_path):
     from typer.testing import CliRunner
 
+    from engine.io.ply import write_ply
     from frontends.cli_scan import fit_app
-    from frontends.ply import write_ply
 
     rng = np.random.default_rng(6)
     n = np.array([0.0, 0.1, 1.0]) / np.linalg.norm([0.0, 0.1, 1.0])
@@ -247,8 +247,8 @@ def test_cylinder_fit_leaves_out_limb_points_seen_edge_on():
 def test_fit_cylinder_cli_prints_diameter_with_its_uncertainty(tmp_path):
     from typer.testing import CliRunner
 
+    from engine.io.ply import write_ply
     from frontends.cli_scan import fit_app
-    from frontends.ply import write_ply
 
     # A 20 mm cylinder (axis along y, 45 mm away) seen from the origin over +-40 deg of its arc;
     # noise along the viewing rays growing with range^2, as a dot scan's.
@@ -357,8 +357,8 @@ def test_spots_cut_by_a_crease_are_found_and_left_out_of_the_plane_fits():
 def test_fit_distance_cli_snaps_the_picks_to_the_cloud(tmp_path):
     from typer.testing import CliRunner
 
+    from engine.io.ply import write_ply
     from frontends.cli_scan import fit_app
-    from frontends.ply import write_ply
 
     # A 0.5 mm grid on the plane z = 30 mm; picks 0.1 mm off two grid points 7 and 4 steps apart.
     g = np.arange(-10, 11) * 0.5e-3

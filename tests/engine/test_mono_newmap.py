@@ -20,9 +20,9 @@ from bench.bench_mono import loop_sim3_error, loop_source, run_mono
 from engine.camera import depth_to_points
 from engine.config import Config
 from engine.eval.trajectory import ate, path_length
+from engine.io.trajectory import read_tum
 from engine.mono.engine import MonoEngine
 from frontends.runner import Runner
-from frontends.trajectory_io import read_tum
 from tests.engine.test_mono_loop import run_poses_only
 
 GAP = (85, 105)  # black frames [start, end)

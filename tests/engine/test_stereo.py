@@ -1,5 +1,5 @@
 """Dense stereo: synthetic pairs with known disparity, real data against OpenCV SGBM + WLS,
-Middlebury 2014 metric depth, PFM round trip."""
+Middlebury 2014 metric depth."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from engine.depth.stereo import (
     peer_sgbm_wls,
 )
 from engine.eval.disparity import disparity_metrics
-from frontends.pfm import read_pfm, write_pfm
+from engine.io.pfm import read_pfm
 from tests.conftest import require_data
 
 # bad-2 ratio ours / peer: at most 0.39 achieved on the 8 other scenes and 0.55 on Tsukuba
@@ -182,23 +182,3 @@ def _rectification(K, baseline_m, size) -> Rectification:
         map2y=empty,
         size=(w, h),
     )
-
-
-def test_pfm_round_trip(tmp_path):
-    rng = np.random.default_rng(1)
-    a = rng.normal(size=(7, 5)).astype(np.float32)
-    a[2, 3] = np.nan
-    a[0, 0] = np.inf
-    p = tmp_path / "x.pfm"
-    write_pfm(p, a)
-    b = read_pfm(p)
-    np.testing.assert_array_equal(a, b)  # NaN positions compare equal
-    c = rng.normal(size=(3, 4, 3)).astype(np.float32)
-    write_pfm(p, c)
-    np.testing.assert_array_equal(read_pfm(p), c)
-    # header and bottom-to-top row order as the spec says
-    raw = p.read_bytes()
-    assert raw.startswith(b"PF\n4 3\n-1.0\n")
-    first_row_stored = np.frombuffer(raw[len(b"PF\n4 3\n-1.0\n") :][: 4 * 12], "<f4")
-    np.testing.assert_array_equal(first_row_stored, c[-1].ravel())
-    assert list(tmp_path.iterdir()) == [p]  # no temp file left behind

@@ -14,8 +14,8 @@ import pytest
 import rerun as rr
 
 from engine.eval.trajectory import evaluate
+from engine.io.trajectory import read_tum
 from frontends.sources.synthetic import render_recording
-from frontends.trajectory_io import read_tum
 
 ROOT = Path(__file__).resolve().parents[2]
 N = 40

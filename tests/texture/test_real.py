@@ -259,7 +259,7 @@ def _held_out_maes(run: Path, real: np.ndarray, lit: np.ndarray, T: np.ndarray) 
 
 def _held_out_pose(run: Path) -> tuple[int, np.ndarray]:
     """(index, world-from-camera pose) of the tracked non-keyframe frame nearest the middle."""
-    from frontends.trajectory_io import read_tum
+    from engine.io.trajectory import read_tum
 
     cams = json.loads((run / "keyframes" / "cameras.json").read_text())
     kf_t = {round(k["timestamp"], 6) for k in cams["keyframes"]}

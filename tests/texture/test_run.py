@@ -11,8 +11,8 @@ import trimesh
 from typer.testing import CliRunner
 
 from engine.errors import InputError
+from engine.io.ply import write_ply
 from frontends.cli_texture import app
-from frontends.ply import write_ply
 from tests.texture.test_views import FOCAL, H, K, W, albedo, grid_plane, look_at, render
 from texture import run
 

@@ -11,7 +11,7 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from frontends.ply import write_ply
+from engine.io.ply import write_ply
 from tests.texture.test_run import make_run_dir
 from tests.texture.test_views import (
     H,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from engine.errors import InputError
-from frontends import trajectory_io as tio
+from engine.io import trajectory as tio
 from tests.conftest import require_data
 
 EVO_TEST = ("trajectories", "evo-test")

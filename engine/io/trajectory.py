@@ -24,8 +24,8 @@ from scipy.spatial.transform import Rotation
 
 from engine import units
 from engine.errors import InputError
+from engine.io.atomic import atomic_open
 from engine.types import F64
-from frontends.atomic import atomic_open
 
 logger = logging.getLogger(__name__)
 
