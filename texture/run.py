@@ -23,6 +23,7 @@ import open3d as o3d
 from engine import units
 from engine.errors import InputError
 from engine.io.atomic import write_text
+from engine.run_dir import RunDir
 from texture import atlas as atlas_mod
 from texture import export, surface
 from texture import views as views_mod
@@ -37,8 +38,6 @@ SEAM_STRIP_TEXELS = 12.0  # width of the Poisson-blended strip along region bord
 # colours 7.90 / 8.02): power 1: 8.21 / 8.55, 0.5: 7.61 / 7.93, 0.25: 7.32 / 7.62; one view per
 # face: 15.3 / 16.1 (bench_texture_real).
 VIEW_BLEND_POWER = 0.25
-# cameras.json "unit" -> metres per unit (an arbitrary-scale run stays in its own unit).
-UNIT_SCALE = {"m": 1.0, "mm": 1e-3, units.ARBITRARY: 1.0}
 
 
 def length_unit(run_dir: Path) -> str:
@@ -50,16 +49,7 @@ def length_unit(run_dir: Path) -> str:
     Returns:
         units.METRES, or units.ARBITRARY for a monocular run without a known scale.
     """
-    cams = Path(run_dir) / "keyframes" / "cameras.json"
-    try:
-        unit = json.loads(cams.read_text()).get("unit", "m")
-    except (OSError, ValueError, AttributeError) as e:
-        raise InputError(f"unreadable cameras file ({e!r})", path=cams) from e
-    if unit not in UNIT_SCALE:
-        raise InputError(
-            f"unknown unit {unit!r}; expected one of {', '.join(UNIT_SCALE)}", path=cams
-        )
-    return units.ARBITRARY if unit == units.ARBITRARY else units.METRES
+    return RunDir(run_dir).length_unit()
 
 
 def load_views(run_dir: Path) -> views_mod.Views:
@@ -69,45 +59,19 @@ def load_views(run_dir: Path) -> views_mod.Views:
         run_dir: a run directory written by `endofuse run`.
 
     Returns:
-        The Views.
+        The Views (poses T_world_image, in metres for a metric run).
     """
-    cams = Path(run_dir) / "keyframes" / "cameras.json"
-    if not cams.is_file():
-        raise InputError(
-            "no keyframes/cameras.json: expected a run directory written by `endofuse run` "
-            "with keyframe images",
-            path=cams,
-        )
-    try:
-        meta = json.loads(cams.read_text())
-        K = np.asarray(meta["K"], dtype=np.float64)
-        entries = meta["keyframes"]
-        scale = UNIT_SCALE[meta.get("unit", "m")]
-    except (ValueError, KeyError, TypeError) as e:
-        raise InputError(
-            f"malformed cameras file ({e!r}); expected K, unit, keyframes", path=cams
-        ) from e
-    if not entries:
-        raise InputError("the run has no keyframes to texture from", path=cams)
-    images, poses, ids = [], [], []
-    for kf in entries:
-        f = cams.parent / kf["file"]
-        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
-        if img is None:
-            raise InputError("keyframe image missing or unreadable", path=f, frame=kf.get("id"))
-        T = np.asarray(kf["T_world_image"], dtype=np.float64).reshape(4, 4).copy()
-        T[:3, 3] *= scale
-        images.append(img)
+    rd = RunDir(run_dir)
+    cams = rd.read_cameras()
+    if not cams.keyframes:
+        raise InputError("the run has no keyframes to texture from", path=rd.cameras)
+    images = rd.read_keyframe_images(cams)
+    poses = []
+    for kf in cams.keyframes:
+        T = kf.T_world_image.copy()
+        T[:3, 3] *= cams.metres_per_unit
         poses.append(T)
-        ids.append(int(kf["id"]))
-    w, h = int(meta.get("width", images[0].shape[1])), int(meta.get("height", images[0].shape[0]))
-    if images[0].shape[:2] != (h, w):
-        raise InputError(
-            f"keyframe images are {images[0].shape[1]}x{images[0].shape[0]}, "
-            f"cameras.json says {w}x{h}",
-            path=cams,
-        )
-    return views_mod.make_views(images, K, poses, ids)
+    return views_mod.make_views(images, cams.K, poses, [kf.id for kf in cams.keyframes])
 
 
 def load_surface(
@@ -125,14 +89,14 @@ def load_surface(
     """
     run_dir = Path(run_dir)
     if kind == "tsdf":
-        path = run_dir / "mesh.ply"
+        path = RunDir(run_dir).mesh
         if not path.is_file():
             raise InputError("no TSDF mesh: expected mesh.ply from `endofuse run`", path=path)
         m = o3d.io.read_triangle_mesh(str(path))
         s = surface.from_open3d(m)
         return surface.clean(surface.check_surface(s, path=path))
     if kind == "poisson":
-        path = run_dir / "points.ply"
+        path = RunDir(run_dir).points
         if not path.is_file():
             raise InputError("no fused points: expected points.ply from `endofuse run`", path=path)
         pcd = o3d.io.read_point_cloud(str(path))
@@ -232,9 +196,8 @@ def main(
         The textured/ folder.
     """
     run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise InputError("run directory not found", path=run_dir)
-    out = run_dir / "textured"
+    rd = RunDir(run_dir).require()
+    out = rd.textured
     secs: dict[str, float] = {}
     t0 = time.perf_counter()
 
@@ -270,7 +233,7 @@ def main(
         raise InputError(
             f"none of the {len(f)} faces of the surface faces a keyframe unoccluded: expected "
             "keyframe poses in the surface's world frame",
-            path=run_dir / "keyframes" / "cameras.json",
+            path=rd.cameras,
         )
     if hidden.any():
         n_hidden = int(hidden.sum())
