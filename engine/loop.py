@@ -19,19 +19,16 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
-from engine.camera import pose_inverse
 from engine.config import LoopConfig
-from engine.mono.place import (
-    PlaceIndex,
-    Vocabulary,
-    orb_at,
+from engine.geometry.align import (
     project_points,
-    ransac_sim3,
-    sim3_reprojection_errors,
+    ransac_alignment,
+    refine_alignment,
+    reprojection_errors,
 )
+from engine.geometry.matching import mutual_matches, ratio_matches
+from engine.mono.place import PlaceIndex, Vocabulary, orb_at
 from engine.pose_graph import optimise_pose_graph, relative_pose
 from engine.types import F64
 
@@ -48,91 +45,6 @@ class Place:
     P: F64  # (N, 3) points in the keyframe's camera frame, metres
     desc: U8  # (N, 32) ORB descriptors
     ids: npt.NDArray[np.int64]  # (N,) landmark ids (shared ids: the keyframes are covisible)
-
-
-def _rigid(R: F64, t: F64) -> F64:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
-
-
-def reprojection_errors(
-    T_b_a: F64, Pa: F64, uva: F64, Pb: F64, uvb: F64, K: F64
-) -> tuple[F64, F64]:
-    """Reprojection errors of corresponding points under a rigid motion, both ways.
-
-    Args:
-        T_b_a: 4x4 maps camera-a points to camera b. Pa, uva: camera-a points and pixels.
-        Pb, uvb: the corresponding camera-b points and pixels. K: intrinsics (both cameras).
-
-    Returns:
-        (errors (px) of Pa projected into b against uvb, of Pb into a against uva; inf behind).
-    """
-    return sim3_reprojection_errors(T_b_a, Pa, uvb, Pb, uva, K)
-
-
-def ransac_se3(
-    Pa: F64,
-    uva: F64,
-    Pb: F64,
-    uvb: F64,
-    K: F64,
-    gate_px: float = 3.0,
-    iterations: int = 200,
-    seed: int = 0,
-) -> tuple[F64 | None, npt.NDArray[np.bool_]]:
-    """RANSAC rigid motion T_b_a from 3-D/3-D pairs, scored by reprojection in both images.
-
-    A pair is an inlier when a's point reprojects within gate_px of its pixel in b and b's point
-    within gate_px of its pixel in a (depth-error tolerant, unlike a 3-D distance gate).
-
-    Args:
-        Pa, uva: Nx3 camera-a points and their pixels. Pb, uvb: the corresponding camera-b ones.
-        K: intrinsics. gate_px: inlier gate. iterations: 3-point samples. seed: sampling.
-
-    Returns:
-        (4x4 T_b_a refit on the inliers, or None below 3 inliers; N bool inliers).
-    """
-    # 1. Hypotheses from 3-point samples scored by reprojection in both images, refit on the
-    # best one's inliers (the Sim(3) RANSAC of the monocular loop, without scale).
-    T, best = ransac_sim3(Pa, Pb, uva, uvb, K, gate_px, iterations, seed, with_scale=False)
-    if T is None or best.sum() < 3:
-        return None, best
-
-    def score(T: F64) -> npt.NDArray[np.bool_]:
-        eb, ea = reprojection_errors(T, Pa, uva, Pb, uvb, K)
-        return (eb < gate_px) & (ea < gate_px)
-
-    # 2. Robust reprojection refit on the inliers, re-scored.
-    T = refine_se3(T, Pa[best], uva[best], Pb[best], uvb[best], K, gate_px)
-    return T, score(T)
-
-
-def refine_se3(
-    T_b_a: F64, Pa: F64, uva: F64, Pb: F64, uvb: F64, K: F64, huber_px: float = 2.0
-) -> F64:
-    """Rigid motion T_b_a minimising the robust reprojection errors in both images.
-
-    Args:
-        T_b_a: initial 4x4. Pa, uva / Pb, uvb: corresponding points and pixels of each camera.
-        K: intrinsics. huber_px: Huber threshold (px).
-
-    Returns:
-        The refined 4x4 T_b_a.
-    """
-
-    def matrix(x: np.ndarray) -> F64:
-        return _rigid(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:])
-
-    def residuals(x: np.ndarray) -> np.ndarray:
-        T = matrix(x)
-        qb, _ = project_points(T, Pa, K)
-        qa, _ = project_points(pose_inverse(T), Pb, K)
-        return np.concatenate([(qb - uvb).ravel(), (qa - uva).ravel()])
-
-    x0 = np.r_[Rotation.from_matrix(T_b_a[:3, :3]).as_rotvec(), T_b_a[:3, 3]]
-    sol = least_squares(residuals, x0, loss="huber", f_scale=huber_px, max_nfev=30)
-    return matrix(sol.x)
 
 
 def guided_matches(
@@ -181,7 +93,6 @@ class StereoLoopCloser:
         self.deterministic = deterministic
         self.K = np.asarray(K, dtype=np.float64)
         self.orb = cv2.ORB_create(nfeatures=1)
-        self._bf = cv2.BFMatcher(cv2.NORM_HAMMING)
         # The index exists once its vocabulary is trained (on a worker thread: ~1 s).
         self.index: PlaceIndex | None = None
         self._voc = Vocabulary(cfg.vocabulary_words)
@@ -286,7 +197,7 @@ class StereoLoopCloser:
             if len(np.intersect1d(self.places[c].ids, place.ids, True)) <= share:
                 ranked.append((c, s))
         # 2. Re-rank them by their ratio-tested descriptor matches (the words alone are coarse).
-        counts = [(self._match_count(place.desc, self.places[c].desc), c, s) for c, s in ranked]
+        counts = [(len(ratio_matches(place.desc, self.places[c].desc)), c, s) for c, s in ranked]
         counts = sorted((x for x in counts if x[0] >= cfg.min_matches), key=lambda x: -x[0])
         # 3. Geometric verification; the candidate with the most inliers wins.
         best = None
@@ -296,27 +207,6 @@ class StereoLoopCloser:
             if found is not None and (best is None or found["inliers"] > best["inliers"]):
                 best = dict(found, candidate=cand, keyframe=kf_id, score=score)
         return best
-
-    def _ratio_matches(self, a: U8, b: U8, max_dist: float = 64.0, ratio: float = 0.8) -> dict:
-        """Nearest neighbours in b of a's descriptors that pass the distance and ratio tests of
-        place.match_descriptors, by OpenCV's brute-force Hamming matcher (~20x faster than the
-        float matrix product on this machine). Returns {index in a: index in b}."""
-        if len(a) == 0 or len(b) < 2:
-            return {}
-        return {
-            m[0].queryIdx: m[0].trainIdx for m in self._bf.knnMatch(a, b, k=2)
-            if len(m) == 2 and m[0].distance <= max_dist and m[0].distance < ratio * m[1].distance
-        }  # fmt: skip
-
-    def _match_count(self, a: U8, b: U8) -> int:
-        """Ratio-tested one-way matches (no mutual check): a fast score to rank candidates."""
-        return len(self._ratio_matches(a, b))
-
-    def _mutual_matches(self, a: U8, b: U8) -> np.ndarray:
-        """Mutual ratio-tested nearest neighbours (as place.match_descriptors), Mx2 (a, b)."""
-        ab, ba = self._ratio_matches(a, b), self._ratio_matches(b, a)
-        m = [(i, j) for i, j in ab.items() if ba.get(j) == i]
-        return np.array(m, int).reshape(-1, 2)
 
     def verify(self, a: Place, b: Place, m: np.ndarray | None = None) -> dict | None:
         """Geometric verification of a loop between keyframe a (new) and b (old).
@@ -333,12 +223,13 @@ class StereoLoopCloser:
             None, or {"T": 4x4 T_b_a, "matches", "ransac_inliers", "inliers"}.
         """
         cfg = self.cfg
-        m = self._mutual_matches(a.desc, b.desc) if m is None else m
+        m = mutual_matches(a.desc, b.desc) if m is None else m
         if len(m) < cfg.min_matches:
             return None
-        T, inl = ransac_se3(
-            a.P[m[:, 0]], a.uv[m[:, 0]], b.P[m[:, 1]], b.uv[m[:, 1]], self.K,
-            cfg.gate_px, cfg.ransac_iterations,
+        # RANSAC rigid T_b_a (no scale: stereo is metric), refit robustly on its inliers.
+        T, inl = ransac_alignment(
+            a.P[m[:, 0]], b.P[m[:, 1]], a.uv[m[:, 0]], b.uv[m[:, 1]], self.K,
+            cfg.gate_px, cfg.ransac_iterations, with_scale=False, refine_nfev=30,
         )  # fmt: skip
         n_ransac = int(inl.sum())
         if T is None or n_ransac < cfg.min_ransac_inliers:
@@ -363,8 +254,8 @@ class StereoLoopCloser:
             g = guided_matches(T, a, b, self.K, radius)
             if len(g) < cfg.min_inliers:
                 return None
-            args = (a.P[g[:, 0]], a.uv[g[:, 0]], b.P[g[:, 1]], b.uv[g[:, 1]], self.K)
-            T = refine_se3(T, *args, huber_px=cfg.gate_px)
+            args = (a.P[g[:, 0]], b.uv[g[:, 1]], b.P[g[:, 1]], a.uv[g[:, 0]], self.K)
+            T = refine_alignment(T, *args, with_scale=False, huber_px=cfg.gate_px, max_nfev=30)
             eb, ea = reprojection_errors(T, *args)
             good = (eb < cfg.gate_px) & (ea < cfg.gate_px)
         n_inl = int(good.sum())

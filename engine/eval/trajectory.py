@@ -22,6 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from engine.errors import InputError
+from engine.geometry.align import umeyama
 from engine.types import F64
 
 logger = logging.getLogger(__name__)
@@ -103,45 +104,6 @@ def _associate_nearest(te: F64, tr: F64, max_diff: float) -> np.ndarray:
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))].astype(np.int64)
 
 
-def umeyama_alignment(
-    src: npt.ArrayLike, dst: npt.ArrayLike, with_scale: bool = False
-) -> tuple[F64, F64, float]:
-    """Least-squares similarity (or rigid) transform taking ``src`` onto ``dst`` (Umeyama 1991).
-
-    Minimises ``sum |dst_i - (s R src_i + t)|^2``.
-
-    Args:
-        src: (N, 3) points.
-        dst: (N, 3) corresponding points.
-        with_scale: estimate the scale s; otherwise s = 1.
-
-    Returns:
-        (R (3, 3), t (3,), s).
-    """
-    x = np.asarray(src, dtype=np.float64)
-    y = np.asarray(dst, dtype=np.float64)
-    if x.shape != y.shape or x.ndim != 2 or x.shape[1] != 3:
-        raise ValueError(f"expected two (N, 3) arrays, got {x.shape} and {y.shape}")
-    n = len(x)
-    mx, my = x.mean(axis=0), y.mean(axis=0)
-    xc, yc = x - mx, y - my
-    # Cross-covariance of the centred point sets (Umeyama eq. 38).
-    cov = yc.T @ xc / n
-    U, d, Vt = np.linalg.svd(cov)
-    # Rank below 2 (all points on a line or one point): the rotation is undetermined.
-    if not d[0] > 0.0 or d[1] <= 1e-10 * d[0]:
-        raise ValueError("degenerate point configuration (fewer than 3 non-collinear points)")
-    # Reflection guard (eq. 43) and rotation (eq. 40).
-    S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0.0:
-        S[2, 2] = -1.0
-    R = U @ S @ Vt
-    # Scale (eq. 42) and translation (eq. 41).
-    s = float(np.trace(np.diag(d) @ S) / (np.sum(xc**2) / n)) if with_scale else 1.0
-    t = my - s * R @ mx
-    return R, t, s
-
-
 def apply_similarity(poses: npt.ArrayLike, R: F64, t: F64, s: float = 1.0) -> F64:
     """Left-apply a similarity to poses: positions ``s R p + t``, rotations ``R R_i``.
 
@@ -179,7 +141,7 @@ def align_trajectory(
         return est.copy(), np.eye(3), np.zeros(3), 1.0
     if align not in ("se3", "sim3"):
         raise ValueError(f"align must be 'se3', 'sim3' or 'none', got {align!r}")
-    R, t, s = umeyama_alignment(est[:, :3, 3], ref[:, :3, 3], with_scale=align == "sim3")
+    R, t, s = umeyama(est[:, :3, 3], ref[:, :3, 3], with_scale=align == "sim3")
     return apply_similarity(est, R, t, s), R, t, s
 
 

@@ -35,6 +35,8 @@ from engine import units
 from engine.camera import pose_inverse
 from engine.config import Config, MonoConfig
 from engine.errors import CalibrationError, FrameError, InputError, TrackingError
+from engine.geometry import align
+from engine.geometry.matching import mutual_matches
 from engine.masks import specular_mask, valid_region_mask
 from engine.mono import place
 from engine.mono.ba import optimise_sim3_graph, windowed_ba
@@ -441,7 +443,7 @@ class MonoEngine(Engine):
             cands = [(k, 0.0) for k in sorted(mine & set(self.kf_data))[-3:]]
         for k, _ in cands:
             d = self.kf_data[k]
-            m = place.match_descriptors(desc, d.desc)
+            m = mutual_matches(desc, d.desc, ratio_both_ways=False)
             live = np.array([int(d.ids[j]) in self.map.positions for j in m[:, 1]], bool)
             m = m[live] if len(m) else m
             if len(m) < mc.reloc_min_inliers:
@@ -836,7 +838,7 @@ class MonoEngine(Engine):
         ids, uv, desc = d.ids[keep], d.uv[keep], d.desc[keep]
         T = pose_inverse(self.kf_rect_poses[src])
         P = self.map.world_points(ids) @ T[:3, :3].T + T[:3, 3]
-        pred, front = place.project_points(S_dst_src, P, self.K)
+        pred, front = align.project_points(S_dst_src, P, self.K)
         w, h = self.size
         m = 20
         vis = (
@@ -881,7 +883,7 @@ class MonoEngine(Engine):
         """
         mc = self.mcfg
         a, b = self.kf_data[kf], self.kf_data[cand]
-        m = place.match_descriptors(a.desc, b.desc)
+        m = mutual_matches(a.desc, b.desc, ratio_both_ways=False)
         live = [int(a.ids[i]) in self.map.positions and int(b.ids[j]) in self.map.positions
                 for i, j in m]  # fmt: skip
         m = m[np.array(live, bool)] if len(m) else m
@@ -891,7 +893,10 @@ class MonoEngine(Engine):
         T_kw, T_cw = pose_inverse(self.kf_rect_poses[kf]), pose_inverse(self.kf_rect_poses[cand])
         Pa = self.map.world_points(a.ids[m[:, 0]]) @ T_kw[:3, :3].T + T_kw[:3, 3]
         Pb = self.map.world_points(b.ids[m[:, 1]]) @ T_cw[:3, :3].T + T_cw[:3, 3]
-        S, inl = place.ransac_sim3(Pa, Pb, a.uv[m[:, 0]], b.uv[m[:, 1]], self.K, mc.loop_gate_px)
+        uva, uvb = a.uv[m[:, 0]], b.uv[m[:, 1]]
+        S, inl = align.ransac_alignment(
+            Pa, Pb, uva, uvb, self.K, mc.loop_gate_px, iterations=300, with_scale=True
+        )
         n_ransac = int(inl.sum())
         if S is None or n_ransac < mc.loop_min_ransac_inliers:
             log.debug("loop %d-%d: %d of %d RANSAC inliers", kf, cand, n_ransac, len(m))
@@ -929,8 +934,8 @@ class MonoEngine(Engine):
             log.debug("loop %d-%d: %d+%d guided", kf, cand, len(old_ids), len(new_ids))
             return None
         # 3. Refit on the reprojection errors of both directions; inliers by the gate.
-        S = place.refine_sim3(S, Pa, new_uv, Pb, old_uv, self.K)
-        e_new, e_old = place.sim3_reprojection_errors(S, Pa, new_uv, Pb, old_uv, self.K)
+        S = align.refine_alignment(S, Pa, new_uv, Pb, old_uv, self.K, with_scale=True)
+        e_new, e_old = align.reprojection_errors(S, Pa, new_uv, Pb, old_uv, self.K)
         good_old, good_new = e_old < gate, e_new < gate
         n_inl = int(good_old.sum() + good_new.sum())
         if n_inl < mc.loop_min_inliers or n_inl < mc.loop_min_inlier_ratio * (len(Pa) + len(Pb)):

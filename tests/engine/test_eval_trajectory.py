@@ -10,6 +10,7 @@ import pytest
 
 from engine.errors import InputError
 from engine.eval import trajectory as ev
+from engine.geometry.align import umeyama
 from tests.conftest import require_data
 
 
@@ -59,7 +60,7 @@ def test_umeyama_recovers_known_transform(with_scale):
     R_true, t_true = _rot([0.3, -1.2, 2.0]), np.array([4.0, -2.0, 0.5])
     s_true = 2.5 if with_scale else 1.0
     dst = s_true * src @ R_true.T + t_true
-    R, t, s = ev.umeyama_alignment(src, dst, with_scale=with_scale)
+    R, t, s = umeyama(src, dst, with_scale=with_scale)
     np.testing.assert_allclose(R, R_true, atol=1e-9)
     np.testing.assert_allclose(t, t_true, atol=1e-9)
     np.testing.assert_allclose(s, s_true, atol=1e-9)
@@ -69,7 +70,7 @@ def test_umeyama_returns_a_rotation_for_mirrored_points():
     rng = np.random.default_rng(4)
     src = rng.normal(size=(30, 3))
     dst = src * np.array([1.0, 1.0, -1.0])  # a reflection: no rotation maps src onto dst
-    R, _, _ = ev.umeyama_alignment(src, dst)
+    R, _, _ = umeyama(src, dst)
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
 
@@ -77,7 +78,7 @@ def test_umeyama_returns_a_rotation_for_mirrored_points():
 def test_umeyama_rejects_collinear_points():
     x = np.outer(np.arange(5.0), [1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="degenerate"):
-        ev.umeyama_alignment(x, x + 1.0)
+        umeyama(x, x + 1.0)
 
 
 @pytest.mark.parametrize(("align", "scale"), [("se3", 1.0), ("sim3", 0.37)])
