@@ -33,7 +33,17 @@ from engine.fusion.tsdf import TsdfVolume
 from engine.loop import StereoLoopCloser
 from engine.masks import specular_mask, valid_region_mask
 from engine.pose_graph import PoseGraph, StereoObservation, relative_pose
-from engine.types import CameraModel, DepthMap, Frame, Keyframe, StepResult, StereoRig
+from engine.slam_api import keyframe_cameras
+from engine.types import (
+    CameraModel,
+    DepthMap,
+    Frame,
+    Keyframe,
+    Reconstruction,
+    StepResult,
+    StereoRig,
+    Trajectory,
+)
 
 log = logging.getLogger(__name__)
 
@@ -201,6 +211,7 @@ class Engine:
         self.loops: list[dict] = []  # accepted loop closures
         self._kept: dict[int, tuple] | None = None  # keyframe id -> compact depth for re-fusion
         self._kept_bytes = 0
+        self._loops_reported = 0  # loops already reported in a StepResult
 
     def _prepare_mask(self, mask: np.ndarray | None) -> np.ndarray | None:
         if mask is None:
@@ -339,11 +350,17 @@ class Engine:
         self.prev_grey = grey
         # Report the oldest keyframe whose dense depth has finished (on the worker thread).
         depth_kf, depth = self._finished_depth()
+        loop = self.loops[-1] if len(self.loops) > self._loops_reported else None
+        self._loops_reported = len(self.loops)
+        map_points = None
+        if keyframe is not None:
+            map_points = self.map.world_points(np.array(sorted(self.map.positions)))
         timings["total"] = 1e3 * (time.perf_counter() - t0)
         return StepResult(
             frame_index=frame.index,
             timestamp=frame.timestamp,
             T_world_cam=self.T_world_cam(self.T_world_rect),
+            T_world_image=self.T_world_rect.copy(),
             tracked=tracked,
             keyframe=keyframe,
             depth=depth,
@@ -354,6 +371,8 @@ class Engine:
             rectified=image,
             n_inliers=n_inliers,
             keyframe_poses=kf_poses,
+            map_points=map_points,
+            loop=loop,
         )
 
     def _finished_depth(self) -> tuple[Keyframe | None, DepthMap | None]:
@@ -492,9 +511,7 @@ class Engine:
         self.kf_rect_poses.update(poses)
         self.T_world_rect = poses[kf_id]
         self.map.prune(set(points))
-        keyframe = Keyframe(
-            kf_id, frame.index, frame.timestamp, self.T_world_cam(self.T_world_rect), left
-        )
+        keyframe = self._keyframe(kf_id, frame, left)
         self.kf_times[kf_id] = frame.timestamp
         self.last_kf = kf_id
         self.n_at_kf = len(self.map.track_ids)
@@ -510,9 +527,7 @@ class Engine:
             if found is not None:
                 self._apply_loop(kf_id)
                 poses = dict(self.kf_rect_poses)
-                keyframe = Keyframe(
-                    kf_id, frame.index, frame.timestamp, self.T_world_cam(self.T_world_rect), left
-                )
+                keyframe = self._keyframe(kf_id, frame, left)
             t3 = time.perf_counter()
             timings["loop"] = 1e3 * (t3 - t2)
             t2 = t3
@@ -522,7 +537,13 @@ class Engine:
         self.pending.append(_Pending(keyframe, depth, left, report_at=self._report_at()))
         self._fuse_settled(set(self.graph.window))
         timings["backend_submit"] = 1e3 * (time.perf_counter() - t2)
-        return keyframe, {k: self.T_world_cam(T) for k, T in poses.items()}
+        return keyframe, {k: T.copy() for k, T in poses.items()}
+
+    def _keyframe(self, kf_id: int, frame: Frame, left: np.ndarray) -> Keyframe:
+        """The keyframe at the current pose: its image is the rectified left image, taken by the
+        rectified camera (T_world_image = T_world_rect)."""
+        T = self.T_world_rect.copy()
+        return Keyframe(kf_id, frame.index, frame.timestamp, self.T_world_cam(T), left, T)
 
     def _apply_loop(self, kf_id: int) -> None:
         """Global SE(3) pose graph with every loop so far; every keyframe, the window's
@@ -642,15 +663,38 @@ class Engine:
                 keep.append(p)
         self.pending = keep
 
-    def finish(self) -> None:
+    def finish(self) -> Reconstruction:
         """Fuse every keyframe still waiting and wait for the worker (once, at the end of a run);
-        after a loop closure, fuse every keyframe again with its corrected pose."""
+        after a loop closure, fuse every keyframe again with its corrected pose.
+
+        Returns:
+            The final Reconstruction (poses, cameras, mesh and points).
+        """
         # 1. The keyframes still in the window.
         self._fuse_settled(set(), everything=True)
         self.backend.drain()
         # 2. After a loop closure the keyframes fused earlier are stale: fuse all again.
         if self.loops and self._kept:
             self._refuse()
+        return self._reconstruction(final=True)
+
+    def snapshot(self) -> Reconstruction:
+        """The Reconstruction so far (latest estimates; no mesh): for checkpoint writes."""
+        return self._reconstruction(final=False)
+
+    def _reconstruction(self, final: bool) -> Reconstruction:
+        return Reconstruction(
+            trajectory=Trajectory(*self.trajectory()),
+            keyframes=Trajectory(*self.keyframe_trajectory()),
+            cameras=self.keyframe_cameras(),
+            length_unit=self.length_unit,
+            mesh=self.extract_mesh() if final else None,
+            points=self.extract_points() if final else None,
+            loops=list(self.loops),
+            stage_ms={k: list(v) for k, v in self.backend.ms.items()},
+            featureless=self.featureless,
+            final=final,
+        )
 
     def extract_mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """The fused mesh so far: (vertices Nx3 world metres, triangles Mx3, RGB colours or
@@ -673,23 +717,8 @@ class Engine:
         K is the images' undistorted pinhole; T_world_image maps image-camera coordinates to world
         (latest estimates); in length_unit (metres, or a mono run's arbitrary unit).
         """
-        w, h = self.size
-        return {
-            "K": self.K.tolist(),
-            "width": w,
-            "height": h,
-            "unit": self.length_unit,
-            "convention": "T_world_image: world-from-camera of the saved image, OpenCV axes",
-            "keyframes": [
-                {
-                    "id": k,
-                    "timestamp": self.kf_times[k],
-                    "file": f"kf_{k:06d}.png",
-                    "T_world_image": self.kf_rect_poses[k].tolist(),
-                }
-                for k in sorted(self.kf_times)
-            ],
-        }
+        return keyframe_cameras(self.K, self.size, self.length_unit, self.kf_times,
+                                self.kf_rect_poses)  # fmt: skip
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Every frame's pose with the latest keyframe estimates.

@@ -10,7 +10,12 @@ from engine.types import DepthMap, Frame, Keyframe, StepResult
 
 
 class Sink(Protocol):
-    """What a run reports to. Every method is optional to act on; static things are logged once."""
+    """What a run reports to. Every method is optional to act on; static things are logged once.
+
+    Images come with the pose of the camera that took them (StepResult.T_world_image,
+    Keyframe.T_world_image, keyframe_poses: id -> T_world_image); a depth map with its keyframe's
+    T_world_cam and its own R_cam_depth.
+    """
 
     def on_start(self, calibration: object, mode: str) -> None: ...
     def on_frame(self, frame: Frame, result: StepResult) -> None: ...

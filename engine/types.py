@@ -111,13 +111,20 @@ class DepthMap:
 
 @dataclass(frozen=True)
 class Keyframe:
-    """A keyframe: its frame index, time, world-from-camera pose and the image it was taken from."""
+    """A keyframe: its frame index, time, the image it keeps and the poses of two cameras.
+
+    T_world_cam: world-from-camera of the camera the trajectories refer to (the unrectified left
+    camera for stereo). image: the keyframe's image (the rectified left image for stereo).
+    T_world_image: world-from-camera of the camera that took `image` (stereo: the rectified left
+    camera, T_world_cam @ T_cam_rect; RGB-D and mono: equal to T_world_cam).
+    """
 
     id: int
     frame_index: int
     timestamp: float
     T_world_cam: F64
     image: U8
+    T_world_image: F64
 
 
 @dataclass(frozen=True)
@@ -130,6 +137,12 @@ class StepResult:
     features: Nx2 pixel positions of the tracked features in the (rectified) left image.
     track_ids: N landmark ids of those features. timings_ms: stage name -> milliseconds.
     rectified: the rectified left image (or the input image) the features refer to.
+    T_world_image: world-from-camera of the camera that took `rectified` (stereo: the rectified
+    left camera; else T_world_cam); None: T_world_cam.
+    keyframe_poses: on a keyframe step, keyframe id -> optimised T_world_image of the keyframes
+    the step changed (their images' cameras).
+    map_points: on a keyframe step, the local map's landmarks (Nx3 world).
+    loop: the loop closure accepted at this step (engine-specific keys), else None.
     """
 
     frame_index: int
@@ -144,4 +157,46 @@ class StepResult:
     timings_ms: dict[str, float] = field(default_factory=dict)
     rectified: U8 | None = None
     n_inliers: int = 0
-    keyframe_poses: dict[int, F64] | None = None  # keyframe id -> optimised T_world_cam
+    keyframe_poses: dict[int, F64] | None = None
+    T_world_image: F64 | None = None
+    map_points: F64 | None = None
+    loop: dict | None = None
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Timestamped poses: timestamps (N,) seconds, poses (N,4,4) T_world_cam."""
+
+    timestamps: F64
+    poses: F64
+
+    def __len__(self) -> int:
+        return len(self.timestamps)
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """What a SLAM run made: from finish() (final) or snapshot() (while running).
+
+    trajectory: every frame with a pose, latest keyframe estimates (mono: the first keyframe's map
+    with the maps merged into it). keyframes: the keyframe poses (T_world_cam) of that map.
+    other_maps: mono map id -> the frames of a map never merged into the first (its own world).
+    cameras: the keyframe images' cameras, JSON-ready (keyframes/cameras.json: K, size, unit and
+    each keyframe's T_world_image). mesh: (V Nx3 world, F Mx3, RGB Nx3 uint8 or None), points:
+    (P Nx3 world, RGB or None) of the fused surface, None in a snapshot. loops: the accepted
+    loop closures. stage_ms: back-end stage -> ms per job (depth, fusion, ...). featureless:
+    consecutive frames without trackable features at the end. length_unit: see engine/units.py.
+    final: True from finish() (the last bundle adjustment and fusion applied).
+    """
+
+    trajectory: Trajectory
+    keyframes: Trajectory
+    cameras: dict
+    length_unit: str
+    other_maps: dict[int, Trajectory] = field(default_factory=dict)
+    mesh: tuple[F64, npt.NDArray[np.int64], U8 | None] | None = None
+    points: tuple[F64, U8 | None] | None = None
+    loops: list[dict] = field(default_factory=list)
+    stage_ms: dict[str, list[float]] = field(default_factory=dict)
+    featureless: int = 0
+    final: bool = False

@@ -1,17 +1,19 @@
 """RerunSink: logs every stage of a run to Rerun (an .rrd file, a spawned viewer, a web viewer).
 
-All entity paths and the viewer blueprint live in this module. Conventions: poses are T_world_cam
-(world-from-camera, metres, OpenCV camera frame x right / y down / z forward, hence ViewCoordinates
-RDF); images arrive as uint8 BGR and are JPEG-encoded by OpenCV (which writes RGB JPEGs from BGR).
+All entity paths and the viewer blueprint live in this module. Conventions: poses are
+world-from-camera (metres, OpenCV camera frame x right / y down / z forward, hence ViewCoordinates
+RDF); each image is logged under the pose of the camera that took it (T_world_image: the rectified
+left camera for stereo, whose K the Pinhole shows); images arrive as uint8 BGR and are JPEG-encoded
+by OpenCV (which writes RGB JPEGs from BGR).
 
 Entity tree:
     world                          ViewCoordinates RDF (static)
-    world/camera                   Transform3D T_world_cam per frame
+    world/camera                   Transform3D T_world_image per frame (the shown image's camera)
     world/camera/image             Pinhole (static) + JPEG image every `image_stride` frames
     world/camera/image/features    Points2D (colour and class id from the track id)
     world/trajectory/<block>       LineStrips3D of tracked positions, one strip per block of frames
     world/keyframes                Points3D of the optimised keyframe positions (ids as labels)
-    world/keyframes/frusta         LineStrips3D camera frusta of the newest FRUSTA_WINDOW keyframes
+    world/keyframes/frusta         LineStrips3D image frusta of the newest FRUSTA_WINDOW keyframes
     world/keyframe_graph           LineStrips3D through consecutive keyframes (optimised poses)
     world/depth_keyframe           Transform3D T_world_cam of the keyframe the depth belongs to
     world/depth_keyframe/depth     Transform3D R_cam_depth + Pinhole(depth.K) + PNG depth image
@@ -441,8 +443,9 @@ class RerunSink:
             result: what Engine.step returned for it.
         """
         self._set_time(result.frame_index, result.timestamp)
-        T = np.asarray(result.T_world_cam, dtype=np.float64)
-        # Camera pose (world-from-camera).
+        T_image = result.T_world_cam if result.T_world_image is None else result.T_world_image
+        T = np.asarray(T_image, dtype=np.float64)
+        # Pose of the camera that took the image shown (world-from-camera).
         self.stream.log(CAM, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
         # Trajectory: the current block's strip, started from the previous block's last point.
         if result.tracked:
@@ -497,11 +500,12 @@ class RerunSink:
 
         Args:
             keyframe: the new keyframe.
-            keyframe_poses: keyframe id -> optimised 4x4 T_world_cam of every keyframe so far.
+            keyframe_poses: keyframe id -> optimised 4x4 T_world_image (the pose of the camera
+                of each keyframe's image, whose K the frusta are drawn with).
         """
         self._set_time(keyframe.frame_index, keyframe.timestamp)
         poses = dict(keyframe_poses) if keyframe_poses else {}
-        poses.setdefault(keyframe.id, np.asarray(keyframe.T_world_cam))
+        poses.setdefault(keyframe.id, np.asarray(keyframe.T_world_image))
         ids = sorted(poses)
         Ts = np.stack([np.asarray(poses[i], dtype=np.float64) for i in ids])
         centres = Ts[:, :3, 3]

@@ -1,6 +1,7 @@
-"""The driver: iterates a source through Engine.step, times the stages, reports to sinks, writes
-checkpoints and the run directory. (DESIGN puts Runner in engine/pipeline.py; it lives here because
-it does file I/O, which engine/ never does.)
+"""The driver: iterates a source through an engine's step, times the stages, reports to sinks,
+writes checkpoints and the run directory. It uses only the engine interface of engine/slam_api.py
+(step -> StepResult, snapshot / finish -> Reconstruction). (DESIGN puts Runner in
+engine/pipeline.py; it lives here because it does file I/O, which engine/ never does.)
 
 Run directory (lengths in metres, or in the arbitrary unit of a monocular run without a known
 scale, which every file then states: engine/units.py; poses world-from-camera, world = the first
@@ -34,8 +35,9 @@ from engine.errors import EndofuseError, InputError, TrackingError
 from engine.io.atomic import write_text
 from engine.io.ply import write_ply
 from engine.io.trajectory import write_tum
-from engine.pipeline import Engine
 from engine.sinks import NullSink, Sink
+from engine.slam_api import SlamEngine
+from engine.types import Reconstruction
 from frontends.sources.base import FrameSource
 
 log = logging.getLogger(__name__)
@@ -227,7 +229,7 @@ class Runner:
 
     def __init__(
         self,
-        engine: Engine,
+        engine: SlamEngine,
         source: FrameSource,
         out_dir: Path,
         cfg: Config,
@@ -281,7 +283,7 @@ class Runner:
                         lost=s.tracking_losses,
                         fps=f"{s.frames / (time.perf_counter() - t_start):.1f}",
                     )
-            if s.frames and not self.engine.frame_refs:
+            if s.frames and not len(self.engine.snapshot().trajectory):
                 raise TrackingError(self._no_pose_message(), path=self.source_name or None)
             s.status = "complete"
             s.end_reason = getattr(self.source, "end_reason", None)
@@ -307,7 +309,7 @@ class Runner:
     def _no_pose_message(self) -> str:
         n = self.summary.frames
         msg = "the one frame got no pose" if n == 1 else f"none of the {n} frames got a pose"
-        if getattr(self.engine, "featureless", 0) >= n:
+        if self.engine.snapshot().featureless >= n:
             return msg + ": no trackable features in any (black, blank or textureless images?)"
         if self.engine.mode == "mono":
             msg += (
@@ -335,11 +337,11 @@ class Runner:
                     str(self.out / "keyframes" / f"kf_{r.keyframe.id:06d}.png"), r.keyframe.image
                 )
             self.sink.on_keyframe(r.keyframe, r.keyframe_poses or {})
-            pts = self.engine.map.world_points(np.array(sorted(self.engine.map.positions)))
-            self.sink.on_map(pts, None)
+            if r.map_points is not None:
+                self.sink.on_map(r.map_points, None)
             if s.keyframes % self.cfg.run.checkpoint_every_keyframes == 0:
                 s.stream_s = s.wall_s = time.perf_counter() - self._t_start
-                self._write_trajectories()
+                self._write_trajectories(self.engine.snapshot())
                 write_text(
                     self.out / "run.json",
                     json.dumps(s.to_json(self.engine.mode, self.source_name), indent=2),
@@ -349,36 +351,49 @@ class Runner:
         if s.frames % 1500 == 0:
             s.rss_mb_at[str(s.frames)] = round(peak_rss_mb(), 1)
 
-    def _write_trajectories(self) -> None:
-        if not self.engine.frame_refs:
+    def _write_trajectories(self, rec: Reconstruction) -> None:
+        if not len(rec.trajectory):
             return
-        unit = self.engine.length_unit
+        unit = rec.length_unit
         words = units.unit_words(unit, note=True)
-        t, P = self.engine.trajectory()
+        t, P = rec.trajectory.timestamps, rec.trajectory.poses
         write_tum(self.out / "trajectory.tum", t, P, header=f"every frame; {words}", unit=unit)
-        tk, Pk = self.engine.keyframe_trajectory()
+        tk, Pk = rec.keyframes.timestamps, rec.keyframes.poses
         write_tum(self.out / "keyframes.tum", tk, Pk, header=f"keyframes; {words}", unit=unit)
         # Mono maps never merged into the first one: their frames in their own world each.
-        for m in getattr(self.engine, "map_ids", list)()[1:]:
-            t, P = self.engine.trajectory(map_id=m)
+        for m, tr in sorted(rec.other_maps.items()):
             header = f"every frame of map {m} (its own world, not merged); {words}"
-            write_tum(self.out / f"trajectory_map{m}.tum", t, P, header=header, unit=unit)
+            write_tum(
+                self.out / f"trajectory_map{m}.tum",
+                tr.timestamps,
+                tr.poses,
+                header=header,
+                unit=unit,
+            )
 
     def _finish(self) -> None:
+        """Finish the engine first (mono: its last bundle adjustment moves the poses), then write
+        every final output from its Reconstruction; when finishing fails, the trajectories so far
+        are written (from a snapshot) and the error is kept in run.json."""
         s = self.summary
-        s.loops = len(getattr(self.engine, "loops", []))
-        self._write_trajectories()
-        if self.save_keyframes and self.engine.kf_times:
+        try:
+            rec = self.engine.finish()
+        except Exception as e:  # a failed finish must not lose the trajectories computed so far
+            log.error("finishing the run failed: %s", e)
+            s.error = (s.error or "") + f" finishing the run failed: {e}"
+            rec = self.engine.snapshot()
+        s.loops = len(rec.loops)
+        self._write_trajectories(rec)
+        if self.save_keyframes and rec.cameras["keyframes"]:
             write_text(
                 self.out / "keyframes" / "cameras.json",
-                json.dumps(self.engine.keyframe_cameras(), indent=1),
+                json.dumps(rec.cameras, indent=1),
             )
         try:
-            self.engine.finish()
-            for k, v in self.engine.backend.ms.items():
+            for k, v in rec.stage_ms.items():
                 s.stage_ms[k].extend(v)
-            unit = units.unit_comment(self.engine.length_unit)
-            V, F, C = self.engine.extract_mesh()
+            unit = units.unit_comment(rec.length_unit)
+            V, F, C = rec.mesh if rec.mesh is not None else (np.zeros((0, 3)), (), None)
             s.mesh_vertices, s.mesh_triangles = len(V), len(F)
             if len(V):
                 write_ply(
@@ -389,7 +404,7 @@ class Runner:
                     comments=(unit, "endofuse TSDF mesh, world = first camera"),
                 )
                 self.sink.on_mesh(V, F, C)
-            P, PC = self.engine.extract_points()
+            P, PC = rec.points if rec.points is not None else (np.zeros((0, 3)), None)
             if len(P):
                 write_ply(
                     self.out / "points.ply",

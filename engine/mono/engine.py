@@ -25,7 +25,7 @@ import logging
 import time
 from collections import deque
 from concurrent.futures import Future
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -45,7 +45,16 @@ from engine.mono.init import initialise_two_view, triangulate
 from engine.mono.refine import align_to_first_view
 from engine.pipeline import Engine, _Pending
 from engine.pose_graph import relative_pose
-from engine.types import CameraModel, DepthMap, Frame, Keyframe, StepResult, StereoRig
+from engine.types import (
+    CameraModel,
+    DepthMap,
+    Frame,
+    Keyframe,
+    Reconstruction,
+    StepResult,
+    StereoRig,
+    Trajectory,
+)
 
 log = logging.getLogger(__name__)
 
@@ -352,10 +361,8 @@ class MonoEngine(Engine):
         self.n_at_kf = len(self.map.track_ids)
         self.frames_since_kf = 0
         self._add_candidates(grey, image, k1)
-        self._emit = Keyframe(k1, frame.index, frame.timestamp, self.kf_rect_poses[k1], image)
-        kf0 = Keyframe(
-            k0, st["frame"].index, st["frame"].timestamp, self.kf_rect_poses[k0], st["image"]
-        )
+        self._emit = _keyframe(k1, frame, self.kf_rect_poses[k1], image)
+        kf0 = _keyframe(k0, st["frame"], self.kf_rect_poses[k0], st["image"])
         log.info(
             "map %d initialised at frame %d with %d landmarks",
             self.active_map, frame.index, len(ids),
@@ -540,7 +547,7 @@ class MonoEngine(Engine):
         self._fuse_settled(window)
         timings["backend_submit"] = 1e3 * (time.perf_counter() - t3)
         log.debug("keyframe %d: %.1f ms", kf, 1e3 * (time.perf_counter() - t0))
-        keyframe = Keyframe(kf, frame.index, frame.timestamp, self.T_world_rect.copy(), image)
+        keyframe = _keyframe(kf, frame, self.T_world_rect, image)
         return keyframe, {k: self.kf_rect_poses[k] for k in sorted(window)}
 
     def _first_view(self, j: int, kf: int) -> tuple[int, tuple[float, float]] | None:
@@ -1199,7 +1206,7 @@ class MonoEngine(Engine):
         views = [(imgs[k], self.kf_rect_poses[k].copy()) for k in nbrs]
         T = self.kf_rect_poses[kf].copy()
         f = self.kf_frames.pop(kf, None)
-        keyframe = Keyframe(kf, f.index if f else -1, self.kf_times[kf], T, imgs[kf])
+        keyframe = Keyframe(kf, f.index if f else -1, self.kf_times[kf], T, imgs[kf], T)
         depth = self.backend.submit("depth", self._mono_depth, imgs[kf], T, views)
         self.pending.append(
             _Pending(keyframe, depth, imgs[kf], units=self._units(kf), report_at=self._report_at())
@@ -1233,9 +1240,13 @@ class MonoEngine(Engine):
         """A Sim(3) correction scaled keyframe kf's neighbourhood by s (its depth follows)."""
         self._kf_scale[kf] = self._kf_scale.get(kf, 1.0) * s
 
-    def finish(self) -> None:
+    def finish(self) -> Reconstruction:
         """The last BA, dense depth of the last keyframe, fuse everything waiting, wait for the
-        workers."""
+        workers.
+
+        Returns:
+            The final Reconstruction (poses after the last BA, cameras, mesh and points).
+        """
         while self._ba_job is not None:  # a BA posed late is collected too
             self._ba_collect(wait=True)
         self.ba_worker.close()
@@ -1244,7 +1255,12 @@ class MonoEngine(Engine):
         elif self._black or self._init is not None:
             # The Runner refuses a run without any pose (one clear error); no second line here.
             log.info("monocular map never initialised (no parallax or no features)")
-        super().finish()
+        return super().finish()
+
+    def _reconstruction(self, final: bool) -> Reconstruction:
+        rec = super()._reconstruction(final)
+        other = {m: Trajectory(*self.trajectory(map_id=m)) for m in self.map_ids()[1:]}
+        return replace(rec, other_maps=other)
 
     # ------------------------------------------------------------------ maps
 
@@ -1323,6 +1339,12 @@ class MonoEngine(Engine):
 
     def _prepare_mask(self, mask: np.ndarray | None) -> np.ndarray | None:
         return None if mask is None else self._warp(mask, nearest=True)
+
+
+def _keyframe(kf: int, frame: Frame, T_world_cam: np.ndarray, image: np.ndarray) -> Keyframe:
+    """A keyframe of the working image (undistorted, not rotated: its camera is the camera)."""
+    T = T_world_cam.copy()
+    return Keyframe(kf, frame.index, frame.timestamp, T, image, T)
 
 
 def check_calibration(cam: CameraModel, width: int, height: int) -> None:

@@ -97,7 +97,7 @@ def test_unmerged_maps_are_reported_apart(gap_runs, tmp_path):
     k1 = min(k for k, m in eng.kf_map.items() if m == 1)
     np.testing.assert_allclose(eng.kf_rect_poses[k1], np.eye(4), atol=1e-6)
     # The Runner writes the first map to trajectory.tum, the other to trajectory_map1.tum.
-    Runner(eng, None, tmp_path, Config.load(None, "mono"))._write_trajectories()
+    Runner(eng, None, tmp_path, Config.load(None, "mono"))._write_trajectories(eng.snapshot())
     ta, _ = read_tum(tmp_path / "trajectory.tum")
     tb, _ = read_tum(tmp_path / "trajectory_map1.tum")
     np.testing.assert_allclose(ta, t0, atol=1e-6)

@@ -86,7 +86,12 @@ def _drive(sink: rs.RerunSink, calibration: object) -> _Run:
         kf = None
         if i in (0, 6):
             kf = Keyframe(
-                id=len(kf_poses), frame_index=i, timestamp=0.05 * i, T_world_cam=T, image=img
+                id=len(kf_poses),
+                frame_index=i,
+                timestamp=0.05 * i,
+                T_world_cam=T,
+                image=img,
+                T_world_image=T,
             )
             kf_poses[kf.id] = T
             run.keyframes.append(kf)
@@ -498,3 +503,61 @@ def test_spawned_viewer_binds_the_host() -> None:
         for v in viewers:
             v.terminate()
         psutil.wait_procs(viewers, timeout=10)
+
+
+class _Tee:
+    """Forwards to a sink and keeps what each frame's step returned."""
+
+    def __init__(self, sink: rs.RerunSink) -> None:
+        self.sink, self.results = sink, {}
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.sink, name)
+
+    def on_frame(self, frame: Frame, result: StepResult) -> None:
+        self.results[result.frame_index] = result
+        self.sink.on_frame(frame, result)
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+
+
+def test_stereo_run_logs_each_image_under_its_rectified_camera(tmp_path: Path) -> None:
+    """A real stereo run (the embedded recording): the rectified image is shown under the
+    rectified camera's pose T_world_cam @ R1^T, not the unrectified camera's (off by R1)."""
+    from engine.config import Config
+    from engine.pipeline import Engine
+    from frontends.runner import Runner
+    from frontends.sources.recording import RecordingSource
+    from frontends.sources.registry import DEFAULT_RECORDING
+
+    src = RecordingSource(DEFAULT_RECORDING)
+    cfg = Config.load(None, "stereo")
+    cfg.run.async_backend = False
+    path = tmp_path / "run.rrd"
+    tee = _Tee(rs.RerunSink(path=path, image_stride=1))
+    Runner(Engine(cfg, src.calibration), src, tmp_path / "run", cfg, sink=tee,
+           max_frames=8, progress=False).run()  # fmt: skip
+    # R1 from OpenCV's rectification of the rig, independently of the engine.
+    R1 = rectify_rig(src.calibration).R1
+    assert _angle_deg(R1) > 0.1, "the rig must be rectified by a visible rotation"
+    temporal, _ = _load(path)
+    translations = _rows(temporal, rs.CAM, "Transform3D:translation")
+    rotations = _rows(temporal, rs.CAM, "Transform3D:mat3x3")
+    images = _rows(temporal, rs.IMAGE, "EncodedImage:blob")
+    keyframes = [r.keyframe for r in tee.results.values() if r.keyframe is not None]
+    assert len(keyframes) >= 1 and sorted(images) == sorted(tee.results)
+    for kf in keyframes:
+        r = tee.results[kf.frame_index]
+        T_rect = r.T_world_cam.copy()
+        T_rect[:3, :3] = r.T_world_cam[:3, :3] @ R1.T  # world-from-rectified camera
+        R_logged = np.asarray(rotations[kf.frame_index][0], np.float64).reshape(3, 3, order="F")
+        np.testing.assert_allclose(R_logged, T_rect[:3, :3], atol=2e-6)
+        np.testing.assert_allclose(translations[kf.frame_index][0], T_rect[:3, 3], atol=1e-6)
+        # Off the unrectified camera by R1's angle (the bug logged it there).
+        off = _angle_deg(R_logged.T @ r.T_world_cam[:3, :3])
+        np.testing.assert_allclose(off, _angle_deg(R1), atol=1e-3)
+        # The keyframe pairs its (rectified) image with the same rectified pose.
+        np.testing.assert_allclose(kf.T_world_image, T_rect, atol=1e-12)
+        np.testing.assert_allclose(kf.T_world_cam, r.T_world_cam, atol=1e-12)

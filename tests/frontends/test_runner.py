@@ -152,3 +152,92 @@ def test_clear_run_dir_removes_links_not_their_targets(tmp_path):
     clear_run_dir(run)
     assert run.is_dir() and list(run.iterdir()) == []
     assert (keep / "data.txt").read_text() == "precious"
+
+
+class _ProtocolOnlyEngine:
+    """A SLAM engine with nothing but the engine interface (engine/slam_api.py): the Runner must
+    drive it and write the run from its StepResults and Reconstruction alone."""
+
+    mode = "rgbd"
+    length_unit = units.METRES
+    deterministic = True
+
+    def __init__(self, n: int) -> None:
+        self.poses = [np.eye(4) for _ in range(n)]
+        for i, T in enumerate(self.poses):
+            T[:3, 3] = [0.01 * i, -0.002 * i, 0.001 * i * i]
+        self.stepped: list[int] = []
+        self.finished = False
+
+    def step(self, frame):
+        from engine.types import Keyframe, StepResult
+
+        self.stepped.append(frame.index)
+        T = self.poses[frame.index]
+        kf = None
+        if frame.index % 2 == 0:
+            kf = Keyframe(frame.index // 2, frame.index, frame.timestamp, T, frame.image, T)
+        return StepResult(frame.index, frame.timestamp, T, True, keyframe=kf,
+                          map_points=np.zeros((3, 3)) if kf else None)  # fmt: skip
+
+    def _rec(self, final: bool):
+        from engine.slam_api import keyframe_cameras
+        from engine.types import Reconstruction, Trajectory
+
+        n = len(self.stepped)
+        t = np.array([0.1 * i for i in range(n)])
+        P = np.stack(self.poses[:n])
+        kf = {i // 2: 0.1 * i for i in range(0, n, 2)}
+        K = np.array([[50.0, 0, 16], [0, 50, 12], [0, 0, 1]])
+        V = np.array([[0, 0, 1.0], [0.1, 0, 1], [0, 0.1, 1]])
+        return Reconstruction(
+            trajectory=Trajectory(t, P),
+            keyframes=Trajectory(t[::2], P[::2]),
+            cameras=keyframe_cameras(K, (32, 24), units.METRES, kf, {k: P[2 * k] for k in kf}),
+            length_unit=units.METRES,
+            mesh=(V, np.array([[0, 1, 2]]), None) if final else None,
+            points=(V, None) if final else None,
+            stage_ms={"fusion": [1.0, 2.0]},
+            final=final,
+        )
+
+    def snapshot(self):
+        return self._rec(final=False)
+
+    def finish(self):
+        self.finished = True
+        return self._rec(final=True)
+
+
+def test_the_runner_uses_only_the_engine_interface(tmp_path):
+    """The Runner drives an engine that has only step / snapshot / finish and writes the run
+    from what they return: trajectories (read back by evo), cameras.json, the mesh (trimesh)."""
+    import trimesh
+    from evo.tools import file_interface
+
+    from engine.types import Frame
+
+    n = 7
+    img = np.zeros((24, 32, 3), np.uint8)
+    frames = [Frame(i, 0.1 * i, img, depth=np.ones((24, 32), np.float32)) for i in range(n)]
+
+    class _Source(list):
+        calibration = None
+
+    cfg = Config.load(None, "rgbd")
+    eng = _ProtocolOnlyEngine(n)
+    s = Runner(eng, _Source(frames), tmp_path, cfg, progress=False).run()
+    assert eng.finished and eng.stepped == list(range(n))
+    assert s.status == "complete" and s.keyframes == 4 and s.frames == n
+    traj = file_interface.read_tum_trajectory_file(str(tmp_path / "trajectory.tum"))
+    np.testing.assert_allclose(traj.timestamps, [0.1 * i for i in range(n)])
+    np.testing.assert_allclose(traj.positions_xyz, np.stack(eng.poses)[:, :3, 3], atol=1e-9)
+    kft = file_interface.read_tum_trajectory_file(str(tmp_path / "keyframes.tum"))
+    np.testing.assert_allclose(kft.positions_xyz, np.stack(eng.poses)[::2, :3, 3], atol=1e-9)
+    cams = json.loads((tmp_path / "keyframes" / "cameras.json").read_text())
+    assert [c["id"] for c in cams["keyframes"]] == [0, 1, 2, 3]
+    np.testing.assert_allclose(cams["keyframes"][3]["T_world_image"], eng.poses[6])
+    mesh = trimesh.load(tmp_path / "mesh.ply", process=False)
+    np.testing.assert_allclose(mesh.vertices, [[0, 0, 1], [0.1, 0, 1], [0, 0.1, 1]], atol=1e-6)
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run["stages"]["fusion"]["count"] == 2 and run["mesh"]["triangles"] == 1
