@@ -33,6 +33,7 @@ import numpy.typing as npt
 
 from engine.camera import Rectification, pose_inverse, rectify_rig
 from engine.errors import CalibrationError, InputError
+from engine.geometry.colour import to_grey
 from engine.types import F64, CameraModel, StereoRig
 
 log = logging.getLogger(__name__)
@@ -172,17 +173,6 @@ class StereoCalibration:
     rectification: Rectification
 
 
-def to_gray(image: np.ndarray) -> np.ndarray:
-    """uint8 grey image from a BGR/BGRA/grey array (other depths are rescaled to 0..255)."""
-    img = np.asarray(image)
-    if img.ndim == 3:
-        code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
-        img = cv2.cvtColor(img, code) if img.shape[2] in (3, 4) else img[..., 0]
-    if img.dtype != np.uint8:
-        img = cv2.normalize(img.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
-    return img
-
-
 def detect_board(
     image: np.ndarray, board: Board, *, max_side: int = 1280, method: str = "auto"
 ) -> Detection | None:
@@ -199,7 +189,10 @@ def detect_board(
     Returns:
         The Detection, or None when the board is not found.
     """
-    gray = to_gray(image)
+    gray = to_grey(image)
+    if gray.dtype != np.uint8:  # other depths are rescaled to 0..255
+        gray = cv2.normalize(gray.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX)
+        gray = gray.astype(np.uint8)
     h, w = gray.shape
     scale = min(1.0, max_side / max(h, w))
     small = (

@@ -17,15 +17,11 @@ import numpy.typing as npt
 from engine.camera import pose_inverse, project, transform_points
 from engine.config import KeyframeConfig, TrackingConfig
 from engine.errors import TrackingError
+from engine.geometry.colour import to_grey as to_grey  # re-exported: trk.to_grey
 from engine.types import F64
 
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
-
-
-def to_grey(image: np.ndarray) -> np.ndarray:
-    """uint8 grey from a BGR or grey image."""
-    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
 def no_features_error(frames: int, frame_index: int) -> TrackingError:

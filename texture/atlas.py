@@ -21,8 +21,9 @@ import numpy as np
 import xatlas
 
 from engine.errors import InputError
+from engine.geometry.sampling import bilinear_sample
 from texture.color import poisson_strip, seam_distance
-from texture.views import Views, bilinear_sample, face_adjacency, label_regions, project
+from texture.views import Views, face_adjacency, label_regions, project
 
 log = logging.getLogger(__name__)
 

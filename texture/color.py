@@ -34,6 +34,7 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 from scipy.spatial import cKDTree
 
 from engine.errors import InputError
+from engine.geometry.sampling import bilinear_sample
 
 log = logging.getLogger(__name__)
 
@@ -61,23 +62,6 @@ class _Samples(Protocol):
 # ----------------------------------------------------------------------------------------------
 # Helpers
 # ----------------------------------------------------------------------------------------------
-
-
-def _bilinear(img: F32, xy: npt.ArrayLike) -> F32:
-    """Bilinear lookup of an HxWxC float32 image at pixel coordinates (n, 2) -> (n, C)."""
-    xy = np.asarray(xy, np.float32).reshape(-1, 2)
-    n = len(xy)
-    if n == 0:
-        return np.zeros((0, img.shape[2]), np.float32)
-    # cv2.remap takes maps of fewer than 32768 rows and columns: lay the points out as a
-    # (rows, 4096) map, padded.
-    cols = min(n, 4096)
-    rows = -(-n // cols)
-    pad = np.zeros((rows * cols, 2), np.float32)
-    pad[:n] = xy
-    m = pad.reshape(rows, cols, 2)
-    out = cv2.remap(img, m[..., 0], m[..., 1], cv2.INTER_LINEAR, None, cv2.BORDER_REPLICATE)
-    return out.reshape(rows * cols, img.shape[2])[:n]
 
 
 def _check_views(views: _Views) -> None:
@@ -532,7 +516,7 @@ def _obs_gains(
         if blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), blur_px)
         col[:] = 0.0
-        col[idx] = _bilinear(img, samples.uv[v, idx])
+        col[idx] = bilinear_sample(img, samples.uv[v, idx])
         # Mean colour over the visible nearest neighbours of each visible sample.
         nb_ = nbr[idx]
         w = vis[nb_].astype(np.float32)
@@ -677,7 +661,7 @@ def _vertex_colors(
     uv = (pc @ np.asarray(views.K, np.float64).T)[:, :2] / np.where(z > 0, z, 1.0)[:, None]
     ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0)
     ok &= (uv[:, 0] <= views.width - 1) & (uv[:, 1] <= views.height - 1)
-    return _bilinear(blur, uv), ok
+    return bilinear_sample(blur, uv), ok
 
 
 def level_seams(

@@ -16,10 +16,10 @@ import trimesh
 
 from engine import units
 from engine.errors import InputError
+from engine.geometry.sampling import bilinear_sample
 from engine.io.atomic import atomic_open
 from engine.io.ply import write_ply
 from texture.atlas import Atlas, texel_coords
-from texture.views import bilinear_sample
 
 log = logging.getLogger(__name__)
 

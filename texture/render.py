@@ -20,6 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from engine.errors import InputError
+from engine.geometry.sampling import bilinear_sample
 from engine.types import CameraModel
 
 log = logging.getLogger(__name__)
@@ -295,13 +296,7 @@ def _sample_pages(pages: list[U8], page: np.ndarray, uv: np.ndarray) -> F32:
         if len(sel) == 0:
             continue
         h, w = img.shape[:2]
-        mx = (uv[sel, 0] * w - 0.5).astype(np.float32).reshape(1, -1)
-        my = ((1.0 - uv[sel, 1]) * h - 0.5).astype(np.float32).reshape(1, -1)
-        # cv2.remap maps are at most 32767 wide: sample in rows.
-        for a in range(0, len(sel), 32000):
-            r = cv2.remap(
-                img, mx[:, a : a + 32000], my[:, a : a + 32000], cv2.INTER_LINEAR, None,
-                cv2.BORDER_REPLICATE,
-            )  # fmt: skip
-            out[sel[a : a + 32000]] = r.reshape(-1, 3)
+        # Texel coordinates: u * w - 0.5 columns, (1 - v) * h - 0.5 rows (pixel centres).
+        xy = np.column_stack([uv[sel, 0] * w - 0.5, (1.0 - uv[sel, 1]) * h - 0.5])
+        out[sel] = bilinear_sample(img, xy)
     return out

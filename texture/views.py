@@ -28,6 +28,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from engine.errors import InputError
+from engine.geometry.colour import to_grey
+from engine.geometry.sampling import bilinear_sample
 from engine.masks import specular_mask, valid_region_mask
 
 log = logging.getLogger(__name__)
@@ -226,7 +228,7 @@ def orient_faces(vertices: np.ndarray, faces: np.ndarray, centers: np.ndarray) -
 
 def _sharpness_pyramid(view_img: np.ndarray, spec: np.ndarray, levels: int) -> list[np.ndarray]:
     """Contrast-normalised local Laplacian energy (highlights zeroed) at `levels` octaves."""
-    g = cv2.cvtColor(view_img, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    g = to_grey(view_img).astype(np.float32)
     m = (~spec).astype(np.float32)
     out = []
     for _ in range(levels):
@@ -237,21 +239,6 @@ def _sharpness_pyramid(view_img: np.ndarray, spec: np.ndarray, levels: int) -> l
         g, m = cv2.pyrDown(g), cv2.resize(m, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
         m = (m > 0.99).astype(np.float32)
     return out
-
-
-def bilinear_sample(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear samples of an image at (N, 2) pixel coords: (N, C) float32 (edges replicated)."""
-    n = len(uv)
-    if n == 0:
-        return np.zeros((0, img.shape[2] if img.ndim == 3 else 1), np.float32)
-    # cv2.remap needs maps narrower than 32767: lay the points out in rows of 4096.
-    cols = min(n, 4096)
-    rows = -(-n // cols)
-    maps = np.zeros((2, rows * cols), np.float32)
-    maps[:, :n] = np.asarray(uv, np.float32).T
-    mx, my = (m.reshape(rows, cols) for m in maps)
-    out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(rows * cols, -1)[:n].astype(np.float32)
 
 
 @nb.njit(cache=True)

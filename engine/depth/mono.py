@@ -27,6 +27,7 @@ import numpy as np
 from engine.camera import pose_inverse
 from engine.config import MonoDepthConfig
 from engine.errors import FrameError, InputError
+from engine.geometry.colour import to_grey
 from engine.types import F32, F64, U8, CameraModel, DepthMap
 
 log = logging.getLogger(__name__)
@@ -66,15 +67,9 @@ class Undistorter:
         return cv2.remap(image, *self._maps, interp, borderMode=cv2.BORDER_CONSTANT)
 
 
-def _grey(image: np.ndarray) -> U8:
-    if image.ndim == 3:
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    return image
-
-
 def _flow_input(image: np.ndarray, cfg: MonoDepthConfig) -> U8:
     """Grey (optionally locally contrast-normalised) uint8 image at the flow scale."""
-    g = _grey(image)
+    g = to_grey(image)
     if cfg.flow_scale != 1.0:
         g = cv2.resize(g, None, fx=cfg.flow_scale, fy=cfg.flow_scale, interpolation=cv2.INTER_AREA)
     if not cfg.normalise:
@@ -261,7 +256,7 @@ def depth_from_views(
             log.debug("view %d: no baseline, skipped", j)
             continue
         H = K @ T_nbr_ref[:3, :3].T @ np.linalg.inv(K)  # neighbour pixel -> derotated pixel
-        derot = cv2.warpPerspective(_grey(img), H, (w, h), flags=cv2.INTER_LINEAR)
+        derot = cv2.warpPerspective(to_grey(img), H, (w, h), flags=cv2.INTER_LINEAR)
         # 2. Dense flow both ways and the forward-backward check.
         nbr_in = _flow_input(derot, cfg)
         fwd = _dense_flow(flow, ref_in, nbr_in, (h, w), cfg.flow_scale)

@@ -25,6 +25,7 @@ import numpy.typing as npt
 from engine.camera import Rectification
 from engine.config import StereoDepthConfig
 from engine.errors import FrameError
+from engine.geometry.colour import to_grey
 from engine.types import DepthMap
 
 log = logging.getLogger(__name__)
@@ -287,7 +288,7 @@ class StereoMatcher:
         """
         left, right = _check_pair(left_rect, right_rect)
         num_disp = int(np.ceil(self.cfg.max_disparity / 16.0) * 16)
-        grey = left if left.ndim == 2 else cv2.cvtColor(left, cv2.COLOR_BGR2GRAY)
+        grey = to_grey(left)
         if self.cfg.method == "sgbm_wls":
             disp = peer_sgbm_wls(left, right, num_disp)
             disp[disp < 0] = np.nan

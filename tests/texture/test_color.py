@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from engine.errors import InputError
+from engine.geometry.sampling import bilinear_sample
 from texture.color import correct_colors, dense_field, gain_fields, level_seams, sample_gains
 
 W, H = 320, 240
@@ -266,8 +267,6 @@ def test_bad_input():
 
 def test_bilinear_lookup_of_many_points_matches_numpy():
     """More points than cv2.remap takes in one map row (32767) are all looked up correctly."""
-    from texture.color import _bilinear
-
     rng = np.random.default_rng(7)
     img = rng.random((50, 60, 3)).astype(np.float32)
     xy = rng.random((70000, 2)) * [58.999, 48.999]
@@ -281,4 +280,4 @@ def test_bilinear_lookup_of_many_points_matches_numpy():
         + img[y1, x0] * (1 - fx) * fy
         + img[y1, x1] * fx * fy
     )
-    np.testing.assert_allclose(_bilinear(img, xy), ref, atol=1e-4)
+    np.testing.assert_allclose(bilinear_sample(img, xy), ref, atol=1e-4)
