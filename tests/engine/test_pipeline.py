@@ -15,6 +15,7 @@ from engine.pipeline import Engine, resolve_fusion_scale
 from engine.types import DepthMap, Frame
 from frontends.sources.recording import RecordingSource
 from frontends.sources.registry import DEFAULT_RECORDING
+from frontends.sources.synthetic import SyntheticStereoSource
 
 N = 60
 
@@ -86,10 +87,19 @@ def test_keyframe_depth_matches_gt_depth(run):
     assert rel.mean() < 0.01  # the issue's target: MAE at most 1 % of depth
 
 
-def test_fused_mesh_exists_and_memory_is_bounded(run):
-    _, eng, _ = run
+def test_fused_mesh_lies_on_the_true_surface_and_memory_is_bounded(run):
+    """Every vertex of the fused mesh against the rendered scene's own surface (the recording is
+    SyntheticStereoSource seed 0): measured median 0.114 mm, 90th percentile 0.359 mm over
+    12659 vertices; bounds with a 30-40 % margin."""
+    src, eng, _ = run
     V, F, _ = eng.extract_mesh()
-    assert len(V) > 1000 and len(F) > 1000
+    assert len(F) > 1000
+    # The engine's world is camera 0; the scene's world is the ground truth's.
+    T0 = src.ground_truth()[1][0]
+    scene = SyntheticStereoSource(seed=0, n_frames=250, scene="tube", atlas_width=256)
+    np.testing.assert_allclose(scene.ground_truth()[1][0], T0, atol=1e-6)  # the same scene
+    d = scene.renderer.surface_distance(V @ T0[:3, :3].T + T0[:3, 3])
+    assert np.median(d) < 0.00015 and np.percentile(d, 90) < 0.0005, np.percentile(d, [50, 90])
     assert len(eng.graph.window) <= eng.cfg.pose_graph.window_keyframes
     assert not eng.pending  # finish() fused every keyframe
 
