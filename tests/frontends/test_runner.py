@@ -1,5 +1,6 @@
 """The run directory contract of frontends/runner.py: a mono run without a known scale says so in
-every output, and a reused run folder is refused (or cleared, safely, when asked)."""
+every output, its cameras, keyframe trajectory and mesh agree on the final poses, and a reused run
+folder is refused (or cleared, safely, when asked)."""
 
 from __future__ import annotations
 
@@ -10,13 +11,16 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import pytest
+from scipy.spatial import cKDTree
 
 from engine import units
 from engine.camera import project_distorted
 from engine.config import Config
 from engine.errors import InputError
 from engine.eval.trajectory import align_trajectory
+from engine.fusion.tsdf import TsdfVolume
 from engine.mono.engine import MonoEngine
+from engine.pipeline import resolve_fusion_scale
 from engine.types import CameraModel
 from frontends.runner import PROJECT_ROOT, Runner, check_run_dir, clear_run_dir
 from frontends.sources.synthetic import SyntheticStereoSource
@@ -29,21 +33,23 @@ def _ply_header(path: Path) -> list[str]:
 
 @pytest.fixture(scope="module")
 def mono_run(tmp_path_factory):
-    """A mono run (no known_scale_m) of a rendered scene with ground truth, through the Runner."""
+    """A mono run (no known_scale_m) of a rendered scene with ground truth, through the Runner:
+    (source, run folder, engine). 80 frames: 5 keyframes, the last BA still pending at the end."""
     src = SyntheticStereoSource(
-        seed=1, n_frames=40, mono=True, width=320, height=240, atlas_width=1024
+        seed=1, n_frames=80, mono=True, width=320, height=240, atlas_width=1024
     )
     cfg = Config.load(None, "mono")
     out = tmp_path_factory.mktemp("mono") / "run"
-    s = Runner(MonoEngine(cfg, src.calibration), src, out, cfg, progress=False).run()
-    assert s.status == "complete" and s.keyframes >= 2 and s.mesh_vertices > 500
-    return src, out
+    engine = MonoEngine(cfg, src.calibration)
+    s = Runner(engine, src, out, cfg, progress=False).run()
+    assert s.status == "complete" and s.keyframes >= 4 and s.mesh_vertices > 500
+    return src, out, engine
 
 
 def test_mono_run_states_an_arbitrary_scale_everywhere(mono_run):
     from evo.tools import file_interface
 
-    src, out = mono_run
+    src, out, _ = mono_run
     run = json.loads((out / "run.json").read_text())
     assert run["units"]["length"] == units.ARBITRARY
     assert "known_scale_m" in run["units"]["scale"] and "not metres" in run["units"]["scale"]
@@ -81,6 +87,48 @@ def test_mono_run_states_an_arbitrary_scale_everywhere(mono_run):
         ok = (geo[:, 2] > 0) & np.all((uv >= 0) & (uv < size), axis=1)
         ratio = np.nanmedian(geo[ok, 2] * s / gt[uv[ok, 1], uv[ok, 0]])
         assert ok.sum() > 300 and 1 / 1.5 < ratio < 1.5, (ok.sum(), ratio)
+
+
+def test_mono_cameras_keyframes_and_mesh_agree_on_the_final_poses(mono_run):
+    """MonoEngine.finish applies the last bundle adjustment: cameras.json, keyframes.tum and the
+    mesh are all written after it, with the same poses. Measured on this run with the old order
+    (files written before finish): keyframes 2-4 of cameras.json were off the final poses by
+    0.06-0.26 units and the re-fused mesh below off the run's by 0.073 units mean, 0.45 p99."""
+    from evo.tools import file_interface
+
+    _, out, engine = mono_run
+    cams = json.loads((out / "keyframes" / "cameras.json").read_text())
+    T_image_cam = np.asarray(cams.get("T_image_cam", np.eye(4)))  # identity when not stated
+    np.testing.assert_allclose(T_image_cam, np.eye(4))  # mono: the camera itself, no rectifying
+    kf = file_interface.read_tum_trajectory_file(str(out / "keyframes.tum"))
+    assert len(kf.timestamps) == len(cams["keyframes"]) >= 4
+    poses = {}
+    for e, t, T_tum in zip(cams["keyframes"], kf.timestamps, kf.poses_se3, strict=True):
+        T_image = np.asarray(e["T_world_image"])
+        np.testing.assert_allclose(t, e["timestamp"], atol=1e-9)
+        np.testing.assert_allclose(T_image @ T_image_cam, T_tum, atol=1e-9)
+        poses[e["id"]] = T_image
+    # The mesh was fused with those poses: fusing the keyframes' depth again with the poses of
+    # cameras.json gives the run's mesh (float16 kept depth: a few hundredths of a voxel).
+    vol, n_fused = None, 0
+    for k in sorted(poses):
+        try:
+            d = engine.kept_depth(k)
+        except KeyError:  # no dense depth (the first keyframe: no earlier view)
+            continue
+        if vol is None:  # the voxel size from the first fused keyframe, as the run's
+            vol = TsdfVolume(resolve_fusion_scale(Config.load(None, "mono").fusion, d))
+        vol.integrate(d, poses[k] @ T_image_cam)
+        n_fused += 1
+    assert n_fused >= 3, n_fused
+    V = vol.extract_mesh()[0]
+    M = np.asarray(o3d.io.read_triangle_mesh(str(out / "mesh.ply")).vertices)
+    near = np.concatenate([cKDTree(M).query(V)[0], cKDTree(V).query(M)[0]])
+    voxel = vol.cfg.voxel_size_m
+    assert near.mean() < 0.08 * voxel and np.percentile(near, 99) < 0.6 * voxel, (
+        near.mean() / voxel,
+        np.percentile(near, 99) / voxel,
+    )
 
 
 def test_a_known_scale_makes_a_mono_run_metric():
