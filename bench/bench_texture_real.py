@@ -69,7 +69,7 @@ def _texture(run: Path, surface: str = "tsdf", faces: int | None = None) -> tupl
     for name, kw in VARIANTS.items():
         d = _variant(run, name)
         t0 = time.perf_counter()
-        tex = trun.main(d, surface_kind=surface, faces=faces, **kw)
+        tex = trun.main(d, surface=surface, faces=faces, **kw)
         figures[name] = json.loads((tex / "texture.json").read_text())
         figures[name]["wall_s"] = round(time.perf_counter() - t0, 2)
         models[name] = _read_obj(tex / "model.obj")

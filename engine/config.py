@@ -9,7 +9,7 @@ import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from engine.errors import InputError
 
@@ -319,8 +319,323 @@ class RunConfig(_Stage):
     max_frames: int | None = None
 
 
+class _Frozen(_Stage):
+    """A stage model whose values are fixed once made (was a frozen dataclass)."""
+
+    model_config = ConfigDict(frozen=True)
+
+
+class ViewScoreConfig(_Frozen):
+    """Weights of the view-selection data term (texture/views.score_views).
+
+    angle_power: exponent on cos(angle between view direction and normal), on top of the
+        projected-area term (distance^-2 * cos).
+    max_angle_deg: views more oblique than this do not see the sample (the data term already
+        ranks oblique views low; this only keeps projections away from degenerate: the walls
+        of a tube seen along its axis, as an endoscope does, are seen at 80-88 deg).
+    normal_rings: the facing and angle tests use face normals smoothed over this many rings of
+        vertex neighbours (smooth_face_normals).
+    border_px: the border weight ramps from 0 at the valid region's edge to 1 at this distance.
+    margin_px: samples closer than this to the edge are not seen (bilinear bake needs room).
+    sharpness_floor: the sharpness weight is ((E + e0) / (E_max + e0)) ** sharpness_power,
+        e0 = floor * median E;
+        E is the contrast-normalised local Laplacian energy of a view at the pyramid level
+        where its resolution on the surface matches the coarsest view of the sample (so a
+        near view is not penalised for resolving more, and a far one not favoured for
+        showing the texture compressed); E_max is the sharpest view's.
+    sharpness_levels: pyramid levels (factor 2 each) for that scale matching.
+    sharpness_power: < 1 as the matching is isotropic while an oblique view compresses the
+        texture in one direction only (which raises its E).
+    specular_penalty: factor on the score of a view whose projection is on a highlight.
+    occlusion_tol: a ray hit occludes the sample when it lies more than this many median edge
+        lengths of the mesh before the sample along the ray (a nearer hit is the sample's own
+        rough surface: a TSDF mesh wrinkles by about a voxel, its edges are about a voxel long).
+    """
+
+    angle_power: float = 1.0
+    max_angle_deg: float = 88.0
+    normal_rings: int = 6
+    border_px: float = 24.0
+    margin_px: float = 2.0
+    sharpness_floor: float = 0.1
+    sharpness_levels: int = 4
+    sharpness_power: float = 0.5
+    specular_penalty: float = 1e-3
+    occlusion_tol: float = 2.0
+
+
+class TextureConfig(_Stage):
+    """`endofuse texture`: surface, view selection, colour correction, atlas and bake."""
+
+    surface: Literal["tsdf", "poisson"] = Field(
+        "tsdf", description="tsdf (the run's mesh) or poisson (Poisson of the fused points)"
+    )
+    faces: int | None = Field(None, gt=0, description="decimate to at most N faces (None: keep)")
+    texel_mm: float | None = Field(
+        None, gt=0, description="texels per mm (None: the images' resolution on the surface)"
+    )
+    texels_per_unit: float | None = Field(
+        None,
+        gt=0,
+        description="texels per unit of the run's length (a metre, or the arbitrary unit of a "
+        "mono run), instead of texel_mm",
+    )
+    color_correction: bool = Field(True, description="colour correction and seam levelling")
+    seam_blend: bool = Field(
+        True, description="with albedo: Poisson-blend a strip along region borders"
+    )
+    albedo: bool = Field(
+        False,
+        description="for a light that moves with the camera (scope tip): flatten it, one view "
+        "per face (false: blend the views, looks like the video)",
+    )
+    poisson_depth: int = Field(9, ge=1, description="octree depth of the Poisson surface")
+    chart_method: Literal["projection", "xatlas"] = "projection"
+    max_atlas: int = Field(8192, gt=0, description="largest atlas side (texels)")
+    padding: int = Field(3, ge=0, description="texels between charts, grown around each")
+    # Views blended per face with weights (score / best score) ** view_blend_power. Measured, MAE
+    # after best gain at sinus-35 keyframe 5 / held-out frame 16 without colour correction (vertex
+    # colours 7.90 / 8.02): power 1: 8.21 / 8.55, 0.5: 7.61 / 7.93, 0.25: 7.32 / 7.62; one view
+    # per face: 15.3 / 16.1 (bench_texture_real).
+    view_blend_power: float = Field(
+        0.25, gt=0, description="blend weights (score / best score) ** this (without albedo)"
+    )
+    seam_strip_texels: float = Field(
+        12.0, ge=0, description="width of the Poisson-blended strip along region borders"
+    )
+    smoothness: float = Field(0.5, ge=0, description="view-selection cost of a region border")
+    min_region_faces: int = Field(20, ge=0, description="smaller regions join a neighbour")
+    scoring: ViewScoreConfig = ViewScoreConfig()
+
+
+class ProjectorConfig(_Stage):
+    """`endofuse calibrate projector`: the dot matrix and the projector's virtual image."""
+
+    dot_rows: int = Field(32, gt=0, description="rows of the dot matrix")
+    dot_cols: int = Field(32, gt=0, description="columns of the dot matrix")
+    size: str = Field("512x512", description="projector virtual image WIDTHxHEIGHT")
+    unit: Literal["mm", "m"] = Field("mm", description="unit of stage_z and of the rig file")
+
+
+class CalibrationConfig(_Stage):
+    """`endofuse calibrate camera|stereo`: the board and the calibration model."""
+
+    board: str | None = Field(
+        None, description="COLSxROWS: inner corners (chessboard), circles or squares (ChArUco)"
+    )
+    square: float | None = Field(
+        None, gt=0, description="square side (grids: circle spacing), in unit"
+    )
+    unit: Literal["mm", "m"] = Field("mm", description="unit of square, stage_z and the output")
+    model: Literal["pinhole", "rational", "fisheye"] = "pinhole"
+    board_type: Literal["chessboard", "circles", "acircles", "charuco"] = "chessboard"
+    marker: float | None = Field(
+        None, gt=0, description="ChArUco marker side in unit (None: 0.75 x square)"
+    )
+    dictionary: str = Field("DICT_5X5_100", description="ChArUco dictionary")
+    reject_k: float = Field(
+        3.0, description="reject views whose RMS exceeds max(median + K x MAD, 2 x median)"
+    )
+    max_view_rms: float | None = Field(None, description="also reject views above this RMS (px)")
+    max_side: int = Field(
+        1280, gt=0, description="search boards on a copy downscaled to this longer side"
+    )
+    fix_k3: bool = Field(False, description="pinhole with k1 k2 p1 p2 only (k3 = 0)")
+    fix_intrinsics: bool = Field(
+        True, description="stereo: keep each camera's mono calibration and fit only R, T"
+    )
+    projector: ProjectorConfig = ProjectorConfig()
+
+
+class ExtractConfig(_Frozen):
+    """Dot extraction parameters.
+
+    rel_threshold: binarise at this fraction of the local peak above background. snr: and at
+    least this many noise sigmas of the smoothed image. detect_sigma: Gaussian smoothing (px)
+    before binarisation (a light matched filter). window: size (px) of the local-peak window
+    (below the dot spacing). min_area/max_area: accepted blob sizes (px); blobs touching the
+    image border are dropped. background_px: size of the grey opening that estimates the
+    background (above the dot size). window_sigma: Gaussian window (px) of the centre
+    refinement (0: plain CoG).
+    """
+
+    rel_threshold: float = 0.3
+    snr: float = 4.5
+    detect_sigma: float = 1.0
+    window: int = 9
+    min_area: int = 3
+    max_area: int = 400
+    background_px: int = 17
+    window_sigma: float = 2.0
+
+
+class MatchConfig(_Frozen):
+    """Correspondence parameters.
+
+    z_min/z_max: working depths (metres along the camera z axis) bounding the epipolar segment.
+    z_max reaches well beyond the targets (0.2 m): a surface farther than z_max has no true
+    candidate, and a patch of it takes an alias inside the range (at 60 mm, 90 mm surfaces behind
+    a 30 mm plane did), while the segment grows only from 7.4 to 8.6 dot pitches at this rig's
+    2 mm baseline.
+    epipolar_tol_px: largest distance (projector pixels) of a candidate from the segment.
+    max_candidates: candidates kept per camera dot. min_consistent: consistent neighbours needed
+    (and at least as many as inconsistent ones). neighbours: nearest camera dots checked.
+    neighbour_reach: neighbours farther than this times the dot's nearest-neighbour distance are
+    ignored. grid_tol: largest deviation (grid steps) of a neighbour from its predicted offset.
+    iterations: most relabelling rounds. min_island: matches are linked where one finds the
+    other a consistent neighbour; a group of fewer linked matches than this is rejected (a
+    small patch that agrees only with itself: a few dots shifted together to an alias along
+    the epipolar line, e.g. a surface beyond z_max); 0 or 1 keeps every group. line_k: a match
+    whose centre lies farther from its epipolar segment than the matched dots' median distance
+    plus line_k robust sigmas of it is rejected: its centre is biased across the line (a glint
+    on the dot, a merged or cut blob), and so along it, which is its depth; 0 keeps all.
+    group_k: a group of linked matches is kept only if, shifted by any grid step (shift_cols,
+    shift_rows at most) that keeps at least half of it on the matrix, its squared distances
+    from its epipolar segments grow by more than group_k^2 in units of the residual scale
+    (the rig's calibrated scale combined with the scan's own robust spread across the lines);
+    otherwise it is ambiguous and rejected; 0 keeps all.
+    """
+
+    z_min: float = 0.012
+    z_max: float = 0.200
+    epipolar_tol_px: float = 1.0
+    max_candidates: int = 6
+    min_consistent: int = 2
+    neighbours: int = 4
+    neighbour_reach: float = 2.5
+    grid_tol: float = 0.5
+    iterations: int = 20
+    min_island: int = 6
+    line_k: float = 15.0
+    group_k: float = 5.0
+    shift_cols: int = 9
+    shift_rows: int = 2
+
+
+class RefineConfig(_Frozen):
+    """Second-pass parameters.
+
+    reach: neighbourhood radius in dot-matrix steps of the surface checks. correct_reach: the
+    same for the quadrics of the shape correction (wider: less noise in their slope and
+    curvature, hence in the correction). min_quadric: fewest neighbours of a local
+    quadric. clean_rms: largest rms (metres) of a clean local surface. surface_tol: a dot
+    farther (metres) from its own local quadric and from every clean face around it (a crease
+    dot: from every clean face) is rejected as off-surface (0: no check). strict_smooth: a dot
+    on a smooth neighbourhood must lie within surface_tol of its own quadric (a clean face
+    beside it does not do: at a face's outer edge a whole column of spots is cut, and the
+    half-neighbourhood along that column agrees with its own biased dots). crease_tol: if > 0,
+    a crease dot is tested against this tolerance (metres), and its own quadric counts too (a
+    face too narrow for a clean half-neighbourhood of its own, e.g. a riser seen edge-on).
+    correct: apply the expected-dot-shape correction. samples: spot samples per axis.
+    spot_extent: spot half-width sampled (sigmas). max_offset_px: larger predicted offsets (a
+    spot running off its local surface) are not applied. rounds: correction rounds.
+    crease_k: a neighbourhood whose quadric rms exceeds crease_k times the scan's typical rms
+    (scaled with depth^2) holds a crease: its dot is not corrected (the quadric spans two
+    faces), and with surface_tol > 0 it is rejected unless it lies within surface_tol of a
+    clean half-neighbourhood plane (rms below crease_k typical). one_sided: a crease dot that
+    lies on the clean quadric of one side of its neighbourhood (`one_sided_surfaces`) is
+    corrected on that surface and no longer counts as creased. side_min: fewest neighbours of
+    such a one-sided quadric.
+    """
+
+    reach: int = 2
+    correct_reach: int = 3
+    min_quadric: int = 6
+    clean_rms: float = 1e-3
+    surface_tol: float = 0.0
+    crease_tol: float = 0.0
+    strict_smooth: bool = False
+    correct: bool = True
+    samples: int = 11
+    spot_extent: float = 3.0
+    max_offset_px: float = 0.8
+    rounds: int = 2
+    crease_k: float = 3.0
+    trim_rounds: int = 3
+    trim_k: float = 4.0
+    one_sided: bool = True
+    side_min: int = 12
+
+
+class CreaseConfig(_Frozen):
+    """Parameters of the crease-spot refit.
+
+    samples: spot samples per axis (over +-extent sigmas). sigma_crease_px: the crease dots'
+    centre uncertainty (camera px: image noise and the model's own error), where Huber's loss
+    turns linear at twice it. min_dots: fewest crease dots touching a plane for it to be
+    refitted; min_fraction: nor unless they number at least this fraction of its own kept dots
+    (a face with many dots of its own learns little from its creases). max_change_deg: a refit
+    turning a plane further than this is not taken (a model that does not hold). starts:
+    Nelder-Mead starts (mrad of tilt along each in-plane axis).
+    """
+
+    samples: int = 17
+    extent: float = 3.0
+    sigma_crease_px: float = 0.2
+    min_dots: int = 3
+    min_fraction: float = 0.1
+    max_change_deg: float = 3.0
+    starts: tuple[tuple[float, float], ...] = ((0, 0), (6, 0), (-6, 0), (0, 6), (0, -6))
+
+
+class DotsConfig(_Stage):
+    """Active stereo with a projected dot matrix (engine/active): dot extraction, matching, the
+    second pass over the matched points, the crease-spot refit of `fit planes --rig`."""
+
+    extract: ExtractConfig = ExtractConfig()
+    match: MatchConfig = MatchConfig()
+    refine: RefineConfig = RefineConfig()
+    crease: CreaseConfig = CreaseConfig()
+
+
+class FitConfig(_Stage):
+    """`endofuse fit plane|planes|cylinder|distance`: shapes fitted to a scan's points."""
+
+    threshold_mm: float = Field(0.3, description="inlier distance (mm)")
+    count: int = Field(3, description="planes: planes to find")
+    min_points: int = Field(15, description="planes: smallest plane kept (points)")
+    spot_test: bool = Field(
+        True,
+        description="planes: leave out the points whose projector spot reaches across the line "
+        "where two found planes meet, then refit (a PLY from `scan dots`)",
+    )
+    exclude_creased: bool | None = Field(
+        None,
+        description="leave out points flagged `creased` by `scan dots` (None: the command's "
+        "own default, planes no, cylinder yes)",
+    )
+    along_rays: bool = Field(
+        True,
+        description="cylinder: residuals along the viewing rays from the origin, weighted by "
+        "range^2 (a scan in its camera frame); false: radial distances",
+    )
+    max_incidence_deg: float = Field(
+        60.0, description="cylinder, along rays: points seen more obliquely are left out (90: kept)"
+    )
+    radius_mm: float = Field(
+        0.0, description="distance: a pick is the centroid within this radius (0: nearest)"
+    )
+
+
+class SyntheticConfig(_Stage):
+    """The synthetic stereo endoscope recording (`python -m frontends.sources.synthetic`)."""
+
+    seed: int = Field(0, description="scene, trajectory and noise seed")
+    frames: int = Field(250, gt=0, description="sequence length")
+    fps: float = Field(25.0, gt=0, description="frame rate")
+    depth_every: int = Field(25, ge=0, description="GT depth of every n-th frame (0: none)")
+    crf: int = Field(16, ge=0, le=51, description="libx264 quality (lower: better, bigger)")
+    scene: Literal["tube", "plane"] = "tube"
+
+
 class Config(_Stage):
-    """The whole configuration, one model per stage."""
+    """The whole configuration, one model per stage: the SLAM stages, dense depth and fusion
+    (`endofuse run`, `stereo`), texturing (`texture`), calibration (`calibrate`) and active
+    light (`scan`, `fit`; the dot matrix in [dots], a later structured light in its own section).
+
+    Every command takes the same TOML with --config and writes the resolved one (config.toml)
+    beside its outputs; command-line options override it only when given.
+    """
 
     tracking: TrackingConfig = TrackingConfig()
     keyframes: KeyframeConfig = KeyframeConfig()
@@ -331,14 +646,30 @@ class Config(_Stage):
     run: RunConfig = RunConfig()
     loop: LoopConfig = LoopConfig()
     mono: MonoConfig = MonoConfig()
+    texture: TextureConfig = TextureConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
+    dots: DotsConfig = DotsConfig()
+    fit: FitConfig = FitConfig()
+    synthetic: SyntheticConfig = SyntheticConfig()
 
     @classmethod
-    def load(cls, path: str | Path | None, mode: str | None = None) -> Config:
+    def load(
+        cls,
+        path: str | Path | None,
+        mode: str | None = None,
+        overrides: dict[str, dict] | None = None,
+    ) -> Config:
         """Load a TOML file over the defaults of a mode (missing keys take those defaults).
 
         Args:
             path: TOML file, or None for the defaults.
             mode: "stereo" (endoscope scale, the default), "rgbd" (room scale) or "mono".
+            overrides: nested {section: {key: value}} over the file, e.g. the command-line
+                options; None values are not given and leave the file's (or default) value.
+
+        Raises:
+            InputError: a missing or malformed file, an unknown section or key (named, with the
+                file), a value of the wrong type or range.
         """
         data: dict = {}
         p = None if path is None else Path(path)
@@ -347,32 +678,86 @@ class Config(_Stage):
                 raise InputError("config file not found", path=p)
             try:
                 data = tomllib.loads(p.read_text())
-            except tomllib.TOMLDecodeError as e:
+            except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
                 raise InputError(f"not valid TOML: {e}", path=p) from e
-        merged = {k: dict(v) for k, v in MODE_DEFAULTS.get(mode or "stereo", {}).items()}
-        for section, values in data.items():
-            if isinstance(values, dict):
-                merged.setdefault(section, {}).update(values)
-            else:
-                merged[section] = values
+        merged = _merge(MODE_DEFAULTS.get(mode or "stereo", {}), data)
         if mode is not None:
             merged.setdefault("run", {})["mode"] = mode
-        try:
-            return cls.model_validate(merged)
-        except Exception as e:  # pydantic.ValidationError, one line for the CLI
-            raise InputError(f"invalid config: {str(e).splitlines()[0]}", path=p) from e
+        return _validate(cls, merged, overrides, p)
+
+    def with_overrides(self, overrides: dict[str, dict]) -> Config:
+        """A copy with the given values over this one's.
+
+        Args:
+            overrides: nested {section: {key: value}}; None values are not given.
+        """
+        return _validate(type(self), self.model_dump(exclude_unset=True), overrides, None)
 
     def to_toml(self) -> str:
-        """The resolved configuration as TOML (every key, every section)."""
+        """The resolved configuration as TOML (every key, every section; a nested stage model
+        as its own [section.sub] table). Config.load reads it back to an equal Config."""
         lines: list[str] = []
-        for section, model in self:
-            lines.append(f"[{section}]")
-            for key, value in model:
-                if value is None:
-                    continue
-                lines.append(f"{key} = {_toml_value(value)}")
-            lines.append("")
-        return "\n".join(lines)
+        _toml_table(self, "", lines)
+        return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _validate(cls: type[Config], data: dict, overrides: dict | None, path: Path | None) -> Config:
+    """The Config of data with the given overrides over it; errors as one line naming the key
+    (and the file when the key came from it)."""
+    given = _given(overrides or {})
+    try:
+        return cls.model_validate(_merge(data, given))
+    except ValidationError as e:
+        err = e.errors()[0]
+        key = ".".join(str(k) for k in err["loc"])
+        where = "option" if _lookup(given, err["loc"]) else "key"
+        if err["type"] == "extra_forbidden":
+            msg = f"unknown {where} {key!r} in the config"
+        else:
+            msg = f"invalid config {where} {key!r}: {err['msg']} (got {err['input']!r})"
+        raise InputError(msg, path=path if where == "key" else None) from None
+
+
+def _toml_table(model: BaseModel, name: str, lines: list[str]) -> None:
+    subs, own = [], []
+    for key, value in model:
+        if isinstance(value, BaseModel):
+            subs.append((key, value))
+        elif value is not None:
+            own.append(f"{key} = {_toml_value(value)}")
+    if own:
+        lines += ([f"[{name}]"] if name else []) + own + [""]
+    for key, value in subs:
+        _toml_table(value, f"{name}.{key}" if name else key, lines)
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    """base with extra's values over it, tables merged key by key (neither is changed)."""
+    out = {k: _merge(v, {}) if isinstance(v, dict) else v for k, v in base.items()}
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _given(overrides: dict) -> dict:
+    """The overrides without the None (not given) values, at any depth."""
+    out = {}
+    for k, v in overrides.items():
+        if isinstance(v, dict):
+            if sub := _given(v):
+                out[k] = sub
+        elif v is not None:
+            out[k] = v
+    return out
+
+
+def _lookup(tree: dict, loc: tuple) -> bool:
+    """Whether the nested dict holds the key path loc."""
+    for k in loc:
+        if not isinstance(tree, dict) or k not in tree:
+            return False
+        tree = tree[k]
+    return True
 
 
 # Defaults that differ by mode: stereo is endoscope scale (mm), RGB-D is room scale (Kinect).
@@ -394,4 +779,6 @@ def _toml_value(v: object) -> str:
         return "true" if v else "false"
     if isinstance(v, int | float):
         return repr(v)
+    if isinstance(v, tuple | list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'

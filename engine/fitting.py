@@ -11,6 +11,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import least_squares
 
+from engine.config import FitConfig
 from engine.errors import InputError
 from engine.types import F64
 
@@ -361,7 +362,8 @@ def perpendicular_basis(n: npt.ArrayLike) -> tuple[F64, F64]:
     return e1, np.cross(n, e1)
 
 
-CYLINDER_MAX_INCIDENCE_DEG = 60.0  # `fit cylinder`'s default: limb points seen edge-on left out
+# `fit cylinder`'s default: limb points seen edge-on left out
+CYLINDER_MAX_INCIDENCE_DEG = FitConfig().max_incidence_deg
 _MIN_COS = 0.2  # along-ray residuals: rays more grazing than this count as this steep
 
 

@@ -29,9 +29,12 @@ log = logging.getLogger("endofuse")
 def texture(
     run_dir: Annotated[Path, typer.Argument(help="run directory written by `endofuse run`")],
     surface: Annotated[
-        str,
-        typer.Option(help="tsdf (the run's mesh) or poisson (Poisson surface of the fused points)"),
-    ] = "tsdf",
+        str | None,
+        typer.Option(
+            help="tsdf (the run's mesh) or poisson (Poisson surface of the fused points)",
+            show_default="tsdf",
+        ),
+    ] = None,
     faces: Annotated[int | None, typer.Option(help="decimate to at most N faces")] = None,
     texel_mm: Annotated[
         float | None,
@@ -45,27 +48,30 @@ def texture(
         ),
     ] = None,
     color_correction: Annotated[
-        bool,
+        bool | None,
         typer.Option(
             "--color-correction/--no-color-correction",
             help="global colour correction and seam levelling",
+            show_default="color-correction",
         ),
-    ] = True,
+    ] = None,
     seam_blend: Annotated[
-        bool,
+        bool | None,
         typer.Option(
             "--seam-blend/--no-seam-blend",
             help="local Poisson blending of a strip along region borders (with --albedo)",
+            show_default="seam-blend",
         ),
-    ] = True,
+    ] = None,
     albedo: Annotated[
-        bool,
+        bool | None,
         typer.Option(
-            "--albedo",
+            "--albedo/--no-albedo",
             help="for a light that moves with the camera (scope tip): flatten it, one view per "
             "face (default: blend the views, looks like the video)",
+            show_default="no-albedo",
         ),
-    ] = False,
+    ] = None,
     rerun: Annotated[
         Path | None,
         typer.Option(
@@ -73,12 +79,17 @@ def texture(
             help="save a Rerun recording (.rrd): regions, gain fields, model before/after",
         ),
     ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option(help="TOML config: its texture section (options given here override it)"),
+    ] = None,
 ) -> None:
     """Choose a source image per region, correct colours, bake an atlas; write RUN_DIR/textured/."""
+    from engine.config import Config
     from texture.run import SURFACES, main
 
     try:
-        if surface not in SURFACES:
+        if surface is not None and surface not in SURFACES:
             raise InputError(f"--surface must be one of {', '.join(SURFACES)}, got {surface!r}")
         if faces is not None and faces <= 0:
             raise InputError(f"--faces must be positive, got {faces}")
@@ -86,6 +97,7 @@ def texture(
             raise InputError(f"--texel-mm must be positive, got {texel_mm}")
         if texels_per_unit is not None and texels_per_unit <= 0:
             raise InputError(f"--texels-per-unit must be positive, got {texels_per_unit}")
+        cfg = Config.load(config)
         sink = None
         if rerun is not None:
             from frontends.rerun_sink import RerunSink
@@ -94,14 +106,15 @@ def texture(
         try:
             out = main(
                 run_dir,
-                surface_kind=surface,
+                cfg,
+                sink=sink,
+                surface=surface,
                 faces=faces,
                 texel_mm=texel_mm,
                 texels_per_unit=texels_per_unit,
                 color_correction=color_correction,
                 seam_blend=seam_blend,
                 albedo=albedo,
-                sink=sink,
             )
         finally:
             if sink is not None:

@@ -21,6 +21,7 @@ import numpy as np
 import open3d as o3d
 
 from engine import units
+from engine.config import Config
 from engine.errors import InputError
 from engine.io.atomic import write_text
 from engine.run_dir import RunDir
@@ -32,12 +33,6 @@ from texture.render import model_border_jump
 log = logging.getLogger(__name__)
 
 SURFACES = ("tsdf", "poisson")
-SEAM_STRIP_TEXELS = 12.0  # width of the Poisson-blended strip along region borders
-# Views blended per face with weights (score / best score) ** VIEW_BLEND_POWER. Measured, MAE
-# after best gain at sinus-35 keyframe 5 / held-out frame 16 without colour correction (vertex
-# colours 7.90 / 8.02): power 1: 8.21 / 8.55, 0.5: 7.61 / 7.93, 0.25: 7.32 / 7.62; one view per
-# face: 15.3 / 16.1 (bench_texture_real).
-VIEW_BLEND_POWER = 0.25
 
 
 def length_unit(run_dir: Path) -> str:
@@ -150,51 +145,50 @@ def _log_textured(sink: object, name: str, v: np.ndarray, at, pages: list[np.nda
 
 def main(
     run_dir: str | Path,
-    surface_kind: str = "tsdf",
-    faces: int | None = None,
-    texel_mm: float | None = None,
-    color_correction: bool = True,
+    config: Config | None = None,
     sink: object | None = None,
-    poisson_depth: int = 9,
-    chart_method: str = "projection",
-    max_atlas: int = 8192,
-    seam_blend: bool = True,
-    texels_per_unit: float | None = None,
-    albedo: bool = False,
+    **settings: object,
 ) -> Path:
-    """Texture the surface of a run and write RUN_DIR/textured/.
+    """Texture the surface of a run and write RUN_DIR/textured/ (with the resolved config.toml).
 
     Args:
         run_dir: a run directory of `endofuse run` (keyframes/, mesh.ply, points.ply).
-        surface_kind: "tsdf" (the run's mesh) or "poisson" (Poisson of the fused points).
-        faces: decimate to at most this many faces (None: keep).
-        texel_mm: texels per millimetre of surface (None: the median resolution of the chosen
-            images on the surface); a run of arbitrary scale has no millimetres: it refuses it.
-        color_correction: run the colour correction and seam levelling of texture/color.py.
+        config: the configuration; its [texture] section (engine.config.TextureConfig) is this
+            stage's settings (None: the defaults).
         sink: optional observer with on_texture(**kw) (e.g. the Rerun sink): it gets the regions
             mesh coloured by chosen view (name "regions"), the gain fields (images
             "gain/<keyframe id>"), the baked model before and after correction (names
             "before_correction", "after_correction") and the GLB (path).
-        poisson_depth: octree depth for surface_kind="poisson".
-        chart_method: "projection" or "xatlas" (see texture/atlas.py).
-        max_atlas: largest atlas side in texels.
-        seam_blend: with colour correction, Poisson-blend a strip of SEAM_STRIP_TEXELS texels
-            along the region borders in the atlas (local seam levelling, texture/atlas.bake).
-        texels_per_unit: texels per unit of the run's length (a metre, or the arbitrary unit of
-            a monocular run); instead of texel_mm.
-        albedo: for a light that moves with the camera (an endoscope's tip light): estimate the
-            surface's albedo, i.e. flatten the light (fall-off, vignetting, incidence) with
-            texture/color.py's tip-light model, one view per face, seam levelling. Off (the
-            default): the model looks like the video (photoreal) under any light: every texel is
-            the score-weighted mean of the views that see its face (VIEW_BLEND_POWER), after the
-            colour correction's gains without a light model. Measured (bench_texture_real,
-            bench_texture): the blend matches held-out real frames better than the vertex
-            colours; the albedo estimate flattens the scope light on the synthetic recording but
-            matches real frames far worse (the real frames carry the light).
+        settings: TextureConfig fields over the config's, e.g. faces=20000, albedo=True:
+            surface: "tsdf" (the run's mesh) or "poisson" (Poisson of the fused points).
+            faces: decimate to at most this many faces (None: keep).
+            texel_mm: texels per millimetre of surface (None: the median resolution of the
+                chosen images on the surface); a run of arbitrary scale has no millimetres: it
+                refuses it. texels_per_unit: texels per unit of the run's length (a metre, or
+                the arbitrary unit of a monocular run); instead of texel_mm.
+            color_correction: run the colour correction and seam levelling of texture/color.py.
+            seam_blend: with colour correction and albedo, Poisson-blend a strip of
+                seam_strip_texels texels along the region borders in the atlas (local seam
+                levelling, texture/atlas.bake).
+            albedo: for a light that moves with the camera (an endoscope's tip light): estimate
+                the surface's albedo, i.e. flatten the light (fall-off, vignetting, incidence)
+                with texture/color.py's tip-light model, one view per face, seam levelling. Off
+                (the default): the model looks like the video (photoreal) under any light:
+                every texel is the score-weighted mean of the views that see its face
+                (view_blend_power), after the colour correction's gains without a light model.
+                Measured (bench_texture_real, bench_texture): the blend matches held-out real
+                frames better than the vertex colours; the albedo estimate flattens the scope
+                light on the synthetic recording but matches real frames far worse (the real
+                frames carry the light).
+            poisson_depth, chart_method ("projection" or "xatlas", texture/atlas.py),
+            max_atlas (largest atlas side), padding, smoothness, min_region_faces, scoring:
+            see TextureConfig.
 
     Returns:
         The textured/ folder.
     """
+    config = (config or Config()).with_overrides({"texture": settings})
+    tc = config.texture
     run_dir = Path(run_dir)
     rd = RunDir(run_dir).require()
     out = rd.textured
@@ -210,23 +204,23 @@ def main(
     # Load the keyframes and the surface.
     views = load_views(run_dir)
     unit = length_unit(run_dir)
-    if texel_mm is not None and texels_per_unit is not None:
+    if tc.texel_mm is not None and tc.texels_per_unit is not None:
         raise InputError("give texels per mm or texels per unit, not both", path=run_dir)
-    if texel_mm is not None and unit != units.METRES:
+    if tc.texel_mm is not None and unit != units.METRES:
         raise InputError(
             f"texels per mm need a metric run; this one has an {units.ARBITRARY_NOTE}: give "
             "texels per unit (--texels-per-unit) instead",
             path=run_dir,
         )
     lap("load_views")
-    s = load_surface(run_dir, surface_kind, views.centers, poisson_depth)
-    if faces is not None:
-        s = surface.decimate(s, faces)
+    s = load_surface(run_dir, tc.surface, views.centers, tc.poisson_depth)
+    if tc.faces is not None:
+        s = surface.decimate(s, tc.faces)
     v, f = s.vertices, views_mod.orient_faces(s.vertices, s.faces, views.centers)
     lap("surface")
     # Score the views; drop the faces no view sees from the front unoccluded (fusion artefacts
     # behind the observed surface); choose a view per face.
-    samples = views_mod.score_views(v, f, views)
+    samples = views_mod.score_views(v, f, views, tc.scoring)
     n_hidden = 0
     hidden = views_mod.hidden_faces(samples, len(f))
     if hidden.all():
@@ -242,7 +236,9 @@ def main(
         v = s.vertices
         samples = views_mod.keep_faces(samples, ~hidden)
     pairs, edges = views_mod.face_adjacency(f)
-    labels = views_mod.select_views(samples, len(f), pairs)
+    labels = views_mod.select_views(
+        samples, len(f), pairs, smoothness=tc.smoothness, min_region_faces=tc.min_region_faces
+    )
     lap("view_selection")
     reg = _region_colors(labels)
     fv = np.repeat(np.arange(len(f)), 3)
@@ -256,6 +252,7 @@ def main(
     jump_before = views_mod.border_color_jump(v, f, labels, views, pairs_edges=(pairs, edges))
     offsets, gains, jump_after = None, None, None
     bake_views = views
+    color_correction, albedo = tc.color_correction, tc.albedo
     if color_correction and len(views.images) < 2:
         log.warning("one keyframe: no other view to correct colours against; correction skipped")
         color_correction = False
@@ -274,22 +271,38 @@ def main(
     ppm = atlas_mod.pixels_per_metre(v, f, labels, views)
     # Texels per unit of length (per metre for a metric run).
     texels_per_m = (
-        texel_mm * 1000.0
-        if texel_mm is not None
-        else texels_per_unit
-        if texels_per_unit is not None
+        tc.texel_mm * 1000.0
+        if tc.texel_mm is not None
+        else tc.texels_per_unit
+        if tc.texels_per_unit is not None
         else float(np.nanmedian(ppm))
         if np.isfinite(ppm).any()
         else 10000.0
     )
     at = atlas_mod.make_atlas(
-        v, f, labels, views, texels_per_m, max_size=max_atlas, method=chart_method
+        v,
+        f,
+        labels,
+        views,
+        texels_per_m,
+        max_size=tc.max_atlas,
+        padding=tc.padding,
+        method=tc.chart_method,
     )
     lap("atlas")
-    strip = SEAM_STRIP_TEXELS if color_correction and seam_blend and albedo else 0.0
-    vw = None if albedo else views_mod.blend_weights(samples, len(f), VIEW_BLEND_POWER)
+    strip = tc.seam_strip_texels if color_correction and tc.seam_blend and albedo else 0.0
+    vw = None if albedo else views_mod.blend_weights(samples, len(f), tc.view_blend_power)
     images = atlas_mod.bake(
-        v, f, labels, at, bake_views, offsets, s.vertex_colors, seam_strip=strip, view_weights=vw
+        v,
+        f,
+        labels,
+        at,
+        bake_views,
+        offsets,
+        s.vertex_colors,
+        pad_px=tc.padding,
+        seam_strip=strip,
+        view_weights=vw,
     )
     lap("bake")
     if sink is not None:
@@ -299,7 +312,9 @@ def main(
 
             fields = color.gain_fields(gains)
             sink.on_texture(images={f"gain/{views.ids[i]:06d}": g for i, g in enumerate(fields)})
-            raw = atlas_mod.bake(v, f, labels, at, views, None, s.vertex_colors, view_weights=vw)
+            raw = atlas_mod.bake(
+                v, f, labels, at, views, None, s.vertex_colors, pad_px=tc.padding, view_weights=vw
+            )
             _log_textured(sink, "before_correction", v, at, raw)
         _log_textured(
             sink, "after_correction" if gains is not None else "before_correction", v, at, images
@@ -327,7 +342,7 @@ def main(
     figures = {
         "unit": unit,
         "scale": "metric" if unit == units.METRES else units.ARBITRARY_NOTE,
-        "surface": surface_kind,
+        "surface": tc.surface,
         "faces": int(len(f)),
         "vertices": int(len(v)),
         "keyframes": n_views,
@@ -344,7 +359,7 @@ def main(
         },
         "color_correction": bool(color_correction),
         "albedo": bool(albedo),
-        "view_blend_power": None if albedo else VIEW_BLEND_POWER,
+        "view_blend_power": None if albedo else tc.view_blend_power,
         "border_color_jump_before": round(jump_before, 3),
         "border_color_jump_after": None if jump_after is None else round(jump_after, 3),
         "seam_blend_texels": strip,
@@ -353,9 +368,11 @@ def main(
         ),
         "seconds": secs,
         "seconds_total": round(sum(secs.values()), 3),
-        "files": [p.name for p in written] + [glb.name, "model_vertex_colors.ply", "regions.ply"],
+        "files": [p.name for p in written]
+        + [glb.name, "model_vertex_colors.ply", "regions.ply", "config.toml"],
     }
     write_text(part / "texture.json", json.dumps(figures, indent=1) + "\n")
+    write_text(part / "config.toml", config.to_toml())
     _swap_in(part, out)
     log.info(
         "textured %d faces from %d views in %.1f s -> %s",

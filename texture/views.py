@@ -27,6 +27,7 @@ import open3d as o3d
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from engine.config import ViewScoreConfig
 from engine.errors import InputError
 from engine.geometry.colour import to_grey
 from engine.geometry.sampling import bilinear_sample
@@ -67,46 +68,6 @@ class Samples:
     visible: np.ndarray  # (V, N) bool seen and not on a specular highlight
     score: np.ndarray  # (V, N) float32; 0 where not seen, x specular_penalty on highlights
     front: np.ndarray | None = None  # (V, N) bool lit, facing, unoccluded (any angle)
-
-
-@dataclass(frozen=True)
-class ScoreParams:
-    """Weights of the view-selection data term.
-
-    angle_power: exponent on cos(angle between view direction and normal), on top of the
-        projected-area term (distance^-2 * cos).
-    max_angle_deg: views more oblique than this do not see the sample (the data term already
-        ranks oblique views low; this only keeps projections away from degenerate: the walls
-        of a tube seen along its axis, as an endoscope does, are seen at 80-88 deg).
-    normal_rings: the facing and angle tests use face normals smoothed over this many rings of
-        vertex neighbours (smooth_face_normals).
-    border_px: the border weight ramps from 0 at the valid region's edge to 1 at this distance.
-    margin_px: samples closer than this to the edge are not seen (bilinear bake needs room).
-    sharpness_floor: the sharpness weight is ((E + e0) / (E_max + e0)) ** sharpness_power,
-        e0 = floor * median E;
-        E is the contrast-normalised local Laplacian energy of a view at the pyramid level
-        where its resolution on the surface matches the coarsest view of the sample (so a
-        near view is not penalised for resolving more, and a far one not favoured for
-        showing the texture compressed); E_max is the sharpest view's.
-    sharpness_levels: pyramid levels (factor 2 each) for that scale matching.
-    sharpness_power: < 1 as the matching is isotropic while an oblique view compresses the
-        texture in one direction only (which raises its E).
-    specular_penalty: factor on the score of a view whose projection is on a highlight.
-    occlusion_tol: a ray hit occludes the sample when it lies more than this many median edge
-        lengths of the mesh before the sample along the ray (a nearer hit is the sample's own
-        rough surface: a TSDF mesh wrinkles by about a voxel, its edges are about a voxel long).
-    """
-
-    angle_power: float = 1.0
-    max_angle_deg: float = 88.0
-    normal_rings: int = 6
-    border_px: float = 24.0
-    margin_px: float = 2.0
-    sharpness_floor: float = 0.1
-    sharpness_levels: int = 4
-    sharpness_power: float = 0.5
-    specular_penalty: float = 1e-3
-    occlusion_tol: float = 2.0
 
 
 def make_views(
@@ -278,7 +239,7 @@ def score_views(
     vertices: npt.ArrayLike,
     faces: npt.ArrayLike,
     views: Views,
-    params: ScoreParams | None = None,
+    params: ViewScoreConfig | None = None,
 ) -> Samples:
     """Score every face centroid against every view.
 
@@ -292,13 +253,13 @@ def score_views(
         vertices: (M, 3) metres, world. faces: (F, 3), normals facing the cameras
             (see orient_faces).
         views: the keyframe images and cameras.
-        params: data-term weights (defaults: ScoreParams()).
+        params: data-term weights (defaults: ViewScoreConfig()).
 
     Returns:
         Samples with one sample per face (samples.face = arange(F)), normals the smoothed ones,
         front set.
     """
-    p = params or ScoreParams()
+    p = params or ViewScoreConfig()
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     pts = np.ascontiguousarray(v[f].mean(axis=1))

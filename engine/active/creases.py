@@ -29,6 +29,7 @@ from scipy.optimize import minimize
 from engine.active.rays import ActiveRig, camera_rays, normalised_to_rays, triangulate
 from engine.active.refine import windowed_centres
 from engine.camera import project_distorted, undistort_points
+from engine.config import CreaseConfig
 from engine.fitting import (
     _PARALLEL_DEG,
     PlaneFit,
@@ -40,28 +41,6 @@ from engine.types import F64
 
 _STEP_PX = 0.05  # projector pixels: the finite step of each sample's camera-area Jacobian
 _WINDOW_ITERATIONS = 15
-
-
-@dataclass(frozen=True)
-class CreaseConfig:
-    """Parameters of the crease-spot refit.
-
-    samples: spot samples per axis (over +-extent sigmas). sigma_crease_px: the crease dots'
-    centre uncertainty (camera px: image noise and the model's own error), where Huber's loss
-    turns linear at twice it. min_dots: fewest crease dots touching a plane for it to be
-    refitted; min_fraction: nor unless they number at least this fraction of its own kept dots
-    (a face with many dots of its own learns little from its creases). max_change_deg: a refit
-    turning a plane further than this is not taken (a model that does not hold). starts:
-    Nelder-Mead starts (mrad of tilt along each in-plane axis).
-    """
-
-    samples: int = 17
-    extent: float = 3.0
-    sigma_crease_px: float = 0.2
-    min_dots: int = 3
-    min_fraction: float = 0.1
-    max_change_deg: float = 3.0
-    starts: tuple[tuple[float, float], ...] = ((0, 0), (6, 0), (-6, 0), (0, 6), (0, -6))
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,7 @@ from scipy.spatial import cKDTree
 from engine.active.rays import ActiveRig, normalised_to_rays, projector_rays, triangulate
 from engine.active.refine import RefineConfig, refine_points
 from engine.camera import undistort_points
+from engine.config import ExtractConfig, MatchConfig
 from engine.errors import FrameError
 from engine.fitting import Spots, robust_sigma
 from engine.types import F64
@@ -78,29 +79,6 @@ class DotDetections:
     noise: float
     asymmetry: F64 | None = None
     cov: F64 | None = None
-
-
-@dataclass(frozen=True)
-class ExtractConfig:
-    """Dot extraction parameters.
-
-    rel_threshold: binarise at this fraction of the local peak above background. snr: and at
-    least this many noise sigmas of the smoothed image. detect_sigma: Gaussian smoothing (px)
-    before binarisation (a light matched filter). window: size (px) of the local-peak window
-    (below the dot spacing). min_area/max_area: accepted blob sizes (px); blobs touching the
-    image border are dropped. background_px: size of the grey opening that estimates the
-    background (above the dot size). window_sigma: Gaussian window (px) of the centre
-    refinement (0: plain CoG).
-    """
-
-    rel_threshold: float = 0.3
-    snr: float = 4.5
-    detect_sigma: float = 1.0
-    window: int = 9
-    min_area: int = 3
-    max_area: int = 400
-    background_px: int = 17
-    window_sigma: float = 2.0
 
 
 @numba.njit(cache=True)
@@ -305,50 +283,6 @@ def extract_dots(image: npt.ArrayLike, cfg: ExtractConfig | None = None) -> DotD
         asymmetry=np.linalg.norm(uv - cog, axis=1),
         cov=cov,
     )
-
-
-@dataclass(frozen=True)
-class MatchConfig:
-    """Correspondence parameters.
-
-    z_min/z_max: working depths (metres along the camera z axis) bounding the epipolar segment.
-    z_max reaches well beyond the targets (0.2 m): a surface farther than z_max has no true
-    candidate, and a patch of it takes an alias inside the range (at 60 mm, 90 mm surfaces behind
-    a 30 mm plane did), while the segment grows only from 7.4 to 8.6 dot pitches at this rig's
-    2 mm baseline.
-    epipolar_tol_px: largest distance (projector pixels) of a candidate from the segment.
-    max_candidates: candidates kept per camera dot. min_consistent: consistent neighbours needed
-    (and at least as many as inconsistent ones). neighbours: nearest camera dots checked.
-    neighbour_reach: neighbours farther than this times the dot's nearest-neighbour distance are
-    ignored. grid_tol: largest deviation (grid steps) of a neighbour from its predicted offset.
-    iterations: most relabelling rounds. min_island: matches are linked where one finds the
-    other a consistent neighbour; a group of fewer linked matches than this is rejected (a
-    small patch that agrees only with itself: a few dots shifted together to an alias along
-    the epipolar line, e.g. a surface beyond z_max); 0 or 1 keeps every group. line_k: a match
-    whose centre lies farther from its epipolar segment than the matched dots' median distance
-    plus line_k robust sigmas of it is rejected: its centre is biased across the line (a glint
-    on the dot, a merged or cut blob), and so along it, which is its depth; 0 keeps all.
-    group_k: a group of linked matches is kept only if, shifted by any grid step (shift_cols,
-    shift_rows at most) that keeps at least half of it on the matrix, its squared distances
-    from its epipolar segments grow by more than group_k^2 in units of the residual scale
-    (the rig's calibrated scale combined with the scan's own robust spread across the lines);
-    otherwise it is ambiguous and rejected; 0 keeps all.
-    """
-
-    z_min: float = 0.012
-    z_max: float = 0.200
-    epipolar_tol_px: float = 1.0
-    max_candidates: int = 6
-    min_consistent: int = 2
-    neighbours: int = 4
-    neighbour_reach: float = 2.5
-    grid_tol: float = 0.5
-    iterations: int = 20
-    min_island: int = 6
-    line_k: float = 15.0
-    group_k: float = 5.0
-    shift_cols: int = 9
-    shift_rows: int = 2
 
 
 # The reasons a found dot is not matched, as DotMatches.summary counts them: its status, and
@@ -782,17 +716,27 @@ def dot_noise(det: DotDetections) -> F64:
     return max(float(det.noise), 1e-6) / np.maximum(np.asarray(det.peak, float), 1e-6)
 
 
-def burst_refine(frames: int) -> RefineConfig:
+def burst_refine(frames: int, base: RefineConfig | None = None) -> RefineConfig:
     """The second pass for the mean of a burst of `frames` frames. With the noise down by
     sqrt(frames), a dot more than BURST_SURFACE_TOL / sqrt(frames) (0.16 mm at 8 frames, at
     least 0.1 mm) off its own neighbours' surface is a spot cut by an edge or a crease, not
     noise, and is rejected; a crease dot only beyond BURST_CREASE_TOL times that from its
     quadric and from every clean face beside it (RefineConfig.surface_tol, strict_smooth,
-    crease_tol). One frame keeps the default (no such check)."""
+    crease_tol). One frame keeps the default (no such check).
+
+    Args:
+        frames: frames in the burst.
+        base: the configured second pass (the config's [dots.refine]); the values it sets
+            itself are kept, the others follow the burst (None: the defaults).
+    """
+    base = base or RefineConfig()
     if frames <= 1:
-        return RefineConfig()
+        return base
     tol = max(0.1e-3, BURST_SURFACE_TOL / np.sqrt(frames))
-    return RefineConfig(surface_tol=tol, strict_smooth=True, crease_tol=BURST_CREASE_TOL * tol)
+    burst = {"surface_tol": tol, "strict_smooth": True, "crease_tol": BURST_CREASE_TOL * tol}
+    return base.model_copy(
+        update={k: v for k, v in burst.items() if k not in base.model_fields_set}
+    )
 
 
 def scan(

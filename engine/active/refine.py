@@ -32,56 +32,11 @@ import numpy.typing as npt
 
 from engine.active.rays import ActiveRig, camera_rays, normalised_to_rays, triangulate
 from engine.camera import project_distorted, undistort_points
+from engine.config import RefineConfig
 from engine.types import F64
 
 log = logging.getLogger(__name__)
 _MAD_SCALE = 1.4826
-
-
-@dataclass(frozen=True)
-class RefineConfig:
-    """Second-pass parameters.
-
-    reach: neighbourhood radius in dot-matrix steps of the surface checks. correct_reach: the
-    same for the quadrics of the shape correction (wider: less noise in their slope and
-    curvature, hence in the correction). min_quadric: fewest neighbours of a local
-    quadric. clean_rms: largest rms (metres) of a clean local surface. surface_tol: a dot
-    farther (metres) from its own local quadric and from every clean face around it (a crease
-    dot: from every clean face) is rejected as off-surface (0: no check). strict_smooth: a dot
-    on a smooth neighbourhood must lie within surface_tol of its own quadric (a clean face
-    beside it does not do: at a face's outer edge a whole column of spots is cut, and the
-    half-neighbourhood along that column agrees with its own biased dots). crease_tol: if > 0,
-    a crease dot is tested against this tolerance (metres), and its own quadric counts too (a
-    face too narrow for a clean half-neighbourhood of its own, e.g. a riser seen edge-on).
-    correct: apply the expected-dot-shape correction. samples: spot samples per axis.
-    spot_extent: spot half-width sampled (sigmas). max_offset_px: larger predicted offsets (a
-    spot running off its local surface) are not applied. rounds: correction rounds.
-    crease_k: a neighbourhood whose quadric rms exceeds crease_k times the scan's typical rms
-    (scaled with depth^2) holds a crease: its dot is not corrected (the quadric spans two
-    faces), and with surface_tol > 0 it is rejected unless it lies within surface_tol of a
-    clean half-neighbourhood plane (rms below crease_k typical). one_sided: a crease dot that
-    lies on the clean quadric of one side of its neighbourhood (`one_sided_surfaces`) is
-    corrected on that surface and no longer counts as creased. side_min: fewest neighbours of
-    such a one-sided quadric.
-    """
-
-    reach: int = 2
-    correct_reach: int = 3
-    min_quadric: int = 6
-    clean_rms: float = 1e-3
-    surface_tol: float = 0.0
-    crease_tol: float = 0.0
-    strict_smooth: bool = False
-    correct: bool = True
-    samples: int = 11
-    spot_extent: float = 3.0
-    max_offset_px: float = 0.8
-    rounds: int = 2
-    crease_k: float = 3.0
-    trim_rounds: int = 3
-    trim_k: float = 4.0
-    one_sided: bool = True
-    side_min: int = 12
 
 
 @dataclass(frozen=True)
@@ -505,7 +460,7 @@ def refine_points(
     gap = np.full(len(P), np.nan)
     if len(P) and cfg.correct and blob_cov is not None:
         cov = np.asarray(blob_cov, float).reshape(-1, 2, 2)
-        ccfg = replace(cfg, reach=cfg.correct_reach)
+        ccfg = cfg.model_copy(update={"reach": cfg.correct_reach})
         for _ in range(cfg.rounds):
             # Local surfaces from the current points and the spot size from the blobs; only
             # smooth neighbourhoods (one surface, no crease) are corrected.

@@ -483,7 +483,7 @@ def test_a_bursts_surface_check_tests_smooth_dots_on_their_own_surface_and_keeps
     t40 = ds.step_target(40.0)
     mean = average_frames(ds.render_dots(rig, t40, seed=524, frames=8).burst)
     off = {}
-    for name, c in (("lenient", replace(cfg, strict_smooth=False)), ("default", cfg)):
+    for name, c in (("lenient", cfg.model_copy(update={"strict_smooth": False})), ("default", cfg)):
         _, m, _ = scan(mean, ar, refine=c)
         off[name] = ds.surface_distance(t40, m.points[m.matched])
     # (Here, on the true rig, the cut dot lies 0.43 mm off; the next worst point 0.29 mm. The
@@ -494,7 +494,7 @@ def test_a_bursts_surface_check_tests_smooth_dots_on_their_own_surface_and_keeps
     shot = ds.render_dots(rig, t0, seed=500, frames=8)
     mean = average_frames(shot.burst)
     riser = {}
-    for name, c in (("faces only", replace(cfg, crease_tol=0.0)), ("default", cfg)):
+    for name, c in (("faces only", cfg.model_copy(update={"crease_tol": 0.0})), ("default", cfg)):
         _, m, _ = scan(mean, ar, refine=c)
         riser[name] = int(np.sum(shot.dot_prim[m.proj_index[m.matched]] == 2))
         assert ds.surface_distance(t0, m.points[m.matched]).max() < 0.5 * MM

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tomllib
 
 import cv2
 import numpy as np
@@ -70,9 +71,7 @@ def test_main_writes_the_textured_model(tmp_path):
 
 def test_poisson_surface_no_correction_and_face_budget(tmp_path):
     make_run_dir(tmp_path)
-    out = run.main(
-        tmp_path, surface_kind="poisson", faces=800, color_correction=False, texel_mm=3.0
-    )
+    out = run.main(tmp_path, surface="poisson", faces=800, color_correction=False, texel_mm=3.0)
     fig = json.loads((out / "texture.json").read_text())
     assert 0 < fig["faces"] <= 800
     assert fig["texels_per_mm"] == 3.0
@@ -112,6 +111,39 @@ def test_cli_options(tmp_path):
     assert r.exit_code == 0, r.output
     fig = json.loads((tmp_path / "textured" / "texture.json").read_text())
     assert fig["texels_per_mm"] == 2.0 and not fig["color_correction"]
+
+
+def test_cli_config_texture_section_and_overrides(tmp_path):
+    """`endofuse texture --config`: the [texture] section is used, an option given overrides
+    it, the resolved config is written beside the model; an unknown key is one clear line."""
+    make_run_dir(tmp_path)
+    cfg = tmp_path / "tex.toml"
+    cfg.write_text("[texture]\nfaces = 300\ncolor_correction = false\ntexel_mm = 2.5\n")
+    r = CliRunner().invoke(app, [str(tmp_path), "--config", str(cfg)])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "textured"
+    fig = json.loads((out / "texture.json").read_text())
+    model = trimesh.load(out / "model.obj", process=False, force="mesh")
+    assert 0 < len(model.faces) <= 300 and fig["faces"] == len(model.faces)
+    assert fig["texels_per_mm"] == 2.5 and not fig["color_correction"]
+    written = tomllib.loads((out / "config.toml").read_text())
+    assert written["texture"]["faces"] == 300 and written["texture"]["texel_mm"] == 2.5
+    assert written["texture"]["view_blend_power"] == fig["view_blend_power"]
+    # Options given on the command line win over the file; the others keep the file's.
+    r = CliRunner().invoke(
+        app, [str(tmp_path), "--config", str(cfg), "--faces", "1000", "--color-correction"]
+    )
+    assert r.exit_code == 0, r.output
+    fig = json.loads((out / "texture.json").read_text())
+    model = trimesh.load(out / "model.obj", process=False, force="mesh")
+    assert 300 < len(model.faces) <= 1000 and fig["color_correction"]
+    assert fig["texels_per_mm"] == 2.5
+    written = tomllib.loads((out / "config.toml").read_text())
+    assert written["texture"]["faces"] == 1000 and written["texture"]["color_correction"]
+    cfg.write_text("[texture]\nface = 300\n")
+    r = CliRunner().invoke(app, [str(tmp_path), "--config", str(cfg)])
+    assert r.exit_code == 2
+    assert r.output.strip() == f"endofuse: error: {cfg}: unknown key 'texture.face' in the config"
 
 
 def test_cli_rerun_recording(tmp_path):

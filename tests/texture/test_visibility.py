@@ -11,6 +11,7 @@ import open3d as o3d
 import pytest
 import trimesh
 
+from engine.config import ViewScoreConfig
 from engine.io.ply import write_ply
 from tests.texture.test_run import make_run_dir
 from tests.texture.test_views import (
@@ -26,7 +27,6 @@ from tests.texture.test_views import (
 )
 from texture import run
 from texture.views import (
-    ScoreParams,
     face_normals,
     hidden_faces,
     keep_faces,
@@ -102,7 +102,7 @@ def test_rough_plane_is_seen_despite_tilted_faces():
     assert s.seen[1, framed].mean() >= 0.99, s.seen[1, framed].mean()
     # The raw face normals, no ring smoothing, and a hit tolerance under the roughness: B
     # loses a large share of the plane (the visibility this replaces).
-    strict = ScoreParams(normal_rings=0, occlusion_tol=0.05, max_angle_deg=80.0)
+    strict = ViewScoreConfig(normal_rings=0, occlusion_tol=0.05, max_angle_deg=80.0)
     assert score_views(v, f, views, strict).seen[1, framed].mean() < 0.95  # 0.90
 
 
