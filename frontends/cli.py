@@ -140,7 +140,7 @@ def run(
             mask=mask,
             live_queue=live_queue,
         )
-        cfg = Config.load(config, mode or src.mode)
+        cfg = Config.load(config, mode or src.mode, overrides={"run": {"max_frames": max_frames}})
         if getattr(src, "live", False):
             cfg.run.deterministic = False  # latency first; it drops frames when behind anyway
         if src.calibration is None:
@@ -165,7 +165,7 @@ def run(
             out,
             cfg,
             sink=sink,
-            max_frames=max_frames or cfg.run.max_frames,
+            max_frames=cfg.run.max_frames,
             progress=progress and sys.stderr.isatty(),
             source_name=str(source or "default recording"),
         )
@@ -185,7 +185,7 @@ def run(
         from texture.run import main as texture_main
 
         try:
-            typer.echo(f"textured -> {texture_main(out)}")
+            typer.echo(f"textured -> {texture_main(out, cfg)}")
         except EndofuseError as e:
             _fail(e)
     if serve and s.status == "complete":
@@ -208,10 +208,19 @@ def stereo(
     calib: Annotated[
         Path | None, typer.Option(help="stereo calibration; none: pair is rectified")
     ] = None,
-    max_disparity: Annotated[int, typer.Option(help="disparity search range (px)")] = 128,
-    config: Annotated[Path | None, typer.Option(help="TOML config")] = None,
+    max_disparity: Annotated[
+        int | None,
+        typer.Option(
+            help="disparity search range (px, rounded up to a multiple of 16)",
+            show_default="the config's depth.max_disparity, 128",
+        ),
+    ] = None,
+    config: Annotated[
+        Path | None, typer.Option(help="TOML config (its depth section; options override it)")
+    ] = None,
 ) -> None:
-    """Dense stereo on one pair: disparity.pfm (+ depth.npy, points.ply with a calibration)."""
+    """Dense stereo on one pair: disparity.pfm, config.toml (+ depth.npy, points.ply with a
+    calibration)."""
     from frontends.stereo_cmd import run_stereo
 
     try:

@@ -32,7 +32,9 @@ from engine.calibration import (
     detect_board,
     parse_board,
 )
+from engine.config import Config
 from engine.errors import EndofuseError, InputError
+from engine.io.atomic import write_text
 from frontends.calib_io import save_calibration
 
 app = typer.Typer(
@@ -46,37 +48,65 @@ log = logging.getLogger("endofuse")
 _UNIT_TO_M = {"mm": 1e-3, "m": 1.0}
 _IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
 
+# Options default to "not given" (None): the config's calibration section, then its defaults.
 BoardOpt = Annotated[
-    str,
+    str | None,
     typer.Option(
-        help="COLSxROWS: inner corners (chessboard), circles (grids) or squares (ChArUco)"
+        help="COLSxROWS: inner corners (chessboard), circles (grids) or squares (ChArUco); "
+        "required here or in the config"
     ),
 ]
-SquareOpt = Annotated[float, typer.Option(help="square side (grids: circle spacing), in --unit")]
-UnitOpt = Annotated[str, typer.Option(help="unit of --square, --stage-z and the output: mm or m")]
+SquareOpt = Annotated[
+    float | None,
+    typer.Option(
+        help="square side (grids: circle spacing), in --unit; required here or in the config"
+    ),
+]
+UnitOpt = Annotated[
+    str | None,
+    typer.Option(help="unit of --square, --stage-z and the output: mm or m", show_default="mm"),
+]
 ModelOpt = Annotated[
-    str,
+    str | None,
     typer.Option(
-        help="pinhole (k1 k2 p1 p2 k3), rational (k1..k4 radial + p1 p2) or fisheye (k1..k4)"
+        help="pinhole (k1 k2 p1 p2 k3), rational (k1..k4 radial + p1 p2) or fisheye (k1..k4)",
+        show_default="pinhole",
     ),
 ]
-TypeOpt = Annotated[str, typer.Option(help="chessboard, circles, acircles or charuco")]
+TypeOpt = Annotated[
+    str | None,
+    typer.Option(help="chessboard, circles, acircles or charuco", show_default="chessboard"),
+]
 MarkerOpt = Annotated[
     float | None, typer.Option(help="ChArUco marker side in --unit (default 0.75 x square)")
 ]
-DictOpt = Annotated[str, typer.Option(help="ChArUco dictionary, e.g. DICT_5X5_100")]
+DictOpt = Annotated[
+    str | None,
+    typer.Option(help="ChArUco dictionary, e.g. DICT_5X5_100", show_default="DICT_5X5_100"),
+]
 RejectOpt = Annotated[
-    float, typer.Option(help="reject views whose RMS exceeds max(median + K x MAD, 2 x median)")
+    float | None,
+    typer.Option(
+        help="reject views whose RMS exceeds max(median + K x MAD, 2 x median)", show_default="3"
+    ),
 ]
 MaxRmsOpt = Annotated[float | None, typer.Option(help="also reject views above this RMS (px)")]
 MaxSideOpt = Annotated[
-    int,
+    int | None,
     typer.Option(
-        help="search boards on a copy downscaled to this longer side (refined at full size)"
+        help="search boards on a copy downscaled to this longer side (refined at full size)",
+        show_default="1280",
     ),
 ]
 ProgressOpt = Annotated[bool, typer.Option(help="show a progress bar")]
-FixK3Opt = Annotated[bool, typer.Option(help="pinhole with k1 k2 p1 p2 only (k3 = 0)")]
+FixK3Opt = Annotated[
+    bool | None,
+    typer.Option(help="pinhole with k1 k2 p1 p2 only (k3 = 0)", show_default="no-fix-k3"),
+]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option(help="TOML config: its calibration section (options given override it)"),
+]
 
 
 def _fail(e: EndofuseError) -> None:
@@ -87,12 +117,12 @@ def _fail(e: EndofuseError) -> None:
 @app.command()
 def camera(
     images: Annotated[list[str], typer.Argument(help="board images (files, folders or globs)")],
-    board: BoardOpt,
-    square: SquareOpt,
     out: Annotated[Path, typer.Option(help="output CAM.yaml")],
-    unit: UnitOpt = "mm",
-    model: ModelOpt = "pinhole",
-    board_type: TypeOpt = "chessboard",
+    board: BoardOpt = None,
+    square: SquareOpt = None,
+    unit: UnitOpt = None,
+    model: ModelOpt = None,
+    board_type: TypeOpt = None,
     stage_z: Annotated[
         list[str] | None,
         typer.Option(
@@ -102,39 +132,44 @@ def camera(
         ),
     ] = None,
     marker: MarkerOpt = None,
-    dictionary: DictOpt = "DICT_5X5_100",
-    reject_k: RejectOpt = 3.0,
+    dictionary: DictOpt = None,
+    reject_k: RejectOpt = None,
     max_view_rms: MaxRmsOpt = None,
-    max_side: MaxSideOpt = 1280,
-    fix_k3: FixK3Opt = False,
+    max_side: MaxSideOpt = None,
+    fix_k3: FixK3Opt = None,
     progress: ProgressOpt = True,
+    config: ConfigOpt = None,
 ) -> None:
-    """Calibrate one camera; write CAM.yaml (OpenCV YAML with unit)."""
+    """Calibrate one camera; write CAM.yaml (OpenCV YAML with unit) and CAM.config.toml."""
+    given = locals()
     try:
+        cfg = _config(config, given)
+        c = cfg.calibration
         paths, zs = split_stage_z(images, stage_z)
         files = expand_images(paths)
-        b = _board(board, square, unit, board_type, marker, dictionary)
-        dets = detect_files(files, b, max_side=max_side, progress=progress)
-        z_m = None if zs is None else [z * _UNIT_TO_M[unit] for z in zs]
+        b = _board(c.board, c.square, c.unit, c.board_type, c.marker, c.dictionary)
+        dets = detect_files(files, b, max_side=c.max_side, progress=progress)
+        z_m = None if zs is None else [z * _UNIT_TO_M[c.unit] for z in zs]
         res = calibrate_camera(
             dets,
             b,
             [f.name for f in files],
-            model=model,
+            model=c.model,
             stage_z=z_m,
-            reject_k=reject_k,
-            max_view_rms=max_view_rms,
-            flags=cv2.CALIB_FIX_K3 if fix_k3 else 0,
+            reject_k=c.reject_k,
+            max_view_rms=c.max_view_rms,
+            flags=cv2.CALIB_FIX_K3 if c.fix_k3 else 0,
         )
-        write_camera_yaml(res, out, unit, model, b)
+        write_camera_yaml(res, out, c.unit, c.model, b)
+        write_text(config_path(out), cfg.to_toml())
     except EndofuseError as e:
         _fail(e)
     _report_missing(files, dets)
     _report_views(res.names, res.view_rms, res.rejected, res.rejected_rms)
-    c = res.camera
+    cam, unit = res.camera, c.unit
     typer.echo(
-        f"{model}: fx {c.fx:.3f} fy {c.fy:.3f} cx {c.cx:.3f} cy {c.cy:.3f} "
-        f"D {np.array2string(c.D, precision=5, separator=' ')}"
+        f"{c.model}: fx {cam.fx:.3f} fy {cam.fy:.3f} cx {cam.cx:.3f} cy {cam.cy:.3f} "
+        f"D {np.array2string(cam.D, precision=5, separator=' ')}"
     )
     if res.T_stage_camera is not None:
         t = res.T_stage_camera[:3, 3] / _UNIT_TO_M[unit]
@@ -152,59 +187,94 @@ def stereo(
             "folder or a glob"
         ),
     ],
-    board: BoardOpt,
-    square: SquareOpt,
     out: Annotated[Path, typer.Option(help="output STEREO.yaml")],
-    unit: UnitOpt = "mm",
-    model: ModelOpt = "pinhole",
-    board_type: TypeOpt = "chessboard",
+    board: BoardOpt = None,
+    square: SquareOpt = None,
+    unit: UnitOpt = None,
+    model: ModelOpt = None,
+    board_type: TypeOpt = None,
     marker: MarkerOpt = None,
-    dictionary: DictOpt = "DICT_5X5_100",
-    reject_k: RejectOpt = 3.0,
+    dictionary: DictOpt = None,
+    reject_k: RejectOpt = None,
     max_view_rms: MaxRmsOpt = None,
-    max_side: MaxSideOpt = 1280,
-    fix_k3: FixK3Opt = False,
+    max_side: MaxSideOpt = None,
+    fix_k3: FixK3Opt = None,
     fix_intrinsics: Annotated[
-        bool,
+        bool | None,
         typer.Option(
             "--fix-intrinsics/--joint",
             help="keep each camera's mono calibration and fit only R, T (the default; it meets "
             "the laparoscope set's reference baseline within 0.4 %), or refine all jointly",
+            show_default="fix-intrinsics",
         ),
-    ] = True,
+    ] = None,
     progress: ProgressOpt = True,
+    config: ConfigOpt = None,
 ) -> None:
-    """Calibrate a stereo rig; write STEREO.yaml (K1 D1 K2 D2 R T, rectification, baseline)."""
+    """Calibrate a stereo rig; write STEREO.yaml (K1 D1 K2 D2 R T, rectification, baseline)
+    and STEREO.config.toml."""
+    given = locals()
     try:
+        cfg = _config(config, given)
+        c = cfg.calibration
         lpaths, rpaths = split_right(left, right)
         lfiles, rfiles = expand_images(lpaths), expand_images(rpaths)
         if len(lfiles) != len(rfiles):
             raise InputError(f"{len(lfiles)} left images but {len(rfiles)} right images")
-        b = _board(board, square, unit, board_type, marker, dictionary)
-        dl = detect_files(lfiles, b, max_side=max_side, progress=progress, desc="left")
-        dr = detect_files(rfiles, b, max_side=max_side, progress=progress, desc="right")
+        b = _board(c.board, c.square, c.unit, c.board_type, c.marker, c.dictionary)
+        dl = detect_files(lfiles, b, max_side=c.max_side, progress=progress, desc="left")
+        dr = detect_files(rfiles, b, max_side=c.max_side, progress=progress, desc="right")
         res = calibrate_stereo(
             dl,
             dr,
             b,
             [f.name for f in lfiles],
-            model=model,
-            reject_k=reject_k,
-            max_view_rms=max_view_rms,
-            flags=cv2.CALIB_FIX_K3 if fix_k3 else 0,
-            fix_intrinsics=fix_intrinsics,
+            model=c.model,
+            reject_k=c.reject_k,
+            max_view_rms=c.max_view_rms,
+            flags=cv2.CALIB_FIX_K3 if c.fix_k3 else 0,
+            fix_intrinsics=c.fix_intrinsics,
         )
-        write_stereo_yaml(res, out, unit, model, b)
+        write_stereo_yaml(res, out, c.unit, c.model, b)
+        write_text(config_path(out), cfg.to_toml())
     except EndofuseError as e:
         _fail(e)
     _report_missing(lfiles + rfiles, dl + dr)
     _report_views(res.names, res.pair_rms, res.rejected, None)
-    for side, c in (("left", res.rig.left), ("right", res.rig.right)):
-        typer.echo(f"{side}: fx {c.fx:.3f} fy {c.fy:.3f} cx {c.cx:.3f} cy {c.cy:.3f}")
-    base = res.rig.baseline / _UNIT_TO_M[unit]
+    for side, cam in (("left", res.rig.left), ("right", res.rig.right)):
+        typer.echo(f"{side}: fx {cam.fx:.3f} fy {cam.fy:.3f} cx {cam.cx:.3f} cy {cam.cy:.3f}")
+    base = res.rig.baseline / _UNIT_TO_M[c.unit]
     typer.echo(
-        f"baseline {base:.4f} {unit}; RMS {res.rms:.4f} px over {len(res.names)} pairs -> {out}"
+        f"baseline {base:.4f} {c.unit}; RMS {res.rms:.4f} px over {len(res.names)} pairs -> {out}"
     )
+
+
+_CALIBRATION_OPTIONS = (
+    "board", "square", "unit", "model", "board_type", "marker", "dictionary", "reject_k",
+    "max_view_rms", "max_side", "fix_k3", "fix_intrinsics",
+)  # fmt: skip
+
+
+def _config(config: Path | None, given: dict[str, Any]) -> Config:
+    """The config file (None: defaults) with the calibration options given over it; an option
+    given with a bad value is named as the option."""
+    opts = {k: given[k] for k in _CALIBRATION_OPTIONS if k in given}
+    checks = (("unit", tuple(_UNIT_TO_M)), ("board_type", BOARD_TYPES), ("model", MODELS))
+    for key, allowed in checks:
+        v = opts.get(key)
+        if v is not None and v not in allowed:
+            expected = " or ".join(allowed) if key == "unit" else f"one of {', '.join(allowed)}"
+            raise InputError(f"--{key.replace('_', '-')} {v!r}: expected {expected}")
+    cfg = Config.load(config, overrides={"calibration": opts})
+    for key in ("board", "square"):
+        if getattr(cfg.calibration, key) is None:
+            raise InputError(f"--{key} is required (or {key} in the config's calibration section)")
+    return cfg
+
+
+def config_path(out: Path) -> Path:
+    """Where the resolved config of an output file goes: beside it, OUT.config.toml."""
+    return Path(out).with_suffix(".config.toml")
 
 
 def split_stage_z(

@@ -12,7 +12,7 @@ from engine.config import Config
 from engine.depth.stereo import depth_from_stereo, make_stereo_matcher
 from engine.errors import InputError
 from engine.eval.disparity import disparity_metrics
-from engine.io.atomic import atomic_open
+from engine.io.atomic import atomic_open, write_text
 from engine.io.pfm import read_pfm, write_pfm
 from engine.io.ply import write_ply
 from engine.types import StereoRig
@@ -33,21 +33,27 @@ def run_stereo(
     right: Path,
     out: Path,
     calib: Path | None = None,
-    max_disparity: int = 128,
+    max_disparity: int | None = None,
     config: Path | None = None,
 ) -> list[Path]:
     """Dense stereo on one pair.
 
-    Writes disparity.pfm (left view, px, rectified frame, NaN unknown); with a calibration also
-    depth.npy (metres, rectified left frame) and points.ply (metres, unrectified left camera frame).
+    Writes disparity.pfm (left view, px, rectified frame, NaN unknown) and config.toml (the
+    resolved configuration); with a calibration also depth.npy (metres, rectified left frame)
+    and points.ply (metres, unrectified left camera frame).
+
+    Args:
+        left, right: the images. out: the output folder. calib: a stereo calibration (None: the
+            pair is rectified). max_disparity: search range in px (None: the config's
+            depth.max_disparity); rounded up to a multiple of 16. config: a TOML config.
 
     Returns:
         The written paths.
     """
     from frontends.calib_io import check_image_size, load_calibration
 
-    cfg = Config.load(config)
-    cfg.depth.max_disparity = int(np.ceil(max_disparity / 16) * 16)
+    cfg = Config.load(config, overrides={"depth": {"max_disparity": max_disparity}})
+    cfg.depth.max_disparity = int(np.ceil(cfg.depth.max_disparity / 16) * 16)
     L, R = read_image(left), read_image(right)
     if L.shape != R.shape:
         raise InputError(
@@ -55,11 +61,11 @@ def run_stereo(
         )
     matcher = make_stereo_matcher(cfg.depth)
     out.mkdir(parents=True, exist_ok=True)
-    written = []
+    written = [write_text(out / "config.toml", cfg.to_toml())]
     if calib is None:
         disp, _conf = matcher.compute(L, R)
         write_pfm(out / "disparity.pfm", disp)
-        return [out / "disparity.pfm"]
+        return [out / "disparity.pfm", *written]
     rig = load_calibration(calib)
     if not isinstance(rig, StereoRig):
         raise InputError("expected a stereo calibration (K1, D1, K2, D2, R, T)", path=calib)

@@ -133,7 +133,8 @@ def _search_range(
     n = int(np.ceil(max(hi - lo, 1) / 16.0)) * 16
     if n >= num_disp:
         return 0, num_disp
-    return lo, n
+    # a preview beyond the range (lo over hi) keeps the search inside [0, num_disp) too
+    return min(lo, num_disp - n), n
 
 
 def _lr_consistent(disp_l: F32, disp_r: F32, max_diff: float) -> npt.NDArray[np.bool_]:

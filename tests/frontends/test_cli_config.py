@@ -1,0 +1,116 @@
+"""One config for every command: `--config` sections are used, options given override them, the
+resolved config is written beside the outputs, unknown keys are one clear line."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import cv2
+import numpy as np
+from typer.testing import CliRunner
+
+from frontends.cli import app
+from tests.frontends import test_cli_calibrate
+
+SHIFT_PX = 40  # the true disparity of the synthetic pair
+board_images = test_cli_calibrate.board_images  # the fixture: seven views of a 9x6 board
+
+
+def _pair(folder: Path) -> tuple[Path, Path]:
+    """A rectified pair of a fronto-parallel textured plane: right = left shifted by SHIFT_PX."""
+    rng = np.random.default_rng(7)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320 + SHIFT_PX)), (0, 0), 1.5)
+    tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    left, right = tex[:, :-SHIFT_PX], tex[:, SHIFT_PX:]  # x_right = x_left - SHIFT_PX
+    paths = folder / "l.png", folder / "r.png"
+    for p, img in zip(paths, (left, right), strict=True):
+        cv2.imwrite(str(p), cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_GRAY2BGR))
+    return paths
+
+
+def _stereo(tmp_path: Path, name: str, *args: str) -> tuple[np.ndarray, dict]:
+    """Run `endofuse stereo` on the pair; (disparity read by OpenCV, written config)."""
+    left, right = _pair(tmp_path)
+    out = tmp_path / name
+    r = CliRunner().invoke(app, ["stereo", str(left), str(right), "--out", str(out), *args])
+    assert r.exit_code == 0, r.output
+    disp = cv2.imread(str(out / "disparity.pfm"), cv2.IMREAD_UNCHANGED)
+    return disp, tomllib.loads((out / "config.toml").read_text())
+
+
+def test_stereo_keeps_the_configs_max_disparity_unless_the_option_is_given(tmp_path):
+    cfg = tmp_path / "narrow.toml"
+    cfg.write_text("[depth]\nmax_disparity = 32\n")
+    # The config's 32 px range cannot reach the true 40 px (the bug: the CLI's 128 replaced it).
+    disp, written = _stereo(tmp_path, "config", "--config", str(cfg))
+    assert written["depth"]["max_disparity"] == 32
+    inner = disp[:, 64:-16]  # the left border has no match in the right image
+    found = inner[np.isfinite(inner)]
+    assert found.size and found.max() < 32
+    # --max-disparity overrides it: the pair's 40 px is found.
+    disp, written = _stereo(tmp_path, "option", "--config", str(cfg), "--max-disparity", "64")
+    assert written["depth"]["max_disparity"] == 64
+    inner = disp[:, 64:-16]
+    ok = np.isfinite(inner)
+    assert ok.mean() > 0.9
+    np.testing.assert_allclose(np.median(inner[ok]), SHIFT_PX, atol=0.25)
+    assert np.mean(np.abs(inner[ok] - SHIFT_PX) < 1.0) > 0.95
+    # Without either: the default range (128) finds it too, and the other keys are the defaults.
+    disp, written = _stereo(tmp_path, "default")
+    assert written["depth"]["max_disparity"] == 128
+    inner = disp[:, 64:-16]
+    np.testing.assert_allclose(np.nanmedian(inner), SHIFT_PX, atol=0.25)
+
+
+def test_unknown_config_key_is_one_line_naming_key_and_file(tmp_path):
+    left, right = _pair(tmp_path)
+    cfg = tmp_path / "typo.toml"
+    cfg.write_text("[depth]\nmax_disparty = 64\n")
+    r = CliRunner().invoke(
+        app, ["stereo", str(left), str(right), "--out", str(tmp_path / "o"), "--config", str(cfg)]
+    )
+    assert r.exit_code == 2
+    assert (
+        r.output.strip()
+        == f"endofuse: error: {cfg}: unknown key 'depth.max_disparty' in the config"
+    )
+    assert not (tmp_path / "o").exists()
+
+
+def test_calibrate_camera_takes_the_board_and_model_from_the_config(board_images, tmp_path):
+    from frontends.calib_io import load_calibration
+    from frontends.cli_calibrate import app as calibrate_app
+
+    CAM, _read = test_cli_calibrate.CAM, test_cli_calibrate._read
+    cfg = tmp_path / "calib.toml"
+    cfg.write_text('[calibration]\nboard = "9x6"\nsquare = 20.0\nmodel = "rational"\n')
+    images = [str(p) for p in board_images]
+    out = tmp_path / "CAM.yaml"
+    args = ["camera", *images, "--out", str(out), "--no-progress", "--config", str(cfg)]
+    r = CliRunner().invoke(calibrate_app, args)
+    assert r.exit_code == 0, r.output
+    cam = load_calibration(out)
+    np.testing.assert_allclose(cam.K[[0, 1], [0, 1]], CAM.K[[0, 1], [0, 1]], rtol=4e-3)
+    assert _read(out, "calibration_model") == "rational" and cam.D.size == 8
+    assert _read(out, "square_size") == 20.0 and _read(out, "unit") == "mm"
+    written = tomllib.loads((tmp_path / "CAM.config.toml").read_text())
+    assert (
+        written["calibration"]["board"] == "9x6" and written["calibration"]["model"] == "rational"
+    )
+    # Options given override the file: a pinhole model, a 10 mm square (the intrinsics do not
+    # depend on the square's size; the file records it).
+    r = CliRunner().invoke(calibrate_app, [*args, "--model", "pinhole", "--square", "10"])
+    assert r.exit_code == 0, r.output
+    cam = load_calibration(out)
+    np.testing.assert_allclose(cam.K[[0, 1], [0, 1]], CAM.K[[0, 1], [0, 1]], rtol=4e-3)
+    assert _read(out, "calibration_model") == "pinhole" and cam.D.size == 5
+    assert _read(out, "square_size") == 10.0
+    written = tomllib.loads((tmp_path / "CAM.config.toml").read_text())
+    assert written["calibration"]["model"] == "pinhole" and written["calibration"]["square"] == 10
+    # Without a board anywhere: one line.
+    r = CliRunner().invoke(calibrate_app, ["camera", *images, "--out", str(out), "--square", "20"])
+    assert r.exit_code == 2
+    assert r.output.strip() == (
+        "endofuse: error: --board is required (or board in the config's calibration section)"
+    )
