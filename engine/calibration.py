@@ -21,10 +21,9 @@ distances, translations). Board frame: x along the board's columns, y along its 
 
 from __future__ import annotations
 
-import functools
 import logging
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -34,6 +33,7 @@ import numpy.typing as npt
 from engine.camera import Rectification, pose_inverse, rectify_rig
 from engine.errors import CalibrationError, InputError
 from engine.geometry.colour import to_grey
+from engine.geometry.rays import pixel_rays
 from engine.types import F64, CameraModel, StereoRig
 
 log = logging.getLogger(__name__)
@@ -324,6 +324,45 @@ def outlier_mask(
     return bad
 
 
+def _reject_outliers(
+    fit: Callable[[np.ndarray], tuple[object, F64]],
+    names: Sequence[str],
+    reject_k: float,
+    max_view_rms: float | None,
+    too_few: Callable[[np.ndarray], str | None],
+    what: str,
+) -> tuple[object, np.ndarray, F64]:
+    """Fit on every view, reject the outliers by `outlier_mask`, refit, until none is left
+    (at most 3 rounds of rejection).
+
+    Args:
+        fit: kept view indices -> (the fit, per-view RMS of those views in px).
+        names: a name per view. reject_k, max_view_rms: as for `outlier_mask`.
+        too_few: view indices that would be left -> None when they still suffice, else why not
+            (the outliers are then kept, with a warning).
+        what: the views' name in the log ("outlier views", "stereo: outlier pairs").
+
+    Returns:
+        (the last fit, the kept indices, their RMS).
+    """
+    kept = np.ones(len(names), bool)
+    for rnd in range(4):
+        idx = np.flatnonzero(kept)
+        result, rms = fit(idx)
+        bad = outlier_mask(rms, reject_k, max_view_rms)
+        if rnd == 3 or not bad.any():
+            break
+        why = too_few(idx[~bad])
+        if why is not None:
+            log.warning("%s %s kept: rejecting them would leave %s", what,
+                        [names[i] for i in idx[bad]], why)  # fmt: skip
+            break
+        kept[idx[bad]] = False
+        log.info("rejected %s %s (RMS %s px)", what, [names[i] for i in idx[bad]],
+                 np.round(rms[bad], 3).tolist())  # fmt: skip
+    return result, idx, rms
+
+
 def calibrate_camera(
     detections: Sequence[Detection | None],
     board: Board,
@@ -426,32 +465,21 @@ def _calibrate_with_rejection(
     flags: int,
 ) -> CameraCalibration:
     """Calibrate, reject outlier views, recalibrate until none is left (at most 3 rounds)."""
-    kept = np.ones(len(obj), bool)
-    for rnd in range(4):
-        idx = np.flatnonzero(kept)
+
+    def fit(idx: np.ndarray) -> tuple[tuple[CameraModel, list[F64]], F64]:
         cam, poses = _calibrate_views(
             [obj[i] for i in idx], [img[i] for i in idx], size, model, flags
         )
-        rms = np.array(
-            [reprojection_rms(cam, obj[i], img[i], T) for i, T in zip(idx, poses, strict=True)]
-        )
-        bad = outlier_mask(rms, reject_k, max_view_rms)
-        if rnd == 3 or not bad.any():
-            break
-        if len(idx) - bad.sum() < min_views:
-            log.warning(
-                "outlier views %s kept: rejecting them would leave fewer than %d views",
-                [names[i] for i in idx[bad]],
-                min_views,
-            )
-            break
-        kept[idx[bad]] = False
-        log.info(
-            "rejected outlier views %s (RMS %s px)",
-            [names[i] for i in idx[bad]],
-            np.round(rms[bad], 3).tolist(),
-        )
-    rejected = np.flatnonzero(~kept)
+        rms = [reprojection_rms(cam, obj[i], img[i], T) for i, T in zip(idx, poses, strict=True)]
+        return (cam, poses), np.array(rms)
+
+    def too_few(rest: np.ndarray) -> str | None:
+        return None if len(rest) >= min_views else f"fewer than {min_views} views"
+
+    (cam, poses), idx, rms = _reject_outliers(
+        fit, names, reject_k, max_view_rms, too_few, "outlier views"
+    )
+    rejected = np.setdiff1d(np.arange(len(obj)), idx)
     rej_rms = np.array([_view_rms_free(cam, obj[i], img[i]) for i in rejected])
     total = float(
         np.sqrt(
@@ -546,30 +574,26 @@ def _calibrate_stage(
     """Board at z = Z_i of the stage frame in every image; one fixed camera pose."""
     if model == "fisheye":
         raise CalibrationError("--stage-z supports the pinhole and rational models, not fisheye")
-    kept = np.ones(len(dets), bool)
-    for rnd in range(4):
-        idx = np.flatnonzero(kept)
-        if len(np.unique(zs[idx])) < 2:
-            raise CalibrationError(
-                "stage calibration needs views at two or more distinct distances; have "
-                + ", ".join(f"{names[i]} (z={zs[i]:g})" for i in idx)
-            )
+    if len(np.unique(zs)) < 2:
+        raise CalibrationError(
+            "stage calibration needs views at two or more distinct distances; have "
+            + ", ".join(f"{n} (z={z:g})" for n, z in zip(names, zs, strict=True))
+        )
+
+    def fit(idx: np.ndarray) -> tuple[tuple[CameraModel, F64, list[F64]], F64]:
         cam, T_cam_stage, obj, img = _stage_solve(
             [dets[i] for i in idx], board, zs[idx], size, model, flags
         )
-        rms = np.array(
-            [reprojection_rms(cam, o, p, T_cam_stage) for o, p in zip(obj, img, strict=True)]
-        )
-        bad = outlier_mask(rms, reject_k, max_view_rms)
-        if rnd == 3 or not bad.any() or len(np.unique(zs[idx[~bad]])) < 2:
-            break
-        kept[idx[bad]] = False
-        log.info(
-            "stage: rejected outlier views %s (RMS %s px)",
-            [names[i] for i in idx[bad]],
-            np.round(rms[bad], 3).tolist(),
-        )
-    rejected = np.flatnonzero(~kept)
+        rms = [reprojection_rms(cam, o, p, T_cam_stage) for o, p in zip(obj, img, strict=True)]
+        return (cam, T_cam_stage, obj), np.array(rms)
+
+    def too_few(rest: np.ndarray) -> str | None:
+        return None if len(np.unique(zs[rest])) >= 2 else "fewer than two distinct distances"
+
+    (cam, T_cam_stage, obj), idx, rms = _reject_outliers(
+        fit, names, reject_k, max_view_rms, too_few, "stage: outlier views"
+    )
+    rejected = np.setdiff1d(np.arange(len(dets)), idx)
     rej_rms = []
     for i in rejected:
         o, p = _stage_points(dets[i], board, zs[i], T_cam_stage, cam)
@@ -772,9 +796,8 @@ def calibrate_stereo(
     pl = [dl.image_points for _, dl, _ in pairs]
     pr = [dr.image_points for _, _, dr in pairs]
     pair_names = [names[i] for i in idx_all]
-    kept = np.ones(len(pairs), bool)
-    for rnd in range(4):
-        idx = np.flatnonzero(kept)
+
+    def fit(idx: np.ndarray) -> tuple[tuple[StereoRig, CameraCalibration, CameraCalibration], F64]:
         sub = [obj[i] for i in idx], [pl[i] for i in idx], [pr[i] for i in idx]
         # Each camera alone on the kept pairs (no rejection here: pairs are rejected jointly).
         cl, cr = (
@@ -793,15 +816,14 @@ def calibrate_stereo(
         )
         stereo_flags = flags | (cv2.CALIB_FIX_INTRINSIC if fix_intrinsics else 0)
         rig, rms = _stereo_refine(cl.camera, cr.camera, *sub, size, model, stereo_flags)
-        bad = outlier_mask(rms, reject_k, max_view_rms)
-        if rnd == 3 or not bad.any() or len(idx) - bad.sum() < min_views:
-            break
-        kept[idx[bad]] = False
-        log.info(
-            "stereo: rejected outlier pairs %s (RMS %s px)",
-            [pair_names[i] for i in idx[bad]],
-            np.round(rms[bad], 3).tolist(),
-        )
+        return (rig, cl, cr), rms
+
+    def too_few(rest: np.ndarray) -> str | None:
+        return None if len(rest) >= min_views else f"fewer than {min_views} pairs"
+
+    (rig, cl, cr), idx, rms = _reject_outliers(
+        fit, pair_names, reject_k, max_view_rms, too_few, "stereo: outlier pairs"
+    )
     n = np.array([2 * len(obj[i]) for i in idx])
     total = float(np.sqrt(np.sum(rms**2 * n) / n.sum()))
     return StereoCalibration(
@@ -809,7 +831,7 @@ def calibrate_stereo(
         rms=total,
         names=tuple(pair_names[i] for i in idx),
         pair_rms=rms,
-        rejected=tuple(pair_names[i] for i in np.flatnonzero(~kept)),
+        rejected=tuple(pair_names[i] for i in np.setdiff1d(np.arange(len(pairs)), idx)),
         left=cl,
         right=cr,
         rectification=rectify_rig(rig),
@@ -900,6 +922,35 @@ def _stereo_refine(
 # Synthetic board images (tests, simulators)
 
 
+def chessboard_shade(
+    board: Board,
+    x: npt.ArrayLike,
+    y: npt.ArrayLike,
+    levels: tuple[float, float] = (0.0, 255.0),
+    mount: float | None = None,
+) -> F64:
+    """Grey level of a printed chessboard at board-frame points: black and white squares around
+    the inner corners, one square of white margin, the mount beyond it.
+
+    Args:
+        board: the chessboard. x, y: board-frame coordinates (metres), any shape.
+        levels: (black, white) grey levels. mount: grey beyond the margin (None: white).
+
+    Returns:
+        The grey levels, the shape of x.
+    """
+    qx = np.floor(np.asarray(x, np.float64) / board.square)
+    qy = np.floor(np.asarray(y, np.float64) / board.square)
+    cols, rows = board.cols, board.rows
+    squares = (qx >= -1) & (qx < cols) & (qy >= -1) & (qy < rows)
+    black = squares & ((qx + qy) % 2 == 0)
+    val = np.where(black, levels[0], levels[1])
+    if mount is not None:
+        paper = (qx >= -2) & (qx < cols + 1) & (qy >= -2) & (qy < rows + 1)
+        val = np.where(paper, val, mount)
+    return val
+
+
 def board_texture(board: Board, px_per_square: int = 48) -> tuple[np.ndarray, float, float]:
     """A grey image of the board's printed pattern, one square of white margin around it.
 
@@ -922,9 +973,7 @@ def board_texture(board: Board, px_per_square: int = 48) -> tuple[np.ndarray, fl
     # Texel centres in board coordinates.
     u, v = np.meshgrid((np.arange(w) + 0.5) * s / n + lo[0], (np.arange(h) + 0.5) * s / n + lo[1])
     if board.kind == "chessboard":
-        inside = (u > -s) & (u < board.cols * s) & (v > -s) & (v < board.rows * s)
-        black = (np.floor(u / s) + np.floor(v / s)) % 2 == 0
-        tex = np.where(inside & black, 0, 255).astype(np.uint8)
+        tex = chessboard_shade(board, u, v).astype(np.uint8)
     else:
         tex = np.full((h, w), 255, np.uint8)
         radius = (0.25 if board.kind == "circles" else 0.3) * s * n / s
@@ -967,7 +1016,7 @@ def render_board(
     tex, x0, y0 = board_texture(board, px_per_square)
     s = supersample
     w, h = camera.width, camera.height
-    rays = _camera_rays(camera.K.tobytes(), camera.D.tobytes(), w, h, camera.model, s)
+    rays = pixel_rays(camera, s).reshape(-1, 3)
     # Intersect each ray with the board plane (z = 0 in the board frame).
     R, t = T_cam_board[:3, :3], T_cam_board[:3, 3]
     n = R[:, 2]
@@ -992,26 +1041,3 @@ def render_board(
         borderValue=background,
     )
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-
-
-@functools.lru_cache(maxsize=4)
-def _camera_rays(K: bytes, D: bytes, w: int, h: int, model: str, s: int) -> F64:
-    """Rays (x/z, y/z, 1) of s x s samples per pixel of a camera (cached: poses change, the
-    camera does not)."""
-    cam = CameraModel(
-        K=np.frombuffer(K).reshape(3, 3), D=np.frombuffer(D), width=w, height=h, model=model
-    )
-    # Sample positions in full-resolution pixel coordinates (pixel centres at integers).
-    us = (np.arange(w * s) + 0.5) / s - 0.5
-    vs = (np.arange(h * s) + 0.5) / s - 0.5
-    uu, vv = np.meshgrid(us, vs)
-    uv = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-9)
-    if model == "fisheye":
-        xy = cv2.fisheye.undistortPoints(uv, cam.K, cam.D[:4], criteria=crit)
-    else:
-        xy = cv2.undistortPoints(uv, cam.K, cam.D, criteria=crit)
-    xy = xy.reshape(-1, 2)
-    rays = np.column_stack([xy, np.ones(len(xy))])
-    rays.flags.writeable = False
-    return rays

@@ -66,12 +66,6 @@ def undistort_points(cam: CameraModel, uv: npt.ArrayLike) -> F64:
     return out.reshape(-1, 2)
 
 
-def pixel_grid(width: int, height: int) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-    """Pixel coordinate grids (u, v), each HxW float32."""
-    u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
-    return u, v
-
-
 def depth_to_points(depth: npt.ArrayLike, K: F64, stride: int = 1) -> F64:
     """Back-project a depth image (metres, NaN/0 invalid) into Nx3 points of its own frame."""
     d = np.asarray(depth, dtype=np.float64)[::stride, ::stride]

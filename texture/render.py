@@ -20,6 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from engine.errors import InputError
+from engine.geometry.rays import pixel_rays
 from engine.geometry.sampling import bilinear_sample
 from engine.types import CameraModel
 
@@ -47,31 +48,6 @@ class Hits:
     def mask(self) -> npt.NDArray[np.bool_]:
         """(H, W) True where a ray hit the mesh."""
         return self.face >= 0
-
-
-def pixel_rays(cam: CameraModel) -> F32:
-    """Camera-frame ray directions (H, W, 3) with z = 1 through every pixel centre.
-
-    Args:
-        cam: the camera; its distortion D (OpenCV pinhole model) is inverted per pixel, zeros or
-            an empty D give the plain pinhole rays.
-
-    Returns:
-        (H, W, 3) float32 directions (x, y, 1): the ray parameter equals the z-depth.
-    """
-    u, v = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height))
-    D = np.asarray(cam.D, np.float64).ravel()
-    if D.size == 0 or not np.any(D):
-        x = (u - cam.cx) / cam.fx
-        y = (v - cam.cy) / cam.fy
-    else:
-        if cam.model != "pinhole":
-            raise InputError(f"pixel_rays supports the pinhole model, got {cam.model!r}")
-        pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-        xy = cv2.undistortPoints(pts, cam.K, D, None, None, None, crit).reshape(-1, 2)
-        x, y = xy[:, 0].reshape(u.shape), xy[:, 1].reshape(u.shape)
-    return np.stack([x, y, np.ones_like(x)], axis=-1).astype(np.float32)
 
 
 class MeshRaycaster:
@@ -114,7 +90,7 @@ class MeshRaycaster:
             raise InputError(f"T_world_cam must be a finite 4x4 pose, got shape {T.shape}")
         key = (cam.width, cam.height, *np.asarray(cam.K).ravel(), *np.asarray(cam.D).ravel())
         if key not in self._rays:
-            self._rays[key] = pixel_rays(cam)
+            self._rays[key] = pixel_rays(cam).astype(np.float32)
         H, W = cam.height, cam.width
         # Rays in the world frame; the direction keeps z_cam = 1, so t_hit is the z-depth.
         d = self._rays[key].reshape(-1, 3) @ T[:3, :3].T.astype(np.float32)

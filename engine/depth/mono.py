@@ -28,6 +28,7 @@ from engine.camera import pose_inverse
 from engine.config import MonoDepthConfig
 from engine.errors import FrameError, InputError
 from engine.geometry.colour import to_grey
+from engine.geometry.rays import pixel_rays
 from engine.types import F32, F64, U8, CameraModel, DepthMap
 
 log = logging.getLogger(__name__)
@@ -239,9 +240,7 @@ def depth_from_views(
     views = list(neighbours)[: cfg.max_neighbours]
     h, w = ref_image.shape[:2]
     u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    rays = np.stack(
-        [(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1
-    ).astype(np.float64)
+    rays = pixel_rays(CameraModel(K=K, D=np.zeros(5), width=w, height=h))
     flow = make_flow(cfg)
     ref_in = _flow_input(ref_image, cfg)
     T_ref_world = pose_inverse(ref_T)

@@ -40,7 +40,9 @@ from scipy.optimize import brentq
 from scipy.spatial import cKDTree
 
 from engine.active.rays import ActiveRig
+from engine.calibration import Board, chessboard_shade
 from engine.camera import undistort_points
+from engine.geometry.rays import subsample_rays
 from engine.types import F64, CameraModel
 
 MM = 1e-3
@@ -371,29 +373,10 @@ def intersect(
     return best, idx, nrm
 
 
-@lru_cache(maxsize=4)
-def _pixel_rays(K_bytes: bytes, D_bytes: bytes, w: int, h: int, ss: int) -> F64:
-    """Unit camera rays through ss x ss subsamples of every pixel, (h*w*ss*ss)x3."""
-    cam = CameraModel(np.frombuffer(K_bytes).reshape(3, 3), np.frombuffer(D_bytes), w, h)
-    off = (np.arange(ss) + 0.5) / ss - 0.5
-    v, u, sv, su = np.meshgrid(np.arange(h), np.arange(w), off, off, indexing="ij")
-    uv = np.stack([(u + su).ravel(), (v + sv).ravel()], 1)
-    xy = undistort_points(cam, uv)
-    r = np.concatenate([xy, np.ones((len(xy), 1))], 1)
-    return r / np.linalg.norm(r, axis=1, keepdims=True)
-
-
 @lru_cache(maxsize=8)
 def _dot_tree(dots_bytes: bytes) -> cKDTree:
     """A k-d tree of the dots' projector pixels (Nx2 float64, as bytes)."""
     return cKDTree(np.frombuffer(dots_bytes).reshape(-1, 2))
-
-
-def camera_rays(cam: CameraModel, ss: int = 2) -> F64:
-    """Cached unit rays of the camera's pixel subsamples (row-major pixels, then subsamples)."""
-    return _pixel_rays(
-        cam.K.tobytes(), np.asarray(cam.D, float).tobytes(), cam.width, cam.height, ss
-    )
 
 
 def distort(cam: CameraModel, xy: npt.ArrayLike) -> F64:
@@ -523,7 +506,7 @@ def render_dots(
     rng = np.random.default_rng(seed)
     cam = rig.camera
     w, h = cam.width, cam.height
-    rays = camera_rays(cam, ss)
+    rays = subsample_rays(cam, ss)
     # Cast the camera rays, then keep the hits that the projector lights.
     t, _, nrm = intersect(target.primitives, np.zeros(3), rays)
     hit = np.isfinite(t)
@@ -617,18 +600,13 @@ def render_checkerboard(
     rng = np.random.default_rng(seed)
     cam = rig.camera
     ss = 2
-    rays = camera_rays(cam, ss)
+    rays = subsample_rays(cam, ss)
     R_sc, t_sc = rig.T_stage_cam[:3, :3], rig.T_stage_cam[:3, 3]
     d = rays @ R_sc.T
     t = (stage_z - t_sc[2]) / d[:, 2]
     P = t_sc[:2] + t[:, None] * d[:, :2]
-    q = np.floor(P / square).astype(int)
-    black = ((q[:, 0] + q[:, 1]) % 2) == 0
-    cols, rows = board
-    on_sq = (q[:, 0] >= -1) & (q[:, 0] < cols) & (q[:, 1] >= -1) & (q[:, 1] < rows)
-    on_board = (q[:, 0] >= -2) & (q[:, 0] < cols + 1) & (q[:, 1] >= -2) & (q[:, 1] < rows + 1)
-    val = np.where(on_board, 210.0, 90.0)
-    val[on_sq & black] = 25.0
+    # The board lies in the stage plane z = stage_z: its frame is the stage frame shifted.
+    val = chessboard_shade(Board(*board, square), P[:, 0], P[:, 1], (25.0, 210.0), mount=90.0)
     img = val.reshape(cam.height, cam.width, ss * ss).mean(axis=2)
     img = cv2.GaussianBlur(img, (0, 0), noise.blur_px)
     img += rng.normal(0, 1, img.shape) * np.sqrt(noise.read_noise**2 + noise.shot**2 * img)

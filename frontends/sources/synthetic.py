@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from engine.camera import pose_inverse
 from engine.errors import FrameError, InputError, StreamError
+from engine.geometry.rays import pixel_rays
 from engine.types import F32, F64, U8, CameraModel, Frame, StereoRig
 from frontends.sources.base import FrameSource
 
@@ -502,16 +503,6 @@ def make_trajectory(
 # ----------------------------------------------------------------------------------------------
 
 
-def _pixel_rays(cam: CameraModel) -> F32:
-    """Camera-frame ray directions (HxWx3, z = 1) through every distorted pixel centre."""
-    u, v = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height))
-    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    xy = cv2.undistortPoints(pts, cam.K, cam.D, None, None, None, crit).reshape(-1, 2)
-    rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
-    return rays.reshape(cam.height, cam.width, 3).astype(np.float32)
-
-
 class StereoRenderer:
     """Raycasts a Scene through a StereoRig with a point light at the scope tip."""
 
@@ -535,7 +526,7 @@ class StereoRenderer:
         self._rc = o3d.t.geometry.RaycastingScene()
         self._rc.add_triangles(o3d.core.Tensor(scene.vertices), o3d.core.Tensor(scene.triangles))
         self._o3d = o3d
-        self._rays = [_pixel_rays(rig.left), _pixel_rays(rig.right)]
+        self._rays = [pixel_rays(cam).astype(np.float32) for cam in (rig.left, rig.right)]
         self.T_left_right = pose_inverse(rig.T_right_left)
         self.light_left = np.array([rig.baseline / 2, 0.0015, 0.0])  # scope tip light (left frame)
         self._vignette = []
