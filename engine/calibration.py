@@ -481,20 +481,32 @@ def _calibrate_with_rejection(
     )
     rejected = np.setdiff1d(np.arange(len(obj)), idx)
     rej_rms = np.array([_view_rms_free(cam, obj[i], img[i]) for i in rejected])
-    total = float(
-        np.sqrt(
-            np.sum([r**2 * len(obj[i]) for r, i in zip(rms, idx, strict=True)])
-            / sum(len(obj[i]) for i in idx)
-        )
-    )
+    n = np.array([len(obj[i]) for i in idx])
+    return _kept_result(cam, names, idx, rms, n, rej_rms, tuple(poses))
+
+
+def _kept_result(
+    cam: CameraModel,
+    names: Sequence[str],
+    idx: np.ndarray,
+    rms: F64,
+    n_points: np.ndarray,
+    rejected_rms: F64,
+    T_cam_board: tuple[F64, ...],
+    T_stage_camera: F64 | None = None,
+) -> CameraCalibration:
+    """The CameraCalibration of the kept views idx (the others rejected); the overall RMS pools
+    the views' squared errors by their point counts."""
+    rejected = np.setdiff1d(np.arange(len(names)), idx)
     return CameraCalibration(
         camera=cam,
-        rms=total,
+        rms=float(np.sqrt(np.sum(rms**2 * n_points) / n_points.sum())),
         names=tuple(names[i] for i in idx),
         view_rms=rms,
         rejected=tuple(names[i] for i in rejected),
-        rejected_rms=rej_rms,
-        T_cam_board=tuple(poses),
+        rejected_rms=rejected_rms,
+        T_cam_board=T_cam_board,
+        T_stage_camera=T_stage_camera,
     )
 
 
@@ -599,16 +611,9 @@ def _calibrate_stage(
         o, p = _stage_points(dets[i], board, zs[i], T_cam_stage, cam)
         rej_rms.append(reprojection_rms(cam, o, p, T_cam_stage))
     n = np.array([len(o) for o in obj])
-    total = float(np.sqrt(np.sum(rms**2 * n) / n.sum()))
-    return CameraCalibration(
-        camera=cam,
-        rms=total,
-        names=tuple(names[i] for i in idx),
-        view_rms=rms,
-        rejected=tuple(names[i] for i in rejected),
-        rejected_rms=np.array(rej_rms),
-        T_cam_board=tuple(T_cam_stage for _ in idx),
-        T_stage_camera=pose_inverse(T_cam_stage),
+    T_cam_board = tuple(T_cam_stage for _ in idx)
+    return _kept_result(
+        cam, names, idx, rms, n, np.array(rej_rms), T_cam_board, pose_inverse(T_cam_stage)
     )
 
 
