@@ -33,6 +33,7 @@ from engine.fusion.tsdf import TsdfVolume
 from engine.loop import StereoLoopCloser
 from engine.masks import specular_mask, valid_region_mask
 from engine.pose_graph import PoseGraph, StereoObservation, relative_pose
+from engine.run_dir import Cameras
 from engine.slam_api import keyframe_cameras
 from engine.types import (
     CameraModel,
@@ -711,14 +712,15 @@ class Engine:
         order = _canonical_order(P, C)
         return P[order], None if C is None else C[order]
 
-    def keyframe_cameras(self) -> dict:
-        """The cameras of the keyframe images (rectified left for stereo), JSON-ready.
+    def keyframe_cameras(self) -> Cameras:
+        """The cameras of the keyframe images (rectified left for stereo).
 
         K is the images' undistorted pinhole; T_world_image maps image-camera coordinates to world
-        (latest estimates); in length_unit (metres, or a mono run's arbitrary unit).
+        (latest estimates); in length_unit (metres, or a mono run's arbitrary unit); T_image_cam
+        is T_rect_cam (identity for RGB-D and mono).
         """
         return keyframe_cameras(self.K, self.size, self.length_unit, self.kf_times,
-                                self.kf_rect_poses)  # fmt: skip
+                                self.kf_rect_poses, self.T_rect_cam)  # fmt: skip
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Every frame's pose with the latest keyframe estimates.

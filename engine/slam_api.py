@@ -17,9 +17,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from engine.run_dir import Cameras, KeyframeCamera, keyframe_file
 from engine.types import F64, Frame, Reconstruction, StepResult
-
-CAMERAS_CONVENTION = "T_world_image: world-from-camera of the saved image, OpenCV axes"
 
 
 @runtime_checkable
@@ -46,32 +45,24 @@ def keyframe_cameras(
     unit: str,
     times: dict[int, float],
     image_poses: dict[int, F64],
-) -> dict:
-    """The cameras of the keyframe images, JSON-ready (keyframes/cameras.json).
+    T_image_cam: F64 | None = None,
+) -> Cameras:
+    """The cameras of the keyframe images (keyframes/cameras.json, engine/run_dir.py).
 
     Args:
         K: 3x3 undistorted pinhole of the keyframe images. size: their (width, height).
         unit: the length unit of the translations. times: keyframe id -> timestamp (s).
         image_poses: keyframe id -> T_world_image (world-from-camera of the saved image).
+        T_image_cam: the rectifying rotation, T_world_cam = T_world_image @ T_image_cam
+            (None: identity, the image is the camera's own).
 
     Returns:
-        {"K", "width", "height", "unit", "convention", "keyframes": [{"id", "timestamp",
-        "file", "T_world_image"}, ...]} in keyframe id order.
+        The Cameras, keyframes in id order.
     """
     w, h = size
-    return {
-        "K": np.asarray(K).tolist(),
-        "width": w,
-        "height": h,
-        "unit": unit,
-        "convention": CAMERAS_CONVENTION,
-        "keyframes": [
-            {
-                "id": k,
-                "timestamp": times[k],
-                "file": f"kf_{k:06d}.png",
-                "T_world_image": np.asarray(image_poses[k]).tolist(),
-            }
-            for k in sorted(times)
-        ],
-    }
+    kfs = [
+        KeyframeCamera(k, float(times[k]), keyframe_file(k), np.asarray(image_poses[k]))
+        for k in sorted(times)
+    ]
+    T = np.eye(4) if T_image_cam is None else np.asarray(T_image_cam, dtype=np.float64)
+    return Cameras(np.asarray(K, dtype=np.float64), int(w), int(h), unit, kfs, T)

@@ -8,9 +8,13 @@ OpenCV camera frame: x right, y down, z forward.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
+
+if TYPE_CHECKING:
+    from engine.run_dir import Cameras
 
 F64 = npt.NDArray[np.float64]
 F32 = npt.NDArray[np.float32]
@@ -181,17 +185,18 @@ class Reconstruction:
     trajectory: every frame with a pose, latest keyframe estimates (mono: the first keyframe's map
     with the maps merged into it). keyframes: the keyframe poses (T_world_cam) of that map.
     other_maps: mono map id -> the frames of a map never merged into the first (its own world).
-    cameras: the keyframe images' cameras, JSON-ready (keyframes/cameras.json: K, size, unit and
-    each keyframe's T_world_image). mesh: (V Nx3 world, F Mx3, RGB Nx3 uint8 or None), points:
-    (P Nx3 world, RGB or None) of the fused surface, None in a snapshot. loops: the accepted
-    loop closures. stage_ms: back-end stage -> ms per job (depth, fusion, ...). featureless:
-    consecutive frames without trackable features at the end. length_unit: see engine/units.py.
+    cameras: the keyframe images' cameras (engine/run_dir.Cameras, keyframes/cameras.json: K,
+    size, unit, T_image_cam and each keyframe's T_world_image). mesh: (V Nx3 world, F Mx3, RGB
+    Nx3 uint8 or None), points: (P Nx3 world, RGB or None) of the fused surface, None in a
+    snapshot. loops: the accepted loop closures. stage_ms: back-end stage -> ms per job (depth,
+    fusion, ...). featureless: consecutive frames without trackable features at the end.
+    length_unit: see engine/units.py.
     final: True from finish() (the last bundle adjustment and fusion applied).
     """
 
     trajectory: Trajectory
     keyframes: Trajectory
-    cameras: dict
+    cameras: Cameras
     length_unit: str
     other_maps: dict[int, Trajectory] = field(default_factory=dict)
     mesh: tuple[F64, npt.NDArray[np.int64], U8 | None] | None = None

@@ -122,6 +122,7 @@ def run(
     from engine import units
     from engine.config import Config
     from engine.pipeline import Engine
+    from engine.run_dir import RunDir
     from frontends.calib_io import save_calibration
     from frontends.rerun_sink import open_sink
     from frontends.runner import Runner, check_run_dir, clear_run_dir
@@ -155,7 +156,7 @@ def run(
         if stale:
             clear_run_dir(out)
         out.mkdir(parents=True, exist_ok=True)
-        save_calibration(src.calibration, out / "calibration.yaml")
+        save_calibration(src.calibration, RunDir(out).calibration)
         sink = open_sink(
             rerun, spawn=spawn, serve=serve, host=host, web_port=port, grpc_port=grpc_port
         )

@@ -3,19 +3,14 @@ writes checkpoints and the run directory. It uses only the engine interface of e
 (step -> StepResult, snapshot / finish -> Reconstruction). (DESIGN puts Runner in
 engine/pipeline.py; it lives here because it does file I/O, which engine/ never does.)
 
-Run directory (lengths in metres, or in the arbitrary unit of a monocular run without a known
-scale, which every file then states: engine/units.py; poses world-from-camera, world = the first
-frame's camera):
-  trajectory.tum   every frame            keyframes.tum   keyframes (latest estimates)
-  mesh.ply         fused TSDF mesh        run.json        counts, timings, fps, peak RSS, units
-  points.ply       fused surface points   config.toml     resolved config
-  keyframes/       keyframe images (PNG, rectified left) + cameras.json (their K and poses)
-  calibration.yaml the rig used           run.rrd         when asked (--rerun)
+The run directory's layout, units and pose convention are engine/run_dir.py's (RunDir writes
+every file). While running: config.toml first, keyframe images as they come, trajectories and
+run.json at checkpoints; at the end, after engine.finish(), every final file from its
+Reconstruction.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import resource
@@ -25,16 +20,13 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
 from engine import units
 from engine.config import Config
 from engine.errors import EndofuseError, InputError, TrackingError
-from engine.io.atomic import write_text
-from engine.io.ply import write_ply
-from engine.io.trajectory import write_tum
+from engine.run_dir import MARKERS, RunDir
 from engine.sinks import NullSink, Sink
 from engine.slam_api import SlamEngine
 from engine.types import Reconstruction
@@ -51,7 +43,7 @@ NONDETERMINISTIC_NOTE = (
     "live source (or run.deterministic false): the workers' results are applied when ready and "
     "frames are dropped when behind, so the outputs depend on the machine's load"
 )
-RUN_MARKERS = ("run.json", "config.toml")  # a folder holding one was written by a run
+RUN_MARKERS = MARKERS  # a folder holding one was written by a run
 
 
 def check_run_dir(
@@ -242,6 +234,7 @@ class Runner:
         self.engine = engine
         self.source = source
         self.out = Path(out_dir)
+        self.rd = RunDir(self.out)
         self.cfg = cfg
         self.sink = sink or NullSink()
         self.max_frames = max_frames
@@ -261,8 +254,8 @@ class Runner:
         """
         self.out.mkdir(parents=True, exist_ok=True)
         if self.save_keyframes:
-            (self.out / "keyframes").mkdir(exist_ok=True)
-        write_text(self.out / "config.toml", self.cfg.to_toml())
+            self.rd.keyframes.mkdir(exist_ok=True)
+        self.rd.write_config(self.cfg.to_toml())
         self.sink.on_start(self.source.calibration, self.engine.mode)
         total = len(self.source) or None
         if self.max_frames is not None:
@@ -333,19 +326,14 @@ class Runner:
         if r.keyframe is not None:
             s.keyframes += 1
             if self.save_keyframes:
-                cv2.imwrite(
-                    str(self.out / "keyframes" / f"kf_{r.keyframe.id:06d}.png"), r.keyframe.image
-                )
+                self.rd.write_keyframe_image(r.keyframe.id, r.keyframe.image)
             self.sink.on_keyframe(r.keyframe, r.keyframe_poses or {})
             if r.map_points is not None:
                 self.sink.on_map(r.map_points, None)
             if s.keyframes % self.cfg.run.checkpoint_every_keyframes == 0:
                 s.stream_s = s.wall_s = time.perf_counter() - self._t_start
                 self._write_trajectories(self.engine.snapshot())
-                write_text(
-                    self.out / "run.json",
-                    json.dumps(s.to_json(self.engine.mode, self.source_name), indent=2),
-                )
+                self.rd.write_summary(s.to_json(self.engine.mode, self.source_name))
         if r.depth is not None and r.depth_keyframe is not None:
             self.sink.on_depth(r.depth_keyframe, r.depth)
         if s.frames % 1500 == 0:
@@ -354,22 +342,15 @@ class Runner:
     def _write_trajectories(self, rec: Reconstruction) -> None:
         if not len(rec.trajectory):
             return
-        unit = rec.length_unit
-        words = units.unit_words(unit, note=True)
-        t, P = rec.trajectory.timestamps, rec.trajectory.poses
-        write_tum(self.out / "trajectory.tum", t, P, header=f"every frame; {words}", unit=unit)
-        tk, Pk = rec.keyframes.timestamps, rec.keyframes.poses
-        write_tum(self.out / "keyframes.tum", tk, Pk, header=f"keyframes; {words}", unit=unit)
-        # Mono maps never merged into the first one: their frames in their own world each.
-        for m, tr in sorted(rec.other_maps.items()):
-            header = f"every frame of map {m} (its own world, not merged); {words}"
-            write_tum(
-                self.out / f"trajectory_map{m}.tum",
-                tr.timestamps,
-                tr.poses,
-                header=header,
-                unit=unit,
-            )
+        self.rd.write_trajectories(
+            rec.trajectory.timestamps,
+            rec.trajectory.poses,
+            rec.keyframes.timestamps,
+            rec.keyframes.poses,
+            rec.length_unit,
+            # Mono maps never merged into the first one: their frames in their own world each.
+            other_maps={m: (tr.timestamps, tr.poses) for m, tr in rec.other_maps.items()},
+        )
 
     def _finish(self) -> None:
         """Finish the engine first (mono: its last bundle adjustment moves the poses), then write
@@ -384,39 +365,21 @@ class Runner:
             rec = self.engine.snapshot()
         s.loops = len(rec.loops)
         self._write_trajectories(rec)
-        if self.save_keyframes and rec.cameras["keyframes"]:
-            write_text(
-                self.out / "keyframes" / "cameras.json",
-                json.dumps(rec.cameras, indent=1),
-            )
+        if self.save_keyframes and rec.cameras.keyframes:
+            self.rd.write_cameras(rec.cameras)
         try:
             for k, v in rec.stage_ms.items():
                 s.stage_ms[k].extend(v)
-            unit = units.unit_comment(rec.length_unit)
             V, F, C = rec.mesh if rec.mesh is not None else (np.zeros((0, 3)), (), None)
             s.mesh_vertices, s.mesh_triangles = len(V), len(F)
             if len(V):
-                write_ply(
-                    self.out / "mesh.ply",
-                    V,
-                    F,
-                    C,
-                    comments=(unit, "endofuse TSDF mesh, world = first camera"),
-                )
+                self.rd.write_mesh(V, F, C, rec.length_unit)
                 self.sink.on_mesh(V, F, C)
             P, PC = rec.points if rec.points is not None else (np.zeros((0, 3)), None)
             if len(P):
-                write_ply(
-                    self.out / "points.ply",
-                    P,
-                    colors=PC,
-                    comments=(unit, "endofuse fused TSDF surface points, world"),
-                )
+                self.rd.write_points(P, PC, rec.length_unit)
         except Exception as e:  # a failed mesh must not lose the trajectories already written
             log.error("mesh extraction failed: %s", e)
             s.error = (s.error or "") + f" mesh extraction failed: {e}"
         s.wall_s = time.perf_counter() - self._t_start
-        write_text(
-            self.out / "run.json",
-            json.dumps(s.to_json(self.engine.mode, self.source_name), indent=2),
-        )
+        self.rd.write_summary(s.to_json(self.engine.mode, self.source_name))

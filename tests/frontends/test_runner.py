@@ -138,7 +138,7 @@ def test_a_known_scale_makes_a_mono_run_metric():
     assert MonoEngine(cfg, cam).length_unit == units.ARBITRARY
     cfg.mono.known_scale_m = 0.002
     eng = MonoEngine(cfg, cam)
-    assert eng.length_unit == units.METRES and eng.keyframe_cameras()["unit"] == "m"
+    assert eng.length_unit == units.METRES and eng.keyframe_cameras().unit == "m"
 
 
 def _run_folder(path: Path, *names: str) -> Path:
