@@ -14,6 +14,7 @@ Layout of RUN_DIR (written by `endofuse run`, read by `endofuse texture` and eve
     mesh.ply                   fused TSDF mesh (world), points.ply: fused surface points (world)
     run.rrd                    the Rerun recording, when asked (--rerun)
     textured/                  `endofuse texture`: texture.json, model.obj/.mtl/.glb, atlases
+                               (built in .textured.partial/, swapped in whole)
 
 Pose convention (4x4 float64, OpenCV camera axes: x right, y down, z forward; world = the first
 frame's camera; lengths in the unit every file states: metres, or the arbitrary unit of a mono
@@ -59,6 +60,7 @@ MESH = "mesh.ply"
 POINTS = "points.ply"
 RERUN = "run.rrd"
 TEXTURED = "textured"
+TEXTURE_FIGURES = "texture.json"  # in textured/
 MARKERS = (SUMMARY, CONFIG)  # a folder holding one was written by a run
 
 CAMERAS_CONVENTION = "T_world_image: world-from-camera of the saved image, OpenCV axes"
@@ -243,6 +245,11 @@ class RunDir:
     @property
     def textured(self) -> Path:
         return self.root / TEXTURED
+
+    @property
+    def texture_figures(self) -> Path:
+        """textured/texture.json: the figures of the last `endofuse texture`."""
+        return self.textured / TEXTURE_FIGURES
 
     # ------------------------------------------------------------------ writers (a run)
 

@@ -86,6 +86,7 @@ def texture(
 ) -> None:
     """Choose a source image per region, correct colours, bake an atlas; write RUN_DIR/textured/."""
     from engine.config import Config
+    from engine.run_dir import RunDir
     from texture.run import SURFACES, main
 
     try:
@@ -122,7 +123,7 @@ def texture(
     except EndofuseError as e:
         typer.echo(f"endofuse: error: {e}", err=True)
         raise typer.Exit(2) from None
-    fig = json.loads((out / "texture.json").read_text())
+    fig = json.loads(RunDir(run_dir).texture_figures.read_text())
     jump = fig["border_color_jump_before"]
     after = fig["border_color_jump_after"]
     # A run of arbitrary scale (mono without known_scale_m) states its density per scene unit.

@@ -24,7 +24,7 @@ from engine import units
 from engine.config import Config
 from engine.errors import InputError
 from engine.io.atomic import write_text
-from engine.run_dir import RunDir
+from engine.run_dir import TEXTURE_FIGURES, RunDir
 from texture import atlas as atlas_mod
 from texture import export, surface
 from texture import views as views_mod
@@ -323,7 +323,7 @@ def main(
     # Export.
     # Written into a fresh folder swapped in whole at the end: no file of an earlier texturing
     # is left beside these, and that one stays until this one is complete.
-    part = run_dir / ".textured.partial"
+    part = rd.textured.with_name(".textured.partial")
     shutil.rmtree(part, ignore_errors=True)
     part.mkdir()
     written = export.write_obj(part, v, f, at, images, unit=unit)
@@ -371,7 +371,7 @@ def main(
         "files": [p.name for p in written]
         + [glb.name, "model_vertex_colors.ply", "regions.ply", "config.toml"],
     }
-    write_text(part / "texture.json", json.dumps(figures, indent=1) + "\n")
+    write_text(part / TEXTURE_FIGURES, json.dumps(figures, indent=1) + "\n")
     write_text(part / "config.toml", config.to_toml())
     _swap_in(part, out)
     log.info(
