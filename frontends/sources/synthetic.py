@@ -35,7 +35,9 @@ from scipy.spatial.transform import Rotation, Slerp
 from engine.camera import pose_inverse
 from engine.errors import FrameError, InputError, StreamError
 from engine.geometry.rays import pixel_rays
+from engine.io.trajectory import write_tum
 from engine.types import F32, F64, U8, CameraModel, Frame, StereoRig
+from frontends.calib_io import save_calibration
 from frontends.sources.base import FrameSource
 
 log = logging.getLogger(__name__)
@@ -775,29 +777,6 @@ def _ffmpeg_writer(path: Path, width: int, height: int, fps: float, crf: int) ->
         raise InputError("ffmpeg not found on PATH (install ffmpeg to write mp4)") from e
 
 
-def _write_calib(path: Path, rig: StereoRig) -> None:
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-    fs.write("K1", rig.left.K)
-    fs.write("D1", np.asarray(rig.left.D, np.float64).reshape(1, -1))
-    fs.write("K2", rig.right.K)
-    fs.write("D2", np.asarray(rig.right.D, np.float64).reshape(1, -1))
-    fs.write("R", rig.R)
-    fs.write("T", np.asarray(rig.T, np.float64).reshape(3, 1) * 1000.0)  # millimetres
-    fs.write("image_width", int(rig.left.width))
-    fs.write("image_height", int(rig.left.height))
-    fs.write("unit", "mm")
-    fs.release()
-
-
-def _write_tum(path: Path, timestamps: F64, poses: F64) -> None:
-    q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x, y, z, w
-    lines = ["# timestamp tx ty tz qx qy qz qw"]
-    for ts, T, qq in zip(timestamps, poses, q, strict=True):
-        vals = " ".join(f"{x:.9f}" for x in (*T[:3, 3], *qq))
-        lines.append(f"{ts:.6f} {vals}")
-    path.write_text("\n".join(lines) + "\n")
-
-
 def write_recording(
     source: FrameSource,
     out_dir: str | Path,
@@ -850,11 +829,11 @@ def write_recording(
     elapsed = time.perf_counter() - t0
     if any(w.returncode != 0 for w in writers):
         raise StreamError("ffmpeg failed while encoding", path=out)
-    _write_calib(out / "calib.yaml", rig)
+    save_calibration(rig, out / "calib.yaml")  # T in mm
     (out / "timestamps.txt").write_text("".join(f"{t:.6f}\n" for t in stamps))
     gt = source.ground_truth() if hasattr(source, "ground_truth") else None
     if gt is not None:
-        _write_tum(out / "groundtruth.tum", *gt)
+        write_tum(out / "groundtruth.tum", *gt)
     if depths:
         np.savez_compressed(
             out / "depth_gt.npz",
