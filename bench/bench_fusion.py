@@ -74,8 +74,10 @@ def _endo_pose(i: int) -> np.ndarray:
 
 def _frames_endo(n: int) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """(z-depth metres, confidence, BGR texture, T_world_cam) rendered exactly for the lumen."""
-    u, v = np.meshgrid(np.arange(640), np.arange(480))
-    r_cam = np.stack([(u - KE[0, 2]) / KE[0, 0], (v - KE[1, 2]) / KE[1, 1], np.ones(u.shape)], -1)
+    from engine.geometry.rays import pixel_rays
+    from engine.types import CameraModel
+
+    r_cam = pixel_rays(CameraModel(K=KE, D=np.zeros(5), width=640, height=480))
     for i in range(n):
         T = _endo_pose(i)
         c, d = T[:3, 3], r_cam @ T[:3, :3].T
