@@ -14,9 +14,11 @@ import numpy as np
 import typer
 
 from engine.active.projector import calibrate_projector
+from engine.config import Config
 from engine.errors import CalibrationError, EndofuseError, InputError
+from engine.io.atomic import write_text
 from frontends.calib_io import load_camera, load_stage_pose
-from frontends.cli_calibrate import expand_images, split_stage_z
+from frontends.cli_calibrate import config_path, expand_images, split_stage_z
 from frontends.rig_io import save_rig
 
 app = typer.Typer(help="Calibrate the dot projector of an active rig.", no_args_is_help=True)
@@ -39,20 +41,40 @@ def projector(
         list[str] | None,
         typer.Option(help="stage distance of each screen, in --unit: --stage-z Z1 Z2 ..."),
     ] = None,
-    dot_rows: Annotated[int, typer.Option(help="rows of the dot matrix")] = 32,
-    dot_cols: Annotated[int, typer.Option(help="columns of the dot matrix")] = 32,
+    dot_rows: Annotated[
+        int | None, typer.Option(help="rows of the dot matrix", show_default="32")
+    ] = None,
+    dot_cols: Annotated[
+        int | None, typer.Option(help="columns of the dot matrix", show_default="32")
+    ] = None,
     out: Annotated[Path, typer.Option(help="output RIG.yaml")] = None,
     unit: Annotated[
-        str, typer.Option(help="unit of --stage-z and of the rig file: mm or m")
-    ] = "mm",
-    size: Annotated[str, typer.Option(help="projector virtual image WIDTHxHEIGHT")] = "512x512",
+        str | None,
+        typer.Option(help="unit of --stage-z and of the rig file: mm or m", show_default="mm"),
+    ] = None,
+    size: Annotated[
+        str | None,
+        typer.Option(help="projector virtual image WIDTHxHEIGHT", show_default="512x512"),
+    ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option(
+            help="TOML config: its calibration.projector and dots.extract sections (options "
+            "given override it)"
+        ),
+    ] = None,
 ) -> None:
-    """Calibrate the projector from its dots on plain screens; write RIG.yaml."""
+    """Calibrate the projector from its dots on plain screens; write RIG.yaml and
+    RIG.config.toml."""
     try:
         if camera is None or out is None:
             raise InputError("--camera CAM.yaml and --out RIG.yaml are required")
-        if unit not in _UNIT_TO_M:
+        if unit is not None and unit not in _UNIT_TO_M:
             raise InputError(f"--unit {unit!r}: expected mm or m")
+        given = {"dot_rows": dot_rows, "dot_cols": dot_cols, "unit": unit, "size": size}
+        cfg = Config.load(config, overrides={"calibration": {"projector": given}})
+        pc = cfg.calibration.projector
+        unit = pc.unit
         args = list(screens or []) + list(images or [])
         paths, zs = split_stage_z(args, stage_z)
         if zs is None:
@@ -78,18 +100,20 @@ def projector(
                     path=f,
                 )
             imgs.append(im)
-        w, h = (int(v) for v in size.lower().split("x"))
+        w, h = (int(v) for v in pc.size.lower().split("x"))
         res = calibrate_projector(
             cam,
             T_stage_cam,
             imgs,
             [z * _UNIT_TO_M[unit] for z in zs],
-            dot_rows,
-            dot_cols,
+            pc.dot_rows,
+            pc.dot_cols,
             size=(w, h),
             names=[f.name for f in files],
+            extract=cfg.dots.extract,
         )
         save_rig(out, res.rig, unit)
+        write_text(config_path(out), cfg.to_toml())
     except EndofuseError as e:
         _fail(e)
     except ValueError as e:

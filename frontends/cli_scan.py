@@ -17,14 +17,9 @@ import typer
 
 from engine import fitting
 from engine.active.creases import refit_planes
-from engine.active.dots import (
-    REJECTION_REASONS,
-    ExtractConfig,
-    average_frames,
-    burst_refine,
-    spots,
-)
+from engine.active.dots import REJECTION_REASONS, average_frames, burst_refine, spots
 from engine.active.dots import scan as scan_image
+from engine.config import Config, FitConfig
 from engine.errors import EndofuseError, InputError
 from engine.io.atomic import write_text
 from engine.io.ply import write_ply
@@ -64,10 +59,16 @@ def dots(
         Path | None,
         typer.Option(help="also log dots, epipolar lines, matches, rays, points to FILE.rrd"),
     ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option(help="TOML config: its dots section (extract, match, refine)"),
+    ] = None,
 ) -> None:
-    """Reconstruct the dots of one image or burst: DIR/points.ply and DIR/report.json."""
+    """Reconstruct the dots of one image or burst: DIR/points.ply, DIR/report.json and
+    DIR/config.toml (the resolved config; [dots.refine] as used for this burst)."""
     image = images[0]
     try:
+        cfg = Config.load(config)
         r = load_rig(rig)
         frames = []
         for path in images:
@@ -77,7 +78,11 @@ def dots(
             frames.append(f)
         img = frames[0] if len(frames) == 1 else average_frames(frames, [str(p) for p in images])
         try:
-            det, m, irregular = scan_image(img, r, refine=burst_refine(len(frames)))
+            # A burst's second pass is stricter (burst_refine); the config's own values stay.
+            refine = burst_refine(len(frames), cfg.dots.refine)
+            det, m, irregular = scan_image(
+                img, r, extract=cfg.dots.extract, match=cfg.dots.match, refine=refine
+            )
         except EndofuseError as e:
             raise type(e)(e.message, path=image) from e
         out.mkdir(parents=True, exist_ok=True)
@@ -90,7 +95,7 @@ def dots(
                 "projector_centre_m " + " ".join(f"{v:.9g}" for v in sp.origin),
                 f"spot_cone_rad {sp.cone:.9g}",
                 f"spot_sigma_px {m.spot_sigma_px:.9g}",
-                f"window_sigma_px {ExtractConfig().window_sigma:.9g}",
+                f"window_sigma_px {cfg.dots.extract.window_sigma:.9g}",
             ]
             extra |= {f"spot_d{a}": sp.directions[:, k] for k, a in enumerate("xyz")}
             # Each point's projector dot and observed centre, for `fit planes --rig` to refit
@@ -116,6 +121,8 @@ def dots(
             "spot_sigma_px": m.spot_sigma_px,
         }
         write_text(out / "report.json", json.dumps(report, indent=2))
+        used = cfg.with_overrides({"dots": {"refine": refine.model_dump()}})
+        write_text(out / "config.toml", used.to_toml())
     except EndofuseError as e:
         _fail(e)
     if rerun is not None:
@@ -206,7 +213,17 @@ def _mm(text: str, want: int, option: str, expected: str) -> np.ndarray:
     return v * 1e-3
 
 
-ThreshOpt = Annotated[float, typer.Option(help="inlier distance, mm")]
+ThreshOpt = Annotated[float | None, typer.Option(help="inlier distance, mm", show_default="0.3")]
+ConfigOpt = Annotated[
+    Path | None, typer.Option(help="TOML config: its fit section (options given override it)")
+]
+
+
+def _fit_config(config: Path | None, **given: object) -> FitConfig:
+    """The [fit] section of the config file (None: defaults) with the options given over it."""
+    return Config.load(config, overrides={"fit": given}).fit
+
+
 BoxOpt = Annotated[
     str | None,
     typer.Option(
@@ -264,10 +281,11 @@ def _crease_inputs(path: Path, props: dict[str, np.ndarray], head: dict, rig: Pa
 
 
 ExcludeOpt = Annotated[
-    bool,
+    bool | None,
     typer.Option(
         help="leave out points flagged `creased` by `scan dots` (spots cut by an edge or a "
-        "crease; used only when the PLY has the flag)"
+        "crease; used only when the PLY has the flag)",
+        show_default="planes no, cylinder yes",
     ),
 ]
 
@@ -275,11 +293,13 @@ ExcludeOpt = Annotated[
 @fit_app.command()
 def plane(
     points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")],
-    threshold: ThreshOpt = 0.3,
+    threshold: ThreshOpt = None,
     box: BoxOpt = None,
+    config: ConfigOpt = None,
 ) -> None:
     """Fit one plane (RANSAC, then least squares)."""
     try:
+        threshold = _fit_config(config, threshold_mm=threshold).threshold_mm
         f = fitting.ransac_plane(_points(points, box, False)[0], threshold * 1e-3)
     except EndofuseError as e:
         _fail(e)
@@ -292,19 +312,22 @@ def plane(
 @fit_app.command()
 def planes(
     points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")],
-    count: Annotated[int, typer.Option(help="planes to find")] = 3,
-    threshold: ThreshOpt = 0.3,
-    exclude_creased: ExcludeOpt = False,
-    min_points: Annotated[int, typer.Option(help="smallest plane kept (points)")] = 15,
+    count: Annotated[int | None, typer.Option(help="planes to find", show_default="3")] = None,
+    threshold: ThreshOpt = None,
+    exclude_creased: ExcludeOpt = None,
+    min_points: Annotated[
+        int | None, typer.Option(help="smallest plane kept (points)", show_default="15")
+    ] = None,
     box: BoxOpt = None,
     spot_test: Annotated[
-        bool,
+        bool | None,
         typer.Option(
             help="leave out the points whose projector spot reaches across the line where two "
             "found planes meet (their centres are biased), then refit; needs a PLY from "
-            "`scan dots`, which records the spots"
+            "`scan dots`, which records the spots",
+            show_default="on",
         ),
-    ] = True,
+    ] = None,
     rig: Annotated[
         Path | None,
         typer.Option(
@@ -321,9 +344,30 @@ def planes(
             "camera frame; property crease_corrected)"
         ),
     ] = None,
+    config: ConfigOpt = None,
 ) -> None:
     """Fit several planes; print their angles and the separation of parallel ones."""
     try:
+        cfg = Config.load(
+            config,
+            overrides={
+                "fit": {
+                    "count": count,
+                    "threshold_mm": threshold,
+                    "exclude_creased": exclude_creased,
+                    "min_points": min_points,
+                    "spot_test": spot_test,
+                }
+            },
+        )
+        fc = cfg.fit
+        count, threshold, min_points, spot_test = (
+            fc.count,
+            fc.threshold_mm,
+            fc.min_points,
+            fc.spot_test,
+        )
+        exclude_creased = bool(fc.exclude_creased)
         if corrected is not None and rig is None:
             raise InputError("--corrected needs --rig (the crease-spot model)")
         P, props, head = _cloud(points, box)
@@ -343,7 +387,7 @@ def planes(
             raise InputError(f"found {len(fits)} plane(s); need 2 or more", path=points)
         if crease_inputs is not None:
             r, pi, uv, sigma, window = crease_inputs
-            res = refit_planes(r, fits, P, pi, uv, sigma, window)
+            res = refit_planes(r, fits, P, pi, uv, sigma, window, cfg.dots.crease)
             fits = res.planes
             if corrected is not None:
                 write_ply(
@@ -391,28 +435,44 @@ CYLINDER_ILL_POSED = 0.1  # a diameter 1-sigma over this fraction of it, or fewe
 @fit_app.command()
 def cylinder(
     points: Annotated[Path, typer.Argument(help="POINTS.ply (metres)")],
-    threshold: ThreshOpt = 0.3,
-    exclude_creased: ExcludeOpt = True,
+    threshold: ThreshOpt = None,
+    exclude_creased: ExcludeOpt = None,
     along_rays: Annotated[
-        bool,
+        bool | None,
         typer.Option(
             help="the points are a scan in its camera frame (as `scan dots` writes): residuals "
             "along the viewing rays from the origin, weighted by range^2 (the triangulation "
-            "noise; maximum likelihood); --no-along-rays: radial distances, for any point cloud"
+            "noise; maximum likelihood); --no-along-rays: radial distances, for any point cloud",
+            show_default="on",
         ),
-    ] = True,
+    ] = None,
     max_incidence: Annotated[
-        float,
+        float | None,
         typer.Option(
             help="with --along-rays, leave out points whose viewing ray meets the fitted surface "
             "more than this many degrees from its normal (a limb seen edge-on, where a scan's "
-            "depth is least certain); 90: keep them"
+            "depth is least certain); 90: keep them",
+            show_default=f"{fitting.CYLINDER_MAX_INCIDENCE_DEG:g}",
         ),
-    ] = fitting.CYLINDER_MAX_INCIDENCE_DEG,
+    ] = None,
     box: BoxOpt = None,
+    config: ConfigOpt = None,
 ) -> None:
     """Fit one cylinder (diameter with its 1-sigma uncertainty, and axis)."""
     try:
+        fc = _fit_config(
+            config,
+            threshold_mm=threshold,
+            exclude_creased=exclude_creased,
+            along_rays=along_rays,
+            max_incidence_deg=max_incidence,
+        )
+        threshold, along_rays, max_incidence = (
+            fc.threshold_mm,
+            fc.along_rays,
+            fc.max_incidence_deg,
+        )
+        exclude_creased = True if fc.exclude_creased is None else fc.exclude_creased
         P, ex, _ = _points(points, box, exclude_creased)
         ml = (
             {
@@ -462,15 +522,18 @@ def distance(
     a: Annotated[str, typer.Option(help="first pick 'X Y Z' in mm (the points' frame)")],
     b: Annotated[str, typer.Option(help="second pick 'X Y Z' in mm")],
     radius: Annotated[
-        float,
+        float | None,
         typer.Option(
             help="mm: each pick is the centroid of the points within this radius (less noise); "
-            "0: the nearest point"
+            "0: the nearest point",
+            show_default="0",
         ),
-    ] = 0.0,
+    ] = None,
+    config: ConfigOpt = None,
 ) -> None:
     """The distance between two picked points (each snapped to the cloud)."""
     try:
+        radius = _fit_config(config, radius_mm=radius).radius_mm
         P = _points(points, None, False)[0]
         pa, sa, na = _pick(P, a, radius, "a")
         pb, sb, nb = _pick(P, b, radius, "b")

@@ -114,3 +114,45 @@ def test_calibrate_camera_takes_the_board_and_model_from_the_config(board_images
     assert r.output.strip() == (
         "endofuse: error: --board is required (or board in the config's calibration section)"
     )
+
+
+def test_scan_and_fit_take_their_sections_from_the_config(tmp_path):
+    """`scan dots --config`: [dots.match] z_max bounds the working depths (of the step's two
+    faces, 38 and 47 mm away, the far one is not reconstructed at its depth with z_max 43 mm);
+    `fit --config`: [fit] threshold_mm, with --threshold over it."""
+    import open3d as o3d
+
+    from frontends.cli_scan import app as scan_app
+    from frontends.cli_scan import fit_app
+    from frontends.rig_io import save_rig
+    from frontends.sources import dotsim as ds
+
+    rig = ds.default_rig()
+    target = ds.step_target(0.0)
+    image = tmp_path / "step.png"
+    cv2.imwrite(str(image), ds.render_dots(rig, target, seed=4).image)
+    rig_file = save_rig(tmp_path / "rig.yaml", rig)
+    near = tmp_path / "near.toml"
+    near.write_text("[dots.match]\nz_max = 0.043\n[fit]\nthreshold_mm = 0.01\n")
+    z = {}
+    for name, extra in (("default", []), ("near", ["--config", str(near)])):
+        out = tmp_path / name
+        args = ["dots", str(image), "--rig", str(rig_file), "--out", str(out), *extra]
+        r = CliRunner().invoke(scan_app, args)
+        assert r.exit_code == 0, r.output
+        z[name] = np.asarray(o3d.io.read_point_cloud(str(out / "points.ply")).points)[:, 2]
+        written = tomllib.loads((out / "config.toml").read_text())
+        assert written["dots"]["match"]["z_max"] == (0.043 if name == "near" else 0.2)
+    assert np.mean(z["default"] > 0.045) > 0.2  # the far face, reconstructed by default
+    assert z["near"].size > 100 and z["near"].max() < 0.0435
+    ply = str(tmp_path / "default" / "points.ply")
+
+    def inliers(*extra: str) -> int:
+        r = CliRunner().invoke(fit_app, ["plane", ply, *extra])
+        assert r.exit_code == 0, r.output
+        return int(r.output.split("inliers ")[1].split("/")[0])
+
+    # A face's points scatter by a few hundredths of a mm: 0.01 mm keeps far fewer than 0.3.
+    strict, default = inliers("--config", str(near)), inliers()
+    assert strict < 0.6 * default
+    assert inliers("--config", str(near), "--threshold", "0.3") == default
