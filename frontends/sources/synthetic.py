@@ -888,21 +888,33 @@ def render_recording(
 
 
 def main(argv: list[str] | None = None) -> None:
-    """CLI: python -m frontends.sources.synthetic --out recordings/default."""
+    """CLI: python -m frontends.sources.synthetic --out recordings/default.
+
+    The settings are the config's [synthetic] section (engine/config.py; `--config FILE.toml`),
+    each option given here over it.
+    """
+    from engine.config import Config
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("recordings/default"))
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--frames", type=int, default=250)
-    ap.add_argument("--fps", type=float, default=25.0)
-    ap.add_argument("--depth-every", type=int, default=25)
-    ap.add_argument("--crf", type=int, default=16)
-    ap.add_argument("--scene", choices=SCENES, default="tube")
-    a = ap.parse_args(argv)
+    ap.add_argument("--config", type=Path, help="TOML config: its [synthetic] section")
+    ap.add_argument("--seed", type=int)
+    ap.add_argument("--frames", type=int)
+    ap.add_argument("--fps", type=float)
+    ap.add_argument("--depth-every", type=int)
+    ap.add_argument("--crf", type=int)
+    ap.add_argument("--scene", choices=SCENES)
+    a = vars(ap.parse_args(argv))
+    out, config = a.pop("out"), a.pop("config")
+    try:
+        s = Config.load(config, overrides={"synthetic": a}).synthetic
+    except InputError as e:
+        ap.error(str(e))
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     t0 = time.perf_counter()
-    out = render_recording(a.out, a.seed, a.frames, a.fps, a.depth_every, a.crf, a.scene)
+    out = render_recording(out, s.seed, s.frames, s.fps, s.depth_every, s.crf, s.scene)
     dt = time.perf_counter() - t0
-    print(f"wrote {out} in {dt:.1f} s ({1000 * dt / a.frames:.0f} ms per stereo frame incl. setup)")
+    print(f"wrote {out} in {dt:.1f} s ({1000 * dt / s.frames:.0f} ms per stereo frame incl. setup)")
 
 
 if __name__ == "__main__":

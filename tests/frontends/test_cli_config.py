@@ -8,6 +8,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from frontends.cli import app
@@ -156,3 +157,25 @@ def test_scan_and_fit_take_their_sections_from_the_config(tmp_path):
     strict, default = inliers("--config", str(near)), inliers()
     assert strict < 0.6 * default
     assert inliers("--config", str(near), "--threshold", "0.3") == default
+
+
+def test_synthetic_renderer_takes_its_section_from_the_config(tmp_path, monkeypatch, capsys):
+    from frontends.sources import synthetic
+
+    seen = {}
+
+    def render(out, seed, frames, fps, depth_every, crf, scene):
+        seen.update(out=out, seed=seed, frames=frames, fps=fps, scene=scene, crf=crf)
+        return out
+
+    monkeypatch.setattr(synthetic, "render_recording", render)
+    cfg = tmp_path / "sim.toml"
+    cfg.write_text('[synthetic]\nseed = 3\nframes = 40\nscene = "plane"\n')
+    synthetic.main(["--out", str(tmp_path / "rec"), "--config", str(cfg), "--frames", "12"])
+    assert seen == {
+        "out": tmp_path / "rec", "seed": 3, "frames": 12, "fps": 25.0, "scene": "plane", "crf": 16
+    }  # fmt: skip
+    cfg.write_text("[synthetic]\nframe = 40\n")
+    with pytest.raises(SystemExit):
+        synthetic.main(["--config", str(cfg)])
+    assert f"{cfg}: unknown key 'synthetic.frame' in the config" in capsys.readouterr().err
