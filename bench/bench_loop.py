@@ -60,8 +60,8 @@ def _run(frames, calibration, loop: bool, max_interval: int | None = None) -> tu
             "loop_ms_per_keyframe_mean": round(float(np.mean(loop_ms)), 2),
             "loop_ms_per_keyframe_median": round(float(np.median(loop_ms)), 2),
             "loop_ms_per_keyframe_max": round(float(np.max(loop_ms)), 2),
-            "kept_depth_mb": round(eng._kept_bytes / 2**20, 2),
-            "refusion_ms": [round(v, 1) for v in eng.backend.ms.get("refusion", [])],
+            "kept_depth_mb": round(eng.mapper.kept_bytes / 2**20, 2),
+            "refusion_ms": [round(v, 1) for v in eng.mapper.stage_ms.get("refusion", [])],
             "loop_pairs": [(lo["keyframe"], lo["candidate"], lo["inliers"]) for lo in eng.loops],
         }
     return eng, info

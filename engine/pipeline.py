@@ -1,10 +1,13 @@
-"""The streaming core: Engine.step(frame) -> StepResult.
+"""The stereo / RGB-D engine: Engine.step(frame) -> StepResult, finish() -> Reconstruction (the
+SlamEngine interface of engine/slam_api.py).
 
 Per frame: prepare (rectify) -> track (KLT) -> pose (PnP against the local map) -> keyframe? ->
 stereo landmarks -> pose graph (iSAM2 window) -> loop closure (engine.loop: place recognition,
 a global SE(3) pose graph) -> dense depth -> fuse keyframes whose pose has settled (all again at
-finish, with the corrected poses, after a loop). The Runner in frontends/runner.py drives a
-source through it and writes the outputs.
+finish, with the corrected poses, after a loop). It is composed of parts: the tracker
+(engine.tracking), the back end (engine.pose_graph.PoseGraph), the loop closer
+(engine.loop.StereoLoopCloser) and the mapper (engine.mapper.KeyframeMapper: depth and fusion).
+The Runner in frontends/runner.py drives a source through it and writes the outputs.
 
 Frames: tracking runs in the rectified left camera ("rect"); poses that leave the engine are of the
 unrectified left camera ("cam"), world = the first frame's camera: T_world_cam = T_world_rect @
@@ -14,11 +17,7 @@ T_rect_cam.
 from __future__ import annotations
 
 import logging
-import threading
 import time
-from collections import defaultdict
-from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -26,11 +25,11 @@ import numpy as np
 from engine import tracking as trk
 from engine import units
 from engine.camera import Rectification, pose_inverse, rectify_rig, unproject
-from engine.config import Config, FusionConfig
+from engine.config import Config
 from engine.depth.stereo import depth_from_stereo, make_stereo_matcher
 from engine.errors import FrameError, InputError
-from engine.fusion.tsdf import TsdfVolume
 from engine.loop import StereoLoopCloser
+from engine.mapper import KeyframeMapper
 from engine.masks import specular_mask, valid_region_mask
 from engine.pose_graph import PoseGraph, StereoObservation, relative_pose
 from engine.run_dir import Cameras
@@ -49,82 +48,6 @@ from engine.types import (
 log = logging.getLogger(__name__)
 
 RGBD_VIRTUAL_BASELINE_M = 0.08  # RGB-D depth enters the stereo factors as a virtual rectified pair
-DEPTH_REPORT_KEYFRAMES = 2  # a deterministic run reports a keyframe's depth this many later
-
-
-@dataclass
-class _Pending:
-    """A keyframe whose depth is being computed and whose pose has not settled for fusion yet."""
-
-    keyframe: Keyframe
-    depth: Future
-    color: np.ndarray
-    reported: bool = False
-    fused: Future | None = None
-    units: float = 1.0  # the keyframe's map scale when its depth was posed (see Engine._units)
-    report_at: int = 0  # keyframes made when a deterministic run reports its depth (waiting)
-
-
-@dataclass
-class _Backend:
-    """Dense depth and fusion, run in order on one worker thread beside tracking (OpenCV, numba
-    and Open3D release the GIL, so on 2 cores they overlap with the next frames' tracking).
-    With `threaded=False` every job runs at once in the caller (deterministic, for tests)."""
-
-    threaded: bool
-    max_in_flight: int = 3
-    ms: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
-    _pool: ThreadPoolExecutor | None = None
-    _jobs: list[Future] = field(default_factory=list)
-    _lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def submit(self, name: str, fn, *args) -> Future:
-        def timed():
-            t0 = time.perf_counter()
-            out = fn(*args)
-            with self._lock:
-                self.ms[name].append(1e3 * (time.perf_counter() - t0))
-            return out
-
-        if not self.threaded:
-            f: Future = Future()
-            f.set_result(timed())
-            return f
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(1, thread_name_prefix="endofuse-backend")
-        # Back-pressure: never more than max_in_flight jobs queued (bounded memory and latency).
-        self._jobs = [j for j in self._jobs if not j.done()]
-        while len(self._jobs) >= self.max_in_flight:
-            self._jobs.pop(0).result()
-        f = self._pool.submit(timed)
-        self._jobs.append(f)
-        return f
-
-    def drain(self) -> None:
-        for j in self._jobs:
-            j.result()
-        self._jobs = []
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
-
-
-def resolve_fusion_scale(cfg: FusionConfig, depth: DepthMap) -> FusionConfig:
-    """Fill an automatic voxel size / depth limit from a depth map: the voxel from its median
-    depth, the limit 2.5 x that median, or farther to take in 99.9 % of the map (a keyframe's
-    own surface is fused whole, even the far background of a single stereo pair), but at most
-    4 x the median (beyond it lie the small disparities' long tail of far outliers)."""
-    upd: dict[str, float] = {}
-    z = depth.depth[np.isfinite(depth.depth)]
-    med = float(np.median(z)) if len(z) else 0.05
-    if cfg.voxel_size_m is None:
-        upd["voxel_size_m"] = med / 70.0
-    if cfg.max_depth_m is None:
-        far = float(np.percentile(z, 99.9)) if len(z) else 0.0
-        upd["max_depth_m"] = max(2.5 * med, min(far, 4.0 * med))
-    if upd:
-        log.info("fusion scale from the first keyframe (median depth %.4f m): %s", med, upd)
-    return cfg.model_copy(update=upd)
 
 
 class Engine:
@@ -176,18 +99,7 @@ class Engine:
         self.graph = PoseGraph(
             cfg.pose_graph, self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2], self.baseline
         )
-        self._init_state(scene_depth=0.05)
-        if cfg.loop.enabled:
-            self.loop_closer = StereoLoopCloser(
-                cfg.loop, self.K, cfg.run.async_backend, cfg.run.deterministic
-            )
-            # Compact keyframe depth maps for re-fusion with corrected poses after a loop.
-            self._kept = {} if cfg.loop.reintegrate else None
-
-    def _init_state(self, scene_depth: float) -> None:
-        """The per-run state (map, poses, keyframes, back-end), shared with MonoEngine."""
-        self.tsdf: TsdfVolume | None = None  # made at the first fusion (its scale from the depth)
-        self.scene_depth = scene_depth  # median feature depth at the last keyframe, metres
+        self.scene_depth = 0.05  # median feature depth at the last keyframe, metres
         self.map = trk.LocalMap.empty()
         self.prev_grey: np.ndarray | None = None
         self.T_world_rect = pose_inverse(self.T_rect_cam)  # world = first camera frame
@@ -195,24 +107,32 @@ class Engine:
         self.kf_times: dict[int, float] = {}  # keyframe id -> timestamp (images are not kept)
         self.kf_rect_poses: dict[int, np.ndarray] = {}  # keyframe id -> T_world_rect
         self.frame_refs: list[tuple[float, int, np.ndarray]] = []  # (t, kf id, T_kf_rect_frame)
-        self.pending: list[_Pending] = []
-        self.backend = _Backend(threaded=self.cfg.run.async_backend)
         # Deterministic: the workers' results are taken at fixed frames (waiting when late), so
         # a recording gives the same outputs whatever the load; else when ready (live sources).
-        self.deterministic = self.cfg.run.deterministic
+        self.deterministic = cfg.run.deterministic
         self.steps = 0  # frames stepped so far (the clock of those fixed frames)
-        self._fused_unreported: list[_Pending] = []
         self.last_kf: int | None = None
         self.n_at_kf = 0
         self.frames_since_kf = 0
         self.tracking_losses = 0
         self.featureless = 0  # consecutive frames with no map to track and none to start one
-        self.fused_keyframes = 0
-        self.loop_closer: StereoLoopCloser | None = None  # stereo/RGB-D loop closure (Engine)
         self.loops: list[dict] = []  # accepted loop closures
-        self._kept: dict[int, tuple] | None = None  # keyframe id -> compact depth for re-fusion
-        self._kept_bytes = 0
         self._loops_reported = 0  # loops already reported in a StepResult
+        self.loop_closer: StereoLoopCloser | None = None
+        if cfg.loop.enabled:
+            self.loop_closer = StereoLoopCloser(
+                cfg.loop, self.K, cfg.run.async_backend, cfg.run.deterministic
+            )
+        # Dense depth and fusion beside tracking; compact keyframe depth maps are kept for
+        # re-fusion with corrected poses after a loop.
+        self.mapper = KeyframeMapper(
+            cfg.fusion,
+            threaded=cfg.run.async_backend,
+            deterministic=self.deterministic,
+            pose=self._keyframe_pose,
+            keep=cfg.loop.enabled and cfg.loop.reintegrate,
+            keep_max_mb=cfg.loop.reintegrate_max_mb,
+        )
 
     def _prepare_mask(self, mask: np.ndarray | None) -> np.ndarray | None:
         if mask is None:
@@ -224,6 +144,10 @@ class Engine:
     def T_world_cam(self, T_world_rect: np.ndarray) -> np.ndarray:
         """Pose of the unrectified camera from the pose of the rectified one."""
         return T_world_rect @ self.T_rect_cam
+
+    def _keyframe_pose(self, kf: int) -> np.ndarray:
+        """Keyframe kf's T_world_cam now (the camera its depth's R_cam_depth refers to)."""
+        return self.T_world_cam(self.kf_rect_poses[kf])
 
     def step(self, frame: Frame) -> StepResult:
         """Process one frame. Returns the pose and what this step produced."""
@@ -308,7 +232,7 @@ class Engine:
 
     def _keyframe_due(self) -> tuple[bool, np.ndarray]:
         """Whether the current frame becomes a keyframe (overlap, parallax relative to the scene
-        depth, interval), and its pose relative to the last keyframe (shared with MonoEngine)."""
+        depth, interval), and its pose relative to the last keyframe."""
         T_kf_curr = (
             relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)
             if self.last_kf is not None
@@ -337,8 +261,8 @@ class Engine:
         t0: float,
         record: bool = True,
     ) -> StepResult:
-        """The common end of a step: remember the frame's pose relative to its keyframe (unless
-        record is False), keep its grey image, report finished depth, build the StepResult."""
+        """The end of a step: remember the frame's pose relative to its keyframe (unless record
+        is False), keep its grey image, report finished depth, build the StepResult."""
         self.steps += 1
         if record:
             self.frame_refs.append(
@@ -350,7 +274,7 @@ class Engine:
             )
         self.prev_grey = grey
         # Report the oldest keyframe whose dense depth has finished (on the worker thread).
-        depth_kf, depth = self._finished_depth()
+        depth_kf, depth = self.mapper.finished_depth(len(self.kf_times))
         loop = self.loops[-1] if len(self.loops) > self._loops_reported else None
         self._loops_reported = len(self.loops)
         map_points = None
@@ -375,27 +299,6 @@ class Engine:
             map_points=map_points,
             loop=loop,
         )
-
-    def _finished_depth(self) -> tuple[Keyframe | None, DepthMap | None]:
-        """The oldest keyframe depth not reported yet that is due: finished (live), or whose
-        report keyframe has come (deterministic, waiting for it). A failed (None) depth is
-        passed over."""
-        waiting = sorted(
-            (p for p in self.pending + self._fused_unreported if not p.reported),
-            key=lambda p: p.keyframe.id,
-        )
-        for p in waiting:
-            due = len(self.kf_times) >= p.report_at if self.deterministic else p.depth.done()
-            if due:
-                p.reported = True
-                if p.depth.result() is not None:
-                    return p.keyframe, p.depth.result()
-        return None, None
-
-    def _report_at(self) -> int:
-        """When the depth posed now is reported in a deterministic run: at the second keyframe
-        from now (back-pressure waits about as long already)."""
-        return len(self.kf_times) + DEPTH_REPORT_KEYFRAMES
 
     def _prepare(self, frame: Frame) -> tuple[np.ndarray, np.ndarray | None]:
         w, h = self.size
@@ -533,10 +436,10 @@ class Engine:
             timings["loop"] = 1e3 * (t3 - t2)
             t2 = t3
         # 5e. Dense depth of the keyframe (on the back-end worker).
-        depth = self.backend.submit("depth", self._dense_depth, frame, left, right)
+        depth = self.mapper.submit("depth", self._dense_depth, frame, left, right)
         # 5f. Fuse the keyframes whose poses have left the optimisation window (worker, in order).
-        self.pending.append(_Pending(keyframe, depth, left, report_at=self._report_at()))
-        self._fuse_settled(set(self.graph.window))
+        self.mapper.add(keyframe, depth, left, len(self.kf_times))
+        self.mapper.fuse_settled(set(self.graph.window))
         timings["backend_submit"] = 1e3 * (time.perf_counter() - t2)
         return keyframe, {k: T.copy() for k, T in poses.items()}
 
@@ -566,104 +469,6 @@ class Engine:
         conf = np.isfinite(d).astype(np.float32)
         return DepthMap(depth=d, confidence=conf, K=self.K)
 
-    def _units(self, kf: int) -> float:
-        """The scale of keyframe kf's map now relative to when it was made (MonoEngine: loop
-        corrections and map merges rescale a monocular map; stereo is metric: 1)."""
-        return 1.0
-
-    def _in_units(
-        self, depth: DepthMap, units: float, kf: int, now: float | None = None
-    ) -> DepthMap:
-        """A depth map of keyframe kf computed when its map's scale was `units`, in the scale
-        `now` (default: today's, self._units(kf))."""
-        f = (self._units(kf) if now is None else now) / units
-        return depth if f == 1.0 else replace(depth, depth=depth.depth * np.float32(f))
-
-    def _integrate(self, p: _Pending, T_world_cam: np.ndarray, fusable: bool, units: float) -> None:
-        """Fuse a settled keyframe (if fusable: it belongs in the volume) and keep its depth for
-        re-fusion. Its pose, fusable and units (its map's scale) are read on the tracking thread
-        when the job is posed, not when the worker gets to it (a loop may have moved the map
-        since: the volume would depend on the worker's timing)."""
-        if p.depth.result() is None:
-            return
-        k = p.keyframe.id
-        depth = self._in_units(p.depth.result(), p.units, k, now=units)
-        if fusable:
-            self._fuse(depth, T_world_cam, p.color)
-        if self._kept is not None:
-            self._keep(k, depth, p.color, units)
-
-    def _fuse(self, depth: DepthMap, T_world_cam: np.ndarray, color: np.ndarray) -> None:
-        if self.tsdf is None:
-            self.tsdf = TsdfVolume(resolve_fusion_scale(self.cfg.fusion, depth))
-        self.tsdf.integrate(depth, T_world_cam, color)
-        self.fused_keyframes += 1
-
-    def _keep(self, kf_id: int, depth: DepthMap, color: np.ndarray, units: float) -> None:
-        """Keep a compact copy of a keyframe's depth (float16 depth, uint8 confidence, colour;
-        depth in the map scale `units`) within the memory budget; beyond it re-fusion is given
-        up (warned once)."""
-        item = (
-            depth.depth.astype(np.float16),
-            np.round(255 * np.clip(depth.confidence, 0, 1)).astype(np.uint8),
-            color,
-            depth.K,
-            depth.R_cam_depth,
-            units,
-        )
-        self._kept_bytes += sum(a.nbytes for a in item[:3])
-        if self._kept_bytes > 2**20 * self.cfg.loop.reintegrate_max_mb:
-            log.warning(
-                "kept keyframe depth exceeds %.0f MB: no re-fusion after loop closures",
-                self.cfg.loop.reintegrate_max_mb,
-            )
-            self._kept = None
-            return
-        self._kept[kf_id] = item
-
-    def _fusable(self, kf: int) -> bool:
-        """Whether keyframe kf belongs in the volume now (MonoEngine: its map is the first one,
-        or merged into it; the others' depth is only kept)."""
-        return True
-
-    def kept_depth(self, kf: int) -> DepthMap:
-        """A kept keyframe's depth (see _keep), in its map's scale now."""
-        d, c, _, K, R, units = self._kept[kf]
-        dm = DepthMap(depth=d.astype(np.float32), confidence=c / np.float32(255), K=K,
-                      R_cam_depth=R)  # fmt: skip
-        return self._in_units(dm, units, kf)
-
-    def _refuse(self) -> None:
-        """Fuse every kept keyframe again, from an empty volume, with its corrected pose."""
-        t0 = time.perf_counter()
-        if self.tsdf is not None:
-            self.tsdf.reset()
-        self.fused_keyframes = 0
-        for k in sorted(self._kept):
-            if self._fusable(k):
-                self._fuse(self.kept_depth(k), self.T_world_cam(self.kf_rect_poses[k]),
-                           self._kept[k][2])  # fmt: skip
-        self.backend.ms["refusion"].append(1e3 * (time.perf_counter() - t0))
-        log.info(
-            "re-fused %d keyframes with loop-corrected poses (%.1f MB kept)",
-            self.fused_keyframes, self._kept_bytes / 2**20,
-        )  # fmt: skip
-
-    def _fuse_settled(self, window: set[int], everything: bool = False) -> None:
-        keep = []
-        self._fused_unreported = [p for p in self._fused_unreported if not p.reported]
-        for p in self.pending:
-            if everything or p.keyframe.id not in window:
-                k = p.keyframe.id
-                T = self.T_world_cam(self.kf_rect_poses[k])
-                args = (p, T, self._fusable(k), self._units(k))
-                p.fused = self.backend.submit("fusion", self._integrate, *args)
-                if not p.reported:
-                    self._fused_unreported.append(p)
-            else:
-                keep.append(p)
-        self.pending = keep
-
     def finish(self) -> Reconstruction:
         """Fuse every keyframe still waiting and wait for the worker (once, at the end of a run);
         after a loop closure, fuse every keyframe again with its corrected pose.
@@ -671,12 +476,7 @@ class Engine:
         Returns:
             The final Reconstruction (poses, cameras, mesh and points).
         """
-        # 1. The keyframes still in the window.
-        self._fuse_settled(set(), everything=True)
-        self.backend.drain()
-        # 2. After a loop closure the keyframes fused earlier are stale: fuse all again.
-        if self.loops and self._kept:
-            self._refuse()
+        self.mapper.finish(refuse=bool(self.loops))
         return self._reconstruction(final=True)
 
     def snapshot(self) -> Reconstruction:
@@ -689,28 +489,13 @@ class Engine:
             keyframes=Trajectory(*self.keyframe_trajectory()),
             cameras=self.keyframe_cameras(),
             length_unit=self.length_unit,
-            mesh=self.extract_mesh() if final else None,
-            points=self.extract_points() if final else None,
+            mesh=self.mapper.extract_mesh() if final else None,
+            points=self.mapper.extract_points() if final else None,
             loops=list(self.loops),
-            stage_ms={k: list(v) for k, v in self.backend.ms.items()},
+            stage_ms={k: list(v) for k, v in self.mapper.stage_ms.items()},
             featureless=self.featureless,
             final=final,
         )
-
-    def extract_mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """The fused mesh so far: (vertices Nx3 world metres, triangles Mx3, RGB colours or
-        None)."""
-        if self.tsdf is None:
-            return np.zeros((0, 3)), np.zeros((0, 3), np.int64), None
-        return canonical_mesh(*self.tsdf.extract_mesh())
-
-    def extract_points(self) -> tuple[np.ndarray, np.ndarray | None]:
-        """Fused surface points so far: (Nx3 world metres, Nx3 RGB uint8 or None)."""
-        if self.tsdf is None:
-            return np.zeros((0, 3)), None
-        P, C = self.tsdf.extract_points()
-        order = _canonical_order(P, C)
-        return P[order], None if C is None else C[order]
 
     def keyframe_cameras(self) -> Cameras:
         """The cameras of the keyframe images (rectified left for stereo).
@@ -740,32 +525,3 @@ class Engine:
         ts = np.array([self.kf_times[k] for k in ids], dtype=np.float64)
         poses = np.array([self.T_world_cam(self.kf_rect_poses[k]) for k in ids]).reshape(-1, 4, 4)
         return ts, poses
-
-
-def _canonical_order(P: np.ndarray, C: np.ndarray | None) -> np.ndarray:
-    """The order sorting points by x, then y, then z (then colour)."""
-    keys = [P[:, 2], P[:, 1], P[:, 0]]
-    return np.lexsort(keys if C is None else [*C.T[::-1], *keys])
-
-
-def canonical_mesh(
-    V: np.ndarray, F: np.ndarray, C: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """The same mesh in an order that depends only on its geometry: vertices sorted by position
-    (see _canonical_order), each triangle started at its lowest vertex (orientation kept), the
-    triangles sorted. Open3D's hash map numbers the TSDF blocks in an order that depends on its
-    threads' timing, so the same volume is meshed in another order each run.
-
-    Args:
-        V: Nx3 vertices. F: Mx3 triangles (indices into V). C: Nx3 vertex colours or None.
-
-    Returns:
-        (V, F, C) reordered.
-    """
-    order = _canonical_order(V, C)
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    G = rank[np.asarray(F, np.int64)].reshape(-1, 3)
-    G = np.take_along_axis(G, (np.argmin(G, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
-    G = G[np.lexsort(G.T[::-1])]
-    return V[order], G, None if C is None else C[order]

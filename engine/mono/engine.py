@@ -1,14 +1,17 @@
-"""MonoEngine: monocular SLAM with the surface of engine.pipeline.Engine (the Runner drives it).
+"""MonoEngine: monocular SLAM behind the SlamEngine interface of engine/slam_api.py (step ->
+StepResult, finish -> Reconstruction; the Runner drives it).
 
 Per frame: prepare (undistort + resize to the working image, normalise the light) -> KLT tracks ->
 (until initialised: two-view initialisation against a reference frame) -> PnP against the map ->
 relocalisation when lost -> keyframe? -> the keyframe's tracks aligned with their landmarks' first
 views (engine.mono.refine) -> triangulate candidate tracks -> windowed BA (gtsam) ->
 place recognition, Sim(3) loop closure -> dense depth of the previous keyframe and TSDF fusion on
-the Engine's back-end worker.
+the back-end worker of its mapper (engine.mapper.KeyframeMapper, the part the stereo engine holds
+too); the windowed BA is solved by engine.mono.ba_worker.BAWorker beside tracking.
 
 Frames: tracking runs in the working image (undistorted pinhole K = self.K, size self.size);
-undistortion does not rotate, so T_rect_cam = identity and poses are of the camera itself.
+undistortion does not rotate, so the working image's camera is the camera: T_world_rect and
+kf_rect_poses are T_world_cam, and a keyframe's T_world_image equals its T_world_cam.
 World = the first keyframe's camera; lengths are in the first baseline's unit (|t| = 1) unless a
 known scale (the first baseline in metres) is given.
 
@@ -25,7 +28,7 @@ import logging
 import time
 from collections import deque
 from concurrent.futures import Future
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -37,14 +40,16 @@ from engine.config import Config, MonoConfig
 from engine.errors import CalibrationError, FrameError, InputError, TrackingError
 from engine.geometry import align
 from engine.geometry.matching import mutual_matches
+from engine.mapper import KeyframeMapper
 from engine.masks import specular_mask, valid_region_mask
 from engine.mono import place
 from engine.mono.ba import optimise_sim3_graph, windowed_ba
 from engine.mono.ba_worker import BAWorker
 from engine.mono.init import initialise_two_view, triangulate
 from engine.mono.refine import align_to_first_view
-from engine.pipeline import Engine, _Pending
 from engine.pose_graph import relative_pose
+from engine.run_dir import Cameras
+from engine.slam_api import keyframe_cameras
 from engine.types import (
     CameraModel,
     DepthMap,
@@ -84,7 +89,7 @@ class _BAJob:
     join_at: int = 0  # the step (Engine.steps) a deterministic run applies it at, waiting
 
 
-class MonoEngine(Engine):
+class MonoEngine:
     """Monocular SLAM engine (see the module docstring).
 
     Args:
@@ -129,14 +134,25 @@ class MonoEngine(Engine):
             self._maps = cv2.initUndistortRectifyMap(
                 cam.K, cam.D, None, self.K, self.size, cv2.CV_16SC2
             )
-        self.rect = None
-        self.rect_valid = None
-        self.T_rect_cam = np.eye(4)
-        self.baseline = 0.0
-        self.matcher = None
         self.mask = None if mask is None else self._warp(mask, nearest=True)
-        # State shared with Engine's back-end, fusion and trajectory methods.
-        self._init_state(scene_depth=1.0)
+        # Tracking state: the local map, the current pose, keyframe poses and frame records.
+        self.scene_depth = 1.0  # median depth of the tracked landmarks, map units
+        self.map = trk.LocalMap.empty()
+        self.prev_grey: np.ndarray | None = None
+        self.T_world_rect = np.eye(4)  # the working camera's pose (world = first keyframe)
+        self.velocity = np.eye(4)  # T_prev_curr of the last step (constant-velocity guess)
+        self.kf_times: dict[int, float] = {}  # keyframe id -> timestamp
+        self.kf_rect_poses: dict[int, np.ndarray] = {}  # keyframe id -> T_world_cam
+        self.frame_refs: list[tuple[float, int, np.ndarray]] = []  # (t, kf id, T_kf_frame)
+        # Deterministic: the workers' results are taken at fixed frames (waiting when late), so
+        # a recording gives the same outputs whatever the load; else when ready (live sources).
+        self.deterministic = cfg.run.deterministic
+        self.steps = 0  # frames stepped so far (the clock of those fixed frames)
+        self.last_kf: int | None = None
+        self.n_at_kf = 0
+        self.frames_since_kf = 0
+        self.tracking_losses = 0
+        self._loops_reported = 0  # loops already reported in a StepResult
         # Monocular state.
         self.initialised = False
         self._black = 0
@@ -165,11 +181,21 @@ class MonoEngine(Engine):
         # their distance then. The windowed BA and loops rescale the map after frames are
         # recorded; a frame's translation from its keyframe follows that keyframe's baseline.
         self._frame_base: list[tuple[int, float]] = []
-        # Compact keyframe depth for re-fusion with the corrected poses after a loop, and for the
-        # keyframes of a new map, fused once it merges into the first one.
-        mc = self.mcfg
-        self._kept = {} if mc.loop_closure and mc.dense_depth and cfg.loop.reintegrate else None
         self._kf_scale: dict[int, float] = {}  # keyframe -> product of the Sim(3) scales applied
+        # Dense depth and fusion beside tracking. Compact keyframe depth is kept for re-fusion
+        # with the corrected poses after a loop, and for the keyframes of a new map, fused once
+        # it merges into the first one.
+        mc = self.mcfg
+        self.mapper = KeyframeMapper(
+            cfg.fusion,
+            threaded=cfg.run.async_backend,
+            deterministic=self.deterministic,
+            pose=self._keyframe_pose,
+            units=self._units,
+            fusable=self._fusable,
+            keep=mc.loop_closure and mc.dense_depth and cfg.loop.reintegrate,
+            keep_max_mb=cfg.loop.reintegrate_max_mb,
+        )
         # Windowed BA beside tracking (a child process: gtsam holds the GIL while it solves).
         in_process = not (self.mcfg.ba_process and cfg.run.async_backend)
         self.ba_worker = BAWorker(in_process=in_process)
@@ -247,18 +273,57 @@ class MonoEngine(Engine):
             elif tracked:
                 # 3. Keyframe decision by overlap, parallax and interval.
                 self.frames_since_kf += 1
-                if self._keyframe_due()[0]:
+                if self._keyframe_due():
                     keyframe, kf_poses = self._make_keyframe(frame, image, grey, timings)
         t2 = time.perf_counter()
         timings["track"] = 1e3 * (t2 - t1) - sum(
             timings.get(k, 0.0) for k in ("ba", "ba_wait", "loop", "backend_submit")
         )
-        # 4. Frame bookkeeping, finished depth and the StepResult (shared with Engine).
-        record = self.initialised and tracked  # lost frames have no pose
-        if record:
+        # 4. Frame bookkeeping (lost frames have no pose), finished depth, the StepResult.
+        self.steps += 1
+        if self.initialised and tracked:
             self._frame_base.append(self._baseline(self.last_kf))
-        return self._end_step(
-            frame, grey, image, tracked, keyframe, kf_poses, n_inl, timings, t0, record=record
+            T_kf_frame = relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)
+            self.frame_refs.append((frame.timestamp, self.last_kf, T_kf_frame))
+        self.prev_grey = grey
+        depth_kf, depth = self.mapper.finished_depth(len(self.kf_times))
+        loop = self.loops[-1] if len(self.loops) > self._loops_reported else None
+        self._loops_reported = len(self.loops)
+        map_points = None
+        if keyframe is not None:
+            map_points = self.map.world_points(np.array(sorted(self.map.positions)))
+        timings["total"] = 1e3 * (time.perf_counter() - t0)
+        T = self.T_world_rect.copy()  # the working image's camera is the camera
+        return StepResult(
+            frame_index=frame.index,
+            timestamp=frame.timestamp,
+            T_world_cam=T,
+            tracked=tracked,
+            keyframe=keyframe,
+            depth=depth,
+            depth_keyframe=depth_kf,
+            features=self.map.track_uv.copy(),
+            track_ids=self.map.track_ids.copy(),
+            timings_ms=timings,
+            rectified=image,
+            n_inliers=n_inl,
+            keyframe_poses=kf_poses,
+            T_world_image=T,
+            map_points=map_points,
+            loop=loop,
+        )
+
+    def _keyframe_due(self) -> bool:
+        """Whether the current frame becomes a keyframe (overlap, parallax relative to the scene
+        depth, interval)."""
+        T_kf_curr = relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)
+        return trk.need_keyframe(
+            T_kf_curr,
+            len(self.map.track_ids),
+            self.n_at_kf,
+            self.frames_since_kf,
+            self.cfg.keyframes,
+            self.scene_depth,
         )
 
     # ------------------------------------------------------------------ initialisation
@@ -544,7 +609,7 @@ class MonoEngine(Engine):
         t3 = time.perf_counter()
         self._submit_depth(kf - 1)
         window = set(sorted(self.kf_times)[-mc.window_keyframes :])
-        self._fuse_settled(window)
+        self.mapper.fuse_settled(window)
         timings["backend_submit"] = 1e3 * (time.perf_counter() - t3)
         log.debug("keyframe %d: %.1f ms", kf, 1e3 * (time.perf_counter() - t0))
         keyframe = _keyframe(kf, frame, self.T_world_rect, image)
@@ -1197,7 +1262,7 @@ class MonoEngine(Engine):
         if not self.mcfg.dense_depth:
             return
         imgs = dict(self.kf_images)
-        if kf not in imgs or kf in {p.keyframe.id for p in self.pending}:
+        if kf not in imgs or self.mapper.is_pending(kf):
             return
         m = self.kf_map.get(kf)
         nbrs = [k for k in imgs if k != kf and self.kf_map.get(k) == m]
@@ -1207,10 +1272,8 @@ class MonoEngine(Engine):
         T = self.kf_rect_poses[kf].copy()
         f = self.kf_frames.pop(kf, None)
         keyframe = Keyframe(kf, f.index if f else -1, self.kf_times[kf], T, imgs[kf], T)
-        depth = self.backend.submit("depth", self._mono_depth, imgs[kf], T, views)
-        self.pending.append(
-            _Pending(keyframe, depth, imgs[kf], units=self._units(kf), report_at=self._report_at())
-        )
+        depth = self.mapper.submit("depth", self._mono_depth, imgs[kf], T, views)
+        self.mapper.add(keyframe, depth, imgs[kf], len(self.kf_times), units=self._units(kf))
 
     def _mono_depth(self, image: np.ndarray, T: np.ndarray, views: list) -> DepthMap | None:
         if not views:
@@ -1228,12 +1291,18 @@ class MonoEngine(Engine):
             log.warning("mono dense depth failed: %s", e)
             return None
 
+    def _keyframe_pose(self, kf: int) -> np.ndarray:
+        """Keyframe kf's T_world_cam now (for the mapper)."""
+        return self.kf_rect_poses[kf].copy()
+
     def _fusable(self, kf: int) -> bool:
-        # A keyframe of a map not merged (yet) into the first one is only kept: fused at the
-        # end if its map merges.
+        """Whether keyframe kf belongs in the volume now: a keyframe of a map not merged (yet)
+        into the first one is only kept, fused at the end if its map merges."""
         return self.kf_map.get(kf) == self.base_map()
 
     def _units(self, kf: int) -> float:
+        """The scale of keyframe kf's map now relative to when it was made (loop corrections
+        and map merges rescale a monocular map)."""
         return self._kf_scale.get(kf, 1.0)
 
     def _rescale(self, kf: int, s: float) -> None:
@@ -1255,12 +1324,33 @@ class MonoEngine(Engine):
         elif self._black or self._init is not None:
             # The Runner refuses a run without any pose (one clear error); no second line here.
             log.info("monocular map never initialised (no parallax or no features)")
-        return super().finish()
+        self.mapper.finish(refuse=bool(self.loops))
+        return self._reconstruction(final=True)
+
+    def snapshot(self) -> Reconstruction:
+        """The Reconstruction so far (latest estimates; no mesh, no final BA): for checkpoints."""
+        return self._reconstruction(final=False)
 
     def _reconstruction(self, final: bool) -> Reconstruction:
-        rec = super()._reconstruction(final)
         other = {m: Trajectory(*self.trajectory(map_id=m)) for m in self.map_ids()[1:]}
-        return replace(rec, other_maps=other)
+        return Reconstruction(
+            trajectory=Trajectory(*self.trajectory()),
+            keyframes=Trajectory(*self.keyframe_trajectory()),
+            cameras=self.keyframe_cameras(),
+            length_unit=self.length_unit,
+            other_maps=other,
+            mesh=self.mapper.extract_mesh() if final else None,
+            points=self.mapper.extract_points() if final else None,
+            loops=list(self.loops),
+            stage_ms={k: list(v) for k, v in self.mapper.stage_ms.items()},
+            final=final,
+        )
+
+    def keyframe_cameras(self) -> Cameras:
+        """The cameras of the keyframe images (the working image; T_image_cam identity), see
+        engine.slam_api.keyframe_cameras; every keyframe, latest estimates, in length_unit."""
+        return keyframe_cameras(self.K, self.size, self.length_unit, self.kf_times,
+                                self.kf_rect_poses)  # fmt: skip
 
     # ------------------------------------------------------------------ maps
 
@@ -1300,7 +1390,7 @@ class MonoEngine(Engine):
         ]
         ts = np.array([t for t, _, _, _ in refs], dtype=np.float64)
         kp = self.kf_rect_poses
-        poses = np.array([self.T_world_cam(kp[k] @ self._rescaled(k, T, b)) for _, k, T, b in refs])
+        poses = np.array([kp[k] @ self._rescaled(k, T, b) for _, k, T, b in refs])
         return ts, poses.reshape(-1, 4, 4)
 
     def _baseline(self, k: int) -> tuple[int, float]:
@@ -1334,11 +1424,8 @@ class MonoEngine(Engine):
         m = self.base_map() if map_id is None else map_id
         ids = self._map_keyframes(m)
         ts = np.array([self.kf_times[k] for k in ids], dtype=np.float64)
-        poses = np.array([self.T_world_cam(self.kf_rect_poses[k]) for k in ids]).reshape(-1, 4, 4)
+        poses = np.array([self.kf_rect_poses[k] for k in ids]).reshape(-1, 4, 4)
         return ts, poses
-
-    def _prepare_mask(self, mask: np.ndarray | None) -> np.ndarray | None:
-        return None if mask is None else self._warp(mask, nearest=True)
 
 
 def _keyframe(kf: int, frame: Frame, T_world_cam: np.ndarray, image: np.ndarray) -> Keyframe:

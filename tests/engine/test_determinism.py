@@ -23,9 +23,9 @@ import trimesh
 
 from engine.config import Config, LoopConfig
 from engine.loop import StereoLoopCloser
+from engine.mapper import canonical_mesh
 from engine.mono.engine import MonoEngine
 from engine.mono.place import Vocabulary
-from engine.pipeline import canonical_mesh
 from frontends.runner import Runner
 from frontends.sources.synthetic import SyntheticStereoSource
 

@@ -117,9 +117,9 @@ def test_merged_maps_keyframes_are_fused_on_the_true_surface():
     assert len(eng.merges) == 1
     second = set(eng.merges[0]["keyframes"])
     # (a keyframe without neighbours of its own map when its depth is due has none)
-    kept = second & set(eng._kept)
-    assert len(kept) >= 0.8 * len(second), (sorted(second), sorted(eng._kept))
-    assert eng.fused_keyframes == len(eng._kept)
+    kept = second & set(eng.mapper.kept)
+    assert len(kept) >= 0.8 * len(second), (sorted(second), sorted(eng.mapper.kept))
+    assert eng.mapper.fused_keyframes == len(eng.mapper.kept)
     # The trajectory's Sim(3) into the ground truth; the rendered surface.
     t, P = eng.trajectory()
     t_ref, P_ref = src.ground_truth()
@@ -130,16 +130,16 @@ def test_merged_maps_keyframes_are_fused_on_the_true_surface():
         return src.renderer.surface_distance(a["scale"] * Xw @ R.T + tt)
 
     def keyframe_median(k: int) -> float:
-        dm = eng.kept_depth(k)
+        dm = eng.mapper.kept_depth(k)
         Pc = depth_to_points(dm.depth, dm.K) @ dm.R_cam_depth.T
-        T = eng.T_world_cam(eng.kf_rect_poses[k])
+        T = eng.kf_rect_poses[k]
         return float(np.median(off_surface(Pc @ T[:3, :3].T + T[:3, 3])))
 
-    first = [k for k in eng._kept if eng.kf_times[k] < frames[GAP[0]].timestamp]
+    first = [k for k in eng.mapper.kept if eng.kf_times[k] < frames[GAP[0]].timestamp]
     d_first = np.median([keyframe_median(k) for k in first])
     d_second = np.median([keyframe_median(k) for k in kept])
     assert d_second < 2.5 * d_first, (d_first, d_second)
-    X, _ = eng.extract_points()
+    X, _ = eng.mapper.extract_points()
     assert len(X) > 2000
     depth = 0.052  # the median true depth at the keyframes
     assert np.median(off_surface(X)) < 0.1 * depth

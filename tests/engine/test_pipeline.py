@@ -11,7 +11,8 @@ from engine.camera import pose_inverse, project_distorted, transform_points
 from engine.config import Config
 from engine.errors import FrameError, InputError, TrackingError
 from engine.eval.trajectory import evaluate
-from engine.pipeline import Engine, resolve_fusion_scale
+from engine.mapper import resolve_fusion_scale
+from engine.pipeline import Engine
 from engine.types import DepthMap, Frame
 from frontends.sources.recording import RecordingSource
 from frontends.sources.registry import DEFAULT_RECORDING
@@ -27,12 +28,12 @@ def run():
     cfg.run.async_backend = False  # deterministic: depth and fusion in the caller
     eng = Engine(cfg, src.calibration)
     results = [eng.step(f) for f in itertools.islice(src, N)]
-    eng.finish()
-    return src, eng, results
+    rec = eng.finish()
+    return src, eng, results, rec
 
 
 def test_landmarks_lie_on_the_true_surface(run):
-    src, eng, _ = run
+    src, eng, _, _ = run
     gt = src.gt_depth()[0]
     cam = src.calibration.left
     ids = np.array(sorted(eng.map.positions))
@@ -49,7 +50,7 @@ def test_landmarks_lie_on_the_true_surface(run):
 
 
 def test_poses_follow_the_ground_truth(run):
-    src, eng, results = run
+    src, eng, results, _ = run
     t, P = eng.trajectory()
     tg, Pg = src.ground_truth()
     ev = evaluate(t, P, tg[:N], Pg[:N], align="se3")
@@ -64,7 +65,7 @@ def test_poses_follow_the_ground_truth(run):
 
 
 def test_keyframe_depth_matches_gt_depth(run):
-    src, eng, results = run
+    src, eng, results, _ = run
     gt = src.gt_depth()
     kf = next(r for r in results if r.keyframe is not None and r.keyframe.frame_index in gt)
     dm = next(
@@ -91,8 +92,8 @@ def test_fused_mesh_lies_on_the_true_surface_and_memory_is_bounded(run):
     """Every vertex of the fused mesh against the rendered scene's own surface (the recording is
     SyntheticStereoSource seed 0): measured median 0.114 mm, 90th percentile 0.359 mm over
     12659 vertices; bounds with a 30-40 % margin."""
-    src, eng, _ = run
-    V, F, _ = eng.extract_mesh()
+    src, eng, _, rec = run
+    V, F, _ = rec.mesh
     assert len(F) > 1000
     # The engine's world is camera 0; the scene's world is the ground truth's.
     T0 = src.ground_truth()[1][0]
@@ -101,7 +102,7 @@ def test_fused_mesh_lies_on_the_true_surface_and_memory_is_bounded(run):
     d = scene.renderer.surface_distance(V @ T0[:3, :3].T + T0[:3, 3])
     assert np.median(d) < 0.00015 and np.percentile(d, 90) < 0.0005, np.percentile(d, [50, 90])
     assert len(eng.graph.window) <= eng.cfg.pose_graph.window_keyframes
-    assert not eng.pending  # finish() fused every keyframe
+    assert not eng.mapper.pending  # finish() fused every keyframe
 
 
 def test_bad_frames_are_named():

@@ -80,8 +80,8 @@ def test_loop_is_detected_and_removes_the_return_drift(loop_runs):
     print(f"ATE {1e3 * a_plain:.3f} mm -> {1e3 * a_closed:.3f} mm")
     assert a_closed <= a_plain
     # The fused surface was rebuilt with the corrected poses, from every keyframe.
-    assert closed.fused_keyframes == len(closed.kf_times)
-    assert len(closed.extract_points()[0]) > 1000
+    assert closed.mapper.fused_keyframes == len(closed.kf_times)
+    assert len(closed.mapper.extract_points()[0]) > 1000
 
 
 def test_no_loop_on_a_flight_that_never_returns():

@@ -19,8 +19,8 @@ from engine.config import Config
 from engine.errors import InputError
 from engine.eval.trajectory import align_trajectory
 from engine.fusion.tsdf import TsdfVolume
+from engine.mapper import resolve_fusion_scale
 from engine.mono.engine import MonoEngine
-from engine.pipeline import resolve_fusion_scale
 from engine.types import CameraModel
 from frontends.runner import PROJECT_ROOT, Runner, check_run_dir, clear_run_dir
 from frontends.sources.synthetic import SyntheticStereoSource
@@ -113,7 +113,7 @@ def test_mono_cameras_keyframes_and_mesh_agree_on_the_final_poses(mono_run):
     vol, n_fused = None, 0
     for k in sorted(poses):
         try:
-            d = engine.kept_depth(k)
+            d = engine.mapper.kept_depth(k)
         except KeyError:  # no dense depth (the first keyframe: no earlier view)
             continue
         if vol is None:  # the voxel size from the first fused keyframe, as the run's
