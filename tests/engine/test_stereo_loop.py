@@ -13,6 +13,7 @@ from engine.config import Config
 from engine.eval.trajectory import ate
 from engine.pipeline import Engine
 from engine.pose_graph import optimise_pose_graph
+from engine.types import Reconstruction
 from frontends.sources.recording import RecordingSource
 from frontends.sources.registry import DEFAULT_RECORDING
 from frontends.sources.synthetic import SyntheticStereoSource, make_scene, make_trajectory
@@ -28,12 +29,11 @@ def _cfg(loop: bool) -> Config:
     return cfg
 
 
-def _run(frames, calibration, loop: bool) -> Engine:
+def _run(frames, calibration, loop: bool) -> tuple[Engine, Reconstruction, list[dict]]:
+    """The engine after the run, what its finish() returned and the loops its steps reported."""
     eng = Engine(_cfg(loop), calibration)
-    for f in frames:
-        eng.step(f)
-    eng.finish()
-    return eng
+    events = [r.loop for r in map(eng.step, frames) if r.loop is not None]
+    return eng, eng.finish(), events
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +58,13 @@ def _return_drift(eng: Engine, G: np.ndarray) -> float:
 
 
 def test_loop_is_detected_and_removes_the_return_drift(loop_runs):
-    G, plain, closed = loop_runs
+    G, (plain, rec_plain, _), (closed, rec, events) = loop_runs
     assert not plain.loops and closed.loops
+    # Each loop is reported once, by the step that closed it; finish() returns them all.
+    assert len(events) == len(closed.loops) and all(
+        e is lo for e, lo in zip(events, closed.loops, strict=True)
+    )
+    assert rec.loops == closed.loops and not rec_plain.loops
     # Every accepted loop joins keyframes that are truly close (ground truth) and far apart in
     # time; its measured relative pose agrees with the truth.
     kf_frame = {k: int(np.argmin(np.abs(np.arange(len(G)) / 25.0 - t)))
@@ -75,13 +80,13 @@ def test_loop_is_detected_and_removes_the_return_drift(loop_runs):
     print(f"start-return drift {1e3 * d_plain:.3f} mm -> {1e3 * d_closed:.3f} mm")
     assert d_closed < d_plain / 3.0, (d_plain, d_closed)
     # The whole trajectory: the SE(3)-aligned ATE does not get worse.
-    a_plain = ate(plain.trajectory()[1], G, align="se3")["rmse"]
-    a_closed = ate(closed.trajectory()[1], G, align="se3")["rmse"]
+    a_plain = ate(rec_plain.trajectory.poses, G, align="se3")["rmse"]
+    a_closed = ate(rec.trajectory.poses, G, align="se3")["rmse"]
     print(f"ATE {1e3 * a_plain:.3f} mm -> {1e3 * a_closed:.3f} mm")
     assert a_closed <= a_plain
     # The fused surface was rebuilt with the corrected poses, from every keyframe.
     assert closed.mapper.fused_keyframes == len(closed.kf_times)
-    assert len(closed.mapper.extract_points()[0]) > 1000
+    assert len(rec.points[0]) > 1000
 
 
 def test_no_loop_on_a_flight_that_never_returns():
