@@ -525,7 +525,10 @@ def _angle_deg(R: np.ndarray) -> float:
 
 def test_stereo_run_logs_each_image_under_its_rectified_camera(tmp_path: Path) -> None:
     """A real stereo run (the embedded recording): the rectified image is shown under the
-    rectified camera's pose T_world_cam @ R1^T, not the unrectified camera's (off by R1)."""
+    rectified camera's pose T_world_cam @ R1^T, not the unrectified camera's (off by R1), so the
+    logged map projects through the logged pose and Pinhole onto the logged features."""
+    from scipy.spatial import cKDTree
+
     from engine.config import Config
     from engine.pipeline import Engine
     from frontends.runner import Runner
@@ -542,7 +545,10 @@ def test_stereo_run_logs_each_image_under_its_rectified_camera(tmp_path: Path) -
     # R1 from OpenCV's rectification of the rig, independently of the engine.
     R1 = rectify_rig(src.calibration).R1
     assert _angle_deg(R1) > 0.1, "the rig must be rectified by a visible rotation"
-    temporal, _ = _load(path)
+    temporal, static = _load(path)
+    K = np.reshape(static["/" + rs.IMAGE]["Pinhole:image_from_camera"][0][0], (3, 3), order="F")
+    map_points = _rows(temporal, rs.MAP, "Points3D:positions")
+    features = _rows(temporal, rs.FEATURES, "Points2D:positions")
     translations = _rows(temporal, rs.CAM, "Transform3D:translation")
     rotations = _rows(temporal, rs.CAM, "Transform3D:mat3x3")
     images = _rows(temporal, rs.IMAGE, "EncodedImage:blob")
@@ -561,3 +567,11 @@ def test_stereo_run_logs_each_image_under_its_rectified_camera(tmp_path: Path) -
         # The keyframe pairs its (rectified) image with the same rectified pose.
         np.testing.assert_allclose(kf.T_world_image, T_rect, atol=1e-12)
         np.testing.assert_allclose(kf.T_world_cam, r.T_world_cam, atol=1e-12)
+        # All from the recording: the keyframe's map through the logged camera lands on the
+        # logged features (measured 0.09 px median; 3.4 px under the unrectified pose).
+        P = np.asarray(map_points[kf.frame_index], np.float64).reshape(-1, 3)
+        t = np.asarray(translations[kf.frame_index][0], np.float64)
+        uv = project(K, (P - t) @ R_logged)
+        uv_features = np.asarray(features[kf.frame_index], np.float64).reshape(-1, 2)
+        assert len(P) > 100 and len(uv_features) > 100
+        assert np.median(cKDTree(uv_features).query(uv)[0]) < 0.5
