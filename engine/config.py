@@ -38,6 +38,11 @@ class TrackingConfig(_Stage):
     max_black_frames: int = Field(
         25, description="frames without trackable features before a first keyframe: refused"
     )
+    odometry: Literal["features", "kiss-icp"] = Field(
+        "features",
+        description="frame pose: KLT features + PnP, or kiss-icp on the depth (RGB-D only; "
+        "engine/odometry_kiss.py)",
+    )
 
 
 class KeyframeConfig(_Stage):

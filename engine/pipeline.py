@@ -31,6 +31,7 @@ from engine.errors import FrameError, InputError
 from engine.loop import StereoLoopCloser
 from engine.mapper import KeyframeMapper
 from engine.masks import specular_mask, valid_region_mask
+from engine.odometry_kiss import KissOdometry
 from engine.pose_graph import PoseGraph, StereoObservation, relative_pose
 from engine.run_dir import Cameras
 from engine.slam_api import keyframe_cameras
@@ -101,6 +102,7 @@ class Engine:
         )
         self.scene_depth = 0.05  # median feature depth at the last keyframe, metres
         self.map = trk.LocalMap.empty()
+        self.odometry: KissOdometry | None = None  # None: the frame pose from KLT features + PnP
         self.prev_grey: np.ndarray | None = None
         self.T_world_rect = pose_inverse(self.T_rect_cam)  # world = first camera frame
         self.velocity = np.eye(4)  # T_prev_curr of the last step (constant-velocity guess)
@@ -133,6 +135,14 @@ class Engine:
             keep=cfg.loop.enabled and cfg.loop.reintegrate,
             keep_max_mb=cfg.loop.reintegrate_max_mb,
         )
+        # The frame pose: KLT features + PnP (step 2-3), or kiss-icp on the RGB-D depth.
+        if cfg.tracking.odometry == "kiss-icp":
+            if self.mode != "rgbd":
+                raise InputError("--odometry kiss-icp needs depth: use it with --mode rgbd")
+            threads = 1 if cfg.run.deterministic else 0  # one thread: the same poses every run
+            self.odometry = KissOdometry(
+                cam, cfg.tracking.max_depth_m, cfg.tracking.max_black_frames, threads
+            )
 
     def _prepare_mask(self, mask: np.ndarray | None) -> np.ndarray | None:
         if mask is None:
@@ -166,7 +176,18 @@ class Engine:
         guess = self.T_world_rect @ self.velocity
         tracked = True
         n_inliers = 0
-        if self.prev_grey is not None and len(self.map.track_ids):
+        if self.odometry is not None:
+            # 2-3. Pose by kiss-icp: the frame's depth registered to its voxel map. No features
+            # are followed (a keyframe's own features serve loop closure only).
+            self.map.keep_tracks(self.map.track_uv, np.zeros(len(self.map.track_ids), bool))
+            T_prev_curr = self.odometry.track(frame)
+            if T_prev_curr is None:
+                tracked = False
+                self.tracking_losses += 1
+                T_prev_curr = self.velocity
+            self.velocity = T_prev_curr
+            self.T_world_rect = self.T_world_rect @ T_prev_curr
+        elif self.prev_grey is not None and len(self.map.track_ids):
             uv, ok = trk.track_klt(self.prev_grey, grey, self.map.track_uv, self.cfg.tracking)
             self.map.keep_tracks(uv, ok)
             # 3. Pose by PnP against the tracked landmarks (constant-velocity guess).
@@ -199,8 +220,10 @@ class Engine:
         due, T_kf_curr = self._keyframe_due()
         if due:
             keyframe, kf_poses = self._make_keyframe(frame, left, right, grey, T_kf_curr, timings)
-        # 4b. No map to track and too few features to start one (a black or blank frame): lost.
-        if keyframe is None and not len(self.map.track_ids):
+        # 4b. No map to track and too few features to start one (a black or blank frame): lost
+        # (kiss-icp follows no features: only before its first keyframe).
+        featureless = keyframe is None and not len(self.map.track_ids)
+        if featureless and (self.odometry is None or self.last_kf is None):
             self._featureless_frame(frame, tracked)
             tracked = False
         else:
@@ -238,10 +261,13 @@ class Engine:
             if self.last_kf is not None
             else np.eye(4)
         )
+        n_tracked, n_at_kf = len(self.map.track_ids), self.n_at_kf
+        if self.odometry is not None and self.last_kf is not None:
+            n_tracked = n_at_kf = 1  # kiss-icp follows no features: by parallax and interval
         due = trk.need_keyframe(
             T_kf_curr,
-            len(self.map.track_ids),
-            self.n_at_kf,
+            n_tracked,
+            n_at_kf,
             self.frames_since_kf,
             self.cfg.keyframes,
             self.scene_depth,
@@ -402,12 +428,12 @@ class Engine:
         # 5c. Pose graph: one iSAM2 step; optimised poses and landmarks flow back into the map.
         kf_id = len(self.kf_times)
         T_prev_curr = T_kf_curr if self.last_kf is not None else None
+        obs = StereoObservation(obs_ids, obs_uv[:, 0], obs_uv[:, 0] - obs_d, obs_uv[:, 1])
+        new_points = {int(j): p for j, p in zip(new_ids, P_world, strict=True)}
+        if self.odometry is not None:  # kiss-icp: the graph chains its motion (a landmark seen
+            obs, new_points = obs.subset(np.zeros(len(obs_ids), bool)), {}  # once adds nothing)
         poses, points = self.graph.add_keyframe(
-            kf_id,
-            self.T_world_rect,
-            StereoObservation(obs_ids, obs_uv[:, 0], obs_uv[:, 0] - obs_d, obs_uv[:, 1]),
-            {int(j): p for j, p in zip(new_ids, P_world, strict=True)},
-            T_prev_curr,
+            kf_id, self.T_world_rect, obs, new_points, T_prev_curr
         )
         for j, p in points.items():
             if j in self.map.positions:

@@ -117,6 +117,10 @@ def run(
     texture: Annotated[
         bool, typer.Option("--texture", help="texture the fused mesh at the end (RUN_DIR/textured)")
     ] = False,
+    odometry: Annotated[
+        str | None,
+        typer.Option(help="RGB-D frame pose: features (KLT + PnP) or kiss-icp (ICP on the depth)"),
+    ] = None,
 ) -> None:
     """Track, build keyframes, compute dense depth and fuse a mesh; write the run directory."""
     from engine import units
@@ -141,13 +145,20 @@ def run(
             mask=mask,
             live_queue=live_queue,
         )
-        cfg = Config.load(config, mode or src.mode, overrides={"run": {"max_frames": max_frames}})
+        cfg = Config.load(
+            config,
+            mode or src.mode,
+            overrides={"run": {"max_frames": max_frames}, "tracking": {"odometry": odometry}},
+        )
         if getattr(src, "live", False):
             cfg.run.deterministic = False  # latency first; it drops frames when behind anyway
         if src.calibration is None:
             raise InputError("the source has no calibration: pass --calib FILE", path=source)
         if cfg.run.mode == "mono":
             from engine.mono.engine import MonoEngine
+
+            if cfg.tracking.odometry != "features":
+                raise InputError("--odometry kiss-icp needs depth: use it with --mode rgbd")
 
             cam = getattr(src.calibration, "left", src.calibration)
             engine = MonoEngine(cfg, cam, mask=getattr(src, "mask", None))
