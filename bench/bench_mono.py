@@ -3,10 +3,14 @@
 against each other) and monocular dense depth on synthetic keyframes with GT poses (MAE after
 scale alignment, density). Writes bench/results/bench_mono.json.
 
-pycolmap: SIFT (CPU) on the images scaled to a longest side of COLMAP_MAX_SIZE[set] px,
-sequential matching (10 following images, quadratic overlap), incremental mapping with one shared
-PINHOLE camera of the known intrinsics kept fixed. Our engine works on its own working image
-(MonoConfig.max_width). Both are timed wall-clock in the same run on this machine.
+pycolmap: SIFT (CPU, COLMAP's default 8192 features) on the images scaled to a longest side of
+COLMAP_MAX_SIZE[set] px, sequential matching (10 following images, quadratic overlap), incremental
+mapping with one shared PINHOLE camera of the known intrinsics kept fixed. Its mapping varies from
+run to run (RANSAC): it runs COLMAP_TRIES times on the same matches (random seeds 0, 1, ...) and
+the best try against the reference is its figure (every try's is recorded). Our engine works on
+its own working image (MonoConfig.max_width) and is deterministic (one run). Both are timed
+wall-clock in the same run on this machine (pycolmap: extraction, matching and its best try's
+mapping).
 
 Synthetic loop (section "synthetic_loop"): a rendered out-and-back mono sequence whose last pose
 equals its first, run with loop closure off and on: Sim(3)-aligned ATE and the start-return gap
@@ -14,8 +18,8 @@ equals its first, run with loop closure off and on: Sim(3)-aligned ATE and the s
 by the ATE's Sim(3) scale; no alignment can hide it since ground truth has them equal).
 
 Run alone: python -m bench.bench_mono [--skip-colmap] [--skip-ours]
-[--only synthetic_loop|mono_depth] (--only runs one section and merges it into the existing
-bench_mono.json).
+[--only real|synthetic_loop|mono_depth] (--only runs one section and merges it into the
+existing bench_mono.json; real: both real sets).
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ SETS = {
 }
 # Longest image side SIFT works at: the 1920x1080 sinus frames at half size, KITTI at full size.
 COLMAP_MAX_SIZE = {"sinus-35": 960, "kitti07-mono-160": -1}
+COLMAP_TRIES = 3
 
 
 # ----------------------------------------------------------------------------------------------
@@ -55,10 +60,11 @@ COLMAP_MAX_SIZE = {"sinus-35": 960, "kitti07-mono-160": -1}
 
 @dataclass
 class ColmapResult:
-    """What one pycolmap run produced.
+    """What one pycolmap mapping produced.
 
-    poses: image name -> T_world_cam of the largest model. seconds: stage -> wall time.
-    n_models: models COLMAP made. n_points: 3-D points of the largest model.
+    poses: image name -> T_world_cam of the largest model. seconds: stage -> wall time (the
+    extraction and matching shared by every try). n_models: models COLMAP made. n_points: 3-D
+    points of the largest model. seed: the mapper's random seed.
     """
 
     poses: dict[str, np.ndarray] = field(default_factory=dict)
@@ -66,6 +72,7 @@ class ColmapResult:
     n_models: int = 0
     n_points: int = 0
     version: str = ""
+    seed: int = -1
 
 
 def run_colmap(
@@ -76,9 +83,11 @@ def run_colmap(
     max_image_size: int = -1,
     mask_path: Path | None = None,
     overlap: int = 10,
-    max_features: int = 4096,
-) -> ColmapResult:
-    """SIFT extraction, sequential matching and incremental mapping with one fixed PINHOLE camera.
+    max_features: int = 8192,
+    seeds: tuple[int, ...] = (0,),
+) -> list[ColmapResult]:
+    """SIFT extraction, sequential matching, then incremental mapping with one fixed PINHOLE
+    camera once per seed (on the same matches).
 
     Args:
         image_dir: folder holding the images. names: their file names in time order.
@@ -88,10 +97,11 @@ def run_colmap(
             COLMAP reports keypoints in full-size pixels.
         mask_path: optional single image-size mask (0 = no features) for every image.
         overlap: sequential matching with this many following images (quadratic overlap).
-        max_features: SIFT features per image.
+        max_features: SIFT features per image (COLMAP's default).
+        seeds: the mapper's random seeds, one mapping each.
 
     Returns:
-        ColmapResult.
+        One ColmapResult per seed.
     """
     import pycolmap
 
@@ -99,7 +109,7 @@ def run_colmap(
         shutil.rmtree(work_dir)
     work_dir.mkdir(parents=True)
     db = work_dir / "database.db"
-    res = ColmapResult(version=pycolmap.__version__)
+    seconds = {}
     # 1. SIFT features with a single shared PINHOLE camera of the known intrinsics.
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
@@ -114,36 +124,41 @@ def run_colmap(
         db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
         reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu,
     )  # fmt: skip
-    res.seconds["extract"] = time.perf_counter() - t0
+    seconds["extract"] = time.perf_counter() - t0
     # 2. Sequential matching with geometric verification.
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap = overlap
     t0 = time.perf_counter()
     pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.cpu)
-    res.seconds["match"] = time.perf_counter() - t0
-    # 3. Incremental mapping; the intrinsics stay fixed.
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.ba_refine_focal_length = False
-    opts.ba_refine_principal_point = False
-    opts.ba_refine_extra_params = False
-    opts.mapper.abs_pose_refine_focal_length = False
-    opts.mapper.abs_pose_refine_extra_params = False
-    t0 = time.perf_counter()
-    models = pycolmap.incremental_mapping(db, image_dir, work_dir / "sparse", opts)
-    res.seconds["map"] = time.perf_counter() - t0
-    res.seconds["total"] = sum(res.seconds.values())
-    res.n_models = len(models)
-    if not models:
-        return res
-    rec = max(models.values(), key=lambda r: r.num_reg_images())
-    for img in rec.images.values():
-        if img.has_pose:
-            # COLMAP stores cam_from_world; the engine's convention is world-from-camera.
-            T_cam_world = np.eye(4)
-            T_cam_world[:3, :] = img.cam_from_world().matrix()
-            res.poses[img.name] = np.linalg.inv(T_cam_world)
-    res.n_points = rec.num_points3D()
-    return res
+    seconds["match"] = time.perf_counter() - t0
+    out = []
+    for seed in seeds:
+        res = ColmapResult(version=pycolmap.__version__, seed=seed, seconds=dict(seconds))
+        # 3. Incremental mapping; the intrinsics stay fixed.
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.random_seed = seed
+        opts.ba_refine_focal_length = False
+        opts.ba_refine_principal_point = False
+        opts.ba_refine_extra_params = False
+        opts.mapper.abs_pose_refine_focal_length = False
+        opts.mapper.abs_pose_refine_extra_params = False
+        t0 = time.perf_counter()
+        models = pycolmap.incremental_mapping(db, image_dir, work_dir / f"sparse-{seed}", opts)
+        res.seconds["map"] = time.perf_counter() - t0
+        res.seconds["total"] = sum(res.seconds.values())
+        res.n_models = len(models)
+        out.append(res)
+        if not models:
+            continue
+        rec = max(models.values(), key=lambda r: r.num_reg_images())
+        for img in rec.images.values():
+            if img.has_pose:
+                # COLMAP stores cam_from_world; the engine's convention is world-from-camera.
+                T_cam_world = np.eye(4)
+                T_cam_world[:3, :] = img.cam_from_world().matrix()
+                res.poses[img.name] = np.linalg.inv(T_cam_world)
+        res.n_points = rec.num_points3D()
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -176,11 +191,25 @@ def _ate(t_est, P_est, t_ref, P_ref) -> dict:
 
 
 def colmap_side(name: str, work: Path) -> tuple[dict, tuple[np.ndarray, np.ndarray] | None]:
-    """pycolmap on one set: figures, and its (timestamps, poses) on the source's time base."""
+    """pycolmap on one set, COLMAP_TRIES mappings: the best try's figures (each try's ATE
+    listed), and its (timestamps, poses) on the source's time base."""
     src, image_dir, names, mask = open_mono_set(name)
     t_ref, P_ref = src.ground_truth()
     K = np.asarray(src.calibration.K, dtype=np.float64)
-    res = run_colmap(image_dir, names, K, work / f"colmap-{name}", COLMAP_MAX_SIZE[name], mask)
+    tries = run_colmap(image_dir, names, K, work / f"colmap-{name}", COLMAP_MAX_SIZE[name], mask,
+                       seeds=tuple(range(COLMAP_TRIES)))  # fmt: skip
+    scored = []
+    for res in tries:
+        if len(res.poses) < 3:
+            scored.append((np.inf, res, None, None))
+            continue
+        # Image names map to frame indices, hence to the reference timestamps.
+        idx = np.array(sorted(names.index(n) for n in res.poses))
+        traj = (np.asarray(t_ref)[idx], np.array([res.poses[names[i]] for i in idx]))
+        ev = _ate(*traj, t_ref, P_ref)
+        scored.append((ev["ate_percent_of_path"], res, ev, traj))
+    best = min(range(len(scored)), key=lambda i: scored[i][0])
+    _, res, ev, traj = scored[best]
     out = {
         "pycolmap_version": res.version,
         "seconds": {k: round(v, 2) for k, v in res.seconds.items()},
@@ -189,14 +218,21 @@ def colmap_side(name: str, work: Path) -> tuple[dict, tuple[np.ndarray, np.ndarr
         "models": res.n_models,
         "points": res.n_points,
         "sift_max_image_size": COLMAP_MAX_SIZE[name],
+        "seed": res.seed,
+        "tries": [
+            {
+                "seed": r.seed,
+                "registered": len(r.poses),
+                "models": r.n_models,
+                "map_s": round(r.seconds["map"], 2),
+                "ate_percent_of_path": None if e is None else e["ate_percent_of_path"],
+            }
+            for _, r, e, _ in scored
+        ],  # fmt: skip
     }
-    if len(res.poses) < 3:
+    if ev is None:
         return out, None
-    # Image names map to frame indices, hence to the reference timestamps.
-    idx = np.array(sorted(names.index(n) for n in res.poses))
-    P = np.array([res.poses[names[i]] for i in idx])
-    traj = (np.asarray(t_ref)[idx], P)
-    out["vs_reference"] = _ate(*traj, t_ref, P_ref)
+    out["vs_reference"] = ev
     return out, traj
 
 
@@ -560,8 +596,8 @@ def main(
 
     Args:
         out_dir: results folder. colmap, ours: run either side on the real sets.
-        only: "synthetic_loop" or "mono_depth" runs that section alone and merges it into the
-            existing file.
+        only: "real" (the two real sets), "synthetic_loop" or "mono_depth" runs that section
+            alone and merges it into the existing file.
     """
     out_dir = Path(out_dir or ROOT / "bench" / "results")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -569,7 +605,12 @@ def main(
     if only is not None:
         path = out_dir / "bench_mono.json"
         res = json.loads(path.read_text()) if path.exists() else {}
-        if only == "synthetic_loop":
+        if only == "real":
+            with tempfile.TemporaryDirectory() as tmp:
+                for name in SETS:
+                    res[name] = bench_real(name, Path(tmp), colmap=colmap, ours=ours)
+            print_table(res)
+        elif only == "synthetic_loop":
             res["synthetic_loop"] = bench_loop()
             res["synthetic_loop"]["seconds"] = round(time.perf_counter() - t0, 1)
             print_loop(res["synthetic_loop"])
@@ -627,7 +668,7 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--skip-colmap", action="store_true")
     ap.add_argument("--skip-ours", action="store_true")
-    ap.add_argument("--only", choices=["synthetic_loop", "mono_depth"], default=None)
+    ap.add_argument("--only", choices=["real", "synthetic_loop", "mono_depth"], default=None)
     a = ap.parse_args(sys.argv[1:])
     logging.basicConfig(level=logging.WARNING)
     main(colmap=not a.skip_colmap, ours=not a.skip_ours, only=a.only)

@@ -223,6 +223,12 @@ class MonoConfig(_Stage):
         "(tracking waits when it is late; run.deterministic only, else when ready). 8 frames at "
         "30 fps, 267 ms, are over a windowed BA's p95 at 640x480 (~220 ms)",
     )
+    ba_join_max_s: float = Field(
+        0.3,
+        gt=0.0,
+        description="and at most this long of the recording: 8 frames at 25-30 fps, 3 at 10 Hz "
+        "(KITTI07: 8 frames, 0.8 s of driving, 6.8 % ATE; 3 frames 0.34 %)",
+    )
     pixel_sigma: float = 1.0
     huber_k: float = 1.345
     outlier_px: float = Field(4.0, description="BA: observations reprojecting farther are removed")

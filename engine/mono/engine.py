@@ -755,15 +755,20 @@ class MonoEngine:
         self._ba_collect(wait=False)  # solved already when in process
 
     def _join_at(self, problem: dict) -> int:
-        """The step a deterministic run applies a BA posed now at: ba_join_frames later (0 in
-        process: solved already), more for a bigger problem (the BA after a loop) in proportion
-        to its keyframes x iterations over a windowed BA's."""
+        """The step a deterministic run applies a BA posed now at: ba_join_frames later, at most
+        ba_join_max_s of the recording (0 in process: solved already), more for a bigger problem
+        (the BA after a loop) in proportion to its keyframes x iterations over a windowed BA's."""
         if self.ba_worker.in_process:
             return self.steps
         mc = self.mcfg
         work = len(problem["poses"]) * problem["iterations"]
         scale = max(1.0, work / (2 * mc.window_keyframes * mc.ba_iterations))
-        return self.steps + int(np.ceil(mc.ba_join_frames * scale))
+        frames = mc.ba_join_frames
+        # The recording's frame interval (recorded timestamps: the same in every run).
+        dt = np.diff([t for t, _, _ in self.frame_refs[-5:]])
+        if len(dt) and np.median(dt) > 0:
+            frames = min(frames, int(np.ceil(mc.ba_join_max_s / np.median(dt) - 1e-6)))
+        return self.steps + int(np.ceil(frames * scale))
 
     def _ba_discard(self) -> None:
         """Drop the BA being solved (posed before a loop correction moved the map)."""
