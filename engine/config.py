@@ -628,6 +628,16 @@ class FitConfig(_Stage):
     )
 
 
+class EvalConfig(_Stage):
+    """`endofuse eval traj|disparity`: how an estimate is compared with its reference."""
+
+    align: Literal["se3", "sim3", "none"] = Field(
+        "se3", description="traj: alignment before the ATE (sim3 for a mono run's scale)"
+    )
+    max_diff: float = Field(0.02, description="traj: max timestamp difference (s)")
+    scale: float = Field(1.0, description="disparity: GT image value per pixel of disparity")
+
+
 class SyntheticConfig(_Stage):
     """The synthetic stereo endoscope recording (`python -m frontends.sources.synthetic`)."""
 
@@ -661,6 +671,7 @@ class Config(_Stage):
     calibration: CalibrationConfig = CalibrationConfig()
     dots: DotsConfig = DotsConfig()
     fit: FitConfig = FitConfig()
+    eval: EvalConfig = EvalConfig()
     synthetic: SyntheticConfig = SyntheticConfig()
 
     @classmethod

@@ -249,19 +249,27 @@ def stereo(
 def eval_traj(
     est: Annotated[Path, typer.Argument(help="estimated trajectory (TUM)")],
     gt: Annotated[Path, typer.Argument(help="reference trajectory (TUM)")],
-    align: Annotated[str, typer.Option(help="se3, sim3 or none")] = "se3",
-    max_diff: Annotated[float, typer.Option(help="max timestamp difference (s)")] = 0.02,
+    align: Annotated[str | None, typer.Option(help="se3, sim3 or none", show_default="se3")] = None,
+    max_diff: Annotated[
+        float | None, typer.Option(help="max timestamp difference (s)", show_default="0.02")
+    ] = None,
     out: Annotated[Path | None, typer.Option(help="JSON output (default: EST.eval.json)")] = None,
+    config: Annotated[
+        Path | None, typer.Option(help="TOML config: its eval section (options override it)")
+    ] = None,
 ) -> None:
     """ATE RMSE and RPE of EST against GT, associated by timestamp."""
     from engine import units
+    from engine.config import Config
     from engine.eval.trajectory import evaluate
     from engine.io.atomic import write_text
     from engine.io.trajectory import read_tum, tum_unit
 
     try:
-        if align not in ("se3", "sim3", "none"):
+        if align is not None and align not in ("se3", "sim3", "none"):
             raise InputError(f"--align must be se3, sim3 or none, not {align!r}")
+        ec = Config.load(config, overrides={"eval": {"align": align, "max_diff": max_diff}}).eval
+        align, max_diff = ec.align, ec.max_diff
         te, Pe = read_tum(est)
         if align != "sim3" and tum_unit(est) == units.ARBITRARY:
             raise InputError(
@@ -294,14 +302,22 @@ def eval_traj(
 def eval_disparity(
     est: Annotated[Path, typer.Argument(help="estimated disparity (PFM, NaN = unknown)")],
     gt: Annotated[Path, typer.Argument(help="ground-truth disparity (PFM, PNG or TIFF)")],
-    scale: Annotated[float, typer.Option(help="GT image value per pixel of disparity")] = 1.0,
+    scale: Annotated[
+        float | None,
+        typer.Option(help="GT image value per pixel of disparity", show_default="1"),
+    ] = None,
     out: Annotated[Path | None, typer.Option(help="JSON output (default: EST.eval.json)")] = None,
+    config: Annotated[
+        Path | None, typer.Option(help="TOML config: its eval section (options override it)")
+    ] = None,
 ) -> None:
     """EPE and bad-1/2/4 (holes count as errors) of EST against GT."""
+    from engine.config import Config
     from engine.io.atomic import write_text
     from frontends.stereo_cmd import evaluate_disparity_files
 
     try:
+        scale = Config.load(config, overrides={"eval": {"scale": scale}}).eval.scale
         res = evaluate_disparity_files(est, gt, scale)
     except EndofuseError as e:
         _fail(e)

@@ -179,3 +179,31 @@ def test_synthetic_renderer_takes_its_section_from_the_config(tmp_path, monkeypa
     with pytest.raises(SystemExit):
         synthetic.main(["--config", str(cfg)])
     assert f"{cfg}: unknown key 'synthetic.frame' in the config" in capsys.readouterr().err
+
+
+def test_eval_traj_takes_the_alignment_from_the_config(tmp_path):
+    """An estimate at twice the true scale: [eval] align = "sim3" gives an ATE of zero,
+    --align se3 over it does not."""
+    import json
+
+    from engine.io.trajectory import write_tum
+
+    rng = np.random.default_rng(3)
+    t = np.arange(30) * 0.1
+    poses = np.tile(np.eye(4), (30, 1, 1))
+    poses[:, :3, 3] = np.cumsum(rng.normal(0, 0.01, (30, 3)), axis=0)
+    scaled = poses.copy()
+    scaled[:, :3, 3] *= 2.0
+    gt, est = write_tum(tmp_path / "gt.tum", t, poses), write_tum(tmp_path / "est.tum", t, scaled)
+    cfg = tmp_path / "eval.toml"
+    cfg.write_text('[eval]\nalign = "sim3"\n')
+    ate = {}
+    for name, extra in (("config", []), ("option", ["--align", "se3"])):
+        out = tmp_path / f"{name}.json"
+        args = ["eval", "traj", str(est), str(gt), "--config", str(cfg), "--out", str(out)]
+        r = CliRunner().invoke(app, [*args, *extra])
+        assert r.exit_code == 0, r.output
+        ate[name] = json.loads(out.read_text())["ate"]["rmse"]
+    assert ate["config"] < 1e-9
+    spread = np.sqrt(np.mean(np.sum((poses[:, :3, 3] - poses[:, :3, 3].mean(0)) ** 2, axis=1)))
+    assert ate["option"] > 0.3 * spread
