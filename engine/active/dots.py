@@ -41,6 +41,7 @@ from engine.camera import undistort_points
 from engine.config import ExtractConfig, MatchConfig
 from engine.errors import FrameError
 from engine.fitting import Spots, robust_sigma
+from engine.geometry.colour import to_grey
 from engine.types import F64
 
 log = logging.getLogger(__name__)
@@ -231,7 +232,7 @@ def extract_dots(image: npt.ArrayLike, cfg: ExtractConfig | None = None) -> DotD
     cfg = cfg or ExtractConfig()
     img = np.asarray(image)
     if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        img = to_grey(img)
     if img.ndim != 2 or img.size == 0:
         raise FrameError(f"expected a grey or BGR image, got shape {np.shape(image)}")
     grey = img.astype(np.float32)
@@ -691,7 +692,7 @@ def average_frames(frames: list[npt.ArrayLike], names: list[str] | None = None) 
     for name, f in zip(names, frames, strict=True):
         a = np.asarray(f)
         if a.ndim == 3 and a.shape[2] == 3:
-            a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
+            a = to_grey(a)
         if a.ndim != 2 or a.size == 0:
             raise FrameError(f"{name}: expected a grey or BGR image, got shape {np.shape(f)}")
         if acc is None:
