@@ -48,6 +48,11 @@ def read_pfm(path: str | Path) -> npt.NDArray[np.float32]:
     a = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if a is None or a.dtype != np.float32:
         raise InputError("unreadable PFM file (bad header or truncated data)", path=p)
+    # OpenCV divides the values by the header's |scale|; the file's own values (Middlebury's
+    # convention: the scale's sign gives the byte order only) are the stored floats
+    scale = abs(float(head[4]))
+    if scale not in (0.0, 1.0):
+        a = a * np.float32(scale)
     # OpenCV hands 3 channels over as BGR; the file holds RGB.
     return np.ascontiguousarray(a[..., ::-1] if a.ndim == 3 else a)
 

@@ -106,3 +106,18 @@ def test_pfm_big_endian_file_and_bad_files(tmp_path):
         read_pfm(other)
     with pytest.raises(InputError, match="not found"):
         read_pfm(tmp_path / "none.pfm")
+
+
+def test_pfm_with_a_non_unit_scale_reads_the_stored_floats(tmp_path):
+    """Middlebury 2014 writes scale -1/255: the floats stored are the disparities themselves
+    (the sign only gives the byte order), although OpenCV's reader divides by |scale|."""
+    rng = np.random.default_rng(3)
+    disp = rng.uniform(5.0, 60.0, (7, 9)).astype(np.float32)
+    disp[2, 3] = np.inf
+    path = tmp_path / "disp.pfm"
+    # written by hand: header, then little-endian rows bottom to top
+    path.write_bytes(b"Pf\n9 7\n-0.003922\n" + disp[::-1].astype("<f4").tobytes())
+    got = read_pfm(path)
+    assert np.isinf(got[2, 3])
+    finite = np.isfinite(disp)
+    np.testing.assert_allclose(got[finite], disp[finite], rtol=1e-6)
