@@ -56,6 +56,30 @@ def pipeline(d: dict) -> list[str]:
     return out
 
 
+def kiss(d: dict) -> list[str]:
+    if "skipped" in d:
+        return [f"Skipped: {d['skipped']}."]
+    out = [
+        "| 7-Scenes redkitchen, 150 RGB-D frames, vs its KinectFusion poses | ATE (SE(3)) | "
+        "RPE (frame to frame) | keyframes | fps | track ms / frame | CPU ms / frame |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key, label in (("kiss_icp", "`--odometry kiss-icp`"), ("features", "features (default)")):
+        r = d[key]
+        out.append(
+            f"| {label} | {r['ate_rmse_m'] * 1e3:.1f} mm = {r['ate_percent_of_path']:.2f} % | "
+            f"{r['rpe_trans_rmse_m'] * 1e3:.2f} mm, {r['rpe_rot_rmse_deg']:.3f} deg | "
+            f"{r['keyframes']} | {r['fps']:.1f} | {r['track_ms_per_frame']:.1f} | "
+            f"{r['cpu_s_per_frame'] * 1e3:.0f} |"
+        )
+    verdict = "wins" if d["kiss_wins"] else "does not win"
+    out.append(
+        f"\nkiss-icp {verdict} on accuracy (ATE and RPE) and speed together, the condition for "
+        f"making it the RGB-D default (load average {d['load_average_1min_start']:.1f})."
+    )
+    return out
+
+
 def stereo(d: dict) -> list[str]:
     out = [
         "| scene | bad-2 ours | bad-2 SGBM+WLS | ratio | EPE dense ours / peer | density ours / peer |",
@@ -621,6 +645,7 @@ def main() -> str:
     parts = []
     for title, name, fn in (
         ("Pipeline", "bench_pipeline", pipeline),
+        ("RGB-D odometry: kiss-icp against the feature path", "bench_kiss", kiss),
         ("Dense stereo (dense evaluation: holes count as errors)", "bench_stereo", stereo),
         ("TSDF fusion against Open3D's own pipelines", "bench_fusion", fusion),
         ("Memory", "bench_memory", memory),

@@ -13,6 +13,7 @@ BENCHES = [
     "bench_stereo",
     "bench_fusion",
     "bench_pipeline",
+    "bench_kiss",
     "bench_memory",
     "bench_calibration",
     "bench_texture",
