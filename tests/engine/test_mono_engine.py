@@ -111,7 +111,8 @@ def test_relocalisation_after_withheld_frames(synthetic):
     assert eng.tracking_losses == 1 and eng.relocalisations >= 1
     assert results[-1].tracked
     pct, _ = _ate_percent(eng, src)
-    assert pct < 3.0, f"ATE after relocalisation {pct:.3f} % of the path"
+    # Measured 0.779 % (0.726 % without the withheld frames); bound with a 40 % margin.
+    assert pct < 1.1, f"ATE after relocalisation {pct:.3f} % of the path"
 
 
 def test_bad_input_is_refused_clearly(synthetic):

@@ -113,29 +113,21 @@ def test_run_trajectory_matches_ground_truth(run_dir: Path, recording: Path):
 
 
 def test_run_mesh_lies_on_the_true_surface(run_dir: Path, recording: Path):
+    """Every vertex of mesh.ply (read by Open3D) against the rendered scene's own surface
+    (render_recording seed 3): measured median 0.258 mm, 90th percentile 0.92 mm over 12367
+    vertices; bounds with a 35-40 % margin."""
     mesh = o3d.io.read_triangle_mesh(str(run_dir / "mesh.ply"))
     V = np.asarray(mesh.vertices)
     assert len(V) > 1000 and len(mesh.triangles) > 1000
     assert b"unit metres" in (run_dir / "mesh.ply").read_bytes()[:300]
-    # Ground-truth depth of frame 0 (world = camera 0) back-projected: the mesh must lie near it.
-    from frontends.sources.recording import RecordingSource
+    # The run's world is camera 0; the scene's world is the ground truth's.
+    from frontends.sources.synthetic import SyntheticStereoSource
 
-    src = RecordingSource(recording)
-    gt = src.gt_depth()[0]
-    cam = src.calibration.left
-    from engine.camera import undistort_points
-
-    h, w = gt.shape
-    u, v = np.meshgrid(np.arange(0, w, 4), np.arange(0, h, 4))
-    z = gt[v, u]
-    ok = np.isfinite(z)
-    xy = undistort_points(cam, np.stack([u[ok], v[ok]], 1))
-    pts = np.column_stack([xy * z[ok, None], z[ok]])
-    tree = o3d.geometry.KDTreeFlann(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
-    d = np.array([np.sqrt(tree.search_knn_vector_3d(p, 1)[2][0]) for p in V[::20]])
-    near = np.isfinite(d) & (d < 0.01)
-    assert near.mean() > 0.3  # a good part of the mesh is what frame 0 sees
-    assert np.median(d[near]) < 0.0006  # sub-millimetre agreement there
+    T0 = read_tum(recording / "groundtruth.tum")[1][0]
+    scene = SyntheticStereoSource(seed=3, n_frames=N, atlas_width=256)
+    np.testing.assert_allclose(scene.ground_truth()[1][0], T0, atol=1e-6)  # the same scene
+    d = scene.renderer.surface_distance(V @ T0[:3, :3].T + T0[:3, 3])
+    assert np.median(d) < 0.00035 and np.percentile(d, 90) < 0.0013, np.percentile(d, [50, 90])
 
 
 def test_rrd_loads_back_with_the_rerun_sdk(run_dir: Path):
