@@ -56,6 +56,9 @@ def write_ply(
         The written path.
     """
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    ours = "".join(f"comment {line}\n" for line in comments).encode("ascii")
+    if len(v) == 0:  # trimesh cannot export nothing: an empty file with our header
+        return _write_empty(path, ours, faces is not None)
     c = None if colors is None else np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
     if faces is None:
         geo = trimesh.PointCloud(v, colors=c)
@@ -71,9 +74,20 @@ def write_ply(
     body = export_ply(geo, encoding="binary")
     if not body.count(_TRIMESH_COMMENT) == 1:
         raise RuntimeError("unexpected PLY header from trimesh (its comment line is missing)")
-    ours = "".join(f"comment {line}\n" for line in comments).encode("ascii")
     with atomic_open(path, "wb") as fh:
         fh.write(body.replace(_TRIMESH_COMMENT, ours, 1))
+    return Path(path)
+
+
+def _write_empty(path: str | os.PathLike, comments: bytes, mesh: bool) -> Path:
+    """A PLY with no vertices (and no faces), atomically: a scan with no point still writes
+    a file every reader opens."""
+    head = b"ply\nformat binary_little_endian 1.0\n" + comments
+    head += b"element vertex 0\nproperty float x\nproperty float y\nproperty float z\n"
+    if mesh:
+        head += b"element face 0\nproperty list uchar int vertex_indices\n"
+    with atomic_open(path, "wb") as fh:
+        fh.write(head + b"end_header\n")
     return Path(path)
 
 
@@ -118,6 +132,10 @@ def read_ply(path: str | os.PathLike) -> PlyData:
         geo = trimesh.load(p, file_type="ply", process=False)
     except Exception as e:  # trimesh raises several types for a damaged file
         raise InputError(f"unreadable PLY file ({e})", path=p) from e
+    if isinstance(geo, trimesh.Scene):  # trimesh's answer to a file with no vertices
+        if len(geo.geometry):
+            raise InputError("a PLY of several geometries (expected one mesh or cloud)", path=p)
+        return PlyData(np.zeros((0, 3)), np.zeros((0, 3), np.int64), None, comments)
     v = np.asarray(geo.vertices, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(getattr(geo, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
     raw = geo.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")

@@ -121,3 +121,16 @@ def test_pfm_with_a_non_unit_scale_reads_the_stored_floats(tmp_path):
     assert np.isinf(got[2, 3])
     finite = np.isfinite(disp)
     np.testing.assert_allclose(got[finite], disp[finite], rtol=1e-6)
+
+
+@pytest.mark.parametrize("mesh", [False, True])
+def test_ply_with_no_vertex_is_a_valid_empty_file(tmp_path, mesh):
+    """A scan with no matched dot still writes a PLY every reader opens, with its unit."""
+    faces = np.zeros((0, 3), np.int64) if mesh else None
+    p = write_ply(tmp_path / "e.ply", np.zeros((0, 3)), faces, comments=("unit metres",))
+    head = p.read_bytes()
+    assert head.endswith(b"end_header\n") and b"element vertex 0\n" in head
+    got = read_ply(p)
+    assert got.vertices.shape == (0, 3) and got.faces.shape == (0, 3)
+    assert got.comments == ["unit metres"]
+    assert len(o3d.io.read_point_cloud(str(p)).points) == 0
