@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import sys
 import time
 from pathlib import Path
@@ -23,51 +22,20 @@ import numpy as np
 from engine.config import StereoDepthConfig
 from engine.depth.stereo import make_stereo_matcher, peer_sgbm_wls
 from engine.eval.disparity import disparity_metrics
+from engine.eval.stereo_gt import load_middlebury_2001, load_scared, middlebury_scales
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 MIDDLEBURY = DATA / "stereo-gt" / "middlebury-2001-2003" / "datasets"
 SCARED = DATA / "stereo-endo" / "scared-sample" / "SCARED" / "train"
-SCARED_NAME = "dataset_1_keyframe_2_frame_data000000"
-SCARED_MAX_DISP = 96
-
-
-def middlebury_scales(datasets_dir: Path = MIDDLEBURY) -> dict[str, int]:
-    """Scene name -> disparity scale factor, from datasets.xml."""
-    text = (datasets_dir / "datasets.xml").read_text()
-    return {m[0]: int(m[1]) for m in re.findall(r'(\w+) "(\d+)" "\d+"', text)}
-
-
-def load_middlebury_2001(scene_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """One Middlebury 2001/2003 scene.
-
-    Returns:
-        (left BGR, right BGR, GT disparity float32 px with NaN unknown, max disparity px).
-    """
-    scale = middlebury_scales(scene_dir.parent)[scene_dir.name]
-    left = cv2.imread(str(scene_dir / "im2.png"), cv2.IMREAD_COLOR)
-    right = cv2.imread(str(scene_dir / "im6.png"), cv2.IMREAD_COLOR)
-    gt = cv2.imread(str(scene_dir / "disp2.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / scale
-    gt[gt <= 0] = np.nan
-    return left, right, gt, 256 // scale
-
-
-def load_scared(train_dir: Path = SCARED) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """The SCARED keyframe sample: (left, right, GT disparity px NaN unknown, max disparity)."""
-    left = cv2.imread(str(train_dir / "left" / f"{SCARED_NAME}.png"), cv2.IMREAD_COLOR)
-    right = cv2.imread(str(train_dir / "right" / f"{SCARED_NAME}.png"), cv2.IMREAD_COLOR)
-    gt = cv2.imread(str(train_dir / "disparity" / f"{SCARED_NAME}.tiff"), cv2.IMREAD_UNCHANGED)
-    gt = gt.astype(np.float32)
-    gt[~(gt > 0)] = np.nan
-    return left, right, gt, SCARED_MAX_DISP
 
 
 def scenes() -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, int]]:
     """All benchmark scenes as (name, left, right, gt, max_disparity)."""
     out = []
-    for name in sorted(middlebury_scales()):
+    for name in sorted(middlebury_scales(MIDDLEBURY)):
         out.append((name, *load_middlebury_2001(MIDDLEBURY / name)))
-    out.append(("scared", *load_scared()))
+    out.append(("scared", *load_scared(SCARED)))
     return out
 
 
@@ -134,7 +102,7 @@ def main(out_dir: Path = ROOT / "bench" / "results") -> dict:
     result["max_ratio_bad2"] = max(ratios)
     # streaming budget: a 640x480 pair (SCARED resized), search range 64, 96 and 128; at 128
     # also without the range preview (the full range searched)
-    left, right, _, _ = load_scared()
+    left, right, _, _ = load_scared(SCARED)
     left = cv2.resize(left, (640, 480), interpolation=cv2.INTER_AREA)
     right = cv2.resize(right, (640, 480), interpolation=cv2.INTER_AREA)
     result["ms_640x480"] = {}

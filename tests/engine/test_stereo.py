@@ -7,7 +7,6 @@ import cv2
 import numpy as np
 import pytest
 
-from bench.bench_stereo import load_middlebury_2001, load_scared, middlebury_scales
 from engine.camera import Rectification
 from engine.config import StereoDepthConfig
 from engine.depth.stereo import (
@@ -17,6 +16,7 @@ from engine.depth.stereo import (
     peer_sgbm_wls,
 )
 from engine.eval.disparity import disparity_metrics
+from engine.eval.stereo_gt import load_middlebury_2001, load_scared, middlebury_scales
 from engine.io.pfm import read_pfm
 from tests.conftest import require_data
 
@@ -79,8 +79,7 @@ def test_range_preview_narrows_to_the_scene():
 
 def _scene(name: str):
     if name == "scared":
-        require_data("stereo-endo", "scared-sample", "SCARED", "train")
-        return load_scared()
+        return load_scared(require_data("stereo-endo", "scared-sample", "SCARED", "train"))
     base = require_data("stereo-gt", "middlebury-2001-2003", "datasets")
     return load_middlebury_2001(base / name)
 
