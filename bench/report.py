@@ -495,7 +495,15 @@ def mono(d: dict) -> list[str]:
             )
 
         ours = cell(o, f"{o.get('tracking_losses', '?')} losses, {o.get('working_size')} px")
-        peer = cell(c, f"{c.get('registered', '?')}/{c.get('frames', '?')}")
+        tries = [t["ate_percent_of_path"] for t in c.get("tries", [])]
+        best = (
+            f" (best of {len(tries)}: "
+            + ", ".join("-" if t is None else f"{t:.2f}" for t in tries)
+            + " %)"
+            if len(tries) > 1
+            else ""
+        )
+        peer = cell(c, f"{c.get('registered', '?')}/{c.get('frames', '?')}{best}")
         cross = r.get("ours_vs_pycolmap")
         ratio = r.get("time_ratio_ours_over_pycolmap")
         cross_s = f"ATE {cross['ate_percent_of_path']:.2f} %, time ratio {ratio}" if cross else "-"
