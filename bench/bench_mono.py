@@ -38,7 +38,9 @@ import numpy as np
 
 from engine.config import Config, MonoDepthConfig
 from engine.depth.mono import Undistorter, depth_from_views
-from engine.eval.trajectory import evaluate
+from engine.eval.trajectory import evaluate, loop_sim3_error, start_return_gap
+from engine.mono.engine import run_offline
+from frontends.sources.synthetic import out_and_back_source
 
 log = logging.getLogger(__name__)
 
@@ -412,98 +414,13 @@ LOOP_SCENES = {
 }
 
 
-def loop_source(seed: int, n_frames: int, advance: float, width: int = 320):
-    """A mono out-and-back synthetic sequence (last pose = first pose)."""
-    from frontends.sources.synthetic import SyntheticStereoSource, make_scene, make_trajectory
-
-    poses = make_trajectory(make_scene("tube", seed, 1024), n_frames, 25.0, seed, True, advance)
-    return SyntheticStereoSource(
-        seed=seed, mono=True, width=width, height=width * 3 // 4, atlas_width=1024, poses=poses
-    )
-
-
-def start_return_gap(t_est, P_est, t_ref, P_ref) -> dict:
-    """Drift between the first and the last estimated frame against ground truth.
-
-    The error E = (G0^-1 Gn)^-1 (P0^-1 Pn) of the relative pose between the first and last
-    frame (the estimate's translation scaled by the Sim(3) ATE scale); no other alignment.
-
-    Returns:
-        {"gap_percent_of_path", "gap_m", "gap_deg", "ate_percent_of_path", "path_length_m",
-        "scale" (of the Sim(3) ATE fit, metres per map unit)}.
-    """
-    from engine.eval.trajectory import ate, path_length
-
-    G = np.asarray(P_ref)[np.searchsorted(t_ref, t_est)]
-    P = np.asarray(P_est)
-    a = ate(P, G, align="sim3")
-    Ep = np.linalg.inv(P[0]) @ P[-1]
-    Ep[:3, 3] *= a["scale"]
-    E = np.linalg.inv(np.linalg.inv(G[0]) @ G[-1]) @ Ep
-    L = path_length(G)
-    cos = np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-    return {
-        "gap_percent_of_path": 100.0 * float(np.linalg.norm(E[:3, 3])) / L,
-        "gap_m": float(np.linalg.norm(E[:3, 3])),
-        "gap_deg": float(np.degrees(np.arccos(cos))),
-        "ate_percent_of_path": 100.0 * a["rmse"] / L,
-        "path_length_m": L,
-        "scale": float(a["scale"]),
-    }
-
-
-def loop_sim3_error(kf_times: dict, lp: dict, t_ref, P_ref, scale: float) -> dict:
-    """Error of a loop's verified Sim(3) S_cand_kf against the ground-truth relative pose of the
-    two keyframes (the Sim(3)'s translation in map units, times the ATE scale).
-
-    Returns:
-        {"rotation_deg", "translation_m", "direction_deg", "gt_distance_m"}.
-    """
-    Ga, Gb = (
-        np.asarray(P_ref)[np.searchsorted(t_ref, kf_times[k])]
-        for k in (lp["keyframe"], lp["candidate"])
-    )
-    T = np.linalg.inv(Gb) @ Ga
-    S = lp["S"]
-    R = S[:3, :3] / np.cbrt(np.linalg.det(S[:3, :3]))
-    t = S[:3, 3] * scale
-    cos = np.clip((np.trace(T[:3, :3].T @ R) - 1.0) / 2.0, -1.0, 1.0)
-    d = np.clip(t @ T[:3, 3] / max(np.linalg.norm(t) * np.linalg.norm(T[:3, 3]), 1e-300), -1, 1)
-    return {
-        "rotation_deg": float(np.degrees(np.arccos(cos))),
-        "translation_m": float(np.linalg.norm(t - T[:3, 3])),
-        "direction_deg": float(np.degrees(np.arccos(d))),
-        "gt_distance_m": float(np.linalg.norm(T[:3, 3])),
-    }
-
-
-def run_mono(src, frames, **mono):
-    """MonoEngine over in-memory frames, deterministic (synchronous back end, BA in process).
-
-    Args:
-        src: the source (its calibration). frames: its frames. mono: MonoConfig fields.
-
-    Returns:
-        The finished MonoEngine.
-    """
-    from engine.mono.engine import MonoConfig, MonoEngine
-
-    cfg = Config.load(None, "mono")
-    cfg.run.async_backend = False
-    eng = MonoEngine(cfg, src.calibration, mono=MonoConfig(**mono))
-    for f in frames:
-        eng.step(f)
-    eng.finish()
-    return eng
-
-
 def _loop_runs(src, frames, **mono) -> dict:
     """One loop scene with loop closure off and on (MonoConfig overrides in mono): the gaps,
     their reduction, loops and their Sim(3) errors."""
     r: dict = {}
     for key, lc in (("without_loop_closure", False), ("with_loop_closure", True)):
         t0 = time.perf_counter()
-        eng = run_mono(src, frames, loop_closure=lc, dense_depth=False, **mono)
+        eng = run_offline(src, frames, loop_closure=lc, dense_depth=False, **mono)
         sec = time.perf_counter() - t0
         gap = start_return_gap(*eng.trajectory(), *src.ground_truth())
         r[key] = gap | {
@@ -532,7 +449,7 @@ def bench_loop() -> dict:
     MonoConfig.align_first_view = False)."""
     out: dict = {"scenes": {}, "klt_only": {"scenes": {}}}
     for name, (seed, n, adv, width) in LOOP_SCENES.items():
-        src = loop_source(seed, n, adv, width)
+        src = out_and_back_source(seed, n, adv, width)
         frames = list(src)
         head = {"frames": n, "advance_m": adv, "size": [width, width * 3 // 4]}
         out["scenes"][name] = head | _loop_runs(src, frames)

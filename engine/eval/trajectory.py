@@ -398,3 +398,56 @@ def evaluate(
         "duration_s": float(te.max() - te.min()),
         "rpe": rpe(aligned, ref, rpe_delta, rpe_unit) if len(pairs) > rpe_delta else None,
     }
+
+
+def start_return_gap(t_est, P_est, t_ref, P_ref) -> dict:
+    """Drift between the first and the last estimated frame against ground truth.
+
+    The error E = (G0^-1 Gn)^-1 (P0^-1 Pn) of the relative pose between the first and last
+    frame (the estimate's translation scaled by the Sim(3) ATE scale); no other alignment.
+
+    Returns:
+        {"gap_percent_of_path", "gap_m", "gap_deg", "ate_percent_of_path", "path_length_m",
+        "scale" (of the Sim(3) ATE fit, metres per map unit)}.
+    """
+    G = np.asarray(P_ref)[np.searchsorted(t_ref, t_est)]
+    P = np.asarray(P_est)
+    a = ate(P, G, align="sim3")
+    Ep = np.linalg.inv(P[0]) @ P[-1]
+    Ep[:3, 3] *= a["scale"]
+    E = np.linalg.inv(np.linalg.inv(G[0]) @ G[-1]) @ Ep
+    L = path_length(G)
+    cos = np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return {
+        "gap_percent_of_path": 100.0 * float(np.linalg.norm(E[:3, 3])) / L,
+        "gap_m": float(np.linalg.norm(E[:3, 3])),
+        "gap_deg": float(np.degrees(np.arccos(cos))),
+        "ate_percent_of_path": 100.0 * a["rmse"] / L,
+        "path_length_m": L,
+        "scale": float(a["scale"]),
+    }
+
+
+def loop_sim3_error(kf_times: dict, lp: dict, t_ref, P_ref, scale: float) -> dict:
+    """Error of a loop's verified Sim(3) S_cand_kf against the ground-truth relative pose of the
+    two keyframes (the Sim(3)'s translation in map units, times the ATE scale).
+
+    Returns:
+        {"rotation_deg", "translation_m", "direction_deg", "gt_distance_m"}.
+    """
+    Ga, Gb = (
+        np.asarray(P_ref)[np.searchsorted(t_ref, kf_times[k])]
+        for k in (lp["keyframe"], lp["candidate"])
+    )
+    T = np.linalg.inv(Gb) @ Ga
+    S = lp["S"]
+    R = S[:3, :3] / np.cbrt(np.linalg.det(S[:3, :3]))
+    t = S[:3, 3] * scale
+    cos = np.clip((np.trace(T[:3, :3].T @ R) - 1.0) / 2.0, -1.0, 1.0)
+    d = np.clip(t @ T[:3, 3] / max(np.linalg.norm(t) * np.linalg.norm(T[:3, 3]), 1e-300), -1, 1)
+    return {
+        "rotation_deg": float(np.degrees(np.arccos(cos))),
+        "translation_m": float(np.linalg.norm(t - T[:3, 3])),
+        "direction_deg": float(np.degrees(np.arccos(d))),
+        "gt_distance_m": float(np.linalg.norm(T[:3, 3])),
+    }

@@ -1445,3 +1445,21 @@ def check_calibration(cam: CameraModel, width: int, height: int) -> None:
         raise CalibrationError(
             f"calibration is for {cam.width}x{cam.height} images, the frames are {width}x{height}"
         )
+
+
+def run_offline(src, frames, **mono) -> MonoEngine:
+    """MonoEngine over in-memory frames, deterministic (synchronous back end, BA in process).
+
+    Args:
+        src: the source (its calibration). frames: its frames. mono: MonoConfig fields.
+
+    Returns:
+        The finished MonoEngine.
+    """
+    cfg = Config.load(None, "mono")
+    cfg.run.async_backend = False
+    eng = MonoEngine(cfg, src.calibration, mono=MonoConfig(**mono))
+    for f in frames:
+        eng.step(f)
+    eng.finish()
+    return eng

@@ -919,3 +919,11 @@ def main(argv: list[str] | None = None) -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def out_and_back_source(seed: int, n_frames: int, advance: float, width: int = 320):
+    """A mono out-and-back sequence in the tube (last pose = first pose), for loop closure."""
+    poses = make_trajectory(make_scene("tube", seed, 1024), n_frames, 25.0, seed, True, advance)
+    return SyntheticStereoSource(
+        seed=seed, mono=True, width=width, height=width * 3 // 4, atlas_width=1024, poses=poses
+    )

@@ -13,18 +13,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.bench_mono import loop_sim3_error, loop_source, run_mono, start_return_gap
-from engine.mono.engine import MonoEngine
+from engine.eval.trajectory import loop_sim3_error, start_return_gap
+from engine.mono.engine import MonoEngine, run_offline
+from frontends.sources.synthetic import out_and_back_source
 
 
 def run_poses_only(src, frames, loop_closure: bool, **mono_cfg) -> MonoEngine:
-    """run_mono with poses only (no dense depth)."""
-    return run_mono(src, frames, loop_closure=loop_closure, dense_depth=False, **mono_cfg)
+    """run_offline with poses only (no dense depth)."""
+    return run_offline(src, frames, loop_closure=loop_closure, dense_depth=False, **mono_cfg)
 
 
 @pytest.fixture(scope="module")
 def loop_runs():
-    src = loop_source(seed=2, n_frames=200, advance=0.03)
+    src = out_and_back_source(seed=2, n_frames=200, advance=0.03)
     frames = list(src)
     return src, run_poses_only(src, frames, False), run_poses_only(src, frames, True)
 
@@ -73,7 +74,7 @@ def test_translation_only_klt_observations_still_close_the_loop():
     # mono.align_first_view = false: keyframe observations as frame-to-frame KLT tracked them
     # (faster; each track drifts with its patch's deformation, which the BA cannot tell from
     # geometry); the same short loop still closes, to 3x.
-    src = loop_source(seed=2, n_frames=200, advance=0.03)
+    src = out_and_back_source(seed=2, n_frames=200, advance=0.03)
     frames = list(src)
     off, on = (run_poses_only(src, frames, lc, align_first_view=False) for lc in (False, True))
     g_off = start_return_gap(*off.trajectory(), *src.ground_truth())

@@ -16,13 +16,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from bench.bench_mono import loop_sim3_error, loop_source, run_mono
 from engine.camera import depth_to_points
 from engine.config import Config
-from engine.eval.trajectory import ate, path_length
+from engine.eval.trajectory import ate, loop_sim3_error, path_length
 from engine.io.trajectory import read_tum
-from engine.mono.engine import MonoEngine
+from engine.mono.engine import MonoEngine, run_offline
 from frontends.runner import Runner
+from frontends.sources.synthetic import out_and_back_source
 from tests.engine.test_mono_loop import run_poses_only
 
 GAP = (85, 105)  # black frames [start, end)
@@ -42,7 +42,7 @@ def _gap_frames(src) -> list:
 
 @pytest.fixture(scope="module")
 def gap_runs():
-    src = loop_source(seed=2, n_frames=200, advance=0.03)
+    src = out_and_back_source(seed=2, n_frames=200, advance=0.03)
     frames = _gap_frames(src)
     return src, frames, _run(src, frames, True), _run(src, frames, False)
 
@@ -111,9 +111,9 @@ def test_merged_maps_keyframes_are_fused_on_the_true_surface():
     # second map's keyframe depths lie on the rendered scene about as well as the first map's,
     # and so does the fused surface. (With SLAM poses a keyframe's depth is off the surface by
     # a few % of the 52 mm scene depth: this checks the merge, not the depth's accuracy.)
-    src = loop_source(seed=2, n_frames=200, advance=0.03)
+    src = out_and_back_source(seed=2, n_frames=200, advance=0.03)
     frames = _gap_frames(src)
-    eng = run_mono(src, frames, new_map_after_frames=10)
+    eng = run_offline(src, frames, new_map_after_frames=10)
     assert len(eng.merges) == 1
     second = set(eng.merges[0]["keyframes"])
     # (a keyframe without neighbours of its own map when its depth is due has none)
