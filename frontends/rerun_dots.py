@@ -39,7 +39,7 @@ from engine.active.dots import STATUS_NAMES, DotDetections, DotMatches
 from engine.active.rays import ActiveRig
 from engine.camera import pose_inverse
 from engine.types import CameraModel
-from frontends.rerun_sink import _guarded
+from frontends.rerun_sink import sink_guarded
 
 log = logging.getLogger(__name__)
 
@@ -228,7 +228,7 @@ class DotScanRecorder:
         )
         self._static_rig = rig
 
-    @_guarded
+    @sink_guarded
     def log(
         self,
         image: npt.ArrayLike,
@@ -308,7 +308,7 @@ class DotScanRecorder:
         s.log(SUMMARY, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
         return True
 
-    @_guarded
+    @sink_guarded
     def close(self) -> None:
         """Flush; finish the .rrd file of a recording created here."""
         if self._closed:

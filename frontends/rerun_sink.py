@@ -88,7 +88,7 @@ DEPTH_UNIT_M = 1e-4  # depth is stored as uint16 PNG in units of 0.1 mm (max 6.5
 _F = TypeVar("_F", bound=Callable[..., Any])
 
 
-def _guarded(method: _F) -> _F:
+def sink_guarded(method: _F) -> _F:
     """Catch any exception of a sink method: warn once per method, then only at debug level."""
 
     @functools.wraps(method)
@@ -417,7 +417,7 @@ class RerunSink:
 
     # -- Sink protocol ---------------------------------------------------------------------
 
-    @_guarded
+    @sink_guarded
     def on_start(self, calibration: object, mode: str) -> None:
         """Log the static things: view coordinates, the camera's Pinhole, the blueprint.
 
@@ -434,7 +434,7 @@ class RerunSink:
             self._log_pinhole(*cam)
         self.stream.log(LOG, rr.TextLog(f"run started: mode={mode}", level=rr.TextLogLevel.INFO))
 
-    @_guarded
+    @sink_guarded
     def on_frame(self, frame: Frame, result: StepResult) -> None:
         """Log one step: pose, trajectory, image + features (every image_stride frames), timings.
 
@@ -494,7 +494,7 @@ class RerunSink:
         n_feat = 0 if result.features is None else len(result.features)
         self.stream.log(f"{STATS}/features", rr.Scalars(float(n_feat)))
 
-    @_guarded
+    @sink_guarded
     def on_keyframe(self, keyframe: Keyframe, keyframe_poses: dict[int, np.ndarray]) -> None:
         """Log all keyframes (points, frusta) and the keyframe graph from the optimised poses.
 
@@ -526,7 +526,7 @@ class RerunSink:
         segments = _frustum_segments(Ts[-FRUSTA_WINDOW:], K, size, scale)
         self.stream.log(FRUSTA, rr.LineStrips3D(segments, colors=[[80, 160, 255]]))
 
-    @_guarded
+    @sink_guarded
     def on_depth(self, keyframe: Keyframe, depth: DepthMap) -> None:
         """Log a keyframe's dense depth under its own pose and pinhole, and its confidence.
 
@@ -566,7 +566,7 @@ class RerunSink:
         c8 = (np.clip(c, 0.0, 1.0) * 255.0).astype(np.uint8)
         self.stream.log(CONF, self._encode_image(cv2.applyColorMap(c8, cv2.COLORMAP_VIRIDIS)))
 
-    @_guarded
+    @sink_guarded
     def on_map(self, points_world: np.ndarray, colors: np.ndarray | None) -> None:
         """Log the local map's landmarks.
 
@@ -581,7 +581,7 @@ class RerunSink:
             rr.Points3D(pts, colors=cols if cols is not None else [[200, 200, 200]], radii=-1.5),
         )
 
-    @_guarded
+    @sink_guarded
     def on_mesh(
         self, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | None
     ) -> None:
@@ -602,7 +602,7 @@ class RerunSink:
             ),
         )
 
-    @_guarded
+    @sink_guarded
     def on_texture(self, **kwargs: object) -> None:
         """Log a textured mesh and/or texture images.
 
@@ -645,7 +645,7 @@ class RerunSink:
             ),
         )
 
-    @_guarded
+    @sink_guarded
     def close(self) -> None:
         """Flush everything; finish the .rrd file (a served recording stays up until exit)."""
         if self._closed:
