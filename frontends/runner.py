@@ -15,6 +15,8 @@ import logging
 import os
 import resource
 import shutil
+import signal
+import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -246,6 +248,7 @@ class Runner:
             length_unit=engine.length_unit, deterministic=engine.deterministic and not live
         )
         self._t_start = 0.0
+        self._ctrl_c = False
 
     def run(self) -> RunSummary:
         """Run to the end of the source (or max_frames, Ctrl-C, or an input error).
@@ -264,11 +267,14 @@ class Runner:
         t_start = self._t_start = time.perf_counter()
         s = self.summary
         error: EndofuseError | None = None
+        restore = self._catch_ctrl_c()
         try:
             for frame in self.source:
                 if self.max_frames is not None and s.frames >= self.max_frames:
                     break
                 self._one(frame)
+                if self._ctrl_c:
+                    raise KeyboardInterrupt
                 bar.update(1)
                 if s.frames % 25 == 0:
                     bar.set_postfix(
@@ -290,6 +296,7 @@ class Runner:
             s.error = str(e)
             error = e
         finally:
+            restore()
             bar.close()
             s.stream_s = s.wall_s = time.perf_counter() - t_start
             s.dropped_frames = int(getattr(self.source, "dropped", 0))
@@ -298,6 +305,21 @@ class Runner:
         if error is not None:
             raise error
         return s
+
+    def _catch_ctrl_c(self):
+        """The first Ctrl-C stops the run after the frame in hand (a flag, so no exception lands
+        inside a library call or a finaliser, where Python would swallow it); a second one
+        interrupts at once. Returns the function that puts the previous handler back."""
+        if threading.current_thread() is not threading.main_thread():
+            return lambda: None
+        previous = signal.getsignal(signal.SIGINT)
+
+        def first(signum, frame):
+            self._ctrl_c = True
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+        signal.signal(signal.SIGINT, first)
+        return lambda: signal.signal(signal.SIGINT, previous)
 
     def _no_pose_message(self) -> str:
         n = self.summary.frames

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -289,3 +290,38 @@ def test_the_runner_uses_only_the_engine_interface(tmp_path):
     np.testing.assert_allclose(mesh.vertices, [[0, 0, 1], [0.1, 0, 1], [0, 0.1, 1]], atol=1e-6)
     run = json.loads((tmp_path / "run.json").read_text())
     assert run["stages"]["fusion"]["count"] == 2 and run["mesh"]["triangles"] == 1
+
+
+def test_ctrl_c_in_a_finaliser_still_stops_the_run(tmp_path):
+    """Ctrl-C lands while Python runs a finaliser (where a KeyboardInterrupt would be swallowed
+    as "Exception ignored"): the run still stops after that frame, as interrupted, with the
+    outputs of the frames done."""
+    import os
+    import signal
+
+    from engine.types import Frame
+
+    n = 9
+    img = np.zeros((24, 32, 3), np.uint8)
+
+    class _Finaliser:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # the handler runs here, inside __del__
+
+    class _Source(list):
+        calibration = None
+
+        def __iter__(self):
+            for i in range(n):
+                if i == 3:
+                    _Finaliser()  # dropped at once: __del__ runs now
+                yield Frame(i, 0.1 * i, img, depth=np.ones((24, 32), np.float32))
+
+    cfg = Config.load(None, "rgbd")
+    eng = _ProtocolOnlyEngine(n)
+    s = Runner(eng, _Source(), tmp_path, cfg, progress=False).run()
+    assert s.status == "interrupted" and s.frames == 4 and eng.finished
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run["status"] == "interrupted" and run["frames"] == 4
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
