@@ -313,6 +313,8 @@ class Runner:
         if threading.current_thread() is not threading.main_thread():
             return lambda: None
         previous = signal.getsignal(signal.SIGINT)
+        if previous in (signal.SIG_IGN, None):  # ignored (nohup, a background job) or not ours
+            return lambda: None
 
         def first(signum, frame):
             self._ctrl_c = True

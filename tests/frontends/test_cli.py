@@ -233,6 +233,8 @@ def test_ctrl_c_keeps_the_outputs_so_far(tmp_path: Path):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # Ctrl-C's default disposition, as under a terminal (a background test run has it ignored)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     # Wait until the run has made its second keyframe (frames were processed), then press Ctrl-C.
     deadline = time.monotonic() + 300

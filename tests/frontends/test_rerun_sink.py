@@ -425,6 +425,14 @@ def _listening(pid: int) -> dict[int, str]:
     return found
 
 
+def _terminal_sigint() -> None:
+    """In the child: Ctrl-C's default disposition, as under a terminal (a test run in the
+    background inherits SIGINT ignored, and Python then keeps ignoring it)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_serve_listens_on_loopback_only(tmp_path: Path) -> None:
     """`endofuse run --serve`: a real run on free ports; every socket the process and its
     children listen on is 127.0.0.1/::1, the web viewer answers there, Ctrl-C ends it all."""
@@ -437,7 +445,14 @@ def test_serve_listens_on_loopback_only(tmp_path: Path) -> None:
         sys.executable, "-m", "frontends.cli", "run", "--max-frames", "3", "--serve",
         "--port", str(web), "--grpc-port", str(grpc), "--out", str(tmp_path / "run"),
     ]  # fmt: skip
-    p = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        cmd,
+        cwd=root,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=_terminal_sigint,
+    )
     try:
         lines = []
         for line in p.stdout:  # the run, then "serving ...", then it waits for Ctrl-C

@@ -320,8 +320,13 @@ def test_ctrl_c_in_a_finaliser_still_stops_the_run(tmp_path):
 
     cfg = Config.load(None, "rgbd")
     eng = _ProtocolOnlyEngine(n)
-    s = Runner(eng, _Source(), tmp_path, cfg, progress=False).run()
+    # Ctrl-C as in a terminal (a test run in the background inherits SIGINT ignored)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        s = Runner(eng, _Source(), tmp_path, cfg, progress=False).run()
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert s.status == "interrupted" and s.frames == 4 and eng.finished
     run = json.loads((tmp_path / "run.json").read_text())
     assert run["status"] == "interrupted" and run["frames"] == 4
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
