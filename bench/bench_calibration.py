@@ -29,7 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from engine.calibration import (  # noqa: E402
+from engine.calib.calibrate import (  # noqa: E402
     Board,
     calibrate_camera,
     calibrate_stereo,

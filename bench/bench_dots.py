@@ -1,7 +1,7 @@
 """Active dot-matrix stereo against the published miniaturised 3-D endoscope figures.
 
 Everything runs on a rig calibrated FROM IMAGES, as `endofuse calibrate camera --stage-z` and
-`endofuse calibrate projector` do (engine.calibration.calibrate_camera on checkerboards at 19.75
+`endofuse calibrate projector` do (engine.calib.calibrate.calibrate_camera on checkerboards at 19.75
 and 24.75 mm; engine.active.projector.calibrate_projector on plain screens at 16-46 mm), never on
 the simulator's true parameters. Targets: a plane at 15-45 mm (5 mm steps), the step target
 (9.2 mm) turned by 0/20/40/60 deg about an axis 43 mm away, two touching cylinders (12.34 and
@@ -28,7 +28,6 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from engine import fitting
 from engine.active.creases import refit_planes
 from engine.active.dots import (
     ExtractConfig,
@@ -40,9 +39,10 @@ from engine.active.dots import (
 )
 from engine.active.projector import calibrate_projector, error_3d, stage_plane
 from engine.active.rays import camera_rays, intersect_plane, projector_rays
-from engine.calibration import Board, calibrate_camera, detect_board
+from engine.calib.calibrate import Board, calibrate_camera, detect_board
 from engine.camera import project_distorted
-from frontends.sources import dotsim as ds
+from engine.geometry import fitting
+from frontends.sources.sim import dots as ds
 
 MM = 1e-3
 SHOTS = 10  # noise seeds of each step rotation and of the cylinders

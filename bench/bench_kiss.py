@@ -18,7 +18,7 @@ from pathlib import Path
 from engine.config import Config
 from engine.eval.trajectory import evaluate
 from engine.io.trajectory import read_tum
-from engine.pipeline import Engine
+from engine.slam.pipeline import Engine
 from frontends.runner import Runner
 from frontends.sources.registry import open_source
 

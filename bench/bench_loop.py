@@ -24,10 +24,10 @@ import numpy as np
 from engine.camera import pose_inverse
 from engine.config import Config
 from engine.eval.trajectory import ate, path_length, rotation_angle
-from engine.pipeline import Engine
+from engine.slam.pipeline import Engine
 from frontends.sources.recording import RecordingSource
 from frontends.sources.registry import DEFAULT_RECORDING
-from frontends.sources.synthetic import SyntheticStereoSource, make_scene, make_trajectory
+from frontends.sources.sim.synthetic import SyntheticStereoSource, make_scene, make_trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED, N_LOOP, ADVANCE, RETRACE = 1, 200, 0.04, 40

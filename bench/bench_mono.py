@@ -39,8 +39,8 @@ import numpy as np
 from engine.config import Config, MonoDepthConfig
 from engine.depth.mono import Undistorter, depth_from_views
 from engine.eval.trajectory import evaluate, loop_sim3_error, start_return_gap
-from engine.mono.engine import run_offline
-from frontends.sources.synthetic import out_and_back_source
+from engine.slam.mono.engine import run_offline
+from frontends.sources.sim.synthetic import out_and_back_source
 
 log = logging.getLogger(__name__)
 
@@ -240,7 +240,7 @@ def colmap_side(name: str, work: Path) -> tuple[dict, tuple[np.ndarray, np.ndarr
 
 def ours_side(name: str, work: Path) -> tuple[dict, tuple[np.ndarray, np.ndarray] | None]:
     """Our MonoEngine through the Runner on one set: figures and its trajectory."""
-    from engine.mono.engine import MonoEngine
+    from engine.slam.mono.engine import MonoEngine
     from frontends.runner import Runner
 
     src, _, _, _ = open_mono_set(name)
@@ -319,7 +319,7 @@ def depth_errors(depth: np.ndarray, gt: np.ndarray) -> dict:
 
 def _depth_source(width: int):
     """The synthetic mono sequence of the depth benches (250 frames, 4:3) and its undistorter."""
-    from frontends.sources.synthetic import SyntheticStereoSource
+    from frontends.sources.sim.synthetic import SyntheticStereoSource
 
     src = SyntheticStereoSource(seed=0, n_frames=250, mono=True, width=width, height=width * 3 // 4)
     return src, Undistorter(src.calibration)
@@ -360,7 +360,7 @@ def bench_depth_pipeline(width: int = 640) -> dict:
     the synthetic sequence of bench_depth; each keyframe's depth against the rendered depth,
     scale-aligned per keyframe (the target's measure) and by the trajectory's one Sim(3) scale."""
     from engine.eval.trajectory import ate
-    from engine.mono.engine import MonoConfig, MonoEngine
+    from engine.slam.mono.engine import MonoConfig, MonoEngine
 
     src, und = _depth_source(width)
     cfg = Config.load(None, "mono")

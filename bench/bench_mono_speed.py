@@ -21,14 +21,14 @@ import numpy as np
 
 from engine.config import Config
 from engine.eval.trajectory import ate, path_length
-from engine.mono.engine import MonoConfig, MonoEngine
+from engine.slam.mono.engine import MonoConfig, MonoEngine
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 
 
 def _frames_synthetic(n: int = 300):
-    from frontends.sources.synthetic import SyntheticStereoSource
+    from frontends.sources.sim.synthetic import SyntheticStereoSource
 
     src = SyntheticStereoSource(seed=1, n_frames=n, mono=True, loop=True, width=640, height=480)
     return src, list(src)

@@ -20,7 +20,7 @@ import numpy as np
 from engine.camera import project_distorted
 from engine.config import Config
 from engine.eval.trajectory import evaluate
-from engine.pipeline import Engine
+from engine.slam.pipeline import Engine
 from frontends.runner import Runner
 from frontends.sources.registry import DEFAULT_RECORDING, open_source
 

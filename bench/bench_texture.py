@@ -261,7 +261,7 @@ def _peer_colormap(run: Path, mesh_path: Path) -> tuple[np.ndarray, float]:
 def main(out_dir: Path | None = None) -> dict:
     """Run the benchmark; write bench_texture.json and the PNG renders into out_dir."""
     from engine.io.trajectory import read_tum
-    from frontends.sources.synthetic import SyntheticStereoSource
+    from frontends.sources.sim.synthetic import SyntheticStereoSource
     from texture import run as trun
     from texture.render import MeshRaycaster, render_atlas, render_vertex_colors
 

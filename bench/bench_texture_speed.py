@@ -1,6 +1,6 @@
 """Texturing speed: a 200k-face mesh from 100 keyframes (target: at most 60 s on this machine).
 
-Scene: the synthetic tissue tube (frontends.sources.synthetic), its true mesh decimated to 200k
+Scene: the synthetic tissue tube (frontends.sources.sim.synthetic), its true mesh decimated to 200k
 faces, 100 keyframes rendered with the moving scope light along the default trajectory (pinhole
 left camera, no distortion: keyframes are rectified images), written as a run dir; then
 `texture.run.main` with colour correction. Peer in the same run: Open3D's colour-map pipeline
@@ -30,7 +30,12 @@ N_FACES = 200_000
 def _make_run(run: Path) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """Write keyframes, cameras.json and mesh.ply; return images, depths, K."""
     from engine.io.ply import write_ply
-    from frontends.sources.synthetic import StereoRenderer, make_rig, make_scene, make_trajectory
+    from frontends.sources.sim.synthetic import (
+        StereoRenderer,
+        make_rig,
+        make_scene,
+        make_trajectory,
+    )
     from texture.surface import Surface, decimate
 
     scene = make_scene("tube")

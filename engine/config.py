@@ -41,7 +41,7 @@ class TrackingConfig(_Stage):
     odometry: Literal["features", "kiss-icp"] = Field(
         "features",
         description="frame pose: KLT features + PnP, or kiss-icp on the depth (RGB-D only; "
-        "engine/odometry_kiss.py)",
+        "engine/slam/odometry_kiss.py)",
     )
 
 
@@ -639,7 +639,7 @@ class EvalConfig(_Stage):
 
 
 class SyntheticConfig(_Stage):
-    """The synthetic stereo endoscope recording (`python -m frontends.sources.synthetic`)."""
+    """The synthetic stereo endoscope recording (`python -m frontends.sources.sim.synthetic`)."""
 
     seed: int = Field(0, description="scene, trajectory and noise seed")
     frames: int = Field(250, gt=0, description="sequence length")

@@ -125,8 +125,8 @@ def run(
     """Track, build keyframes, compute dense depth and fuse a mesh; write the run directory."""
     from engine import units
     from engine.config import Config
-    from engine.pipeline import Engine
     from engine.run_dir import RunDir
+    from engine.slam.pipeline import Engine
     from frontends.calib_io import save_calibration
     from frontends.rerun_sink import open_sink
     from frontends.runner import Runner, check_run_dir, clear_run_dir
@@ -155,7 +155,7 @@ def run(
         if src.calibration is None:
             raise InputError("the source has no calibration: pass --calib FILE", path=source)
         if cfg.run.mode == "mono":
-            from engine.mono.engine import MonoEngine
+            from engine.slam.mono.engine import MonoEngine
 
             if cfg.tracking.odometry != "features":
                 raise InputError("--odometry kiss-icp needs depth: use it with --mode rgbd")

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import typer
 
-from engine.calibration import (
+from engine.calib.calibrate import (
     BOARD_TYPES,
     MODELS,
     Board,
@@ -374,7 +374,7 @@ def detect_files(
     Args:
         files: image files.
         board: the target.
-        max_side: see `engine.calibration.detect_board`.
+        max_side: see `engine.calib.calibrate.detect_board`.
         progress: show the progress bar.
         desc: the bar's label.
 

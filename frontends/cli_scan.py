@@ -15,12 +15,12 @@ import cv2
 import numpy as np
 import typer
 
-from engine import fitting
 from engine.active.creases import refit_planes
 from engine.active.dots import REJECTION_REASONS, average_frames, burst_refine, spots
 from engine.active.dots import scan as scan_image
 from engine.config import Config, FitConfig
 from engine.errors import EndofuseError, InputError
+from engine.geometry import fitting
 from engine.io.atomic import write_text
 from engine.io.ply import write_ply
 from frontends.rig_io import load_rig

@@ -50,7 +50,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from engine.camera import Rectification, rectify_rig
-from engine.sinks import NullSink, Sink
+from engine.slam.sinks import NullSink, Sink
 from engine.types import CameraModel, DepthMap, Frame, Keyframe, StepResult, StereoRig
 
 log = logging.getLogger(__name__)

@@ -1,7 +1,7 @@
 """The driver: iterates a source through an engine's step, times the stages, reports to sinks,
-writes checkpoints and the run directory. It uses only the engine interface of engine/slam_api.py
+writes checkpoints and the run directory. It uses only the engine interface of engine/slam/api.py
 (step -> StepResult, snapshot / finish -> Reconstruction). (DESIGN puts Runner in
-engine/pipeline.py; it lives here because it does file I/O, which engine/ never does.)
+engine/slam/pipeline.py; it lives here because it does file I/O, which engine/ never does.)
 
 The run directory's layout, units and pose convention are engine/run_dir.py's (RunDir writes
 every file). While running: config.toml first, keyframe images as they come, trajectories and
@@ -29,8 +29,8 @@ from engine import units
 from engine.config import Config
 from engine.errors import EndofuseError, InputError, TrackingError
 from engine.run_dir import MARKERS, RunDir
-from engine.sinks import NullSink, Sink
-from engine.slam_api import SlamEngine
+from engine.slam.api import SlamEngine
+from engine.slam.sinks import NullSink, Sink
 from engine.types import Reconstruction
 from frontends.sources.base import FrameSource
 

@@ -30,7 +30,7 @@ from engine.active.rays import ActiveRig, camera_rays, normalised_to_rays, trian
 from engine.active.refine import windowed_centres
 from engine.camera import project_distorted, undistort_points
 from engine.config import CreaseConfig
-from engine.fitting import (
+from engine.geometry.fitting import (
     _PARALLEL_DEG,
     PlaneFit,
     perpendicular_basis,

@@ -40,8 +40,8 @@ from engine.active.refine import RefineConfig, refine_points
 from engine.camera import undistort_points
 from engine.config import ExtractConfig, MatchConfig
 from engine.errors import FrameError
-from engine.fitting import Spots, robust_sigma
 from engine.geometry.colour import to_grey
+from engine.geometry.fitting import Spots, robust_sigma
 from engine.types import F64
 
 log = logging.getLogger(__name__)

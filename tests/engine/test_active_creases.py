@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine import fitting
 from engine.active.creases import CreaseConfig, _sides, _SpotModel, refit_planes
 from engine.active.dots import ExtractConfig, scan, spots
 from engine.camera import project_distorted
-from frontends.sources import dotsim as ds
+from engine.geometry import fitting
+from frontends.sources.sim import dots as ds
 
 MM = 1e-3
 

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from engine import fitting
 from engine.active.dots import (
     DUPLICATE,
     INCONSISTENT,
@@ -24,7 +23,8 @@ from engine.active.rays import ActiveRig, projector_rays, triangulate
 from engine.active.refine import RefineConfig
 from engine.camera import project_distorted
 from engine.errors import CalibrationError, FrameError
-from frontends.sources import dotsim as ds
+from engine.geometry import fitting
+from frontends.sources.sim import dots as ds
 
 MM = 1e-3
 

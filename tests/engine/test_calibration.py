@@ -1,4 +1,5 @@
-"""engine.calibration: synthetic boards rendered by known cameras, and the real calibration sets."""
+"""engine.calib.calibrate: synthetic boards rendered by known cameras, and the real calibration
+sets."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from engine.calibration import (
+from engine.calib.calibrate import (
     Board,
     Detection,
     calibrate_camera,

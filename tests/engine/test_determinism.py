@@ -22,12 +22,12 @@ import pytest
 import trimesh
 
 from engine.config import Config, LoopConfig
-from engine.loop import StereoLoopCloser
-from engine.mapper import canonical_mesh
-from engine.mono.engine import MonoEngine
-from engine.mono.place import Vocabulary
+from engine.slam.loop import StereoLoopCloser
+from engine.slam.mapper import canonical_mesh
+from engine.slam.mono.engine import MonoEngine
+from engine.slam.mono.place import Vocabulary
 from frontends.runner import Runner
-from frontends.sources.synthetic import SyntheticStereoSource
+from frontends.sources.sim.synthetic import SyntheticStereoSource
 
 ROOT = Path(__file__).resolve().parents[2]
 LOAD_S = 240  # each busy process ends by itself after this, if the test does not stop it first

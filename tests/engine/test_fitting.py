@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from engine import fitting
 from engine.errors import InputError
+from engine.geometry import fitting
 
 
 def _plane_points(n, d, rng, count=400, noise=1e-5):

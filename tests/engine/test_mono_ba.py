@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from engine.mono.ba import windowed_ba
-from engine.mono.ba_worker import BAWorker
+from engine.slam.mono.ba import windowed_ba
+from engine.slam.mono.ba_worker import BAWorker
 
 
 def _problem(seed: int = 0, n_kf: int = 6, n_pts: int = 400):
@@ -87,7 +87,7 @@ def test_worker_process_returns_the_same_solution():
 
 
 def test_problem_packing_for_the_pipe_is_exact():
-    from engine.mono.ba_worker import pack_problem, unpack_problem
+    from engine.slam.mono.ba_worker import pack_problem, unpack_problem
 
     problem, _, _ = _problem(seed=4)
     back = unpack_problem(pack_problem(problem))

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from engine.config import MonoDepthConfig
 from engine.depth.mono import Undistorter, depth_from_views, triangulate_on_rays
 from engine.errors import FrameError, InputError
-from frontends.sources.synthetic import SyntheticStereoSource
+from frontends.sources.sim.synthetic import SyntheticStereoSource
 
 REF = 120  # keyframe index in the synthetic sequence (mid-trajectory, the scope moving fastest)
 OFFSETS = (-60, -40, -20, 20, 40, 60)  # neighbour frames: baselines about 2-6 mm at 58 mm depth

@@ -11,9 +11,9 @@ import pytest
 from engine.config import Config
 from engine.errors import FrameError, TrackingError
 from engine.eval.trajectory import ate, path_length
-from engine.mono.engine import MonoConfig, MonoEngine
+from engine.slam.mono.engine import MonoConfig, MonoEngine
 from engine.types import CameraModel, Frame
-from frontends.sources.synthetic import SyntheticStereoSource
+from frontends.sources.sim.synthetic import SyntheticStereoSource
 from tests.conftest import require_data
 
 
@@ -73,7 +73,7 @@ def test_a_late_ba_result_moves_the_landmarks_made_since(synthetic):
     window keyframe's correction (left behind, the next PnP would mix two worlds)."""
     from concurrent.futures import Future
 
-    from engine.mono.engine import _BAJob
+    from engine.slam.mono.engine import _BAJob
 
     src, frames = synthetic
     eng = MonoEngine(_cfg(), src.calibration, mono=MonoConfig(loop_closure=False))

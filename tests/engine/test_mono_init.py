@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from engine.camera import pose_inverse
 from engine.errors import TrackingError
-from engine.mono.init import initialise_two_view, triangulate
+from engine.slam.mono.init import initialise_two_view, triangulate
 
 K = np.array([[520.0, 0, 320.0], [0, 520.0, 240.0], [0, 0, 1]])
 

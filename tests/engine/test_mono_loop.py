@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from engine.eval.trajectory import loop_sim3_error, start_return_gap
-from engine.mono.engine import MonoEngine, run_offline
-from frontends.sources.synthetic import out_and_back_source
+from engine.slam.mono.engine import MonoEngine, run_offline
+from frontends.sources.sim.synthetic import out_and_back_source
 
 
 def run_poses_only(src, frames, loop_closure: bool, **mono_cfg) -> MonoEngine:

@@ -20,9 +20,9 @@ from engine.camera import depth_to_points
 from engine.config import Config
 from engine.eval.trajectory import ate, loop_sim3_error, path_length
 from engine.io.trajectory import read_tum
-from engine.mono.engine import MonoEngine, run_offline
+from engine.slam.mono.engine import MonoEngine, run_offline
 from frontends.runner import Runner
-from frontends.sources.synthetic import out_and_back_source
+from frontends.sources.sim.synthetic import out_and_back_source
 from tests.engine.test_mono_loop import run_poses_only
 
 GAP = (85, 105)  # black frames [start, end)

@@ -1,11 +1,11 @@
-"""Affine patch alignment (engine.mono.refine) against a known warp of a textured image."""
+"""Affine patch alignment (engine.slam.mono.refine) against a known warp of a textured image."""
 
 import cv2
 import numpy as np
 
 from engine.config import TrackingConfig
-from engine.mono.refine import align_to_first_view, neighbour_affine
-from engine.tracking import track_klt
+from engine.slam.mono.refine import align_to_first_view, neighbour_affine
+from engine.slam.tracking import track_klt
 
 
 def _texture(seed: int = 0, shape: tuple[int, int] = (240, 320)) -> np.ndarray:

@@ -1,5 +1,5 @@
-"""RGB-D odometry by kiss-icp (engine/odometry_kiss.py) through the engine: a rendered cavity with
-known poses, the 7-Scenes recording against its poses, and depth that is not there."""
+"""RGB-D odometry by kiss-icp (engine/slam/odometry_kiss.py) through the engine: a rendered
+cavity with known poses, the 7-Scenes recording against its poses, and depth that is not there."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ from scipy.spatial.transform import Rotation
 
 from engine.config import Config
 from engine.eval.trajectory import evaluate
-from engine.pipeline import Engine
+from engine.slam.pipeline import Engine
 from engine.types import Frame
-from frontends.sources.synthetic import StereoRenderer, make_rig, make_scene
+from frontends.sources.sim.synthetic import StereoRenderer, make_rig, make_scene
 from tests.conftest import require_data
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -169,7 +169,7 @@ def test_depth_of_another_size_is_named():
 def test_kiss_icp_needs_depth():
     """kiss-icp on a stereo run: refused with the fix."""
     from engine.errors import InputError
-    from frontends.sources.synthetic import make_rig
+    from frontends.sources.sim.synthetic import make_rig
 
     cfg = Config.load(None, "stereo", overrides={"tracking": {"odometry": "kiss-icp"}})
     with pytest.raises(InputError, match="--mode rgbd"):

@@ -11,12 +11,12 @@ from engine.camera import pose_inverse, project_distorted, transform_points
 from engine.config import Config
 from engine.errors import FrameError, InputError, TrackingError
 from engine.eval.trajectory import evaluate
-from engine.mapper import resolve_fusion_scale
-from engine.pipeline import Engine
+from engine.slam.mapper import resolve_fusion_scale
+from engine.slam.pipeline import Engine
 from engine.types import DepthMap, Frame
 from frontends.sources.recording import RecordingSource
 from frontends.sources.registry import DEFAULT_RECORDING
-from frontends.sources.synthetic import SyntheticStereoSource
+from frontends.sources.sim.synthetic import SyntheticStereoSource
 
 N = 60
 

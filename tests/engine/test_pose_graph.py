@@ -6,7 +6,7 @@ import numpy as np
 
 from engine.camera import pose_inverse, transform_points
 from engine.config import PoseGraphConfig
-from engine.pose_graph import PoseGraph, StereoObservation
+from engine.slam.pose_graph import PoseGraph, StereoObservation
 
 FX = FY = 500.0
 CX, CY, B = 320.0, 240.0, 0.005

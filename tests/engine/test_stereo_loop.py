@@ -11,12 +11,12 @@ import pytest
 from engine.camera import pose_inverse
 from engine.config import Config
 from engine.eval.trajectory import ate
-from engine.pipeline import Engine
-from engine.pose_graph import optimise_pose_graph
+from engine.slam.pipeline import Engine
+from engine.slam.pose_graph import optimise_pose_graph
 from engine.types import Reconstruction
 from frontends.sources.recording import RecordingSource
 from frontends.sources.registry import DEFAULT_RECORDING
-from frontends.sources.synthetic import SyntheticStereoSource, make_scene, make_trajectory
+from frontends.sources.sim.synthetic import SyntheticStereoSource, make_scene, make_trajectory
 
 SEED, N_LOOP, ADVANCE, RETRACE = 1, 100, 0.03, 25
 RETURN_RADIUS_M = 0.002  # frames back within 2 mm of the start (ground truth) count as returned

@@ -5,9 +5,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from engine import tracking as trk
 from engine.camera import pose_inverse, project, transform_points
 from engine.config import KeyframeConfig, TrackingConfig
+from engine.slam import tracking as trk
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 

@@ -15,7 +15,7 @@ import rerun as rr
 
 from engine.eval.trajectory import evaluate
 from engine.io.trajectory import read_tum
-from frontends.sources.synthetic import render_recording
+from frontends.sources.sim.synthetic import render_recording
 
 ROOT = Path(__file__).resolve().parents[2]
 N = 40
@@ -121,7 +121,7 @@ def test_run_mesh_lies_on_the_true_surface(run_dir: Path, recording: Path):
     assert len(V) > 1000 and len(mesh.triangles) > 1000
     assert b"unit metres" in (run_dir / "mesh.ply").read_bytes()[:300]
     # The run's world is camera 0; the scene's world is the ground truth's.
-    from frontends.sources.synthetic import SyntheticStereoSource
+    from frontends.sources.sim.synthetic import SyntheticStereoSource
 
     T0 = read_tum(recording / "groundtruth.tum")[1][0]
     scene = SyntheticStereoSource(seed=3, n_frames=N, atlas_width=256)

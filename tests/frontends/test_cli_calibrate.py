@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from engine.calibration import Board, render_board
+from engine.calib.calibrate import Board, render_board
 from engine.types import CameraModel
 from frontends.calib_io import load_calibration, load_stage_pose
 from frontends.cli_calibrate import app, split_right, split_stage_z

@@ -126,7 +126,7 @@ def test_scan_and_fit_take_their_sections_from_the_config(tmp_path):
     from frontends.cli_scan import app as scan_app
     from frontends.cli_scan import fit_app
     from frontends.rig_io import save_rig
-    from frontends.sources import dotsim as ds
+    from frontends.sources.sim import dots as ds
 
     rig = ds.default_rig()
     target = ds.step_target(0.0)
@@ -160,7 +160,7 @@ def test_scan_and_fit_take_their_sections_from_the_config(tmp_path):
 
 
 def test_synthetic_renderer_takes_its_section_from_the_config(tmp_path, monkeypatch, capsys):
-    from frontends.sources import synthetic
+    from frontends.sources.sim import synthetic
 
     seen = {}
 

@@ -27,7 +27,7 @@ from engine.active.projector import fit_dot_rays
 from engine.errors import CalibrationError
 from frontends.cli import app
 from frontends.rig_io import load_rig, save_rig
-from frontends.sources import dotsim as ds
+from frontends.sources.sim import dots as ds
 
 MM = 1e-3
 runner = CliRunner()

@@ -13,7 +13,7 @@ from engine.errors import CalibrationError
 from frontends.cli_scan import app as scan_app
 from frontends.cli_scan import fit_app
 from frontends.rig_io import load_rig, save_rig
-from frontends.sources import dotsim as ds
+from frontends.sources.sim import dots as ds
 
 MM = 1e-3
 

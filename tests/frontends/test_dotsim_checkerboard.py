@@ -1,4 +1,4 @@
-"""The simulated stage checkerboard (frontends.sources.dotsim over engine.calibration's
+"""The simulated stage checkerboard (frontends.sources.sim.dots over engine.calib.calibrate's
 chessboard pattern): OpenCV's detector finds its inner corners where cv2.projectPoints puts the
 stage-frame board corners."""
 
@@ -7,7 +7,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-import frontends.sources.dotsim as ds
+import frontends.sources.sim.dots as ds
 from engine.camera import pose_inverse
 
 

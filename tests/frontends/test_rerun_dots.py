@@ -16,7 +16,7 @@ from engine.active.rays import ActiveRig
 from frontends import rerun_dots as rd
 from frontends.cli_scan import app as scan_app
 from frontends.rig_io import save_rig
-from frontends.sources import dotsim as ds
+from frontends.sources.sim import dots as ds
 from tests.frontends.test_rerun_sink import _load
 
 MM = 1e-3

@@ -18,7 +18,7 @@ import pytest
 import rerun as rr
 
 from engine.camera import pose_inverse, project, rectify_rig, transform_points
-from engine.sinks import NullSink
+from engine.slam.sinks import NullSink
 from engine.types import CameraModel, DepthMap, Frame, Keyframe, StepResult, StereoRig
 from frontends import rerun_sink as rs
 
@@ -545,7 +545,7 @@ def test_stereo_run_logs_each_image_under_its_rectified_camera(tmp_path: Path) -
     from scipy.spatial import cKDTree
 
     from engine.config import Config
-    from engine.pipeline import Engine
+    from engine.slam.pipeline import Engine
     from frontends.runner import Runner
     from frontends.sources.recording import RecordingSource
     from frontends.sources.registry import DEFAULT_RECORDING

@@ -20,11 +20,11 @@ from engine.config import Config
 from engine.errors import InputError
 from engine.eval.trajectory import align_trajectory
 from engine.fusion.tsdf import TsdfVolume
-from engine.mapper import resolve_fusion_scale
-from engine.mono.engine import MonoEngine
+from engine.slam.mapper import resolve_fusion_scale
+from engine.slam.mono.engine import MonoEngine
 from engine.types import CameraModel
 from frontends.runner import PROJECT_ROOT, Runner, check_run_dir, clear_run_dir
-from frontends.sources.synthetic import SyntheticStereoSource
+from frontends.sources.sim.synthetic import SyntheticStereoSource
 
 
 def _ply_header(path: Path) -> list[str]:
@@ -114,7 +114,7 @@ def test_mono_cameras_keyframes_and_mesh_agree_on_the_final_poses(mono_run):
     vol, n_fused = None, 0
     for k in sorted(poses):
         try:
-            d = engine.mapper.kept_depth(k)
+            d = engine.slam.mapper.kept_depth(k)
         except KeyError:  # no dense depth (the first keyframe: no earlier view)
             continue
         if vol is None:  # the voxel size from the first fused keyframe, as the run's
@@ -204,7 +204,7 @@ def test_clear_run_dir_removes_links_not_their_targets(tmp_path):
 
 
 class _ProtocolOnlyEngine:
-    """A SLAM engine with nothing but the engine interface (engine/slam_api.py): the Runner must
+    """A SLAM engine with nothing but the engine interface (engine/slam/api.py): the Runner must
     drive it and write the run from its StepResults and Reconstruction alone."""
 
     mode = "rgbd"
@@ -230,7 +230,7 @@ class _ProtocolOnlyEngine:
                           map_points=np.zeros((3, 3)) if kf else None)  # fmt: skip
 
     def _rec(self, final: bool):
-        from engine.slam_api import keyframe_cameras
+        from engine.slam.api import keyframe_cameras
         from engine.types import Reconstruction, Trajectory
 
         n = len(self.stepped)

@@ -13,7 +13,7 @@ import pytest
 from engine.camera import pose_inverse, project_distorted, rectify_rig, undistort_points
 from engine.types import CameraModel, StereoRig
 from frontends.sources.base import FrameSource
-from frontends.sources.synthetic import SyntheticStereoSource
+from frontends.sources.sim.synthetic import SyntheticStereoSource
 
 REC = Path(__file__).resolve().parents[2] / "recordings" / "default"
 

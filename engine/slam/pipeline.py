@@ -1,12 +1,13 @@
 """The stereo / RGB-D engine: Engine.step(frame) -> StepResult, finish() -> Reconstruction (the
-SlamEngine interface of engine/slam_api.py).
+SlamEngine interface of engine/slam/api.py).
 
 Per frame: prepare (rectify) -> track (KLT) -> pose (PnP against the local map) -> keyframe? ->
-stereo landmarks -> pose graph (iSAM2 window) -> loop closure (engine.loop: place recognition,
+stereo landmarks -> pose graph (iSAM2 window) -> loop closure (engine.slam.loop: place recognition,
 a global SE(3) pose graph) -> dense depth -> fuse keyframes whose pose has settled (all again at
 finish, with the corrected poses, after a loop). It is composed of parts: the tracker
-(engine.tracking), the back end (engine.pose_graph.PoseGraph), the loop closer
-(engine.loop.StereoLoopCloser) and the mapper (engine.mapper.KeyframeMapper: depth and fusion).
+(engine.slam.tracking), the back end (engine.slam.pose_graph.PoseGraph), the loop closer
+(engine.slam.loop.StereoLoopCloser) and the mapper (engine.slam.mapper.KeyframeMapper: depth and
+fusion).
 The Runner in frontends/runner.py drives a source through it and writes the outputs.
 
 Frames: tracking runs in the rectified left camera ("rect"); poses that leave the engine are of the
@@ -22,19 +23,19 @@ import time
 import cv2
 import numpy as np
 
-from engine import tracking as trk
 from engine import units
 from engine.camera import Rectification, pose_inverse, rectify_rig, unproject
 from engine.config import Config
 from engine.depth.stereo import depth_from_stereo, make_stereo_matcher
 from engine.errors import FrameError, InputError
-from engine.loop import StereoLoopCloser
-from engine.mapper import KeyframeMapper
 from engine.masks import specular_mask, valid_region_mask
-from engine.odometry_kiss import KissOdometry
-from engine.pose_graph import PoseGraph, StereoObservation, relative_pose
 from engine.run_dir import Cameras
-from engine.slam_api import keyframe_cameras
+from engine.slam import tracking as trk
+from engine.slam.api import keyframe_cameras
+from engine.slam.loop import StereoLoopCloser
+from engine.slam.mapper import KeyframeMapper
+from engine.slam.odometry_kiss import KissOdometry
+from engine.slam.pose_graph import PoseGraph, StereoObservation, relative_pose
 from engine.types import (
     CameraModel,
     DepthMap,

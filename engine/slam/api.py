@@ -1,7 +1,7 @@
 """The one SLAM engine interface: what the Runner and the sinks may use of an engine.
 
-An engine (stereo / RGB-D: engine.pipeline.Engine; mono: engine.mono.engine.MonoEngine) is stepped
-frame by frame and finished once:
+An engine (stereo / RGB-D: engine.slam.pipeline.Engine; mono:
+engine.slam.mono.engine.MonoEngine) is stepped frame by frame and finished once:
 
     result = engine.step(frame)     # StepResult: pose, keyframe, map points, depth, loop, timings
     rec = engine.snapshot()         # Reconstruction so far (checkpoints): no mesh, no final BA

@@ -40,7 +40,7 @@ from scipy.optimize import brentq
 from scipy.spatial import cKDTree
 
 from engine.active.rays import ActiveRig
-from engine.calibration import Board, chessboard_shade
+from engine.calib.calibrate import Board, chessboard_shade
 from engine.camera import undistort_points
 from engine.geometry.rays import subsample_rays
 from engine.types import F64, CameraModel

@@ -1,5 +1,6 @@
 """KeyframeMapper: the keyframes' dense depth and their TSDF fusion beside tracking, a part both
-SLAM engines hold (engine.pipeline.Engine for stereo / RGB-D, engine.mono.engine.MonoEngine).
+SLAM engines hold (engine.slam.pipeline.Engine for stereo / RGB-D,
+engine.slam.mono.engine.MonoEngine).
 
 A keyframe's depth job is queued when the engine makes it; once its pose has left the engine's
 optimisation window it is fused into the volume (on the back-end worker, in order). Finished

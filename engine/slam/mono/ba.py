@@ -1,10 +1,10 @@
 """Windowed monocular bundle adjustment (GTSAM) and the Sim(3) pose graph of loop closure.
 
-Like engine/pose_graph.py (see there why not iSAM2): a fresh factor graph per call over a window of
-keyframes, solved by Levenberg-Marquardt from the current estimates. Variables: X(k) keyframe
-poses T_world_cam, L(j) landmarks (world, map units). Projection factors with a Huber kernel; the
-fixed keyframes (at least two: a monocular window has a 7-dof gauge including scale) are held by
-tight priors. Poses leave as 4x4 float64 arrays.
+Like engine/slam/pose_graph.py (see there why not iSAM2): a fresh factor graph per call over a
+window of keyframes, solved by Levenberg-Marquardt from the current estimates. Variables: X(k)
+keyframe poses T_world_cam, L(j) landmarks (world, map units). Projection factors with a Huber
+kernel; the fixed keyframes (at least two: a monocular window has a 7-dof gauge including scale) are
+held by tight priors. Poses leave as 4x4 float64 arrays.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
-from engine.pose_graph import levenberg_marquardt
+from engine.slam.pose_graph import levenberg_marquardt
 from engine.types import F64
 
 Observation = tuple[int, int, float, float]  # (keyframe id, landmark id, u, v) in pixels

@@ -1,13 +1,13 @@
-"""MonoEngine: monocular SLAM behind the SlamEngine interface of engine/slam_api.py (step ->
+"""MonoEngine: monocular SLAM behind the SlamEngine interface of engine/slam/api.py (step ->
 StepResult, finish -> Reconstruction; the Runner drives it).
 
 Per frame: prepare (undistort + resize to the working image, normalise the light) -> KLT tracks ->
 (until initialised: two-view initialisation against a reference frame) -> PnP against the map ->
 relocalisation when lost -> keyframe? -> the keyframe's tracks aligned with their landmarks' first
-views (engine.mono.refine) -> triangulate candidate tracks -> windowed BA (gtsam) ->
+views (engine.slam.mono.refine) -> triangulate candidate tracks -> windowed BA (gtsam) ->
 place recognition, Sim(3) loop closure -> dense depth of the previous keyframe and TSDF fusion on
-the back-end worker of its mapper (engine.mapper.KeyframeMapper, the part the stereo engine holds
-too); the windowed BA is solved by engine.mono.ba_worker.BAWorker beside tracking.
+the back-end worker of its mapper (engine.slam.mapper.KeyframeMapper, the part the stereo engine
+holds too); the windowed BA is solved by engine.slam.mono.ba_worker.BAWorker beside tracking.
 
 Frames: tracking runs in the working image (undistorted pinhole K = self.K, size self.size);
 undistortion does not rotate, so the working image's camera is the camera: T_world_rect and
@@ -33,23 +33,23 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from engine import tracking as trk
 from engine import units
 from engine.camera import pose_inverse
 from engine.config import Config, MonoConfig
 from engine.errors import CalibrationError, FrameError, InputError, TrackingError
 from engine.geometry import align
 from engine.geometry.matching import mutual_matches
-from engine.mapper import KeyframeMapper
 from engine.masks import specular_mask, valid_region_mask
-from engine.mono import place
-from engine.mono.ba import optimise_sim3_graph, windowed_ba
-from engine.mono.ba_worker import BAWorker
-from engine.mono.init import initialise_two_view, triangulate
-from engine.mono.refine import align_to_first_view
-from engine.pose_graph import relative_pose
 from engine.run_dir import Cameras
-from engine.slam_api import keyframe_cameras
+from engine.slam import tracking as trk
+from engine.slam.api import keyframe_cameras
+from engine.slam.mapper import KeyframeMapper
+from engine.slam.mono import place
+from engine.slam.mono.ba import optimise_sim3_graph, windowed_ba
+from engine.slam.mono.ba_worker import BAWorker
+from engine.slam.mono.init import initialise_two_view, triangulate
+from engine.slam.mono.refine import align_to_first_view
+from engine.slam.pose_graph import relative_pose
 from engine.types import (
     CameraModel,
     DepthMap,
@@ -627,8 +627,8 @@ class MonoEngine:
         self, first: list, uv: np.ndarray, grey: np.ndarray, images: dict | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """Tracked pixels aligned with their first views (affine patch alignment, see
-        engine.mono.refine); a point that does not converge, moves too far or matches badly keeps
-        its tracked pixel and is flagged (see _drop_unaligned).
+        engine.slam.mono.refine); a point that does not converge, moves too far or matches badly
+        keeps its tracked pixel and is flagged (see _drop_unaligned).
 
         Args:
             first: per point (first keyframe, its pixel there) or None. uv: Nx2 tracked pixels.
@@ -1353,7 +1353,7 @@ class MonoEngine:
 
     def keyframe_cameras(self) -> Cameras:
         """The cameras of the keyframe images (the working image; T_image_cam identity), see
-        engine.slam_api.keyframe_cameras; every keyframe, latest estimates, in length_unit."""
+        engine.slam.api.keyframe_cameras; every keyframe, latest estimates, in length_unit."""
         return keyframe_cameras(self.K, self.size, self.length_unit, self.kf_times,
                                 self.kf_rect_poses)  # fmt: skip
 

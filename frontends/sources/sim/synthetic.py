@@ -841,7 +841,7 @@ def write_recording(
             depth=np.stack(depths).astype(np.float32),
         )
     info = {
-        "generator": "frontends.sources.synthetic",
+        "generator": "frontends.sources.sim.synthetic",
         "n_frames": len(stamps),
         "fps": fps,
         "units": {"calib.yaml": "mm", "groundtruth.tum": "m", "depth_gt.npz": "m"},
@@ -888,7 +888,7 @@ def render_recording(
 
 
 def main(argv: list[str] | None = None) -> None:
-    """CLI: python -m frontends.sources.synthetic --out recordings/default.
+    """CLI: python -m frontends.sources.sim.synthetic --out recordings/default.
 
     The settings are the config's [synthetic] section (engine/config.py; `--config FILE.toml`),
     each option given here over it.

@@ -3,8 +3,8 @@
 GTSAM holds the GIL while it optimises (measured: a Python thread beside a 0.7 s
 LevenbergMarquardtOptimizer.optimize() gets ~3 % of its free run), so a worker *thread* would stall
 tracking for the whole BA. Like ORB-SLAM's local-mapping thread, the BA runs instead in a child
-process (`python -m engine.mono.ba_worker`, started once per run) that reads pickled problems on
-stdin and writes the results on stdout; tracking goes on meanwhile and applies the result at a
+process (`python -m engine.slam.mono.ba_worker`, started once per run) that reads pickled problems
+on stdin and writes the results on stdout; tracking goes on meanwhile and applies the result at a
 fixed later frame (MonoEngine: deterministic runs wait for it there) or, live, when it is ready.
 One problem at a time; if the process cannot start or dies, the BA runs in the caller.
 """
@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from engine.mono.ba import windowed_ba
+from engine.slam.mono.ba import windowed_ba
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +95,7 @@ class BAWorker:
             )
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "engine.mono.ba_worker"],
+                [sys.executable, "-m", "engine.slam.mono.ba_worker"],
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
             )

@@ -2,11 +2,11 @@
 
 Each keyframe contributes ORB descriptors at its stereo landmarks' pixels (the rectified left grey
 image) with their metric 3-D points in the keyframe's camera frame (from its own stereo match),
-indexed by the bag of words of engine.mono.place. A new keyframe queries the index (recent
+indexed by the bag of words of engine.slam.mono.place. A new keyframe queries the index (recent
 keyframes excluded); each candidate is verified by descriptor matches, a RANSAC rigid SE(3)
 between the two point sets scored by reprojection into both keyframes, a robust refit, a
 projection-guided search for more matches and a refit on them. An accepted loop adds an SE(3)
-edge to a global pose graph over every keyframe (engine.pose_graph.optimise_pose_graph).
+edge to a global pose graph over every keyframe (engine.slam.pose_graph.optimise_pose_graph).
 Stereo is metric: no scale is estimated (unlike the monocular Sim(3) loop).
 """
 
@@ -28,8 +28,8 @@ from engine.geometry.align import (
     reprojection_errors,
 )
 from engine.geometry.matching import mutual_matches, ratio_matches
-from engine.mono.place import PlaceIndex, Vocabulary, orb_at
-from engine.pose_graph import optimise_pose_graph, relative_pose
+from engine.slam.mono.place import PlaceIndex, Vocabulary, orb_at
+from engine.slam.pose_graph import optimise_pose_graph, relative_pose
 from engine.types import F64
 
 log = logging.getLogger(__name__)

@@ -1,0 +1,1 @@
+"""Camera and stage calibration from board images."""

@@ -1,0 +1,1 @@
+"""Simulators: rendered recordings and rigs with known truth (readers live in sources/)."""
