@@ -599,6 +599,58 @@ class DotsConfig(_Stage):
     crease: CreaseConfig = CreaseConfig()
 
 
+class FringeDecodeConfig(_Stage):
+    """Fringe decoding (engine/active/fringe/decode.py): phase, Gray code, unwrapping, validity."""
+
+    min_modulation: float = Field(
+        0.03, ge=0, description="smallest fringe modulation B kept, as a fraction of full scale"
+    )
+    min_contrast: float = Field(
+        0.05, ge=0, description="smallest white - black difference kept, fraction of full scale"
+    )
+    max_unwrap_error: float = Field(
+        0.25,
+        gt=0,
+        le=0.5,
+        description="largest disagreement between a coarse (Gray code or longer period) and a "
+        "fine phase before a pixel is invalid, in fine periods",
+    )
+
+
+class FringeCalibConfig(_Stage):
+    """`endofuse calibrate fringe`: display-target crossings, pose recovery, per-pixel ray fields."""
+
+    knots: tuple[int, int] = Field(
+        (8, 6), description="B-spline intervals of a ray field across the pixel grid (x, y)"
+    )
+    smoothing: float = Field(1e-6, ge=0, description="ray-field curvature penalty weight")
+    outlier_sigma: float = Field(
+        4.0, gt=0, description="crossings farther than this many robust sigmas off their ray drop"
+    )
+    iterations: int = Field(10, ge=1, description="pose / ray-field alternations at most")
+
+
+class FringeScanConfig(_Stage):
+    """`endofuse scan fringe`: homologous points, weighted multi-ray intersection, merging."""
+
+    max_rays: int | None = Field(
+        None, ge=2, le=16, description="projector ray + the K-1 best cameras (None: all)"
+    )
+    grid_step: int = Field(1, ge=1, description="projector pixels between reconstructed points")
+    max_residual_um: float = Field(
+        20.0, gt=0, description="a ray farther than this from its point is dropped, then re-solved"
+    )
+    min_rays: int = Field(2, ge=2, description="points need at least this many rays")
+
+
+class FringeConfig(_Stage):
+    """Multi-view fringe projection (engine/active/fringe): decoding, calibration, scans."""
+
+    decode: FringeDecodeConfig = FringeDecodeConfig()
+    calib: FringeCalibConfig = FringeCalibConfig()
+    scan: FringeScanConfig = FringeScanConfig()
+
+
 class FitConfig(_Stage):
     """`endofuse fit plane|planes|cylinder|distance`: shapes fitted to a scan's points."""
 
@@ -670,6 +722,7 @@ class Config(_Stage):
     texture: TextureConfig = TextureConfig()
     calibration: CalibrationConfig = CalibrationConfig()
     dots: DotsConfig = DotsConfig()
+    fringe: FringeConfig = FringeConfig()
     fit: FitConfig = FitConfig()
     eval: EvalConfig = EvalConfig()
     synthetic: SyntheticConfig = SyntheticConfig()
