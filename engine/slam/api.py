@@ -13,12 +13,13 @@ own camera, T_world_image (the rectified left camera for stereo), see engine.typ
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+import time
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from engine.run_dir import Cameras, KeyframeCamera, keyframe_file
-from engine.types import F64, Frame, Reconstruction, StepResult
+from engine.types import F64, Frame, Keyframe, Reconstruction, StepResult, Trajectory
 
 
 @runtime_checkable
@@ -66,3 +67,78 @@ def keyframe_cameras(
     ]
     T = np.eye(4) if T_image_cam is None else np.asarray(T_image_cam, dtype=np.float64)
     return Cameras(np.asarray(K, dtype=np.float64), int(w), int(h), unit, kfs, T)
+
+
+class StepReport:
+    """The part of an engine that turns one step's outcome into its StepResult and the run's
+    state into a Reconstruction; both engines hold one (composition, not a base class).
+
+    It reads the engine's shared parts: `mapper` (engine.slam.mapper.KeyframeMapper), `map` (the
+    local map: track_uv, track_ids, positions, world_points), `loops`, `kf_times`, and the
+    engine's trajectory(), keyframe_trajectory(), keyframe_cameras() and length_unit.
+    """
+
+    def __init__(self, engine: Any):
+        self.engine = engine
+        self.loops_reported = 0  # loops already reported in a StepResult
+
+    def step_result(
+        self,
+        frame: Frame,
+        *,
+        T_world_cam: F64,
+        T_world_image: F64,
+        tracked: bool,
+        keyframe: Keyframe | None,
+        image: np.ndarray,
+        n_inliers: int,
+        keyframe_poses: dict | None,
+        timings: dict[str, float],
+        t0: float,
+    ) -> StepResult:
+        """The StepResult of a finished step: the oldest keyframe whose dense depth has finished,
+        the loop accepted since the last report, the map's landmarks on a keyframe step, and the
+        step's total time (from t0, time.perf_counter())."""
+        e = self.engine
+        depth_kf, depth = e.mapper.finished_depth(len(e.kf_times))
+        loop = e.loops[-1] if len(e.loops) > self.loops_reported else None
+        self.loops_reported = len(e.loops)
+        map_points = None
+        if keyframe is not None:
+            map_points = e.map.world_points(np.array(sorted(e.map.positions)))
+        timings["total"] = 1e3 * (time.perf_counter() - t0)
+        return StepResult(
+            frame_index=frame.index,
+            timestamp=frame.timestamp,
+            T_world_cam=T_world_cam,
+            T_world_image=T_world_image,
+            tracked=tracked,
+            keyframe=keyframe,
+            depth=depth,
+            depth_keyframe=depth_kf,
+            features=e.map.track_uv.copy(),
+            track_ids=e.map.track_ids.copy(),
+            timings_ms=timings,
+            rectified=image,
+            n_inliers=n_inliers,
+            keyframe_poses=keyframe_poses,
+            map_points=map_points,
+            loop=loop,
+        )
+
+    def reconstruction(self, final: bool, **extra: Any) -> Reconstruction:
+        """The Reconstruction of the latest estimates; final: with the mapper's mesh and points.
+        extra: engine-specific fields (other_maps, featureless)."""
+        e = self.engine
+        return Reconstruction(
+            trajectory=Trajectory(*e.trajectory()),
+            keyframes=Trajectory(*e.keyframe_trajectory()),
+            cameras=e.keyframe_cameras(),
+            length_unit=e.length_unit,
+            mesh=e.mapper.extract_mesh() if final else None,
+            points=e.mapper.extract_points() if final else None,
+            loops=list(e.loops),
+            stage_ms={k: list(v) for k, v in e.mapper.stage_ms.items()},
+            final=final,
+            **extra,
+        )

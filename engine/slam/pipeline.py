@@ -31,7 +31,7 @@ from engine.errors import FrameError, InputError
 from engine.masks import specular_mask, valid_region_mask
 from engine.run_dir import Cameras
 from engine.slam import tracking as trk
-from engine.slam.api import keyframe_cameras
+from engine.slam.api import StepReport, keyframe_cameras
 from engine.slam.loop import StereoLoopCloser
 from engine.slam.mapper import KeyframeMapper
 from engine.slam.odometry_kiss import KissOdometry
@@ -44,7 +44,6 @@ from engine.types import (
     Reconstruction,
     StepResult,
     StereoRig,
-    Trajectory,
 )
 
 log = logging.getLogger(__name__)
@@ -120,7 +119,7 @@ class Engine:
         self.tracking_losses = 0
         self.featureless = 0  # consecutive frames with no map to track and none to start one
         self.loops: list[dict] = []  # accepted loop closures
-        self._loops_reported = 0  # loops already reported in a StepResult
+        self.report = StepReport(self)  # builds the StepResults and Reconstructions
         self.loop_closer: StereoLoopCloser | None = None
         if cfg.loop.enabled:
             self.loop_closer = StereoLoopCloser(
@@ -300,31 +299,17 @@ class Engine:
                 )
             )
         self.prev_grey = grey
-        # Report the oldest keyframe whose dense depth has finished (on the worker thread).
-        depth_kf, depth = self.mapper.finished_depth(len(self.kf_times))
-        loop = self.loops[-1] if len(self.loops) > self._loops_reported else None
-        self._loops_reported = len(self.loops)
-        map_points = None
-        if keyframe is not None:
-            map_points = self.map.world_points(np.array(sorted(self.map.positions)))
-        timings["total"] = 1e3 * (time.perf_counter() - t0)
-        return StepResult(
-            frame_index=frame.index,
-            timestamp=frame.timestamp,
+        return self.report.step_result(
+            frame,
             T_world_cam=self.T_world_cam(self.T_world_rect),
             T_world_image=self.T_world_rect.copy(),
             tracked=tracked,
             keyframe=keyframe,
-            depth=depth,
-            depth_keyframe=depth_kf,
-            features=self.map.track_uv.copy(),
-            track_ids=self.map.track_ids.copy(),
-            timings_ms=timings,
-            rectified=image,
+            image=image,
             n_inliers=n_inliers,
             keyframe_poses=kf_poses,
-            map_points=map_points,
-            loop=loop,
+            timings=timings,
+            t0=t0,
         )
 
     def _prepare(self, frame: Frame) -> tuple[np.ndarray, np.ndarray | None]:
@@ -511,18 +496,7 @@ class Engine:
         return self._reconstruction(final=False)
 
     def _reconstruction(self, final: bool) -> Reconstruction:
-        return Reconstruction(
-            trajectory=Trajectory(*self.trajectory()),
-            keyframes=Trajectory(*self.keyframe_trajectory()),
-            cameras=self.keyframe_cameras(),
-            length_unit=self.length_unit,
-            mesh=self.mapper.extract_mesh() if final else None,
-            points=self.mapper.extract_points() if final else None,
-            loops=list(self.loops),
-            stage_ms={k: list(v) for k, v in self.mapper.stage_ms.items()},
-            featureless=self.featureless,
-            final=final,
-        )
+        return self.report.reconstruction(final, featureless=self.featureless)
 
     def keyframe_cameras(self) -> Cameras:
         """The cameras of the keyframe images (rectified left for stereo).

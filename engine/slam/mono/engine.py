@@ -42,7 +42,7 @@ from engine.geometry.matching import mutual_matches
 from engine.masks import specular_mask, valid_region_mask
 from engine.run_dir import Cameras
 from engine.slam import tracking as trk
-from engine.slam.api import keyframe_cameras
+from engine.slam.api import StepReport, keyframe_cameras
 from engine.slam.mapper import KeyframeMapper
 from engine.slam.mono import place
 from engine.slam.mono.ba import optimise_sim3_graph, windowed_ba
@@ -152,7 +152,7 @@ class MonoEngine:
         self.n_at_kf = 0
         self.frames_since_kf = 0
         self.tracking_losses = 0
-        self._loops_reported = 0  # loops already reported in a StepResult
+        self.report = StepReport(self)  # builds the StepResults and Reconstructions
         # Monocular state.
         self.initialised = False
         self._black = 0
@@ -286,31 +286,18 @@ class MonoEngine:
             T_kf_frame = relative_pose(self.kf_rect_poses[self.last_kf], self.T_world_rect)
             self.frame_refs.append((frame.timestamp, self.last_kf, T_kf_frame))
         self.prev_grey = grey
-        depth_kf, depth = self.mapper.finished_depth(len(self.kf_times))
-        loop = self.loops[-1] if len(self.loops) > self._loops_reported else None
-        self._loops_reported = len(self.loops)
-        map_points = None
-        if keyframe is not None:
-            map_points = self.map.world_points(np.array(sorted(self.map.positions)))
-        timings["total"] = 1e3 * (time.perf_counter() - t0)
         T = self.T_world_rect.copy()  # the working image's camera is the camera
-        return StepResult(
-            frame_index=frame.index,
-            timestamp=frame.timestamp,
+        return self.report.step_result(
+            frame,
             T_world_cam=T,
+            T_world_image=T,
             tracked=tracked,
             keyframe=keyframe,
-            depth=depth,
-            depth_keyframe=depth_kf,
-            features=self.map.track_uv.copy(),
-            track_ids=self.map.track_ids.copy(),
-            timings_ms=timings,
-            rectified=image,
+            image=image,
             n_inliers=n_inl,
             keyframe_poses=kf_poses,
-            T_world_image=T,
-            map_points=map_points,
-            loop=loop,
+            timings=timings,
+            t0=t0,
         )
 
     def _keyframe_due(self) -> bool:
@@ -1338,18 +1325,7 @@ class MonoEngine:
 
     def _reconstruction(self, final: bool) -> Reconstruction:
         other = {m: Trajectory(*self.trajectory(map_id=m)) for m in self.map_ids()[1:]}
-        return Reconstruction(
-            trajectory=Trajectory(*self.trajectory()),
-            keyframes=Trajectory(*self.keyframe_trajectory()),
-            cameras=self.keyframe_cameras(),
-            length_unit=self.length_unit,
-            other_maps=other,
-            mesh=self.mapper.extract_mesh() if final else None,
-            points=self.mapper.extract_points() if final else None,
-            loops=list(self.loops),
-            stage_ms={k: list(v) for k, v in self.mapper.stage_ms.items()},
-            final=final,
-        )
+        return self.report.reconstruction(final, other_maps=other)
 
     def keyframe_cameras(self) -> Cameras:
         """The cameras of the keyframe images (the working image; T_image_cam identity), see
