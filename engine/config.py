@@ -641,6 +641,12 @@ class FringeScanConfig(_Stage):
         20.0, gt=0, description="a ray farther than this from its point is dropped, then re-solved"
     )
     min_rays: int = Field(2, ge=2, description="points need at least this many rays")
+    projector_weight: float = Field(
+        100.0,
+        gt=0,
+        description="the projector ray's weight as a multiple of the strongest camera ray's at "
+        "that point (its pixel is exact, not measured; its ray is as wrong as its calibration)",
+    )
 
 
 class FringeConfig(_Stage):
