@@ -1,0 +1,374 @@
+"""Multi-view fringe reconstruction on the projector's pixel grid.
+
+For each projector grid pixel (xp, yp) and each camera: the sub-pixel camera position (u, v)
+where the camera's decoded source coordinates equal (xp, yp) (homologous points by equal absolute
+phase). Each camera pixel with a valid local Jacobian J = d(x, y)/d(u, v) proposes the four grid
+points around its decoded (x, y), reached by one Newton step (u, v) + J^-1 ((xp, yp) - (x, y));
+a grid point keeps the proposal with the shortest step, and a step that leaves the pixel's
+neighbourhood (more than one pixel) or a near-singular J is no proposal.
+
+Each point is the weighted least-squares intersection (intersect.py) of the projector's ray at
+(xp, yp) and the rays of the K-1 cameras with the highest modulation there:
+- a camera ray weighs modulation^2: phase noise is ~ 1/modulation, and the position noise of
+  the found (u, v) on the surface is about the same fraction of a projector pixel for every
+  camera, so its inverse variance goes as modulation^2;
+- the projector's coordinate (xp, yp) is exact (it is the grid point, not a measurement); its ray
+  is only as wrong as its calibration. Its weight is cfg.projector_weight times the strongest
+  camera ray's at that point, so the point lies (almost) on the projector ray and the cameras fix
+  the depth along it.
+Robustness: the camera ray farthest from its point, when farther than cfg.max_residual_um, is
+dropped and the point re-solved, until none is; a point left with one camera after a drop
+(cameras disagreed, no majority) is rejected, as is a projector + one camera point whose ray
+gap exceeds the threshold or which disagrees with the point the other cameras agree on (three or
+more rays) where they see it.
+
+Branch i = the projector + camera i alone; the merged range image holds the K-ray points.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from engine.active.fringe.intersect import intersect_rays
+from engine.config import FringeScanConfig
+from engine.errors import CalibrationError, InputError
+
+# |det J| below this fraction of |J_x| |J_y| (the rows' lengths): the x and y phase gradients are
+# (nearly) parallel in the camera, so the position is ill-defined.
+_MIN_SINE = 0.05
+# A pixel's forward and backward differences disagreeing by more than this fraction of their
+# size (plus _KINK_PX source pixels) is a kink or an edge in the decoded map: no Jacobian there.
+_KINK_FRACTION = 0.3
+_KINK_PX = 0.2
+
+
+class _Rays(Protocol):
+    width: int
+    height: int
+
+    def rays(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class _Rig(Protocol):
+    cameras: Sequence[_Rays]
+    projector: _Rays
+
+
+class _Decoded(Protocol):
+    x: np.ndarray
+    y: np.ndarray
+    modulation: np.ndarray
+    valid: np.ndarray
+
+
+@dataclass(frozen=True)
+class ScanResult:
+    """The merged points of a scan and its range images on the projector grid.
+
+    points (M, 3) world metres; n_rays (M,) rays used (projector + cameras); modulation (M,) the
+    highest camera modulation used; residual_um (M,) the largest ray-to-point distance (um);
+    proj_xy (M, 2) the projector pixel of each point. range_image (Gh, Gw) float32 world z (m),
+    NaN where none, on the grid xs = 0, step, ... < projector width (ys likewise; the full
+    projector image at grid_step 1); branch_range: camera index -> its branch's range image;
+    cameras (M, C) bool: which of the cameras in `camera_ids` each point used.
+    """
+
+    points: np.ndarray
+    n_rays: np.ndarray
+    modulation: np.ndarray
+    residual_um: np.ndarray
+    proj_xy: np.ndarray
+    range_image: np.ndarray
+    branch_range: dict[int, np.ndarray]
+    camera_ids: tuple[int, ...]
+    cameras: np.ndarray
+    report: dict
+
+
+def _diff(a: np.ndarray, axis: int) -> np.ndarray:
+    """Derivative of a (H, W) map along an axis: central where both neighbours are finite, else
+    one-sided, NaN where neither or where the two sides disagree (a kink or an edge)."""
+    pad = [(0, 0), (0, 0)]
+    pad[axis] = (1, 1)
+    p = np.pad(a, pad, constant_values=np.nan)
+    n = a.shape[axis]
+    fwd = np.take(p, np.arange(2, n + 2), axis=axis) - a
+    bwd = a - np.take(p, np.arange(0, n), axis=axis)
+    both = np.isfinite(fwd) & np.isfinite(bwd)
+    d = np.where(np.isfinite(fwd), fwd, bwd)
+    d = np.where(both, 0.5 * (fwd + bwd), d)
+    kink = both & (np.abs(fwd - bwd) > _KINK_FRACTION * 0.5 * np.abs(fwd + bwd) + _KINK_PX)
+    d[kink] = np.nan
+    return d
+
+
+def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """img at sub-pixel (u, v) (pixel centres at integers), NaN-aware: the nearest pixel's value
+    where a corner is NaN."""
+    h, w = img.shape
+    u0 = np.clip(np.floor(u).astype(np.int64), 0, w - 2)
+    v0 = np.clip(np.floor(v).astype(np.int64), 0, h - 2)
+    fu, fv = u - u0, v - v0
+    a, b = img[v0, u0], img[v0, u0 + 1]
+    c, d = img[v0 + 1, u0], img[v0 + 1, u0 + 1]
+    out = (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
+    ui = np.clip(np.rint(u), 0, w - 1).astype(np.int64)
+    near = img[np.clip(np.rint(v), 0, h - 1).astype(np.int64), ui]
+    return np.where(np.isfinite(out), out, near)
+
+
+def correspond(
+    dec: _Decoded, step: int, grid_w: int, grid_h: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The sub-pixel camera position of each projector grid point in one camera.
+
+    Args:
+        dec: the camera's decoded capture (x, y, modulation, valid; H x W).
+        step: projector pixels between grid points; grid_w, grid_h: the grid's size.
+
+    Returns:
+        u, v, modulation, each (grid_h * grid_w,) float64 (row-major over the grid), NaN where
+        the camera has no position for that grid point.
+    """
+    ok = np.asarray(dec.valid, bool) & np.isfinite(dec.x) & np.isfinite(dec.y)
+    X = np.where(ok, dec.x, np.nan)
+    Y = np.where(ok, dec.y, np.nan)
+    xu, xv, yu, yv = _diff(X, 1), _diff(X, 0), _diff(Y, 1), _diff(Y, 0)
+    det = xu * yv - xv * yu
+    rows = np.hypot(xu, xv) * np.hypot(yu, yv)
+    good = ok & np.isfinite(det) & (np.abs(det) > _MIN_SINE * rows)
+    vv, uu = np.nonzero(good)
+    x, y = X[good] / step, Y[good] / step
+    inv = 1.0 / det[good]
+    # J^-1 = [[yv, -xv], [-yu, xu]] / det, in grid units (a step of one grid point = step pixels).
+    j00, j01 = yv[good] * inv * step, -xv[good] * inv * step
+    j10, j11 = -yu[good] * inv * step, xu[good] * inv * step
+    gx0, gy0 = np.floor(x), np.floor(y)
+    n = grid_w * grid_h
+    cu = np.full(n, np.nan)
+    cv = np.full(n, np.nan)
+    props = []
+    for ox, oy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+        gx, gy = gx0 + ox, gy0 + oy
+        dx, dy = gx - x, gy - y
+        du = j00 * dx + j01 * dy
+        dv = j10 * dx + j11 * dy
+        keep = (np.abs(du) <= 1) & (np.abs(dv) <= 1)
+        keep &= (gx >= 0) & (gx < grid_w) & (gy >= 0) & (gy < grid_h)
+        idx = (gy[keep] * grid_w + gx[keep]).astype(np.int64)
+        props.append((idx, np.hypot(du[keep], dv[keep]), uu[keep] + du[keep], vv[keep] + dv[keep]))
+    idx = np.concatenate([p[0] for p in props])
+    dist = np.concatenate([p[1] for p in props])
+    # Per grid point the proposal with the shortest step: sort by (grid point, step length).
+    order = np.argsort(idx * 4.0 + dist, kind="stable")
+    idx = idx[order]
+    first = np.ones(len(idx), bool)
+    first[1:] = idx[1:] != idx[:-1]
+    take = order[first]
+    cu[idx[first]] = np.concatenate([p[2] for p in props])[take]
+    cv[idx[first]] = np.concatenate([p[3] for p in props])[take]
+    h, w = X.shape
+    inside = (cu >= 0) & (cu <= w - 1) & (cv >= 0) & (cv <= h - 1)
+    cu[~inside] = np.nan
+    cv[~inside] = np.nan
+    m = np.full(n, np.nan)
+    m[inside] = _bilinear(np.where(ok, dec.modulation, np.nan), cu[inside], cv[inside])
+    return cu, cv, m
+
+
+def _robust(
+    O: np.ndarray, D: np.ndarray, W: np.ndarray, thr: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Intersect with outlier rays dropped: (points, distances, weights used, ok).
+
+    Ray 0 is the projector's; rays 1.. the cameras'. The camera ray farthest from its point,
+    when farther than thr, drops and the point is re-solved, until none is. ok is False where
+    the point is undefined, where one camera is left after a drop, or where a lone camera's ray
+    is farther than thr.
+    """
+    W = W.copy()
+    dropped = np.zeros(len(W), bool)
+    todo = np.arange(len(W))
+    P = np.full((len(W), 3), np.nan)
+    dist = np.full(W.shape, np.nan)
+    while len(todo):
+        p, d = intersect_rays(O[todo], D[todo], W[todo])
+        P[todo], dist[todo] = p, d
+        cam = np.where(np.isnan(d[:, 1:]), -np.inf, d[:, 1:])
+        worst = np.argmax(cam, axis=1)
+        n_cam = (W[todo, 1:] > 0).sum(axis=1)
+        drop = (cam[np.arange(len(todo)), worst] > thr) & (n_cam >= 2)
+        W[todo[drop], 1 + worst[drop]] = 0.0
+        dropped[todo[drop]] = True
+        todo = todo[drop]
+    n_cam = (W[:, 1:] > 0).sum(axis=1)
+    ok = np.isfinite(P).all(axis=1) & (n_cam >= 1)
+    ok &= ~(dropped & (n_cam < 2))
+    ok &= ~((n_cam == 1) & ~(np.nanmax(np.where(W > 0, dist, 0.0), axis=1) <= thr))
+    return P, dist, W, ok
+
+
+def reconstruct(
+    rig: _Rig,
+    decoded: Sequence[_Decoded],
+    cfg: FringeScanConfig,
+    cameras: Sequence[int] | None = None,
+) -> ScanResult:
+    """Points and range images of one multi-camera fringe scan.
+
+    Args:
+        rig: the FringeRig (its camera and projector RayFields).
+        decoded: one Decoded per rig camera, in capture order.
+        cfg: the scan stage's config (max_rays, grid_step, max_residual_um, min_rays,
+            projector_weight).
+        cameras: the cameras to use (indices into decoded); None: all. One camera: its branch.
+
+    Returns:
+        The ScanResult (merged points, range image, per-branch range images, report).
+
+    Raises:
+        CalibrationError: the rig's camera count differs from the decoded cameras'.
+        InputError: a camera index out of range.
+    """
+    t0 = time.perf_counter()
+    if len(rig.cameras) != len(decoded):
+        raise CalibrationError(
+            f"the rig has {len(rig.cameras)} cameras, the capture {len(decoded)}"
+        )
+    ids = tuple(range(len(decoded))) if cameras is None else tuple(int(c) for c in cameras)
+    if not ids or len(set(ids)) != len(ids) or min(ids) < 0 or max(ids) >= len(decoded):
+        raise InputError(
+            f"cameras {list(ids)}: expected distinct indices from 0 to {len(decoded) - 1}"
+        )
+    step = cfg.grid_step
+    pw, ph = rig.projector.width, rig.projector.height
+    xs, ys = np.arange(0, pw, step), np.arange(0, ph, step)
+    gw, gh = len(xs), len(ys)
+    thr = cfg.max_residual_um * 1e-6
+    timings: dict[str, float] = {}
+
+    # 1. Homologous points: per camera, its position of every projector grid point.
+    t = time.perf_counter()
+    corr = [correspond(decoded[i], step, gw, gh) for i in ids]
+    C = len(ids)
+    mod = np.stack([c[2] for c in corr], axis=1)  # (G, C), NaN where the camera has none
+    seen = np.isfinite(mod).any(axis=1)
+    g = np.nonzero(seen)[0]
+    timings["correspond_s"] = time.perf_counter() - t
+
+    # 2. Rays: the projector's at each seen grid point, each camera's at its positions.
+    t = time.perf_counter()
+    O = np.zeros((len(g), C + 1, 3))
+    D = np.zeros((len(g), C + 1, 3))
+    D[..., 2] = 1.0
+    gx, gy = (g % gw) * step, (g // gw) * step
+    O[:, 0], D[:, 0] = rig.projector.rays(gx.astype(float), gy.astype(float))
+    m = np.nan_to_num(mod[g], nan=0.0)
+    for k, i in enumerate(ids):
+        have = m[:, k] > 0
+        u, v = corr[k][0][g[have]], corr[k][1][g[have]]
+        O[have, k + 1], D[have, k + 1] = rig.cameras[i].rays(u, v)
+    timings["rays_s"] = time.perf_counter() - t
+
+    # 3. Intersections: the reference (all cameras), the merged (K-1 best), the branches.
+    t = time.perf_counter()
+    wcam = m**2
+
+    def weights(cam_w: np.ndarray) -> np.ndarray:
+        return np.column_stack([cfg.projector_weight * cam_w.max(axis=1), cam_w])
+
+    ref_P, ref_d, ref_W, ref_ok = _robust(O, D, weights(wcam), thr)
+    # The point three or more agreeing rays fix: the check on points with one camera.
+    trusted = ref_ok & ((ref_W[:, 1:] > 0).sum(axis=1) >= 2)
+
+    def checked(P, W, ok):
+        lone = ok & ((W[:, 1:] > 0).sum(axis=1) == 1) & trusted
+        off = np.linalg.norm(P - ref_P, axis=1) > thr
+        return ok & ~(lone & off), int((lone & off).sum())
+
+    K = C + 1 if cfg.max_rays is None else cfg.max_rays
+    if K - 1 >= C:
+        P, dist, W, ok = ref_P, ref_d, ref_W, ref_ok
+    else:
+        rank = np.argsort(-wcam, axis=1, kind="stable")
+        keep = np.zeros_like(wcam, bool)
+        np.put_along_axis(keep, rank[:, : K - 1], True, axis=1)
+        P, dist, W, ok = _robust(O, D, weights(np.where(keep, wcam, 0.0)), thr)
+    ok, disagree = checked(P, W, ok)
+    n_rays = (W > 0).sum(axis=1)
+    ok &= n_rays >= cfg.min_rays
+    branch_range: dict[int, np.ndarray] = {}
+    branch_cov: dict[str, float] = {}
+    for k, i in enumerate(ids):
+        bw = np.zeros_like(wcam)
+        bw[:, k] = wcam[:, k]
+        bP, _, bW, bok = _robust(O, D, weights(bw), thr)
+        bok, _ = checked(bP, bW, bok)
+        img = np.full(gh * gw, np.nan, np.float32)
+        img[g[bok]] = bP[bok, 2]
+        branch_range[i] = img.reshape(gh, gw)
+        branch_cov[f"cam{i}"] = float(bok.sum()) / (gh * gw)
+    timings["intersect_s"] = time.perf_counter() - t
+
+    # 4. The merged points and range image.
+    sel = g[ok]
+    rng = np.full(gh * gw, np.nan, np.float32)
+    rng[sel] = P[ok, 2]
+    used = W[ok, 1:] > 0
+    resid = np.nanmax(np.where(W[ok] > 0, dist[ok], np.nan), axis=1) * 1e6
+    modu = np.max(np.where(used, m[ok], 0.0), axis=1)
+    nr = n_rays[ok]
+    timings["total_s"] = time.perf_counter() - t0
+    counts = np.bincount(nr, minlength=C + 2)
+    report = {
+        "grid": {"step": step, "width": gw, "height": gh},
+        "cameras": [f"cam{i}" for i in ids],
+        "max_rays": K,
+        "projector_weight": cfg.projector_weight,
+        "max_residual_um": cfg.max_residual_um,
+        "points": int(ok.sum()),
+        "coverage": {
+            "merged": float(ok.sum()) / (gh * gw),
+            "branches": branch_cov,
+            "observed": {
+                f"cam{i}": float(np.isfinite(mod[:, k]).sum()) / (gh * gw)
+                for k, i in enumerate(ids)
+            },
+        },
+        "rays_per_point": {str(n): int(counts[n]) for n in range(2, C + 2)},
+        "rejected": {
+            "seen": int(len(g)),
+            "outlier_or_too_few_rays": int(len(g) - ok.sum() - disagree),
+            "disagree_with_other_cameras": disagree,
+        },
+        "residual_um": _stats(resid),
+        "timings_s": {k[:-2]: round(v, 4) for k, v in timings.items()},
+    }
+    return ScanResult(
+        points=P[ok],
+        n_rays=nr,
+        modulation=modu,
+        residual_um=resid,
+        proj_xy=np.column_stack([(sel % gw) * step, (sel // gw) * step]).astype(np.int64),
+        range_image=rng.reshape(gh, gw),
+        branch_range=branch_range,
+        camera_ids=ids,
+        cameras=used,
+        report=report,
+    )
+
+
+def _stats(a: np.ndarray) -> dict:
+    """Median, p95, max of an array (None when empty)."""
+    if a.size == 0:
+        return {"median": None, "p95": None, "max": None}
+    return {
+        "median": float(np.median(a)),
+        "p95": float(np.percentile(a, 95)),
+        "max": float(a.max()),
+    }
