@@ -23,6 +23,7 @@ BENCHES = [
     "bench_mono",
     "bench_mono_speed",
     "bench_loop",
+    "bench_fringe",
 ]
 
 
