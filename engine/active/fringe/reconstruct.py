@@ -75,7 +75,8 @@ class ScanResult:
     proj_xy (M, 2) the projector pixel of each point. range_image (Gh, Gw) float32 world z (m),
     NaN where none, on the grid xs = 0, step, ... < projector width (ys likewise; the full
     projector image at grid_step 1); branch_range: camera index -> its branch's range image;
-    cameras (M, C) bool: which of the cameras in `camera_ids` each point used.
+    cameras (M, C) bool: which of the cameras in `camera_ids` each point used; cam_uv (M, C, 2)
+    the sub-pixel camera position of each used camera ray (NaN where unused).
     """
 
     points: np.ndarray
@@ -87,6 +88,7 @@ class ScanResult:
     branch_range: dict[int, np.ndarray]
     camera_ids: tuple[int, ...]
     cameras: np.ndarray
+    cam_uv: np.ndarray
     report: dict
 
 
@@ -323,6 +325,8 @@ def reconstruct(
     resid = np.nanmax(np.where(W[ok] > 0, dist[ok], np.nan), axis=1) * 1e6
     modu = np.max(np.where(used, m[ok], 0.0), axis=1)
     nr = n_rays[ok]
+    uv = np.stack([np.stack([c[0][sel], c[1][sel]], axis=1) for c in corr], axis=1)
+    uv[~used] = np.nan
     timings["total_s"] = time.perf_counter() - t0
     counts = np.bincount(nr, minlength=C + 2)
     report = {
@@ -359,6 +363,7 @@ def reconstruct(
         branch_range=branch_range,
         camera_ids=ids,
         cameras=used,
+        cam_uv=uv,
         report=report,
     )
 
