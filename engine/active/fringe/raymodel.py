@@ -146,12 +146,7 @@ class RayField:
         smoothing: float,
         weights: npt.ArrayLike | None = None,
     ) -> RayField:
-        """Least-squares ray field through 3-D points seen at pixels (u, v).
-
-        Minimises sum_i w_i |(X_i.x - ox - sx X_i.z, X_i.y - oy - sy X_i.z)|^2 / sum_i w_i plus
-        `smoothing` times the squared second differences of the coefficients along both grid
-        axes (ox, oy in metres; sx, sy scaled by the points' depth spread, so in metres too). The
-        penalty carries the fields smoothly over pixels without points.
+        """Least-squares ray field through 3-D points seen at pixels (u, v) (see `RayDesign`).
 
         Args:
             u, v: (N,) pixel coordinates. points: (N, 3) metres. width, height: the pixel grid.
@@ -161,63 +156,7 @@ class RayField:
         Returns:
             The fitted RayField.
         """
-        u = np.asarray(u, np.float64).ravel()
-        v = np.asarray(v, np.float64).ravel()
-        X = np.asarray(points, np.float64).reshape(-1, 3)
-        w = np.ones(len(u)) if weights is None else np.asarray(weights, np.float64).ravel()
-        kx, ky = int(knots[0]), int(knots[1])
-        if not (len(u) == len(v) == len(X) == len(w)):
-            raise CalibrationError(
-                f"ray fit: {len(u)} u, {len(v)} v, {len(X)} points, {len(w)} weights: "
-                "expected equal counts"
-            )
-        if kx < 1 or ky < 1:
-            raise CalibrationError(f"ray fit: knots {knots}: expected at least 1 interval each")
-        keep = np.isfinite(u) & np.isfinite(v) & np.isfinite(X).all(axis=1) & (w > 0)
-        u, v, X, w = u[keep], v[keep], X[keep], w[keep]
-        nu, nv = kx + 3, ky + 3
-        if len(u) < 3 * nu * nv:
-            raise CalibrationError(
-                f"ray fit: {len(u)} points for a {kx} x {ky} interval field: expected at least "
-                f"{3 * nu * nv}"
-            )
-        # the depth is centred and scaled so both unknown blocks are metres and well conditioned
-        z0 = float(np.average(X[:, 2], weights=w))
-        zs = float(np.sqrt(np.average((X[:, 2] - z0) ** 2, weights=w)))
-        if zs <= 1e-9:
-            raise CalibrationError("ray fit: all points at one depth; rays need 2 or more depths")
-        zeta = (X[:, 2] - z0) / zs
-        # row-wise Kronecker product of the two axes' bases: (N, nv * nu), 16 non-zeros a row
-        iu, wu = bspline_basis(u, -0.5, width - 0.5, kx)
-        iv, wv = bspline_basis(v, -0.5, height - 0.5, ky)
-        cols = (
-            (iv[:, None, None] + np.arange(4)[None, :, None]) * nu
-            + iu[:, None, None]
-            + np.arange(4)[None, None, :]
-        ).reshape(len(u), 16)
-        vals = (wv[:, :, None] * wu[:, None, :]).reshape(len(u), 16)
-        rows = np.repeat(np.arange(len(u)), 16)
-        B = sp.csr_matrix((vals.ravel(), (rows, cols.ravel())), shape=(len(u), nu * nv))
-        A = sp.hstack([B, B.multiply(zeta[:, None])], format="csr")
-        wn = w / w.sum()
-        AtW = A.T.multiply(wn[None, :]).tocsr()
-        N = (AtW @ A).toarray()
-        # second differences along u and along v of each field's coefficient grid
-        D = sp.vstack(
-            [
-                sp.kron(sp.identity(nv), _second_differences(nu)),
-                sp.kron(_second_differences(nv), sp.identity(nu)),
-            ]
-        )
-        P = (D.T @ D).toarray()
-        N += smoothing * np.kron(np.eye(2), P)
-        coef = np.zeros((nv * nu, 4))
-        for axis in (0, 1):
-            sol = np.linalg.solve(N, AtW @ X[:, axis])
-            offset, slope = sol[: nu * nv], sol[nu * nv :] / zs
-            coef[:, axis] = offset - slope * z0  # the crossing of z = 0
-            coef[:, 2 + axis] = slope
-        return cls(width, height, (kx, ky), coef.reshape(nv, nu, 4))
+        return RayDesign(u, v, width, height, knots).fit(points, smoothing, weights)
 
     def to_dict(self) -> dict:
         """JSON-able: sizes, knots and the coefficients per field (rows v, columns u)."""
@@ -255,3 +194,88 @@ class FringeRig:
     parametric: dict
     residuals_um: dict
     poses: list[np.ndarray]
+
+
+class RayDesign:
+    """The fixed part of fitting ray fields to points seen at pixels (u, v): the B-spline design
+    matrix and the curvature penalty, built once and reused while the points move (pose
+    refinement refits the same pixels many times).
+
+    `fit` minimises sum_i w_i |(X_i.x - ox - sx X_i.z, X_i.y - oy - sy X_i.z)|^2 / sum_i w_i plus
+    `smoothing` times the squared second differences of the coefficients along both grid axes
+    (ox, oy in metres; sx, sy scaled by the points' depth spread, so in metres too). The penalty
+    carries the fields smoothly over pixels without points.
+    """
+
+    def __init__(
+        self, u: npt.ArrayLike, v: npt.ArrayLike, width: int, height: int, knots: tuple[int, int]
+    ):
+        self.u = np.asarray(u, np.float64).ravel()
+        self.v = np.asarray(v, np.float64).ravel()
+        self.width, self.height = int(width), int(height)
+        kx, ky = int(knots[0]), int(knots[1])
+        if len(self.u) != len(self.v):
+            raise CalibrationError(
+                f"ray fit: {len(self.u)} u, {len(self.v)} v: expected equal counts"
+            )
+        if kx < 1 or ky < 1:
+            raise CalibrationError(f"ray fit: knots {knots}: expected at least 1 interval each")
+        self.knots = (kx, ky)
+        nu, nv = kx + 3, ky + 3
+        self.finite = np.isfinite(self.u) & np.isfinite(self.v)
+        u, v = np.where(self.finite, self.u, 0.0), np.where(self.finite, self.v, 0.0)
+        # row-wise Kronecker product of the two axes' bases: (N, nv * nu), 16 non-zeros a row
+        iu, wu = bspline_basis(u, -0.5, width - 0.5, kx)
+        iv, wv = bspline_basis(v, -0.5, height - 0.5, ky)
+        n = len(u)
+        cols = (
+            (iv[:, None, None] + np.arange(4)[None, :, None]) * nu
+            + iu[:, None, None]
+            + np.arange(4)[None, None, :]
+        ).reshape(n, 16)
+        vals = (wv[:, :, None] * wu[:, None, :]).reshape(n, 16)
+        rows = np.repeat(np.arange(n), 16)
+        self.B = sp.csr_matrix((vals.ravel(), (rows, cols.ravel())), shape=(n, nu * nv))
+        # second differences along u and along v of each field's coefficient grid
+        D = sp.vstack(
+            [
+                sp.kron(sp.identity(nv), _second_differences(nu)),
+                sp.kron(_second_differences(nv), sp.identity(nu)),
+            ]
+        )
+        self.P = (D.T @ D).toarray()
+
+    def fit(
+        self, points: npt.ArrayLike, smoothing: float, weights: npt.ArrayLike | None = None
+    ) -> RayField:
+        """The ray field through `points` (N, 3) seen at this design's pixels; weights (N,) >= 0
+        (0 leaves a point out), None for equal weights."""
+        X = np.asarray(points, np.float64).reshape(-1, 3)
+        n = len(self.u)
+        w = np.ones(n) if weights is None else np.asarray(weights, np.float64).ravel()
+        if not (len(X) == len(w) == n):
+            raise CalibrationError(
+                f"ray fit: {n} pixels, {len(X)} points, {len(w)} weights: expected equal counts"
+            )
+        kx, ky = self.knots
+        nu, nv = kx + 3, ky + 3
+        w = np.where(self.finite & np.isfinite(X).all(axis=1) & (w > 0), w, 0.0)
+        X = np.where(w[:, None] > 0, X, 0.0)
+        if np.count_nonzero(w) < 3 * nu * nv:
+            raise CalibrationError(
+                f"ray fit: {np.count_nonzero(w)} points for a {kx} x {ky} interval field: "
+                f"expected at least {3 * nu * nv}"
+            )
+        # the depth is centred and scaled so both unknown blocks are metres and well conditioned
+        z0 = float(np.average(X[:, 2], weights=w))
+        zs = float(np.sqrt(np.average((X[:, 2] - z0) ** 2, weights=w)))
+        if zs <= 1e-9:
+            raise CalibrationError("ray fit: all points at one depth; rays need 2 or more depths")
+        zeta = (X[:, 2] - z0) / zs
+        A = sp.hstack([self.B, self.B.multiply(zeta[:, None])], format="csr")
+        AtW = A.T.multiply((w / w.sum())[None, :]).tocsr()
+        N = (AtW @ A).toarray() + smoothing * np.kron(np.eye(2), self.P)
+        sol = np.linalg.solve(N, AtW @ X[:, :2])
+        offset, slope = sol[: nu * nv], sol[nu * nv :] / zs
+        coef = np.concatenate([offset - slope * z0, slope], axis=1)  # crossings of z = 0
+        return RayField(self.width, self.height, (kx, ky), coef.reshape(nv, nu, 4))
