@@ -51,6 +51,7 @@ OUTLIER_M = 50 * UM
 ERODE_PX = 3  # region edges left out of the flat and level regions (projector pixels)
 STAGE_WINDOW = 5  # half width of the window a stage point's height is averaged over (pixels)
 RAMP_BIN_M = 50 * UM
+BOUND_POINTS = 20000  # flat-region points the bound's RMS is taken over
 TARGETS = {
     "plane_std_um_5_rays": "<= 1.0, strictly smaller with each added ray",
     "plane_coverage_pct": ">= 90 for every K",
@@ -194,17 +195,14 @@ def truth(fs, rig_true, specimen, pw: int, ph: int, cam_sizes) -> dict:
         fin = np.isfinite(z)
         vis = np.zeros(len(z), bool)
 
-        def rays(u, v, i=i):
-            return tuple(np.asarray(a, float) for a in fs.true_camera_rays(rig_true, i, u, v))
-
-        px = ev.pixel_of(rays, X[fin], w, h)
-        inside = np.isfinite(px).all(axis=1)
+        px = rig_true.cameras[i].pixels(X[fin])  # the true optics' exact inverse
+        inside = (px >= -0.5).all(axis=1) & (px[:, 0] <= w - 0.5) & (px[:, 1] <= h - 0.5)
         idx = np.flatnonzero(fin)[inside]
-        _, dc = rays(px[inside, 0], px[inside, 1])
+        _, dc = fs.true_camera_rays(rig_true, i, px[inside, 0], px[inside, 1])
         dc = dc / dc[:, 2:]
         # Back along the camera ray towards the rig: hidden where the ray runs inside material.
         hidden = np.zeros(len(idx), bool)
-        for t in np.arange(10 * UM, max(z[idx].max() - z_lo, 0) + 10 * UM, 10 * UM):
+        for t in np.arange(20 * UM, max(z[idx].max() - z_lo, 0) + 20 * UM, 20 * UM):
             q = X[idx] - t * dc
             with np.errstate(invalid="ignore"):
                 hidden |= (q[:, 2] > specimen.height(q[:, 0], q[:, 1]) + 2 * UM) & (q[:, 2] >= z_lo)
@@ -295,7 +293,8 @@ def plane_case(rig, decoded, spec, tr, cfg, sigma_i) -> dict:
         }
         res5 = res
     P, sel = _region_points(res5, region)
-    b = bound(rig, decoded, spec, P, res5.proj_xy[sel], sigma_i)
+    every = max(1, len(P) // BOUND_POINTS)  # an RMS over a regular subset is enough
+    b = bound(rig, decoded, spec, P[::every], res5.proj_xy[sel][::every], sigma_i)
     for k, v in b.items():
         if k in out["k"]:
             out["k"][k]["bound_um"] = round(v / UM, 4)
@@ -457,10 +456,17 @@ def rig_case(fs, variant: str, seed: int, cfg: FringeConfig) -> dict:
     pw, ph = rig.projector.width, rig.projector.height
 
     def scan(specimen, tag):
-        cap = read_capture(scan_folder(fs, rig_true, name, specimen, tag, seed) / "CAPTURE")
+        folder = scan_folder(fs, rig_true, name, specimen, tag, seed)
+        cap = read_capture(folder / "CAPTURE")
         dec = decode_all(cap, cfg)
         sizes = [(im.shape[2], im.shape[1]) for im in cap.images]
-        return cap, dec, truth(fs, rig_true, specimen, pw, ph, sizes)
+        tf = folder / "truth.npz"  # beside the contract folder, never inside it
+        if not tf.is_file():
+            tr = truth(fs, rig_true, specimen, pw, ph, sizes)
+            np.savez_compressed(folder / "truth.tmp.npz", **tr)
+            (folder / "truth.tmp.npz").rename(tf)
+        with np.load(tf) as f:
+            return cap, dec, {k: f[k] for k in f.files}
 
     # Plane with K rays, and the speed on its capture.
     plane = fs.specimens("plane", centre=rig_true.centre)
