@@ -90,7 +90,7 @@ class RayField:
         kx, ky = self.knots
         bu = _dense_basis(np.arange(self.width), -0.5, self.width - 0.5, kx)
         bv = _dense_basis(np.arange(self.height), -0.5, self.height - 0.5, ky)
-        g = np.einsum("va,abk,ub->kvu", bv, self.coef, bu)
+        g = np.einsum("va,abk,ub->kvu", bv, self.coef, bu, optimize=True)  # two matmuls
         return np.ascontiguousarray(g.reshape(4, -1), dtype=np.float32)
 
     def values(self, u: npt.ArrayLike, v: npt.ArrayLike) -> np.ndarray:
