@@ -19,16 +19,38 @@ import numpy.typing as npt
 _MIN_RELATIVE_DET = 1e-10
 
 
-def _normal_matrix(dirs: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """A = sum_k w_k (I - d_k d_k^T), (N, 3, 3)."""
-    wd = weights[..., None] * dirs
-    return np.einsum("nk,ij->nij", weights, np.eye(3)) - np.einsum("nki,nkj->nij", wd, dirs)
+def _clean(
+    o: np.ndarray, d: np.ndarray, w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rays as (K, 3, N) origins and unit directions, (K, N) weights; an absent ray (weight 0 or
+    anything non-finite) weighs 0 and has zero origin and direction."""
+    norm = np.sqrt((d * d).sum(axis=1))
+    use = (w > 0) & np.isfinite(w) & (norm > 0) & np.isfinite(norm) & np.isfinite(o).all(axis=1)
+    inv = np.where(use, 1.0 / np.where(use, norm, 1.0), 0.0)
+    d = np.where(use[:, None], d * inv[:, None], 0.0)
+    return np.where(use[:, None], o, 0.0), d, np.where(use, w, 0.0)
 
 
-def _inverse(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The inverse of each symmetric 3x3 A (NaN where singular) and a mask of the regular ones."""
-    a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
-    d, e, f = A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
+def _normal_matrix(d: np.ndarray, w: np.ndarray) -> list[np.ndarray]:
+    """The six entries (xx, xy, xz, yy, yz, zz) of A = sum_k w_k (I - d_k d_k^T), each (N,)."""
+    s = w.sum(axis=0)
+    wd = w[:, None] * d
+    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+    wx, wy, wz = wd[:, 0], wd[:, 1], wd[:, 2]
+    return [
+        s - (wx * dx).sum(axis=0),
+        -(wx * dy).sum(axis=0),
+        -(wx * dz).sum(axis=0),
+        s - (wy * dy).sum(axis=0),
+        -(wy * dz).sum(axis=0),
+        s - (wz * dz).sum(axis=0),
+    ]
+
+
+def _inverse(A: list[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray]:
+    """The six entries of the inverse of each symmetric 3x3 A (NaN where singular) and a mask of
+    the regular ones."""
+    a, b, c, d, e, f = A
     # Cofactors of a symmetric matrix (the adjugate is symmetric too).
     c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
     c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
@@ -36,22 +58,44 @@ def _inverse(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     scale = (a + d + f) / 3.0
     ok = np.isfinite(det) & (det > _MIN_RELATIVE_DET * scale**3) & (scale > 0)
     inv_det = np.where(ok, 1.0 / np.where(ok, det, 1.0), np.nan)
-    adj = np.stack(
+    return [x * inv_det for x in (c00, c01, c02, c11, c12, c22)], ok
+
+
+def intersect_rays_kn(
+    origins: np.ndarray, dirs: np.ndarray, weights: np.ndarray, clean: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """intersect_rays on rays laid out ray-major: origins, dirs (K, 3, N), weights (K, N).
+
+    Args:
+        origins, dirs, weights: as intersect_rays, ray-major.
+        clean: normalise the directions and zero the absent rays; False when the caller's
+            directions are unit, every value finite and absent rays weigh 0 (faster).
+
+    Returns:
+        points (3, N) and distances (K, N), as intersect_rays.
+    """
+    o, d, w = (np.asarray(a, np.float64) for a in (origins, dirs, weights))
+    if clean:
+        o, d, w = _clean(o, d, w)
+    # b = sum_k w_k (o_k - d_k (d_k . o_k))
+    do = (d * o).sum(axis=1)
+    b = (w[:, None] * (o - d * do[:, None])).sum(axis=0)
+    (i00, i01, i02, i11, i12, i22), _ = _inverse(_normal_matrix(d, w))
+    p = np.stack(
         [
-            np.stack([c00, c01, c02], axis=-1),
-            np.stack([c01, c11, c12], axis=-1),
-            np.stack([c02, c12, c22], axis=-1),
-        ],
-        axis=-2,
+            i00 * b[0] + i01 * b[1] + i02 * b[2],
+            i01 * b[0] + i11 * b[1] + i12 * b[2],
+            i02 * b[0] + i12 * b[1] + i22 * b[2],
+        ]
     )
-    return adj * inv_det[:, None, None], ok
+    r = p[None] - o
+    perp = r - d * (r * d).sum(axis=1)[:, None]
+    dist = np.sqrt((perp * perp).sum(axis=1))
+    return p, np.where(w > 0, dist, np.nan)
 
 
-def _clean(
-    origins: npt.ArrayLike, dirs: npt.ArrayLike, weights: npt.ArrayLike
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """float64 arrays with unit directions; absent rays (weight 0 or non-finite) weigh 0 and sit
-    at the origin along z so they add nothing."""
+def _ray_major(origins, dirs, weights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, K, 3), (N, K) inputs as (K, 3, N), (K, N) float64 arrays."""
     o = np.asarray(origins, dtype=np.float64)
     d = np.asarray(dirs, dtype=np.float64)
     w = np.asarray(weights, dtype=np.float64)
@@ -60,13 +104,8 @@ def _clean(
             f"expected origins and dirs (N, K, 3) and weights (N, K), got {o.shape}, "
             f"{d.shape}, {w.shape}"
         )
-    norm = np.linalg.norm(d, axis=2)
-    use = (w > 0) & np.isfinite(w) & np.isfinite(norm) & (norm > 0)
-    use &= np.isfinite(o).all(axis=2)
-    w = np.where(use, w, 0.0)
-    d = np.where(use[..., None], d / np.where(use, norm, 1.0)[..., None], [0.0, 0.0, 1.0])
-    o = np.where(use[..., None], o, 0.0)
-    return o, d, w
+    t = (1, 2, 0)
+    return o.transpose(t).copy(), d.transpose(t).copy(), w.T.copy()
 
 
 def intersect_rays(
@@ -84,16 +123,8 @@ def intersect_rays(
         fix a point (fewer than two, or parallel); distances (N, K) of each ray to its point
         (NaN where the ray is absent or the point undefined).
     """
-    o, d, w = _clean(origins, dirs, weights)
-    A = _normal_matrix(d, w)
-    # b = sum_k w_k (o_k - d_k (d_k . o_k))
-    b = np.einsum("nk,nki->ni", w, o - d * np.einsum("nki,nki->nk", d, o)[..., None])
-    Ainv, _ = _inverse(A)
-    p = np.einsum("nij,nj->ni", Ainv, b)
-    r = p[:, None, :] - o
-    perp = r - d * np.einsum("nki,nki->nk", r, d)[..., None]
-    dist = np.linalg.norm(perp, axis=2)
-    return p, np.where(w > 0, dist, np.nan)
+    p, dist = intersect_rays_kn(*_ray_major(origins, dirs, weights))
+    return p.T, dist.T
 
 
 def ray_covariance(dirs: npt.ArrayLike, weights: npt.ArrayLike) -> np.ndarray:
@@ -106,6 +137,10 @@ def ray_covariance(dirs: npt.ArrayLike, weights: npt.ArrayLike) -> np.ndarray:
     Returns:
         (N, 3, 3), NaN where the rays do not fix a point.
     """
-    d = np.asarray(dirs, dtype=np.float64)
-    _, d, w = _clean(np.zeros_like(d), d, weights)
-    return _inverse(_normal_matrix(d, w))[0]
+    o, d, w = _ray_major(np.zeros_like(np.asarray(dirs, float)), dirs, weights)
+    _, d, w = _clean(o, d, w)
+    i00, i01, i02, i11, i12, i22 = _inverse(_normal_matrix(d, w))[0]
+    return np.stack(
+        [np.stack(r, axis=-1) for r in ((i00, i01, i02), (i01, i11, i12), (i02, i12, i22))],
+        axis=-2,
+    )

@@ -34,7 +34,7 @@ from typing import Protocol
 
 import numpy as np
 
-from engine.active.fringe.intersect import intersect_rays
+from engine.active.fringe.intersect import intersect_rays_kn
 from engine.config import FringeScanConfig
 from engine.errors import CalibrationError, InputError
 
@@ -93,20 +93,21 @@ class ScanResult:
 
 
 def _diff(a: np.ndarray, axis: int) -> np.ndarray:
-    """Derivative of a (H, W) map along an axis: central where both neighbours are finite, else
-    one-sided, NaN where neither or where the two sides disagree (a kink or an edge)."""
-    pad = [(0, 0), (0, 0)]
-    pad[axis] = (1, 1)
-    p = np.pad(a, pad, constant_values=np.nan)
-    n = a.shape[axis]
-    fwd = np.take(p, np.arange(2, n + 2), axis=axis) - a
-    bwd = a - np.take(p, np.arange(0, n), axis=axis)
+    """Derivative of a (H, W) map along an axis (1: u, 0: v): central where both neighbours are
+    finite, else one-sided, NaN where neither or where the two sides disagree (a kink or an
+    edge)."""
+    t = a if axis == 1 else a.T
+    step = t[:, 1:] - t[:, :-1]
+    fwd = np.full_like(t, np.nan)
+    bwd = np.full_like(t, np.nan)
+    fwd[:, :-1] = step
+    bwd[:, 1:] = step
     both = np.isfinite(fwd) & np.isfinite(bwd)
     d = np.where(np.isfinite(fwd), fwd, bwd)
     d = np.where(both, 0.5 * (fwd + bwd), d)
     kink = both & (np.abs(fwd - bwd) > _KINK_FRACTION * 0.5 * np.abs(fwd + bwd) + _KINK_PX)
     d[kink] = np.nan
-    return d
+    return d if axis == 1 else d.T
 
 
 def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -162,18 +163,16 @@ def correspond(
         dv = j10 * dx + j11 * dy
         keep = (np.abs(du) <= 1) & (np.abs(dv) <= 1)
         keep &= (gx >= 0) & (gx < grid_w) & (gy >= 0) & (gy < grid_h)
+        du, dv = du[keep], dv[keep]
         idx = (gy[keep] * grid_w + gx[keep]).astype(np.int64)
-        props.append((idx, np.hypot(du[keep], dv[keep]), uu[keep] + du[keep], vv[keep] + dv[keep]))
-    idx = np.concatenate([p[0] for p in props])
-    dist = np.concatenate([p[1] for p in props])
-    # Per grid point the proposal with the shortest step: sort by (grid point, step length).
-    order = np.argsort(idx * 4.0 + dist, kind="stable")
-    idx = idx[order]
-    first = np.ones(len(idx), bool)
-    first[1:] = idx[1:] != idx[:-1]
-    take = order[first]
-    cu[idx[first]] = np.concatenate([p[2] for p in props])[take]
-    cv[idx[first]] = np.concatenate([p[3] for p in props])[take]
+        props.append((idx, du * du + dv * dv, uu[keep] + du, vv[keep] + dv))
+    idx, dist, pu, pv = (np.concatenate([p[k] for p in props]) for k in range(4))
+    # Per grid point the proposal with the shortest step.
+    best = np.full(n, np.inf)
+    np.minimum.at(best, idx, dist)
+    win = dist == best[idx]
+    cu[idx[win]] = pu[win]
+    cv[idx[win]] = pv[win]
     h, w = X.shape
     inside = (cu >= 0) & (cu <= w - 1) & (cv >= 0) & (cv <= h - 1)
     cu[~inside] = np.nan
@@ -186,32 +185,40 @@ def correspond(
 def _robust(
     O: np.ndarray, D: np.ndarray, W: np.ndarray, thr: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Intersect with outlier rays dropped: (points, distances, weights used, ok).
+    """Intersect with outlier rays dropped, rays laid out ray-major: O, D (R, 3, N), W (R, N).
 
-    Ray 0 is the projector's; rays 1.. the cameras'. The camera ray farthest from its point,
+    Ray 0 is the projector's; rays 1.. the cameras' (unit directions, finite values, absent
+    rays of weight 0). The camera ray farthest from its point,
     when farther than thr, drops and the point is re-solved, until none is. ok is False where
     the point is undefined, where one camera is left after a drop, or where a lone camera's ray
     is farther than thr.
+
+    Returns:
+        points (3, N), distances (R, N), the weights left (R, N), ok (N,).
     """
     W = W.copy()
-    dropped = np.zeros(len(W), bool)
-    todo = np.arange(len(W))
-    P = np.full((len(W), 3), np.nan)
+    n = W.shape[1]
+    dropped = np.zeros(n, bool)
+    todo = np.arange(n)
+    P = np.full((3, n), np.nan)
     dist = np.full(W.shape, np.nan)
     while len(todo):
-        p, d = intersect_rays(O[todo], D[todo], W[todo])
-        P[todo], dist[todo] = p, d
-        cam = np.where(np.isnan(d[:, 1:]), -np.inf, d[:, 1:])
-        worst = np.argmax(cam, axis=1)
-        n_cam = (W[todo, 1:] > 0).sum(axis=1)
-        drop = (cam[np.arange(len(todo)), worst] > thr) & (n_cam >= 2)
-        W[todo[drop], 1 + worst[drop]] = 0.0
+        if len(todo) == n:
+            p, d = intersect_rays_kn(O, D, W, clean=False)
+        else:
+            p, d = intersect_rays_kn(O[:, :, todo], D[:, :, todo], W[:, todo], clean=False)
+        P[:, todo], dist[:, todo] = p, d
+        cam = np.where(np.isnan(d[1:]), -np.inf, d[1:])
+        worst = np.argmax(cam, axis=0)
+        n_cam = (W[1:, todo] > 0).sum(axis=0)
+        drop = (np.take_along_axis(cam, worst[None], axis=0)[0] > thr) & (n_cam >= 2)
+        W[1 + worst[drop], todo[drop]] = 0.0
         dropped[todo[drop]] = True
         todo = todo[drop]
-    n_cam = (W[:, 1:] > 0).sum(axis=1)
-    ok = np.isfinite(P).all(axis=1) & (n_cam >= 1)
+    n_cam = (W[1:] > 0).sum(axis=0)
+    ok = np.isfinite(P).all(axis=0) & (n_cam >= 1)
     ok &= ~(dropped & (n_cam < 2))
-    ok &= ~((n_cam == 1) & ~(np.nanmax(np.where(W > 0, dist, 0.0), axis=1) <= thr))
+    ok &= ~((n_cam == 1) & ~(np.where(W > 0, dist, 0.0).max(axis=0) <= thr))
     return P, dist, W, ok
 
 
@@ -263,18 +270,19 @@ def reconstruct(
     g = np.nonzero(seen)[0]
     timings["correspond_s"] = time.perf_counter() - t
 
-    # 2. Rays: the projector's at each seen grid point, each camera's at its positions.
+    # 2. Rays (ray-major, (C + 1, 3, n)): the projector's at each seen grid point, each
+    # camera's at its positions.
     t = time.perf_counter()
-    O = np.zeros((len(g), C + 1, 3))
-    D = np.zeros((len(g), C + 1, 3))
-    D[..., 2] = 1.0
+    O = np.zeros((C + 1, 3, len(g)))
+    D = np.zeros((C + 1, 3, len(g)))
     gx, gy = (g % gw) * step, (g // gw) * step
-    O[:, 0], D[:, 0] = rig.projector.rays(gx.astype(float), gy.astype(float))
-    m = np.nan_to_num(mod[g], nan=0.0)
+    o, d = rig.projector.rays(gx.astype(float), gy.astype(float))
+    O[0], D[0] = o.T, d.T
+    m = np.nan_to_num(mod[g], nan=0.0).T  # (C, n)
     for k, i in enumerate(ids):
-        have = m[:, k] > 0
-        u, v = corr[k][0][g[have]], corr[k][1][g[have]]
-        O[have, k + 1], D[have, k + 1] = rig.cameras[i].rays(u, v)
+        have = m[k] > 0
+        o, d = rig.cameras[i].rays(corr[k][0][g[have]], corr[k][1][g[have]])
+        O[k + 1][:, have], D[k + 1][:, have] = o.T, d.T
     timings["rays_s"] = time.perf_counter() - t
 
     # 3. Intersections: the reference (all cameras), the merged (K-1 best), the branches.
@@ -282,37 +290,40 @@ def reconstruct(
     wcam = m**2
 
     def weights(cam_w: np.ndarray) -> np.ndarray:
-        return np.column_stack([cfg.projector_weight * cam_w.max(axis=1), cam_w])
+        return np.vstack([cfg.projector_weight * cam_w.max(axis=0), cam_w])
 
     ref_P, ref_d, ref_W, ref_ok = _robust(O, D, weights(wcam), thr)
     # The point three or more agreeing rays fix: the check on points with one camera.
-    trusted = ref_ok & ((ref_W[:, 1:] > 0).sum(axis=1) >= 2)
+    trusted = ref_ok & ((ref_W[1:] > 0).sum(axis=0) >= 2)
 
-    def checked(P, W, ok):
-        lone = ok & ((W[:, 1:] > 0).sum(axis=1) == 1) & trusted
-        off = np.linalg.norm(P - ref_P, axis=1) > thr
-        return ok & ~(lone & off), int((lone & off).sum())
+    def checked(P, W, ok, rows=slice(None)):
+        """ok without the lone-camera points that disagree with the trusted reference."""
+        lone = ok & ((W[1:] > 0).sum(axis=0) == 1) & trusted[rows]
+        lone &= np.linalg.norm(P - ref_P[:, rows], axis=0) > thr
+        return ok & ~lone, int(lone.sum())
 
     K = C + 1 if cfg.max_rays is None else cfg.max_rays
     if K - 1 >= C:
         P, dist, W, ok = ref_P, ref_d, ref_W, ref_ok
     else:
-        rank = np.argsort(-wcam, axis=1, kind="stable")
+        rank = np.argsort(-wcam, axis=0, kind="stable")
         keep = np.zeros_like(wcam, bool)
-        np.put_along_axis(keep, rank[:, : K - 1], True, axis=1)
+        np.put_along_axis(keep, rank[: K - 1], True, axis=0)
         P, dist, W, ok = _robust(O, D, weights(np.where(keep, wcam, 0.0)), thr)
     ok, disagree = checked(P, W, ok)
-    n_rays = (W > 0).sum(axis=1)
+    n_rays = (W > 0).sum(axis=0)
     ok &= n_rays >= cfg.min_rays
     branch_range: dict[int, np.ndarray] = {}
     branch_cov: dict[str, float] = {}
     for k, i in enumerate(ids):
-        bw = np.zeros_like(wcam)
-        bw[:, k] = wcam[:, k]
-        bP, _, bW, bok = _robust(O, D, weights(bw), thr)
-        bok, _ = checked(bP, bW, bok)
+        # Branch i: the projector and camera i, where camera i sees the point.
+        rows = np.nonzero(wcam[k] > 0)[0]
+        bO = np.stack([O[0][:, rows], O[k + 1][:, rows]])
+        bD = np.stack([D[0][:, rows], D[k + 1][:, rows]])
+        bP, _, bW, bok = _robust(bO, bD, weights(wcam[[k]][:, rows]), thr)
+        bok, _ = checked(bP, bW, bok, rows)
         img = np.full(gh * gw, np.nan, np.float32)
-        img[g[bok]] = bP[bok, 2]
+        img[g[rows[bok]]] = bP[2, bok]
         branch_range[i] = img.reshape(gh, gw)
         branch_cov[f"cam{i}"] = float(bok.sum()) / (gh * gw)
     timings["intersect_s"] = time.perf_counter() - t
@@ -320,10 +331,10 @@ def reconstruct(
     # 4. The merged points and range image.
     sel = g[ok]
     rng = np.full(gh * gw, np.nan, np.float32)
-    rng[sel] = P[ok, 2]
-    used = W[ok, 1:] > 0
-    resid = np.nanmax(np.where(W[ok] > 0, dist[ok], np.nan), axis=1) * 1e6
-    modu = np.max(np.where(used, m[ok], 0.0), axis=1)
+    rng[sel] = P[2, ok]
+    used = (W[1:, ok] > 0).T  # (M, C)
+    resid = np.where(W[:, ok] > 0, dist[:, ok], 0.0).max(axis=0) * 1e6
+    modu = np.where(used, m[:, ok].T, 0.0).max(axis=1)
     nr = n_rays[ok]
     uv = np.stack([np.stack([c[0][sel], c[1][sel]], axis=1) for c in corr], axis=1)
     uv[~used] = np.nan
@@ -354,7 +365,7 @@ def reconstruct(
         "timings_s": {k[:-2]: round(v, 4) for k, v in timings.items()},
     }
     return ScanResult(
-        points=P[ok],
+        points=P[:, ok].T.copy(),
         n_rays=nr,
         modulation=modu,
         residual_um=resid,
