@@ -1,0 +1,316 @@
+"""Decoding a fringe capture: wrapped phase and modulation, Gray code, unwrapping, validity.
+
+Per camera pixel: the wrapped phase of every phase set (one axis and period) by least squares
+over its frames' own step values, the Gray-code stripe of each axis, then the absolute source
+coordinate: the longest period unwrapped by the Gray stripe (or absolute when it covers the
+source), every finer period by the coarser coordinate (multi-frequency temporal unwrapping).
+Pixels with low modulation, low white/black contrast, a saturated frame or a coarse-fine
+disagreement are marked invalid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from engine.active.fringe.capture import CaptureSpec, FrameSpec
+from engine.config import FringeDecodeConfig
+from engine.errors import InputError
+
+TWO_PI = 2.0 * np.pi
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """One camera's decoded capture; all arrays H x W."""
+
+    x: np.ndarray  # source x coordinate (float64, pixels), NaN where not valid or axis absent
+    y: np.ndarray  # source y coordinate
+    modulation: np.ndarray  # fringe modulation B (fraction of full scale), min over the axes
+    valid: np.ndarray  # bool: every axis the capture codes is valid
+    white: np.ndarray | None  # normalised images, when the capture has them
+    black: np.ndarray | None
+    wrapped: dict[str, np.ndarray]  # "x:20" -> wrapped phase in [0, 2 pi) of axis x, period 20
+    masks: dict[str, np.ndarray]  # "saturated", "low_modulation", "low_contrast", "unwrap"
+
+
+def wrapped_phase(
+    images: np.ndarray, steps: Sequence[int] | Sequence[float], n_steps: int | Sequence[int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares phase of I_n = A + B cos(phi - 2 pi step_n / n_steps).
+
+    Args:
+        images: (N, H, W) frames of one phase set (any order, any subset of 3 or more distinct
+            steps).
+        steps: each frame's step.
+        n_steps: the steps of a full cycle (one value, or one per frame).
+
+    Returns:
+        phi in [0, 2 pi), modulation B and offset A, each (H, W).
+
+    Raises:
+        ValueError: fewer than 3 distinct phase shifts.
+    """
+    images = np.asarray(images, np.float64)
+    delta = TWO_PI * np.asarray(steps, np.float64) / np.asarray(n_steps, np.float64)
+    if len(np.unique(np.round(np.mod(delta, TWO_PI), 9))) < 3:
+        raise ValueError("a phase set needs at least 3 distinct phase shifts")
+    # I_n = A + C cos(delta_n) + S sin(delta_n) with C = B cos(phi), S = B sin(phi)
+    design = np.stack([np.ones_like(delta), np.cos(delta), np.sin(delta)], axis=1)
+    coef = np.tensordot(np.linalg.pinv(design), images, axes=(1, 0))
+    a, c, s = coef
+    return np.mod(np.arctan2(s, c), TWO_PI), np.hypot(c, s), a
+
+
+def gray_to_stripe(bits: np.ndarray) -> np.ndarray:
+    """Stripe index c from Gray bits (K, H, W) bool, bit 0 the most significant."""
+    b = np.zeros(bits.shape[1:], np.int64)
+    c = np.zeros(bits.shape[1:], np.int64)
+    for g in bits:
+        b = b ^ g.astype(np.int64)  # binary bit i = binary bit i-1 XOR gray bit i
+        c = (c << 1) | b
+    return c
+
+
+def _gray_frames(spec: CaptureSpec, axis: str) -> tuple[int, dict[int, int], dict[int, int]]:
+    """(bits K decoded, {bit: frame}, {bit: inverse frame}) of one axis' Gray code."""
+    normal: dict[int, int] = {}
+    inverse: dict[int, int] = {}
+    nbits = set()
+    for i, f in enumerate(spec.frames):
+        if f.kind == "gray" and f.axis == axis:
+            nbits.add(f.bits)
+            (inverse if f.inverse else normal)[f.bit] = i
+    if not nbits:
+        return 0, {}, {}
+    if len(nbits) > 1:
+        raise InputError(f"axis {axis}: Gray frames disagree on bits ({sorted(nbits)})")
+    for bit, i in inverse.items():
+        if bit not in normal:  # an inverse frame alone: its complement is the normal frame
+            normal[bit] = i
+    k = 0
+    while k in normal:
+        k += 1
+    if k == 0:
+        raise InputError(f"axis {axis}: the Gray code lacks its most significant bit 0")
+    return k, normal, inverse
+
+
+def decode_gray(
+    spec: CaptureSpec,
+    images: np.ndarray,
+    axis: str,
+    white: np.ndarray | None = None,
+    black: np.ndarray | None = None,
+) -> tuple[np.ndarray, int]:
+    """Gray-code stripes of one axis.
+
+    Each bit is read against its inverse frame when the capture has one (I > I_inv), else
+    against the white/black mean, else against the white image's half, else against the mean of
+    the axis' Gray frames.
+
+    Returns:
+        (stripe index c per pixel int64 (-1 where the axis has no Gray code), decoded bits K):
+        the stripe covers source pixels s with floor(s * 2^K / L) == c.
+    """
+    k, normal, inverse = _gray_frames(spec, axis)
+    if k == 0:
+        return np.full(images.shape[1:], -1, np.int64), 0
+    if white is not None and black is not None:
+        ref = 0.5 * (white + black)
+    elif white is not None:
+        ref = 0.5 * white
+    else:
+        ref = np.mean([images[normal[b]] for b in range(k)], axis=0)
+    bits = []
+    for b in range(k):
+        frame = spec.frames[normal[b]]
+        img = images[normal[b]]
+        if b in inverse and inverse[b] != normal[b]:
+            on = img > images[inverse[b]]
+        else:
+            on = img > ref
+        bits.append(on != frame.inverse)
+    return gray_to_stripe(np.stack(bits)), k
+
+
+def _stripe_interval(c: np.ndarray, k: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """The source interval [lo, hi] covered by the pixel squares of stripe c (K bits)."""
+    w = length / 2.0**k
+    return np.ceil(c * w) - 0.5, np.ceil((c + 1) * w) - 0.5
+
+
+def unwrap_with_interval(
+    phi: np.ndarray, period: float, lo: np.ndarray, hi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Absolute coordinate s = phi P / 2 pi + k P with k minimising the distance of s to [lo, hi].
+
+    Works for a Gray stripe as wide as the period or a fraction of it.
+
+    Returns:
+        (s, distance of s to the interval in periods).
+    """
+    s0 = phi * period / TWO_PI
+    k0 = np.round((0.5 * (lo + hi) - s0) / period)
+    best_s = np.full(phi.shape, np.nan)
+    best_d = np.full(phi.shape, np.inf)
+    for dk in (-1.0, 0.0, 1.0):
+        s = s0 + (k0 + dk) * period
+        d = np.maximum(np.maximum(lo - s, s - hi), 0.0)
+        better = d < best_d
+        best_s = np.where(better, s, best_s)
+        best_d = np.where(better, d, best_d)
+    return best_s, best_d / period
+
+
+def unwrap_temporal(
+    coarse: np.ndarray, phases: Sequence[np.ndarray], periods: Sequence[float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Hierarchical temporal unwrapping from a coarse absolute coordinate.
+
+    Args:
+        coarse: absolute source coordinate (pixels) at least as good as the first period needs.
+        phases: wrapped phases, longest period first.
+        periods: their periods (source pixels), decreasing.
+
+    Returns:
+        (coordinate from the finest period, largest coarse-fine disagreement in fine periods).
+    """
+    s = coarse
+    worst = np.zeros(coarse.shape)
+    for phi, p in zip(phases, periods, strict=True):
+        s0 = phi * p / TWO_PI
+        fine = s0 + np.round((s - s0) / p) * p
+        worst = np.maximum(worst, np.abs(fine - s) / p)
+        s = fine
+    return s, worst
+
+
+def _absolute_wrap(s: np.ndarray, period: float, length: int) -> np.ndarray:
+    """A wrapped coordinate of a period covering the source: s or s - P, whichever lies nearer
+    the source's span [-0.5, L - 0.5]."""
+    lo, hi = -0.5, length - 0.5
+    alt = s - period
+    d_s = np.maximum(np.maximum(lo - s, s - hi), 0.0)
+    d_alt = np.maximum(np.maximum(lo - alt, alt - hi), 0.0)
+    return np.where(d_alt < d_s, alt, s)
+
+
+def _phase_sets(spec: CaptureSpec, axis: str) -> dict[float, list[tuple[int, FrameSpec]]]:
+    sets: dict[float, list[tuple[int, FrameSpec]]] = {}
+    for i, f in enumerate(spec.frames):
+        if f.kind == "phase" and f.axis == axis:
+            sets.setdefault(float(f.period), []).append((i, f))
+    return sets
+
+
+def decode(
+    spec: CaptureSpec,
+    images: np.ndarray,
+    cfg: FringeDecodeConfig,
+    saturated: np.ndarray | None = None,
+) -> Decoded:
+    """Decode one camera's capture to source coordinates.
+
+    Args:
+        spec: the capture's contract.
+        images: (F, H, W) float grey levels in [0, 1], in spec.frames order.
+        cfg: the [fringe.decode] section.
+        saturated: (H, W) bool, any frame at its top code (decided on the raw codes).
+
+    Returns:
+        The decoded coordinates, modulation, valid mask and diagnostics.
+
+    Raises:
+        InputError: the image count differs from the frames, a phase set with fewer than 3
+            distinct steps, an axis that cannot be unwrapped (no Gray code and a longest
+            period shorter than the source), no coded axis at all.
+    """
+    images = np.asarray(images, np.float64)
+    if images.ndim != 3 or images.shape[0] != len(spec.frames):
+        raise InputError(
+            f"{images.shape[0] if images.ndim == 3 else '?'} images for "
+            f"{len(spec.frames)} frames in capture.json"
+        )
+    shape = images.shape[1:]
+    kinds = [f.kind for f in spec.frames]
+    white, black = (
+        np.mean(images[[i for i, k in enumerate(kinds) if k == name]], axis=0)
+        if name in kinds
+        else None
+        for name in ("white", "black")
+    )
+    sat = np.zeros(shape, bool) if saturated is None else np.asarray(saturated, bool)
+
+    coords: dict[str, np.ndarray] = {}
+    wrapped: dict[str, np.ndarray] = {}
+    unwrap_bad = np.zeros(shape, bool)
+    modulation = np.full(shape, np.inf)
+    for axis, length in (("x", spec.width), ("y", spec.height)):
+        sets = _phase_sets(spec, axis)
+        stripe, k = decode_gray(spec, images, axis, white, black)
+        if not sets and k == 0:
+            continue
+        if not sets:
+            # Gray code alone: the stripe's centre (resolution of one stripe)
+            lo, hi = _stripe_interval(stripe, k, length)
+            coords[axis] = 0.5 * (lo + hi)
+            continue
+        periods = sorted(sets, reverse=True)
+        phases = []
+        for p in periods:
+            frames = sets[p]
+            try:
+                phi, b, _ = wrapped_phase(
+                    images[[i for i, _ in frames]],
+                    [f.step for _, f in frames],
+                    [f.steps for _, f in frames],
+                )
+            except ValueError:
+                raise InputError(
+                    f"axis {axis}, period {p:g}: a phase set needs at least 3 distinct steps, "
+                    f"got {len({f.step for _, f in frames})}"
+                ) from None
+            wrapped[f"{axis}:{p:g}"] = phi
+            phases.append(phi)
+        modulation = np.minimum(modulation, b)  # the finest period's (the last in the loop)
+        # the longest period: absolute from the Gray stripe, or by itself when it covers the source
+        if k > 0 and length / 2.0**k <= periods[0] + 1e-9:
+            lo, hi = _stripe_interval(stripe, k, length)
+            s, err = unwrap_with_interval(phases[0], periods[0], lo, hi)
+        elif periods[0] >= length:
+            s = _absolute_wrap(phases[0] * periods[0] / TWO_PI, periods[0], length)
+            err = np.zeros(shape)
+        else:
+            raise InputError(
+                f"axis {axis}: the longest period {periods[0]:g} px is shorter than the source "
+                f"({length} px) and no Gray code of stripes at most that wide: cannot unwrap"
+            )
+        s, err2 = unwrap_temporal(s, phases[1:], periods[1:])
+        unwrap_bad |= np.maximum(err, err2) > cfg.max_unwrap_error
+        unwrap_bad |= (s < -0.5) | (s > length - 0.5)
+        coords[axis] = s
+    if not coords:
+        raise InputError("the capture codes neither axis (no phase or Gray frames)")
+
+    has_phase = np.isfinite(modulation)
+    modulation = np.where(has_phase, modulation, np.nan)
+    low_mod = (modulation < cfg.min_modulation) if has_phase.any() else np.zeros(shape, bool)
+    low_contrast = (
+        (white - black) < cfg.min_contrast
+        if white is not None and black is not None
+        else np.zeros(shape, bool)
+    )
+    masks = {
+        "saturated": sat,
+        "low_modulation": low_mod,
+        "low_contrast": low_contrast,
+        "unwrap": unwrap_bad,
+    }
+    valid = ~(sat | low_mod | low_contrast | unwrap_bad)
+    nan = np.full(shape, np.nan)
+    x = np.where(valid, coords["x"], np.nan) if "x" in coords else nan
+    y = np.where(valid, coords["y"], np.nan) if "y" in coords else nan
+    return Decoded(x, y, modulation, valid, white, black, wrapped, masks)
