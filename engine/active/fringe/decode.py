@@ -53,23 +53,27 @@ def wrapped_phase(
     Raises:
         ValueError: fewer than 3 distinct phase shifts.
     """
-    images = np.asarray(images, np.float64)
+    images = np.asarray(images)
     delta = TWO_PI * np.asarray(steps, np.float64) / np.asarray(n_steps, np.float64)
     if len(np.unique(np.round(np.mod(delta, TWO_PI), 9))) < 3:
         raise ValueError("a phase set needs at least 3 distinct phase shifts")
-    # I_n = A + C cos(delta_n) + S sin(delta_n) with C = B cos(phi), S = B sin(phi)
+    # I_n = A + C cos(delta_n) + S sin(delta_n) with C = B cos(phi), S = B sin(phi); float32
+    # arithmetic (1e-7 rad) halves the time of the per-pixel passes
     design = np.stack([np.ones_like(delta), np.cos(delta), np.sin(delta)], axis=1)
-    coef = np.tensordot(np.linalg.pinv(design), images, axes=(1, 0))
-    a, c, s = coef
-    return np.mod(np.arctan2(s, c), TWO_PI), np.hypot(c, s), a
+    pinv = np.linalg.pinv(design).astype(np.float32)
+    flat = images.reshape(len(images), -1).astype(np.float32, copy=False)
+    a, c, s = (pinv @ flat).reshape((3, *images.shape[1:]))
+    phi = np.arctan2(s, c)
+    np.add(phi, np.float32(TWO_PI), out=phi, where=phi < 0)
+    return phi, np.hypot(c, s), a
 
 
 def gray_to_stripe(bits: np.ndarray) -> np.ndarray:
     """Stripe index c from Gray bits (K, H, W) bool, bit 0 the most significant."""
-    b = np.zeros(bits.shape[1:], np.int64)
-    c = np.zeros(bits.shape[1:], np.int64)
+    b = np.zeros(bits.shape[1:], bool)
+    c = np.zeros(bits.shape[1:], np.int32)
     for g in bits:
-        b = b ^ g.astype(np.int64)  # binary bit i = binary bit i-1 XOR gray bit i
+        b = b ^ g  # binary bit i = binary bit i-1 XOR gray bit i
         c = (c << 1) | b
     return c
 
@@ -117,7 +121,7 @@ def decode_gray(
     """
     k, normal, inverse = _gray_frames(spec, axis)
     if k == 0:
-        return np.full(images.shape[1:], -1, np.int64), 0
+        return np.full(images.shape[1:], -1, np.int32), 0
     if white is not None and black is not None:
         ref = 0.5 * (white + black)
     elif white is not None:
@@ -139,7 +143,8 @@ def decode_gray(
 def _stripe_interval(c: np.ndarray, k: int, length: int) -> tuple[np.ndarray, np.ndarray]:
     """The source interval [lo, hi] covered by the pixel squares of stripe c (K bits)."""
     w = length / 2.0**k
-    return np.ceil(c * w) - 0.5, np.ceil((c + 1) * w) - 0.5
+    lo = (np.ceil(c * w) - 0.5).astype(np.float32)
+    return lo, (np.ceil((c + 1) * w) - 0.5).astype(np.float32)
 
 
 def unwrap_with_interval(
@@ -152,17 +157,15 @@ def unwrap_with_interval(
     Returns:
         (s, distance of s to the interval in periods).
     """
-    s0 = phi * period / TWO_PI
-    k0 = np.round((0.5 * (lo + hi) - s0) / period)
-    best_s = np.full(phi.shape, np.nan)
-    best_d = np.full(phi.shape, np.inf)
-    for dk in (-1.0, 0.0, 1.0):
-        s = s0 + (k0 + dk) * period
-        d = np.maximum(np.maximum(lo - s, s - hi), 0.0)
-        better = d < best_d
-        best_s = np.where(better, s, best_s)
-        best_d = np.where(better, d, best_d)
-    return best_s, best_d / period
+    s0 = phi * np.float32(period / TWO_PI)
+    # the first candidate at or above lo; inside when it is also at most hi, else the nearer of
+    # it and the one below lo
+    above = s0 + np.ceil((lo - s0) / period) * period
+    below = above - period
+    d_above = np.maximum(above - hi, 0.0)
+    d_below = lo - below
+    take_above = d_above <= d_below
+    return np.where(take_above, above, below), np.where(take_above, d_above, d_below) / period
 
 
 def unwrap_temporal(
@@ -179,9 +182,9 @@ def unwrap_temporal(
         (coordinate from the finest period, largest coarse-fine disagreement in fine periods).
     """
     s = coarse
-    worst = np.zeros(coarse.shape)
+    worst = np.zeros(coarse.shape, np.float32)
     for phi, p in zip(phases, periods, strict=True):
-        s0 = phi * p / TWO_PI
+        s0 = phi * np.float32(p / TWO_PI)
         fine = s0 + np.round((s - s0) / p) * p
         worst = np.maximum(worst, np.abs(fine - s) / p)
         s = fine
@@ -228,7 +231,7 @@ def decode(
             distinct steps, an axis that cannot be unwrapped (no Gray code and a longest
             period shorter than the source), no coded axis at all.
     """
-    images = np.asarray(images, np.float64)
+    images = np.asarray(images)
     if images.ndim != 3 or images.shape[0] != len(spec.frames):
         raise InputError(
             f"{images.shape[0] if images.ndim == 3 else '?'} images for "
@@ -237,7 +240,7 @@ def decode(
     shape = images.shape[1:]
     kinds = [f.kind for f in spec.frames]
     white, black = (
-        np.mean(images[[i for i, k in enumerate(kinds) if k == name]], axis=0)
+        np.mean([images[i] for i, k in enumerate(kinds) if k == name], axis=0)
         if name in kinds
         else None
         for name in ("white", "black")
@@ -247,7 +250,7 @@ def decode(
     coords: dict[str, np.ndarray] = {}
     wrapped: dict[str, np.ndarray] = {}
     unwrap_bad = np.zeros(shape, bool)
-    modulation = np.full(shape, np.inf)
+    modulation = np.full(shape, np.inf, np.float32)
     for axis, length in (("x", spec.width), ("y", spec.height)):
         sets = _phase_sets(spec, axis)
         stripe, k = decode_gray(spec, images, axis, white, black)
@@ -264,7 +267,7 @@ def decode(
             frames = sets[p]
             try:
                 phi, b, _ = wrapped_phase(
-                    images[[i for i, _ in frames]],
+                    np.stack([images[i] for i, _ in frames]),
                     [f.step for _, f in frames],
                     [f.steps for _, f in frames],
                 )
@@ -282,7 +285,7 @@ def decode(
             s, err = unwrap_with_interval(phases[0], periods[0], lo, hi)
         elif periods[0] >= length:
             s = _absolute_wrap(phases[0] * periods[0] / TWO_PI, periods[0], length)
-            err = np.zeros(shape)
+            err = np.zeros(shape, np.float32)
         else:
             raise InputError(
                 f"axis {axis}: the longest period {periods[0]:g} px is shorter than the source "
@@ -296,7 +299,7 @@ def decode(
         raise InputError("the capture codes neither axis (no phase or Gray frames)")
 
     has_phase = np.isfinite(modulation)
-    modulation = np.where(has_phase, modulation, np.nan)
+    modulation = np.where(has_phase, modulation.astype(np.float64), np.nan)
     low_mod = (modulation < cfg.min_modulation) if has_phase.any() else np.zeros(shape, bool)
     low_contrast = (
         (white - black) < cfg.min_contrast
@@ -311,6 +314,8 @@ def decode(
     }
     valid = ~(sat | low_mod | low_contrast | unwrap_bad)
     nan = np.full(shape, np.nan)
-    x = np.where(valid, coords["x"], np.nan) if "x" in coords else nan
-    y = np.where(valid, coords["y"], np.nan) if "y" in coords else nan
+    x, y = (
+        np.where(valid, coords[a].astype(np.float64), np.nan) if a in coords else nan
+        for a in ("x", "y")
+    )
     return Decoded(x, y, modulation, valid, white, black, wrapped, masks)

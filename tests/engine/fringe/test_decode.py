@@ -77,8 +77,8 @@ def test_any_order_and_subset_of_steps():
     steps = [5, 1, 3, 6]  # 4 of 8 steps, shuffled
     imgs = np.stack([0.4 + 0.2 * np.cos(phi - 2 * np.pi * s / 8) for s in steps])
     got, mod, _ = wrapped_phase(imgs[:, None, :], steps, 8)
-    np.testing.assert_allclose(got[0], phi, atol=1e-12)
-    np.testing.assert_allclose(mod[0], 0.2, atol=1e-12)
+    np.testing.assert_allclose(got[0], phi, atol=2e-6)  # float32 arithmetic
+    np.testing.assert_allclose(mod[0], 0.2, atol=1e-6)
     with pytest.raises(ValueError):
         wrapped_phase(imgs[:2, None, :], [0, 4], 8)
 
