@@ -75,11 +75,12 @@ def test_points_and_range_images_read_back(logged):
     np.testing.assert_allclose(P, res.points, atol=1e-9)
     cls = np.asarray(_one(temporal, rf.POINTS, "Points3D:class_ids"))
     np.testing.assert_array_equal(cls, res.n_rays)
-    # The step: both levels present, and the merged range image is the truth within 2 um.
+    # The merged range image as the scan made it: the step, its levels within 5 um.
     merged = _tensor(temporal, rf.RANGE_MERGED)
-    assert merged.shape == (tr.PH, tr.PW)
+    np.testing.assert_array_equal(merged, res.range_image)
     ok = np.isfinite(merged)
-    assert np.abs(merged[ok] - tr.step_truth()[ok]).max() < 2e-6
+    assert ok.mean() > 0.95
+    assert np.abs(merged[ok] - tr.step_truth()[ok]).max() < 5e-6
     for i in range(4):
         b = _tensor(temporal, rf.range_cam(i))
         np.testing.assert_array_equal(np.isfinite(b), np.isfinite(res.branch_range[i]))

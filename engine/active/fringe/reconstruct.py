@@ -32,6 +32,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
+import cv2
 import numpy as np
 
 from engine.active.fringe.intersect import intersect_rays_kn
@@ -41,10 +42,13 @@ from engine.errors import CalibrationError, InputError
 # |det J| below this fraction of |J_x| |J_y| (the rows' lengths): the x and y phase gradients are
 # (nearly) parallel in the camera, so the position is ill-defined.
 _MIN_SINE = 0.05
-# A pixel's forward and backward differences disagreeing by more than this fraction of their
-# size (plus _KINK_PX source pixels) is a kink or an edge in the decoded map: no Jacobian there.
-_KINK_FRACTION = 0.3
-_KINK_PX = 0.2
+# A pixel's forward and backward differences disagreeing by more than _KINK_SIGMAS robust sigmas
+# of that disagreement over the map (at least _KINK_PX source pixels) is a kink or an edge in the
+# decoded map (an occlusion, a wrong unwrapping): no Jacobian there.
+_KINK_SIGMAS = 5.0
+_KINK_PX = 0.5
+# The Jacobian is smoothed over this many pixels square (its noise would add to the position's).
+_JACOBIAN_BOX = 5
 
 
 class _Rays(Protocol):
@@ -95,7 +99,8 @@ class ScanResult:
 def _diff(a: np.ndarray, axis: int) -> np.ndarray:
     """Derivative of a (H, W) map along an axis (1: u, 0: v): central where both neighbours are
     finite, else one-sided, NaN where neither or where the two sides disagree (a kink or an
-    edge)."""
+    edge, by _KINK_SIGMAS of the map's own noise); then averaged over the valid derivatives of
+    a _JACOBIAN_BOX square (NaN where the pixel's own is)."""
     t = a if axis == 1 else a.T
     step = t[:, 1:] - t[:, :-1]
     fwd = np.full_like(t, np.nan)
@@ -105,9 +110,22 @@ def _diff(a: np.ndarray, axis: int) -> np.ndarray:
     both = np.isfinite(fwd) & np.isfinite(bwd)
     d = np.where(np.isfinite(fwd), fwd, bwd)
     d = np.where(both, 0.5 * (fwd + bwd), d)
-    kink = both & (np.abs(fwd - bwd) > _KINK_FRACTION * 0.5 * np.abs(fwd + bwd) + _KINK_PX)
-    d[kink] = np.nan
-    return d if axis == 1 else d.T
+    gap = np.abs(fwd - bwd)[both]
+    if gap.size:
+        # 1.4826 MAD of |fwd - bwd| (a folded normal: its median is 0.674 sigma).
+        sigma = float(np.median(gap)) / 0.674
+        kink = both & (np.abs(fwd - bwd) > max(_KINK_SIGMAS * sigma, _KINK_PX))
+        d[kink] = np.nan
+    d = d if axis == 1 else d.T
+    ok = np.isfinite(d)
+    box = (_JACOBIAN_BOX, _JACOBIAN_BOX)
+    s = cv2.boxFilter(
+        np.where(ok, d, 0.0), -1, box, normalize=False, borderType=cv2.BORDER_CONSTANT
+    )
+    n = cv2.boxFilter(
+        ok.astype(np.float64), -1, box, normalize=False, borderType=cv2.BORDER_CONSTANT
+    )
+    return np.where(ok, s / np.maximum(n, 1.0), np.nan)
 
 
 def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
