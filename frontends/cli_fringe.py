@@ -135,3 +135,152 @@ def patterns(
     except EndofuseError as e:
         _fail(e)
     typer.echo(f"wrote {len(spec.frames)} patterns ({w}x{h}) to {out}/source and capture.json")
+
+
+def _camera_list(text: str | None) -> list[int] | None:
+    """--cameras "I,J" as indices (None: all)."""
+    if text is None:
+        return None
+    try:
+        ids = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise InputError(f"--cameras must be camera indices like 0,2, got {text!r}") from None
+    if not ids:
+        raise InputError(f"--cameras must name at least one camera, got {text!r}")
+    return ids
+
+
+def _check_rig(rig, cap, rig_path: Path, capture: Path) -> None:
+    """The rig's camera count and image sizes, and its projector's size, against the capture."""
+    from engine.errors import CalibrationError
+
+    n_rig, n_cap = len(rig.cameras), len(cap.images)
+    if n_rig != n_cap:
+        raise CalibrationError(
+            f"the rig {rig_path} has {n_rig} cameras, the capture {capture} has {n_cap}"
+        )
+    for i, (c, img) in enumerate(zip(rig.cameras, cap.images, strict=True)):
+        h, w = img.shape[1:]
+        if (c.width, c.height) != (w, h):
+            raise CalibrationError(
+                f"camera {i} of the rig {rig_path} is {c.width}x{c.height}, its images in the "
+                f"capture {capture} are {w}x{h}"
+            )
+    p = rig.projector
+    if (p.width, p.height) != (cap.spec.width, cap.spec.height):
+        raise CalibrationError(
+            f"the projector of the rig {rig_path} is {p.width}x{p.height}, the capture "
+            f"{capture}'s source is {cap.spec.width}x{cap.spec.height}"
+        )
+
+
+def _write_tiff(path: Path, img) -> None:
+    """A float32 TIFF, atomically."""
+    import cv2
+    import numpy as np
+
+    from engine.io.atomic import atomic_open
+
+    ok, buf = cv2.imencode(".tiff", np.ascontiguousarray(img, dtype=np.float32))
+    if not ok:
+        raise InputError("could not encode the range image as TIFF", path=path)
+    with atomic_open(path, "wb") as fh:
+        fh.write(buf.tobytes())
+
+
+def scan_fringe(
+    capture: Annotated[Path, typer.Argument(help="CAPTURE folder (capture.json, cam0/ ..)")],
+    rig: Annotated[Path, typer.Option(help="RIG_DIR from `endofuse calibrate fringe`")],
+    out: Annotated[Path, typer.Option(help="output folder")],
+    max_rays: Annotated[
+        int | None,
+        typer.Option(help="the projector ray + the K-1 cameras of highest modulation per point"),
+    ] = None,
+    cameras: Annotated[
+        str | None, typer.Option(help="use only these cameras, e.g. 0,2 (one: its branch)")
+    ] = None,
+    rerun: Annotated[
+        Path | None,
+        typer.Option(help="also log phase maps, masks, rays, range images, points to FILE.rrd"),
+    ] = None,
+    config: Annotated[
+        Path | None, typer.Option(help="TOML config: its fringe.decode and fringe.scan sections")
+    ] = None,
+) -> None:
+    """Reconstruct a multi-camera fringe capture: DIR/points.ply (metres, world frame; per point
+    n_rays, modulation, residual_um), DIR/range.tiff (float32 world z in metres on the projector
+    grid, NaN where none), DIR/report.json and DIR/config.toml (the resolved config)."""
+    import json
+    import time
+
+    import numpy as np
+
+    from engine.active.fringe.decode import decode
+    from engine.active.fringe.reconstruct import reconstruct
+    from engine.config import Config
+    from engine.io.atomic import write_text
+    from engine.io.ply import write_ply
+    from frontends.fringe_io import read_capture
+    from frontends.fringe_rig_io import read_rig
+
+    try:
+        cfg = Config.load(config, overrides={"fringe": {"scan": {"max_rays": max_rays}}})
+        ids = _camera_list(cameras)
+        cap = read_capture(capture)
+        r = read_rig(rig)
+        _check_rig(r, cap, rig, capture)
+        # 1. Decode every camera (the branches' checks use the cameras left out too).
+        t0 = time.perf_counter()
+        decoded = []
+        for i, (images, sat) in enumerate(zip(cap.images, cap.saturated, strict=True)):
+            try:
+                decoded.append(decode(cap.spec, images, cfg.fringe.decode, sat))
+            except EndofuseError as e:
+                raise type(e)(e.message, path=capture / f"cam{i}", frame=e.frame) from e
+        t_decode = time.perf_counter() - t0
+        # 2. Homologous points, intersections, merging.
+        res = reconstruct(r, decoded, cfg.fringe.scan, cameras=ids)
+        t_total = time.perf_counter() - t0
+        # 3. The outputs, each written atomically.
+        out.mkdir(parents=True, exist_ok=True)
+        write_ply(
+            out / "points.ply",
+            res.points,
+            comments=("unit metres", "frame world (the calibration target in pose0)"),
+            extra={
+                "n_rays": res.n_rays.astype(np.int32),
+                "modulation": res.modulation,
+                "residual_um": res.residual_um,
+            },
+        )
+        _write_tiff(out / "range.tiff", res.range_image)
+        report = {
+            "capture": str(capture),
+            "rig": str(rig),
+            "unit": "m",
+            "range_image": "world z (m) of the merged points on the projector grid, NaN where none",
+            "decoded_valid": {f"cam{i}": float(d.valid.mean()) for i, d in enumerate(decoded)},
+            **res.report,
+        }
+        report["timings_s"] = {
+            "decode": round(t_decode, 4),
+            **res.report["timings_s"],
+            "decode_and_reconstruct": round(t_total, 4),
+        }
+        write_text(out / "report.json", json.dumps(report, indent=2) + "\n")
+        write_text(out / "config.toml", cfg.to_toml())
+    except EndofuseError as e:
+        _fail(e)
+    if rerun is not None:
+        from frontends.rerun_fringe import log_scan  # rerun is a heavy import
+
+        if log_scan(rerun, decoded, r, res):
+            typer.echo(f"rerun recording -> {rerun}")
+        else:
+            typer.echo(f"endofuse: warning: could not write the rerun recording {rerun}", err=True)
+    cov = res.report["coverage"]
+    branches = ", ".join(f"{k} {v:.1%}" for k, v in cov["branches"].items())
+    typer.echo(
+        f"{len(res.points)} points, coverage merged {cov['merged']:.1%} (branches {branches}), "
+        f"decode + reconstruct {t_total:.2f} s -> {out / 'points.ply'}"
+    )
