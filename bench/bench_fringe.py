@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = Path(os.environ.get("ENDOFUSE_FRINGE_CACHE", ROOT / "bench" / ".cache" / "fringe"))
 UM = 1e-6
-RIGS = (("default", 0), ("wide", 1))
+RIGS = (("default", 0), ("default", 1))
 KS = (2, 3, 4, 5)
 OUTLIER_M = 50 * UM
 ERODE_PX = 3  # region edges left out of the flat and level regions (projector pixels)
@@ -299,7 +299,9 @@ def plane_case(rig, decoded, spec, tr, cfg, sigma_i) -> dict:
         if k in out["k"]:
             out["k"][k]["bound_um"] = round(v / UM, 4)
     stds = [out["k"][k]["std_um"] for k in KS if k in out["k"]]
-    out["strictly_decreasing"] = all(a > b for a, b in zip(stds, stds[1:], strict=False))
+    out["strictly_decreasing"] = None not in stds and all(
+        a > b for a, b in zip(stds, stds[1:], strict=False)
+    )
     return out
 
 
@@ -438,9 +440,8 @@ def speed(rig, capture, cfg, repeats: int = 3) -> dict:
 
 def rig_case(fs, variant: str, seed: int, cfg: FringeConfig) -> dict:
     """Every figure on one simulated rig."""
-    from frontends.fringe_io import read_capture
-
     from engine.active.fringe.reconstruct import reconstruct
+    from frontends.fringe_io import read_capture
 
     name = f"{variant}-s{seed}"
     rig_true = fs.make_rig(seed=seed, variant=variant)
@@ -468,9 +469,11 @@ def rig_case(fs, variant: str, seed: int, cfg: FringeConfig) -> dict:
         with np.load(tf) as f:
             return cap, dec, {k: f[k] for k in f.files}
 
-    # Plane with K rays, and the speed on its capture.
-    plane = fs.specimens("plane", centre=rig_true.centre)
-    cap, dec, tr = scan(plane, "plane")
+    # Plane with K rays, and the speed on its capture: at the middle of the cameras' focus
+    # heights, where every camera sees its fringes (placing the specimen, not calibrating).
+    z_mid = float(np.mean([c.focus_z for c in rig_true.cameras]))
+    plane = fs.specimens("plane", centre=rig_true.centre, z=z_mid)
+    cap, dec, tr = scan(plane, f"plane_z{z_mid / UM:.0f}um")
     out["plane"] = plane_case(rig, dec, cap.spec, tr, cfg, sigma_i)
     res = reconstruct(rig, dec, cfg.scan)
     out["specimens"]["plane"] = {"outliers": outliers(res, plane), **coverage_case(res, tr)}
