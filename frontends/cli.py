@@ -130,7 +130,7 @@ def run(
     from engine import units
     from engine.config import Config
     from engine.run_dir import RunDir
-    from engine.slam.pipeline import Engine
+    from engine.slam.api import make_engine
     from frontends.calib_io import save_calibration
     from frontends.rerun_sink import open_sink
     from frontends.runner import Runner, check_run_dir, clear_run_dir
@@ -158,16 +158,7 @@ def run(
             cfg.run.deterministic = False  # latency first; it drops frames when behind anyway
         if src.calibration is None:
             raise InputError("the source has no calibration: pass --calib FILE", path=source)
-        if cfg.run.mode == "mono":
-            from engine.slam.mono.engine import MonoEngine
-
-            if cfg.tracking.odometry != "features":
-                raise InputError("--odometry kiss-icp needs depth: use it with --mode rgbd")
-
-            cam = getattr(src.calibration, "left", src.calibration)
-            engine = MonoEngine(cfg, cam, mask=getattr(src, "mask", None))
-        else:
-            engine = Engine(cfg, src.calibration, mask=getattr(src, "mask", None))
+        engine = make_engine(cfg, src.calibration, mask=getattr(src, "mask", None))
         if stale:
             clear_run_dir(out)
         out.mkdir(parents=True, exist_ok=True)

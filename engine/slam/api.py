@@ -18,6 +18,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from engine.errors import InputError
 from engine.run_dir import Cameras, KeyframeCamera, keyframe_file
 from engine.types import F64, Frame, Keyframe, Reconstruction, StepResult, Trajectory
 
@@ -39,6 +40,29 @@ class SlamEngine(Protocol):
     def snapshot(self) -> Reconstruction: ...
     def finish(self) -> Reconstruction: ...
 
+
+
+def make_engine(cfg: Any, calibration: Any, mask: np.ndarray | None = None) -> SlamEngine:
+    """The engine for cfg.run.mode: the monocular engine for "mono", else the stereo / RGB-D one.
+
+    Args:
+        cfg: the whole engine.config.Config (the engines read their own sections).
+        calibration: the source's calibration (StereoRig, or CameraModel; mono takes a rig's
+            left camera).
+        mask: the scope's valid-region mask, or None.
+
+    Raises:
+        InputError: a mode and option that do not go together (kiss-icp odometry without depth).
+    """
+    if cfg.run.mode == "mono":
+        from engine.slam.mono.engine import MonoEngine
+
+        if cfg.tracking.odometry != "features":
+            raise InputError("--odometry kiss-icp needs depth: use it with --mode rgbd")
+        return MonoEngine(cfg, getattr(calibration, "left", calibration), mask=mask)
+    from engine.slam.pipeline import Engine
+
+    return Engine(cfg, calibration, mask=mask)
 
 def keyframe_cameras(
     K: F64,
