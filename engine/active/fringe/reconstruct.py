@@ -20,7 +20,8 @@ Robustness: the camera ray farthest from its point, when farther than cfg.max_re
 dropped and the point re-solved, until none is; a point left with one camera after a drop
 (cameras disagreed, no majority) is rejected, as is a projector + one camera point whose ray
 gap exceeds the threshold or which disagrees with the point the other cameras agree on (three or
-more rays) where they see it.
+more rays) where they see it. Where all the cameras that see a point disagree with no majority,
+the --max-rays result and every branch reject it too.
 
 Branch i = the projector + camera i alone; the merged range image holds the K-ray points.
 """
@@ -311,14 +312,19 @@ def reconstruct(
         return np.vstack([cfg.projector_weight * cam_w.max(axis=0), cam_w])
 
     ref_P, ref_d, ref_W, ref_ok = _robust(O, D, weights(wcam), thr)
-    # The point three or more agreeing rays fix: the check on points with one camera.
+    # The point three or more agreeing rays fix: the check on points with one camera. Where
+    # two or more cameras see a point and the reference still failed, they disagreed with no
+    # majority: no subset of them is trusted there either.
     trusted = ref_ok & ((ref_W[1:] > 0).sum(axis=0) >= 2)
+    ambiguous = ~ref_ok & ((wcam > 0).sum(axis=0) >= 2)
 
     def checked(P, W, ok, rows=slice(None)):
-        """ok without the lone-camera points that disagree with the trusted reference."""
+        """ok without the points the cameras disagree on: lone-camera points off the trusted
+        reference, any point where the reference is ambiguous."""
         lone = ok & ((W[1:] > 0).sum(axis=0) == 1) & trusted[rows]
         lone &= np.linalg.norm(P - ref_P[:, rows], axis=0) > thr
-        return ok & ~lone, int(lone.sum())
+        bad = lone | (ok & ambiguous[rows])
+        return ok & ~bad, int(bad.sum())
 
     K = C + 1 if cfg.max_rays is None else cfg.max_rays
     if K - 1 >= C:
