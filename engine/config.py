@@ -184,7 +184,7 @@ class MonoDepthConfig(_Stage):
 
 
 class MonoConfig(_Stage):
-    """Monocular SLAM (engine/mono): working image, tracking, windowed BA, loop closure."""
+    """Monocular SLAM (engine/slam/mono): working image, tracking, windowed BA, loop closure."""
 
     max_width: int = Field(960, description="working image: longest side at most this (px)")
     known_scale_m: float | None = Field(
