@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from engine.active.fringe.capture import CaptureSpec, pattern_values
+from engine.active.fringe.capture import CaptureSpec, FrameSpec, pattern_values
 from engine.errors import InputError
 
 _FRAME = re.compile(r"^(\d{3,})\.png$")
@@ -253,3 +253,39 @@ def write_patterns(path: str | os.PathLike, spec: CaptureSpec) -> Path:
             img = pattern_values(f, spec.width, spec.height, xs, ys)
             _write_png(d / f"{i:03d}.png", _codes(img, 8))
     return Path(path)
+
+
+# The real capture ../shared/data/structured-light/fringe-4step-multifreq/raw: 4-step phase
+# shifts at 4, 8, 16 and 32 periods across a 1920x1080 projector, scan_f* along x (columns),
+# scanh_f* along y, frames nNN = step NN (I_n = A + B cos(phi - 2 pi n / 4)); no Gray code, no
+# white or black frame. The projector size: 32 periods of the author's proj_u (proj_v) match the
+# finest phase at a period of 59.97 (33.74) projector pixels, i.e. 1920 / 32 and 1080 / 32.
+FRINGE4_SOURCE = (1920, 1080)
+FRINGE4_FREQUENCIES = (4, 8, 16, 32)
+
+
+def link_fringe4_capture(raw: str | os.PathLike, out: str | os.PathLike) -> Path:
+    """A capture folder for the fringe-4step-multifreq frames: out/capture.json and symlinks
+    out/cam0/NNN.png to the raw files (the real folder is only read).
+
+    Raises:
+        InputError: a raw frame file is missing.
+    """
+    raw = Path(raw)
+    w, h = FRINGE4_SOURCE
+    frames, files = [], []
+    for prefix, axis, length in (("scan", "x", w), ("scanh", "y", h)):
+        for f in FRINGE4_FREQUENCIES:
+            for n in range(4):
+                src = raw / f"{prefix}_f{f:03d}_n{n:02d}.png"
+                if not src.is_file():
+                    raise InputError("raw frame missing", path=src)
+                frames.append(FrameSpec("phase", axis=axis, period=length / f, step=n, steps=4))
+                files.append(src.resolve())
+    spec = CaptureSpec("projector", w, h, tuple(frames))
+    with atomic_dir(out) as tmp:
+        _write_json(tmp, spec)
+        (tmp / "cam0").mkdir()
+        for i, src in enumerate(files):
+            (tmp / "cam0" / f"{i:03d}.png").symlink_to(src)
+    return Path(out)

@@ -10,10 +10,11 @@ disagreement are marked invalid.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from engine.active.fringe.capture import CaptureSpec, FrameSpec
 from engine.config import FringeDecodeConfig
@@ -214,6 +215,7 @@ def decode(
     images: np.ndarray,
     cfg: FringeDecodeConfig,
     saturated: np.ndarray | None = None,
+    coarse: Mapping[str, npt.ArrayLike] | None = None,
 ) -> Decoded:
     """Decode one camera's capture to source coordinates.
 
@@ -222,6 +224,10 @@ def decode(
         images: (F, H, W) float grey levels in [0, 1], in spec.frames order.
         cfg: the [fringe.decode] section.
         saturated: (H, W) bool, any frame at its top code (decided on the raw codes).
+        coarse: per axis, an absolute source coordinate known from elsewhere (a scalar, e.g.
+            the centre of the longest period's known period index, or an (H, W) map) within
+            half the longest period of the truth; used only for an axis whose own frames
+            cannot unwrap its longest period (no Gray code, longest period < the source).
 
     Returns:
         The decoded coordinates, modulation, valid mask and diagnostics.
@@ -285,6 +291,10 @@ def decode(
             s, err = unwrap_with_interval(phases[0], periods[0], lo, hi)
         elif periods[0] >= length:
             s = _absolute_wrap(phases[0] * periods[0] / TWO_PI, periods[0], length)
+            err = np.zeros(shape, np.float32)
+        elif coarse is not None and axis in coarse:
+            ref = np.broadcast_to(np.asarray(coarse[axis], np.float32), shape)
+            s, _ = unwrap_temporal(ref, phases[:1], periods[:1])
             err = np.zeros(shape, np.float32)
         else:
             raise InputError(

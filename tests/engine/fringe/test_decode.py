@@ -190,3 +190,16 @@ def test_undecodable_captures_raise():
         decode(two, render(two, xs, ys), CFG)
     with pytest.raises(InputError, match="2 images for 3 frames"):
         decode(two, render(two, xs, ys)[:2], CFG)
+
+
+def test_coarse_from_outside_unwraps_the_longest_period():
+    spec = sequence(640, 480, (160, 40), axes="x")  # no Gray code, longest period < width
+    xs, ys = source_map()  # x from 30 to about 420: periods 0..2 of 160
+    imgs = render(spec, xs, ys, noise=0.005)
+    d = decode(spec, imgs, CFG, coarse={"x": np.floor((xs + 0.5) / 160) * 160 + 80})
+    assert d.valid.mean() > 0.99
+    assert np.abs(d.x - np.floor(xs + 0.5))[d.valid].max() < 0.5
+    # a scalar: the right period index for the columns where x lies in 160..320 only
+    d1 = decode(spec, imgs, CFG, coarse={"x": 240.0})
+    inside = (xs > 165) & (xs < 315)
+    np.testing.assert_allclose(d1.x[inside], np.floor(xs + 0.5)[inside], atol=0.5)
