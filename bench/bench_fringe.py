@@ -69,11 +69,7 @@ PUBLISHED = {
     "stage_step_std_um": "< 0.6",
     "ramp_range_mm": "about 1 (one branch) to about 2.5 (merged)",
 }
-_CODE = (
-    "frontends/sources/sim/fringe.py",
-    "engine/active/fringe/capture.py",
-    "frontends/fringe_io.py",
-)
+_CODE = ("frontends/sources/sim/fringe.py", "engine/active/fringe/capture.py")  # make captures
 _CALIB_CODE = _CODE + (
     "engine/active/fringe/calibrate.py",
     "engine/active/fringe/raymodel.py",
