@@ -196,7 +196,7 @@ def test_coarse_from_outside_unwraps_the_longest_period():
     spec = sequence(640, 480, (160, 40), axes="x")  # no Gray code, longest period < width
     xs, ys = source_map()  # x from 30 to about 420: periods 0..2 of 160
     imgs = render(spec, xs, ys, noise=0.005)
-    d = decode(spec, imgs, CFG, coarse={"x": np.floor((xs + 0.5) / 160) * 160 + 80})
+    d = decode(spec, imgs, CFG, coarse={"x": xs + 60.0})  # within P / 2
     assert d.valid.mean() > 0.99
     assert np.abs(d.x - np.floor(xs + 0.5))[d.valid].max() < 0.5
     # a scalar: the right period index for the columns where x lies in 160..320 only
