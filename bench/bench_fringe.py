@@ -104,11 +104,11 @@ def calibrated_rig(fs, rig_true, name: str, seed: int):
     (the calibration folder and the rig cached); returns (FringeRig, calibration seconds)."""
     from frontends.fringe_rig_io import read_rig
 
-    base = CACHE / f"{name}-{_key(name, seed, code=_CALIB_CODE)}"
     calib = _cached(
-        base.with_name(base.name + "-calib"),
+        CACHE / f"{name}-calib-{_key(name, seed)}",
         lambda d: fs.write_calibration(rig_true, d / "CALIB", seed=seed),
     )
+    base = CACHE / f"{name}-{_key(name, seed, code=_CALIB_CODE)}"
     t0 = time.perf_counter()
     seconds = None
 
