@@ -407,15 +407,16 @@ def speed(rig, capture, cfg, repeats: int = 3) -> dict:
     structured_light peers on the same frames."""
     from engine.active.fringe.reconstruct import reconstruct
 
-    dec_s, rec_s = [], []
+    dec_s, rec_s, cpu_s = [], [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         decoded = decode_all(capture, cfg)
         t1 = time.perf_counter()
         reconstruct(rig, decoded, cfg.scan)
         t2 = time.perf_counter()
         dec_s.append(t1 - t0)
         rec_s.append(t2 - t1)
+        cpu_s.append(time.process_time() - c0)
     out = {
         "cameras": len(capture.images),
         "frames": len(capture.spec.frames),
@@ -423,6 +424,8 @@ def speed(rig, capture, cfg, repeats: int = 3) -> dict:
         "decode_s": round(float(np.median(dec_s)), 3),
         "reconstruct_s": round(float(np.median(rec_s)), 3),
         "decode_and_reconstruct_s": round(float(np.median(np.add(dec_s, rec_s))), 3),
+        # CPU seconds of this process (all its threads): less sensitive to other jobs.
+        "decode_and_reconstruct_cpu_s": round(float(np.median(cpu_s)), 3),
         "load_average_1min": round(os.getloadavg()[0], 2),
     }
     try:

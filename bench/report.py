@@ -707,7 +707,9 @@ def fringe(d: dict) -> list[str]:
             f"| {name} | decode + reconstruct, {sp['cameras']} cameras x {sp['frames']} frames "
             f"{sp['image_size'][0]}x{sp['image_size'][1]} (load {sp['load_average_1min']:.1f}) | "
             f"{sp['decode_s']:.2f} + {sp['reconstruct_s']:.2f} = "
-            f"{sp['decode_and_reconstruct_s']:.2f} s | <= 2 s; OpenCV structured_light: "
+            f"{sp['decode_and_reconstruct_s']:.2f} s wall, "
+            f"{sp.get('decode_and_reconstruct_cpu_s', float('nan')):.2f} s CPU | <= 2 s; "
+            "OpenCV structured_light: "
             f"{_peer_cell(sp.get('opencv'))} |",
         ]
     out.append(
