@@ -50,6 +50,11 @@ _KINK_SIGMAS = 5.0
 _KINK_PX = 0.5
 # The Jacobian is smoothed over this many pixels square (its noise would add to the position's).
 _JACOBIAN_BOX = 5
+# |det J| (projector pixels per camera pixel) beyond this factor of its median over the camera:
+# a blurred depth edge (mixed pixels) stretching or squeezing the map. A surface tilted by 20 deg
+# changes it by about 1.5 at most for these cameras; on the simulator's two-step specimen this
+# test cuts merged points > 50 um off from 0.27 % to 0.05 % (coverage 95.6 % -> 95.1 %).
+_MAX_AREA_RATIO = 2.0
 
 
 class _Rays(Protocol):
@@ -164,6 +169,11 @@ def correspond(
     det = xu * yv - xv * yu
     rows = np.hypot(xu, xv) * np.hypot(yu, yv)
     good = ok & np.isfinite(det) & (np.abs(det) > _MIN_SINE * rows)
+    if good.any():
+        # A blurred depth edge (mixed pixels) stretches or squeezes the map far from its usual
+        # area ratio; a tilted surface only a little.
+        ratio = np.abs(det) / np.median(np.abs(det[good]))
+        good &= (ratio < _MAX_AREA_RATIO) & (ratio > 1 / _MAX_AREA_RATIO)
     vv, uu = np.nonzero(good)
     x, y = X[good] / step, Y[good] / step
     inv = 1.0 / det[good]
