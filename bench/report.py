@@ -653,17 +653,26 @@ def _um(v) -> str:
     return "-" if v is None else f"{v:.2f}"
 
 
-def _peer_cell(p: dict) -> str:
+def _peer_cell(p: dict | None) -> str:
     if not isinstance(p, dict):
         return "-"
     if "skipped" in p:
         return f"skipped: {p['skipped']}"
     cells = []
-    for name, v in p.items():
-        if isinstance(v, dict) and "seconds" in v:
-            cells.append(f"{name} {v['seconds']:.2f} s")
-        elif isinstance(v, int | float):
-            cells.append(f"{name} {v:.3g}")
+    g = p.get("graycode", {})
+    if "getProjPixel_s" in g:
+        cells.append(
+            f"GrayCodePattern getProjPixel {g['getProjPixel_us_per_pixel']:.1f} us / pixel "
+            f"({g['getProjPixel_pixels']} pixels of cam{p.get('camera', 0)} in "
+            f"{g['getProjPixel_s']:.2f} s)"
+        )
+    if "decode_pair_s" in g:
+        cells.append(f"decode (2 cameras) {g['decode_pair_s']:.2f} s")
+    sn = p.get("sinusoidal", {})
+    if sn:
+        cells.append(
+            f"SinusoidalPattern FTP {sn['ftp_s']:.2f} s, PSP {sn['psp_s']:.2f} s (1 camera)"
+        )
     return "; ".join(cells) or "-"
 
 
