@@ -431,7 +431,13 @@ def speed(rig, capture, cfg, repeats: int = 3) -> dict:
     try:
         from bench import fringe_peer
 
-        out["opencv"] = fringe_peer.main(capture)
+        out["opencv"] = peer = fringe_peer.main(capture)
+        g = peer.get("graycode", {})
+        if "getProjPixel_us_per_pixel" in g:  # at its per-pixel rate over every camera pixel
+            n = len(capture.images) * capture.images[0][0].size
+            g["getProjPixel_all_pixels_s_extrapolated"] = round(
+                g["getProjPixel_us_per_pixel"] * 1e-6 * n, 2
+            )
     except ImportError as e:
         out["opencv"] = {"skipped": f"bench/fringe_peer.py not available: {e}"}
     return out
