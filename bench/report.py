@@ -664,7 +664,7 @@ def _peer_cell(p: dict | None) -> str:
         cells.append(
             f"GrayCodePattern getProjPixel {g['getProjPixel_us_per_pixel']:.1f} us / pixel "
             f"({g['getProjPixel_pixels']} pixels of cam{p.get('camera', 0)} in "
-            f"{g['getProjPixel_s']:.2f} s; all 4 cameras' pixels at that rate "
+            f"{g['getProjPixel_s']:.2f} s; every camera pixel at that rate "
             f"{g.get('getProjPixel_all_pixels_s_extrapolated', float('nan')):.1f} s)"
         )
     if "decode_pair_s" in g:
