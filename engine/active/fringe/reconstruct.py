@@ -102,36 +102,41 @@ class ScanResult:
     report: dict
 
 
+def _median_sample(a: np.ndarray, every: int = 5) -> float:
+    """The median of the finite values of every `every`-th element (a robust level, cheaply)."""
+    sub = a.ravel()[::every]
+    sub = sub[np.isfinite(sub)]
+    return float(np.median(sub)) if sub.size else float("nan")
+
+
 def _diff(a: np.ndarray, axis: int) -> np.ndarray:
     """Derivative of a (H, W) map along an axis (1: u, 0: v): central where both neighbours are
     finite, else one-sided, NaN where neither or where the two sides disagree (a kink or an
     edge, by _KINK_SIGMAS of the map's own noise); then averaged over the valid derivatives of
     a _JACOBIAN_BOX square (NaN where the pixel's own is)."""
-    t = a if axis == 1 else a.T
-    step = t[:, 1:] - t[:, :-1]
-    fwd = np.full_like(t, np.nan)
-    bwd = np.full_like(t, np.nan)
-    fwd[:, :-1] = step
-    bwd[:, 1:] = step
-    both = np.isfinite(fwd) & np.isfinite(bwd)
-    d = np.where(np.isfinite(fwd), fwd, bwd)
-    d = np.where(both, 0.5 * (fwd + bwd), d)
-    gap = np.abs(fwd - bwd)[both]
-    if gap.size:
-        # 1.4826 MAD of |fwd - bwd| (a folded normal: its median is 0.674 sigma).
-        sigma = float(np.median(gap)) / 0.674
-        kink = both & (np.abs(fwd - bwd) > max(_KINK_SIGMAS * sigma, _KINK_PX))
-        d[kink] = np.nan
-    d = d if axis == 1 else d.T
+    lo = (slice(None), slice(None, -1)) if axis == 1 else (slice(None, -1), slice(None))
+    hi = (slice(None), slice(1, None)) if axis == 1 else (slice(1, None), slice(None))
+    step = a[hi] - a[lo]
+    fwd = np.full_like(a, np.nan)
+    bwd = np.full_like(a, np.nan)
+    fwd[lo] = step
+    bwd[hi] = step
+    gap = np.abs(fwd - bwd)  # finite where both sides are
+    d = np.where(np.isnan(fwd), bwd, fwd)
+    both = np.isfinite(gap)
+    d[both] = 0.5 * (fwd[both] + bwd[both])
+    # 1.4826 MAD of |fwd - bwd| (a folded normal: its median is 0.674 sigma).
+    sigma = _median_sample(gap) / 0.674
+    if np.isfinite(sigma):
+        d[gap > max(_KINK_SIGMAS * sigma, _KINK_PX)] = np.nan
     ok = np.isfinite(d)
     box = (_JACOBIAN_BOX, _JACOBIAN_BOX)
-    s = cv2.boxFilter(
-        np.where(ok, d, 0.0), -1, box, normalize=False, borderType=cv2.BORDER_CONSTANT
-    )
-    n = cv2.boxFilter(
-        ok.astype(np.float64), -1, box, normalize=False, borderType=cv2.BORDER_CONSTANT
-    )
-    return np.where(ok, s / np.maximum(n, 1.0), np.nan)
+    d[~ok] = 0.0
+    s = cv2.boxFilter(d, -1, box, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    n = cv2.boxFilter(ok.astype(d.dtype), -1, box, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    s /= np.maximum(n, 1.0)
+    s[~ok] = np.nan
+    return s
 
 
 def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -163,17 +168,17 @@ def correspond(
         the camera has no position for that grid point.
     """
     ok = np.asarray(dec.valid, bool) & np.isfinite(dec.x) & np.isfinite(dec.y)
-    X = np.where(ok, dec.x, np.nan)
-    Y = np.where(ok, dec.y, np.nan)
+    # float32 (4e-5 source pixels at 640, far below the phase noise): half the memory traffic.
+    X = np.where(ok, dec.x, np.nan).astype(np.float32)
+    Y = np.where(ok, dec.y, np.nan).astype(np.float32)
     xu, xv, yu, yv = _diff(X, 1), _diff(X, 0), _diff(Y, 1), _diff(Y, 0)
     det = xu * yv - xv * yu
     rows = np.hypot(xu, xv) * np.hypot(yu, yv)
     good = ok & np.isfinite(det) & (np.abs(det) > _MIN_SINE * rows)
-    if good.any():
-        # A blurred depth edge (mixed pixels) stretches or squeezes the map far from its usual
-        # area ratio; a tilted surface only a little.
-        ratio = np.abs(det) / np.median(np.abs(det[good]))
-        good &= (ratio < _MAX_AREA_RATIO) & (ratio > 1 / _MAX_AREA_RATIO)
+    # A blurred depth edge (mixed pixels) stretches or squeezes the map far from its usual area
+    # ratio; a tilted surface only a little.
+    ratio = np.abs(det) / _median_sample(np.where(good, np.abs(det), np.nan))
+    good &= (ratio < _MAX_AREA_RATIO) & (ratio > 1 / _MAX_AREA_RATIO)
     vv, uu = np.nonzero(good)
     x, y = X[good] / step, Y[good] / step
     inv = 1.0 / det[good]
@@ -181,20 +186,23 @@ def correspond(
     j00, j01 = yv[good] * inv * step, -xv[good] * inv * step
     j10, j11 = -yu[good] * inv * step, xu[good] * inv * step
     gx0, gy0 = np.floor(x), np.floor(y)
+    # The Newton step to the grid point below-left, then to its three neighbours (linear).
+    du0 = j00 * (gx0 - x) + j01 * (gy0 - y)
+    dv0 = j10 * (gx0 - x) + j11 * (gy0 - y)
+    base = gy0.astype(np.int64) * grid_w + gx0.astype(np.int64)
+    in_x = [(gx0 >= -ox) & (gx0 < grid_w - ox) for ox in (0, 1)]
+    in_y = [(gy0 >= -oy) & (gy0 < grid_h - oy) for oy in (0, 1)]
     n = grid_w * grid_h
     cu = np.full(n, np.nan)
     cv = np.full(n, np.nan)
     props = []
     for ox, oy in ((0, 0), (1, 0), (0, 1), (1, 1)):
-        gx, gy = gx0 + ox, gy0 + oy
-        dx, dy = gx - x, gy - y
-        du = j00 * dx + j01 * dy
-        dv = j10 * dx + j11 * dy
-        keep = (np.abs(du) <= 1) & (np.abs(dv) <= 1)
-        keep &= (gx >= 0) & (gx < grid_w) & (gy >= 0) & (gy < grid_h)
-        du, dv = du[keep], dv[keep]
-        idx = (gy[keep] * grid_w + gx[keep]).astype(np.int64)
-        props.append((idx, du * du + dv * dv, uu[keep] + du, vv[keep] + dv))
+        du = du0 + (ox * j00 + oy * j01) if ox or oy else du0
+        dv = dv0 + (ox * j10 + oy * j11) if ox or oy else dv0
+        k = np.flatnonzero((np.abs(du) <= 1) & (np.abs(dv) <= 1) & in_x[ox] & in_y[oy])
+        du, dv = du.take(k), dv.take(k)
+        idx = base.take(k) + (oy * grid_w + ox)
+        props.append((idx, du * du + dv * dv, uu.take(k) + du, vv.take(k) + dv))
     idx, dist, pu, pv = (np.concatenate([p[k] for p in props]) for k in range(4))
     # Per grid point the proposal with the shortest step.
     best = np.full(n, np.inf)
