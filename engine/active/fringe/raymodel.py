@@ -245,6 +245,10 @@ class RayDesign:
         )
         self.P = (D.T @ D).toarray()
 
+    def values(self, field: RayField) -> np.ndarray:
+        """A field's (ox, oy, sx, sy) at this design's pixels, (N, 4), from its B-splines."""
+        return self.B @ field.coef.reshape(-1, 4)
+
     def fit(
         self, points: npt.ArrayLike, smoothing: float, weights: npt.ArrayLike | None = None
     ) -> RayField:
