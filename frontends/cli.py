@@ -26,7 +26,7 @@ app.add_typer(eval_app, name="eval")
 def _mount() -> None:
     """The command groups that live in their own modules."""
     from frontends.cli_calibrate import app as calibrate_app
-    from frontends.cli_fringe import patterns, scan_fringe
+    from frontends.cli_fringe import calibrate_fringe, patterns, scan_fringe
     from frontends.cli_projector import app as projector_app
     from frontends.cli_scan import app as scan_app
     from frontends.cli_scan import fit_app
@@ -41,6 +41,7 @@ def _mount() -> None:
     # fringe projection (frontends/cli_fringe.py): plain functions registered on their groups
     app.command("patterns")(patterns)
     scan_app.command("fringe")(scan_fringe)
+    calibrate_app.command("fringe")(calibrate_fringe)
 
 
 _mount()

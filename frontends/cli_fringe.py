@@ -284,3 +284,104 @@ def scan_fringe(
         f"{len(res.points)} points, coverage merged {cov['merged']:.1%} (branches {branches}), "
         f"decode + reconstruct {t_total:.2f} s -> {out / 'points.ply'}"
     )
+
+
+def _read_target(calib: Path) -> dict:
+    """CALIB/target.json: {"kind": "display", "width", "height", "pitch"} (metres)."""
+    import json
+
+    from engine.errors import CalibrationError
+
+    f = calib / "target.json"
+    if not f.is_file():
+        raise CalibrationError("no target.json (expected a calibration folder)", path=calib)
+    try:
+        t = json.loads(f.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CalibrationError(f"not readable JSON ({e})", path=f) from None
+    ok = isinstance(t, dict) and t.get("kind") == "display"
+    ok = ok and all(
+        isinstance(t.get(k), int) and not isinstance(t.get(k), bool) and t[k] > 0
+        for k in ("width", "height")
+    )
+    pitch = t.get("pitch") if isinstance(t, dict) else None
+    if not ok or not isinstance(pitch, int | float) or isinstance(pitch, bool) or pitch <= 0:
+        raise CalibrationError(
+            'expected {"kind": "display", "width": W, "height": H, "pitch": metres} with '
+            "positive integer sizes and a positive pitch",
+            path=f,
+        )
+    return {"kind": "display", "width": t["width"], "height": t["height"], "pitch": float(pitch)}
+
+
+def calibrate_fringe(
+    calib: Annotated[Path, typer.Argument(help="CALIB folder: target.json, pose0/ pose1/ ..")],
+    out: Annotated[Path, typer.Option(help="output RIG_DIR (rig.json, config.toml)")],
+    config: Annotated[
+        Path | None, typer.Option(help="TOML config: its fringe.calib and fringe.decode sections")
+    ] = None,
+) -> None:
+    """Calibrate a fringe rig from a display target in 3 or more unknown poses: the cameras'
+    and the projector's per-pixel ray fields, the poses, the residuals (um) -> RIG_DIR."""
+    import re
+    import time
+
+    from engine.active.fringe.calibrate import PoseCapture, calibrate
+    from engine.config import Config
+    from engine.errors import CalibrationError
+    from frontends.fringe_io import read_capture
+    from frontends.fringe_rig_io import write_rig
+
+    t0 = time.perf_counter()
+
+    def say(line: str) -> None:
+        typer.echo(f"[{time.perf_counter() - t0:6.1f} s] {line}", err=True)
+
+    try:
+        cfg = Config.load(config)
+        if not calib.is_dir():
+            raise InputError("calibration folder not found", path=calib)
+        target = _read_target(calib)
+        names = sorted(
+            (p for p in calib.iterdir() if p.is_dir() and re.fullmatch(r"pose\d+", p.name)),
+            key=lambda p: int(p.name[4:]),
+        )
+        if [int(p.name[4:]) for p in names] != list(range(len(names))):
+            raise CalibrationError(
+                "pose folders must be pose0, pose1, .. without gaps, got "
+                + ", ".join(p.name for p in names),
+                path=calib,
+            )
+        if len(names) < 3:
+            raise CalibrationError(
+                f"{len(names)} pose folders: expected at least 3 (pose0, pose1, pose2 ..)",
+                path=calib,
+            )
+        captures = []
+        for p in names:
+            d = read_capture(p / "display")
+            if d.spec.source_kind != "display":
+                raise CalibrationError(
+                    f"source kind {d.spec.source_kind!r}: expected 'display'", path=p / "display"
+                )
+            pr = read_capture(p / "projector")
+            if pr.spec.source_kind != "projector":
+                raise CalibrationError(
+                    f"source kind {pr.spec.source_kind!r}: expected 'projector'",
+                    path=p / "projector",
+                )
+            captures.append(PoseCapture(d.spec, d.images, pr.spec, pr.images, pr.saturated))
+            say(f"read {p.name}: {len(d.images)} cameras")
+        rig = calibrate(target, captures, cfg.fringe.calib, cfg.fringe.decode, progress=say)
+        write_rig(out, rig, cfg.to_toml())
+    except EndofuseError as e:
+        _fail(e)
+    res = rig.residuals_um
+    cams = ", ".join(
+        f"{k} {v['rms_um']:.2f}/{v['p95_um']:.2f}" for k, v in res.items() if k != "projector"
+    )
+    typer.echo(
+        f"{len(rig.cameras)} cameras, {len(rig.poses)} poses; ray residuals RMS/p95 um: {cams}, "
+        f"projector {res['projector']['rms_um']:.2f}/{res['projector']['p95_um']:.2f} "
+        f"-> {out / 'rig.json'}"
+    )
