@@ -205,7 +205,7 @@ def correspond(
         props.append((idx, du * du + dv * dv, uu.take(k) + du, vv.take(k) + dv))
     idx, dist, pu, pv = (np.concatenate([p[k] for p in props]) for k in range(4))
     # Per grid point the proposal with the shortest step.
-    best = np.full(n, np.inf)
+    best = np.full(n, np.inf, dist.dtype)  # one dtype: ufunc.at's fast path
     np.minimum.at(best, idx, dist)
     win = dist == best[idx]
     cu[idx[win]] = pu[win]
