@@ -51,6 +51,7 @@ OUTLIER_M = 50 * UM
 ERODE_PX = 3  # region edges left out of the flat and level regions (projector pixels)
 STAGE_WINDOW = 5  # half width of the window a stage point's height is averaged over (pixels)
 RAMP_BIN_M = 50 * UM
+KINDS = ("plane", "stage", "two_step", "ramp", "components", "coin")
 BOUND_POINTS = 20000  # flat-region points the bound's RMS is taken over
 TARGETS = {
     "plane_std_um_5_rays": "<= 1.0, strictly smaller with each added ray",
@@ -443,8 +444,8 @@ def speed(rig, capture, cfg, repeats: int = 3) -> dict:
     return out
 
 
-def rig_case(fs, variant: str, seed: int, cfg: FringeConfig) -> dict:
-    """Every figure on one simulated rig."""
+def rig_case(fs, variant: str, seed: int, cfg: FringeConfig, kinds=KINDS) -> dict:
+    """Every figure of the specimens `kinds` on one simulated rig."""
     from engine.active.fringe.reconstruct import reconstruct
     from frontends.fringe_io import read_capture
 
@@ -485,20 +486,24 @@ def rig_case(fs, variant: str, seed: int, cfg: FringeConfig) -> dict:
     out["speed"] = speed(rig, cap, cfg)
     # Translation stage.
     ranges, truths, off = [], [], []
-    for i, sp in enumerate(fs.specimens("stage", centre=rig_true.centre)):
+    stage = fs.specimens("stage", centre=rig_true.centre) if "stage" in kinds else []
+    for i, sp in enumerate(stage):
         _, dec, tr = scan(sp, f"stage{i}")
         res = reconstruct(rig, dec, cfg.scan)
         ranges.append(res.range_image)
         truths.append(tr)
         off.append(outliers(res, sp))
-    out["stage"] = stage_case(ranges, truths)
-    out["specimens"]["stage"] = {
-        "outliers": {
-            "points": sum(o["points"] for o in off),
-            "over_50um": sum(o["over_50um"] for o in off),
-            "pct": round(100 * sum(o["over_50um"] for o in off) / sum(o["points"] for o in off), 4),
+    if stage:
+        out["stage"] = stage_case(ranges, truths)
+        out["specimens"]["stage"] = {
+            "outliers": {
+                "points": sum(o["points"] for o in off),
+                "over_50um": sum(o["over_50um"] for o in off),
+                "pct": round(
+                    100 * sum(o["over_50um"] for o in off) / sum(o["points"] for o in off), 4
+                ),
+            }
         }
-    }
     # Two-step, ramp, components, coin.
     for kind, fn in (
         ("two_step", two_step_case),
@@ -506,6 +511,8 @@ def rig_case(fs, variant: str, seed: int, cfg: FringeConfig) -> dict:
         ("components", lambda r, t: coverage_case(r, t)),
         ("coin", lambda r, t: coverage_case(r, t)),
     ):
+        if kind not in kinds:
+            continue
         sp = fs.specimens(kind, centre=rig_true.centre)
         _, dec, tr = scan(sp, kind)
         res = reconstruct(rig, dec, cfg.scan)
@@ -515,52 +522,45 @@ def rig_case(fs, variant: str, seed: int, cfg: FringeConfig) -> dict:
 
 
 def summary(rigs: dict) -> dict:
-    """The targets' figures over all rigs (worst case)."""
-    r = list(rigs.values())
+    """The targets' figures per rig (the rigs that ran each case)."""
+
+    def each(case: str, fn) -> dict:
+        return {n: fn(x[case]) for n, x in rigs.items() if case in x}
+
     return {
-        "plane_std_um": {n: [x["plane"]["k"][k]["std_um"] for k in KS] for n, x in rigs.items()},
-        "plane_bound_um": {
-            n: [x["plane"]["k"][k].get("bound_um") for k in KS] for n, x in rigs.items()
-        },
-        "plane_strictly_decreasing": all(x["plane"]["strictly_decreasing"] for x in r),
-        "plane_coverage_k_rays_pct_min": min(
-            x["plane"]["k"][k]["coverage_k_rays_pct"] for x in r for k in KS
+        "plane_std_um": each("plane", lambda p: [p["k"][k]["std_um"] for k in KS]),
+        "plane_bound_um": each("plane", lambda p: [p["k"][k].get("bound_um") for k in KS]),
+        "plane_strictly_decreasing": each("plane", lambda p: p["strictly_decreasing"]),
+        "plane_coverage_k_rays_pct_min": each(
+            "plane", lambda p: min(p["k"][k]["coverage_k_rays_pct"] for k in KS)
         ),
-        "stage_worst_mean_error_um": max(x["stage"]["worst_mean_error_um"] for x in r),
-        "stage_worst_std_um": max(x["stage"]["worst_std_um"] for x in r),
-        "two_step_error_um": {n: x["two_step"]["error_um"] for n, x in rigs.items()},
-        "two_step_merged_coverage_pct": {
-            n: x["two_step"]["coverage"]["merged_pct"] for n, x in rigs.items()
-        },
-        "two_step_best_branch_coverage_pct": {
-            n: max(x["two_step"]["coverage"]["branches_pct"].values()) for n, x in rigs.items()
-        },
-        "ramp_range_mm": {
-            n: [
-                round(x["ramp"]["merged"]["range_m"] * 1e3, 3),
-                round(max(b["range_m"] for b in x["ramp"]["branches"].values()) * 1e3, 3),
-            ]
-            for n, x in rigs.items()
-        },
-        "ramp_range_ratio": {n: x["ramp"]["ratio"] for n, x in rigs.items()},
-        "outliers_pct_max": {
-            n: max(s["outliers"]["pct"] or 0 for s in x["specimens"].values())
-            for n, x in rigs.items()
-        },
-        "components_coverage_pct": {
-            n: [
-                x["components"]["merged_pct"],
-                max(x["components"]["branches_pct"].values()),
-            ]
-            for n, x in rigs.items()
-        },
-        "decode_and_reconstruct_s": {
-            n: x["speed"]["decode_and_reconstruct_s"] for n, x in rigs.items()
-        },
+        "stage_worst_mean_error_um": each("stage", lambda s: s["worst_mean_error_um"]),
+        "stage_worst_std_um": each("stage", lambda s: s["worst_std_um"]),
+        "two_step_error_um": each("two_step", lambda t: t["error_um"]),
+        "two_step_coverage_merged_best_branch_pct": each(
+            "two_step",
+            lambda t: [t["coverage"]["merged_pct"], max(t["coverage"]["branches_pct"].values())],
+        ),
+        "ramp_range_merged_best_branch_mm": each(
+            "ramp",
+            lambda r: [
+                round(r["merged"]["range_m"] * 1e3, 3),
+                round(max(b["range_m"] for b in r["branches"].values()) * 1e3, 3),
+            ],
+        ),
+        "ramp_range_ratio": each("ramp", lambda r: r["ratio"]),
+        "outliers_pct_max": each(
+            "specimens", lambda sp: max(s["outliers"]["pct"] or 0 for s in sp.values())
+        ),
+        "components_coverage_merged_best_branch_pct": each(
+            "components", lambda c: [c["merged_pct"], max(c["branches_pct"].values())]
+        ),
+        "decode_and_reconstruct_s": each("speed", lambda s: s["decode_and_reconstruct_s"]),
+        "decode_and_reconstruct_cpu_s": each("speed", lambda s: s["decode_and_reconstruct_cpu_s"]),
     }
 
 
-def main(out_dir: Path | None = None, rigs=RIGS) -> dict:
+def main(out_dir: Path | None = None, rigs=RIGS, kinds=KINDS) -> dict:
     """Run every case on every rig, write bench/results/bench_fringe.json, print the summary."""
     from frontends.sources.sim import fringe as fs
 
@@ -570,8 +570,8 @@ def main(out_dir: Path | None = None, rigs=RIGS) -> dict:
     t0 = time.perf_counter()
     cfg = FringeConfig()
     per = {}
-    for variant, seed in rigs:
-        per[f"{variant}-s{seed}"] = rig_case(fs, variant, seed, cfg)
+    for variant, seed, *own in rigs:  # (variant, seed[, its own kinds])
+        per[f"{variant}-s{seed}"] = rig_case(fs, variant, seed, cfg, own[0] if own else kinds)
     result = {
         "targets": TARGETS,
         "published": PUBLISHED,
@@ -592,7 +592,15 @@ if __name__ == "__main__":
     ap.add_argument(
         "--rigs",
         default=",".join(f"{v}:{s}" for v, s in RIGS),
-        help="variant:seed,... of the simulated rigs",
+        help="variant:seed[:kind+kind..],... of the simulated rigs (own kinds: a subset)",
     )
+    ap.add_argument("--specimens", default=",".join(KINDS), help="a subset of " + ",".join(KINDS))
     a = ap.parse_args()
-    main(a.out_dir, tuple((v, int(s)) for v, s in (p.split(":") for p in a.rigs.split(","))))
+    main(
+        a.out_dir,
+        tuple(
+            (q[0], int(q[1]), *([tuple(q[2].split("+"))] if len(q) > 2 else []))
+            for q in (p.split(":") for p in a.rigs.split(","))
+        ),
+        tuple(a.specimens.split(",")),
+    )
