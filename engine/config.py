@@ -615,6 +615,13 @@ class FringeDecodeConfig(_Stage):
         description="largest disagreement between a coarse (Gray code or longer period) and a "
         "fine phase before a pixel is invalid, in fine periods",
     )
+    edge_margin: float = Field(
+        0.3,
+        ge=0,
+        le=1,
+        description="a Gray bit read with less margin than this (fraction of white - black) "
+        "marks a pixel near a stripe edge: its phase is unwrapped against that edge",
+    )
 
 
 class FringeCalibConfig(_Stage):

@@ -103,6 +103,42 @@ def _gray_frames(spec: CaptureSpec, axis: str) -> tuple[int, dict[int, int], dic
     return k, normal, inverse
 
 
+def _gray_read(
+    spec: CaptureSpec,
+    images: np.ndarray,
+    axis: str,
+    white: np.ndarray | None,
+    black: np.ndarray | None,
+) -> tuple[int, np.ndarray | None, np.ndarray | None]:
+    """(bits K, Gray bits (K, H, W) bool, each bit's margin (K, H, W): |I - threshold| as a
+    fraction of the white - black contrast, or of the largest bit swing without them)."""
+    k, normal, inverse = _gray_frames(spec, axis)
+    if k == 0:
+        return 0, None, None
+    if white is not None and black is not None:
+        ref = 0.5 * (white + black)
+    elif white is not None:
+        ref = 0.5 * white
+    else:
+        ref = np.mean([images[normal[b]] for b in range(k)], axis=0)
+    bits, diffs = [], []
+    for b in range(k):
+        frame = spec.frames[normal[b]]
+        img = images[normal[b]]
+        if b in inverse and inverse[b] != normal[b]:
+            d = img - images[inverse[b]]
+        else:
+            d = img - ref
+        bits.append((d > 0) != frame.inverse)
+        diffs.append(np.abs(d))
+    margin = np.stack(diffs).astype(np.float32)
+    if white is not None and black is not None:
+        scale = np.maximum(white - black, 1e-6)
+    else:
+        scale = np.maximum(margin.max(axis=0), 1e-6)
+    return k, np.stack(bits), margin / scale
+
+
 def decode_gray(
     spec: CaptureSpec,
     images: np.ndarray,
@@ -117,28 +153,25 @@ def decode_gray(
     the axis' Gray frames.
 
     Returns:
-        (stripe index c per pixel int64 (-1 where the axis has no Gray code), decoded bits K):
+        (stripe index c per pixel int32 (-1 where the axis has no Gray code), decoded bits K):
         the stripe covers source pixels s with floor(s * 2^K / L) == c.
     """
-    k, normal, inverse = _gray_frames(spec, axis)
+    k, bits, _ = _gray_read(spec, images, axis, white, black)
     if k == 0:
         return np.full(images.shape[1:], -1, np.int32), 0
-    if white is not None and black is not None:
-        ref = 0.5 * (white + black)
-    elif white is not None:
-        ref = 0.5 * white
-    else:
-        ref = np.mean([images[normal[b]] for b in range(k)], axis=0)
-    bits = []
-    for b in range(k):
-        frame = spec.frames[normal[b]]
-        img = images[normal[b]]
-        if b in inverse and inverse[b] != normal[b]:
-            on = img > images[inverse[b]]
-        else:
-            on = img > ref
-        bits.append(on != frame.inverse)
-    return gray_to_stripe(np.stack(bits)), k
+    return gray_to_stripe(bits), k
+
+
+def _uncertain_edge(bits: np.ndarray, margin: np.ndarray, edge_margin: float) -> np.ndarray:
+    """Per pixel, the stripe across the Gray edge it lies near, or -1: the stripe with its
+    least certain bit flipped, where that margin is below edge_margin and the stripe is the
+    neighbour (in a Gray code, neighbours differ in one bit)."""
+    j = np.argmin(margin, axis=0)
+    flipped = bits.copy()
+    np.put_along_axis(flipped, j[None], ~np.take_along_axis(bits, j[None], 0), 0)
+    c, c2 = gray_to_stripe(bits), gray_to_stripe(flipped)
+    near = (np.take_along_axis(margin, j[None], 0)[0] < edge_margin) & (np.abs(c2 - c) == 1)
+    return np.where(near, c2, -1)
 
 
 def _stripe_interval(c: np.ndarray, k: int, length: int) -> tuple[np.ndarray, np.ndarray]:
@@ -259,7 +292,8 @@ def decode(
     modulation = np.full(shape, np.inf, np.float32)
     for axis, length in (("x", spec.width), ("y", spec.height)):
         sets = _phase_sets(spec, axis)
-        stripe, k = decode_gray(spec, images, axis, white, black)
+        k, bits, margin = _gray_read(spec, images, axis, white, black)
+        stripe = gray_to_stripe(bits) if k else None
         if not sets and k == 0:
             continue
         if not sets:
@@ -289,6 +323,16 @@ def decode(
         if k > 0 and length / 2.0**k <= periods[0] + 1e-9:
             lo, hi = _stripe_interval(stripe, k, length)
             s, err = unwrap_with_interval(phases[0], periods[0], lo, hi)
+            # near a Gray edge the stripe may be misread by one; the phase is unwrapped against
+            # the edge's position there (the edge lies between pixels: ceil(c w) - 0.5)
+            other = _uncertain_edge(bits, margin, cfg.edge_margin)
+            near = other >= 0
+            if near.any():
+                edge = np.float32(np.ceil(np.maximum(stripe, other) * (length / 2.0**k)) - 0.5)
+                s0 = phases[0] * np.float32(periods[0] / TWO_PI)
+                s_edge = s0 + np.round((edge - s0) / periods[0]) * periods[0]
+                s = np.where(near, s_edge, s)
+                err = np.where(near, np.abs(s_edge - edge) / periods[0], err)
         elif periods[0] >= length:
             s = _absolute_wrap(phases[0] * periods[0] / TWO_PI, periods[0], length)
             err = np.zeros(shape, np.float32)

@@ -203,3 +203,29 @@ def test_coarse_from_outside_unwraps_the_longest_period():
     d1 = decode(spec, imgs, CFG, coarse={"x": 240.0})
     inside = (xs > 165) & (xs < 315)
     np.testing.assert_allclose(d1.x[inside], np.floor(xs + 0.5)[inside], atol=0.5)
+
+
+def test_gray_edges_under_blur_give_no_period_errors():
+    import cv2
+
+    # Gray stripes as wide as the period (20 px), defocused: at every stripe edge the Gray
+    # reading and the phase wrap meet; a misread stripe there is a whole period off unless the
+    # phase is unwrapped against the edge (cfg.edge_margin)
+    spec = sequence(640, 480, (20,), gray_bits=5, inverse=True)
+    v, u = np.mgrid[0:240, 0:320].astype(float)
+    xs, ys = 13.3 + 0.9 * u + 0.05 * v, 7.1 + 0.03 * u + 0.9 * v  # 1.1 camera px per source px
+    sharp = render(spec, xs, ys, bits=0, gain=0.4)
+    rng = np.random.default_rng(3)
+    blurred = np.stack([cv2.GaussianBlur(f, (0, 0), 2.5) for f in sharp])
+    imgs = np.round(np.clip(blurred + rng.normal(0, 0.008, blurred.shape), 0, 1) * 255) / 255
+    inner = (slice(10, -10), slice(10, -10))
+    tx = np.floor(xs + 0.5)[inner]
+    errs = {}
+    for margin in (0.0, 0.3):
+        d = decode(spec, imgs, FringeDecodeConfig(edge_margin=margin))
+        e = np.abs(d.x[inner] - tx)
+        ok = d.valid[inner]
+        errs[margin] = (ok.mean(), (e[ok] > 5).mean())
+    # measured: 0.32 % of valid pixels a period off without the edge rule, none with it
+    assert errs[0.0][1] > 0.001
+    assert errs[0.3][1] == 0 and errs[0.3][0] > 0.99, errs
