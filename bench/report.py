@@ -677,51 +677,78 @@ def _peer_cell(p: dict | None) -> str:
     return "; ".join(cells) or "-"
 
 
-def fringe(d: dict) -> list[str]:
-    out = [
-        "| rig | figure | measured | published / target |",
-        "|---|---|---|---|",
+def _fringe_rows(name: str, r: dict) -> list[str]:
+    out = []
+    noise = f"{r['noise_grey_levels_8bit']:g} grey levels (8 bit)"
+    k = r["plane"]["k"]
+    ks = sorted(k, key=int)
+    std = " / ".join(_um(k[x]["std_um"]) for x in ks)
+    bnd = " / ".join(_um(k[x].get("bound_um")) for x in ks)
+    cov = " / ".join(f"{k[x]['coverage_k_rays_pct']:.1f}" for x in ks)
+    res = r["calibration"]["residuals_um"]
+    out += [
+        f"| {name} | calibration ray residuals RMS, cameras; projector | "
+        + ", ".join(f"{v['rms_um']:.2f}" for c, v in res.items() if c != "projector")
+        + f"; {res['projector']['rms_um']:.2f} um | |",
+        f"| {name} | plane-fit std, K = {', '.join(map(str, ks))} rays ({noise}) | "
+        f"{std} um | published 1.83 / 1.38 / 1.02 / 0.95 um; <= 1.0 at 5 rays |",
+        f"| {name} | Cramer-Rao-style bound, same K | {bnd} um | |",
+        f"| {name} | flat region measured with K rays | {cov} % | >= 90 % |",
     ]
-    for name, r in d["rigs"].items():
-        k = r["plane"]["k"]
-        ks = sorted(k, key=int)
-        std = " / ".join(_um(k[x]["std_um"]) for x in ks)
-        bnd = " / ".join(_um(k[x].get("bound_um")) for x in ks)
-        cov = " / ".join(f"{k[x]['coverage_k_rays_pct']:.1f}" for x in ks)
+    if "stage" in r:
         st = r["stage"]
-        ts = r["two_step"]
-        ramp = r["ramp"]
-        best = max(b["range_m"] for b in ramp["branches"].values())
-        comp = r["components"]
-        off = max((s["outliers"]["pct"] or 0) for s in r["specimens"].values())
-        sp = r["speed"]
-        noise = f"{r['noise_grey_levels_8bit']:g} grey levels (8 bit)"
-        out += [
-            f"| {name} | plane-fit std, K = {', '.join(map(str, ks))} rays ({noise}) | "
-            f"{std} um | published 1.83 / 1.38 / 1.02 / 0.95 um; <= 1.0 at 5 rays |",
-            f"| {name} | Cramer-Rao-style bound, same K | {bnd} um | |",
-            f"| {name} | flat region measured with K rays | {cov} % | >= 90 % |",
+        out.append(
             f"| {name} | stage, 5 steps of 100 um at 9 points: worst mean error; worst std | "
-            f"{st['worst_mean_error_um']:.2f}; {st['worst_std_um']:.2f} um | <= 0.5; <= 0.6 um |",
+            f"{st['worst_mean_error_um']:.2f}; {st['worst_std_um']:.2f} um | <= 0.5; <= 0.6 um |"
+        )
+    if "two_step" in r:
+        ts = r["two_step"]
+        out += [
             f"| {name} | two-step ({' / '.join(f'{t:.2f}' for t in ts['true_mm'])} mm): errors | "
             f"{' / '.join(f'{e:+.2f}' for e in ts['error_um'])} um | <= 2 um |",
             f"| {name} | two-step visible surface covered: merged; best branch | "
             f"{ts['coverage']['merged_pct']:.1f}; "
             f"{max(ts['coverage']['branches_pct'].values()):.1f} % | >= 95 %, every branch less |",
+        ]
+    if "ramp" in r:
+        ramp = r["ramp"]
+        best = max(b["range_m"] for b in ramp["branches"].values())
+        out.append(
             f"| {name} | ramp depth range: merged; best branch (ratio) | "
             f"{ramp['merged']['range_m'] * 1e3:.2f}; {best * 1e3:.2f} mm "
-            f"({ramp['ratio'] if ramp['ratio'] is not None else '-'}) | about 2.5 / 1 mm; >= 2.5x |",
-            f"| {name} | points > 50 um off the surface, worst specimen | {off:.3f} % | <= 1 % |",
-            f"| {name} | component board covered: merged; best branch | {comp['merged_pct']:.1f}; "
-            f"{max(comp['branches_pct'].values()):.1f} % | >= 97 %, above every branch |",
-            f"| {name} | decode + reconstruct, {sp['cameras']} cameras x {sp['frames']} frames "
-            f"{sp['image_size'][0]}x{sp['image_size'][1]} (load {sp['load_average_1min']:.1f}) | "
-            f"{sp['decode_s']:.2f} + {sp['reconstruct_s']:.2f} = "
-            f"{sp['decode_and_reconstruct_s']:.2f} s wall, "
-            f"{sp.get('decode_and_reconstruct_cpu_s', float('nan')):.2f} s CPU | <= 2 s; "
-            "OpenCV structured_light: "
-            f"{_peer_cell(sp.get('opencv'))} |",
-        ]
+            f"({ramp['ratio'] if ramp['ratio'] is not None else '-'}) | about 2.5 / 1 mm; >= 2.5x |"
+        )
+    off = {n: s["outliers"]["pct"] or 0 for n, s in r["specimens"].items()}
+    out.append(
+        f"| {name} | points > 50 um off the surface: "
+        + ", ".join(off)
+        + " | "
+        + " / ".join(f"{v:.2f}" for v in off.values())
+        + " % | <= 1 % |"
+    )
+    if "components" in r:
+        comp = r["components"]
+        out.append(
+            f"| {name} | component board covered: merged; best branch | "
+            f"{comp['merged_pct']:.1f}; {max(comp['branches_pct'].values()):.1f} % | "
+            ">= 97 %, above every branch |"
+        )
+    sp = r["speed"]
+    out.append(
+        f"| {name} | decode + reconstruct, {sp['cameras']} cameras x {sp['frames']} frames "
+        f"{sp['image_size'][0]}x{sp['image_size'][1]} (load {sp['load_average_1min']:.1f}) | "
+        f"{sp['decode_s']:.2f} + {sp['reconstruct_s']:.2f} = "
+        f"{sp['decode_and_reconstruct_s']:.2f} s wall, "
+        f"{sp.get('decode_and_reconstruct_cpu_s', float('nan')):.2f} s CPU | <= 2 s; "
+        f"OpenCV structured_light: {_peer_cell(sp.get('opencv'))} |"
+    )
+    return out
+
+
+def fringe(d: dict) -> list[str]:
+    out = ["| rig | figure | measured | published / target |", "|---|---|---|---|"]
+    for name, r in d["rigs"].items():
+        out += _fringe_rows(name, r)
     out.append(
         "\nEvery rig is calibrated from its simulated calibration captures (`endofuse calibrate "
         "fringe`), never from the simulator's truth. The bound: one camera pixel's phase noise "
