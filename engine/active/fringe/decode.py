@@ -162,16 +162,70 @@ def decode_gray(
     return gray_to_stripe(bits), k
 
 
-def _uncertain_edge(bits: np.ndarray, margin: np.ndarray, edge_margin: float) -> np.ndarray:
+def _uncertain_edge(
+    stripe: np.ndarray, margin: np.ndarray, k: int, edge_margin: float
+) -> np.ndarray:
     """Per pixel, the stripe across the Gray edge it lies near, or -1: the stripe with its
     least certain bit flipped, where that margin is below edge_margin and the stripe is the
-    neighbour (in a Gray code, neighbours differ in one bit)."""
+    neighbour (in a Gray code, neighbours differ in one bit). Flipping Gray bit j (0 the most
+    significant) flips binary bits K-1-j and below: c ^ (2^(K-j) - 1)."""
     j = np.argmin(margin, axis=0)
-    flipped = bits.copy()
-    np.put_along_axis(flipped, j[None], ~np.take_along_axis(bits, j[None], 0), 0)
-    c, c2 = gray_to_stripe(bits), gray_to_stripe(flipped)
-    near = (np.take_along_axis(margin, j[None], 0)[0] < edge_margin) & (np.abs(c2 - c) == 1)
-    return np.where(near, c2, -1)
+    other = stripe ^ ((np.int32(2) << (k - 1 - j).astype(np.int32)) - 1)
+    near = (np.take_along_axis(margin, j[None], 0)[0] < edge_margin) & (np.abs(other - stripe) == 1)
+    return np.where(near, other, -1)
+
+
+def _binary_refine(
+    spec: CaptureSpec,
+    images: np.ndarray,
+    axis: str,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    white: np.ndarray | None,
+    black: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Narrow source intervals [lo, hi] by the axis' binary fringes.
+
+    A binary frame (read against its inverse, else the white/black mean) says whether a pixel
+    lies in the lit or the dark half of its period: source pixels with s mod P < P / 2 are lit.
+    Where that half meets [lo, hi] in one piece, the interval shrinks to it; where it meets it
+    nowhere, the pixel's codes disagree (returned as clash).
+
+    Returns:
+        (lo, hi, clash).
+    """
+    pairs: dict[float, dict[bool, int]] = {}
+    for i, f in enumerate(spec.frames):
+        if f.kind == "binary" and f.axis == axis:
+            pairs.setdefault(float(f.period), {})[f.inverse] = i
+    clash = np.zeros(lo.shape, bool)
+    ref = None if white is None or black is None else 0.5 * (white + black)
+    for p, fr in sorted(pairs.items(), reverse=True):
+        if False in fr and True in fr:
+            lit = images[fr[False]] > images[fr[True]]
+        elif ref is not None:
+            i = next(iter(fr.values()))
+            lit = (images[i] > ref) != spec.frames[i].inverse
+        else:
+            continue
+        # the lit and dark halves of period m, as pixel squares: lit pixels ceil(m P) ..
+        # ceil(m P + P / 2) - 1, dark pixels up to ceil((m + 1) P) - 1
+        m0 = np.floor((lo + 0.5) / p) - 1
+        pieces = np.zeros(lo.shape, np.int8)
+        new_lo, new_hi = lo.copy(), hi.copy()
+        for dm in range(int(np.ceil(np.max(hi - lo, initial=0) / p)) + 3):
+            m = m0 + dm
+            a = np.where(lit, np.ceil(m * p), np.ceil(m * p + p / 2)) - 0.5
+            b = np.where(lit, np.ceil(m * p + p / 2), np.ceil((m + 1) * p)) - 0.5
+            a, b = np.maximum(a, lo), np.minimum(b, hi)
+            some = b - a > 1e-6
+            first = some & (pieces == 0)
+            new_lo, new_hi = np.where(first, a, new_lo), np.where(first, b, new_hi)
+            pieces += some
+        one = pieces == 1
+        lo, hi = np.where(one, new_lo, lo), np.where(one, new_hi, hi)
+        clash |= pieces == 0
+    return lo.astype(np.float32), hi.astype(np.float32), clash
 
 
 def _stripe_interval(c: np.ndarray, k: int, length: int) -> tuple[np.ndarray, np.ndarray]:
@@ -297,9 +351,11 @@ def decode(
         if not sets and k == 0:
             continue
         if not sets:
-            # Gray code alone: the stripe's centre (resolution of one stripe)
+            # Gray code alone: the stripe's centre, narrowed by the binary fringes' halves
             lo, hi = _stripe_interval(stripe, k, length)
+            lo, hi, clash = _binary_refine(spec, images, axis, lo, hi, white, black)
             coords[axis] = 0.5 * (lo + hi)
+            unwrap_bad |= clash
             continue
         periods = sorted(sets, reverse=True)
         phases = []
@@ -325,7 +381,7 @@ def decode(
             s, err = unwrap_with_interval(phases[0], periods[0], lo, hi)
             # near a Gray edge the stripe may be misread by one; the phase is unwrapped against
             # the edge's position there (the edge lies between pixels: ceil(c w) - 0.5)
-            other = _uncertain_edge(bits, margin, cfg.edge_margin)
+            other = _uncertain_edge(stripe, margin, k, cfg.edge_margin)
             near = other >= 0
             if near.any():
                 edge = np.float32(np.ceil(np.maximum(stripe, other) * (length / 2.0**k)) - 0.5)
@@ -349,8 +405,8 @@ def decode(
         unwrap_bad |= np.maximum(err, err2) > cfg.max_unwrap_error
         unwrap_bad |= (s < -0.5) | (s > length - 0.5)
         coords[axis] = s
-    if not coords:
-        raise InputError("the capture codes neither axis (no phase or Gray frames)")
+    if not coords and not any(f.kind == "binary" for f in spec.frames):
+        raise InputError("the capture codes neither axis (no phase, Gray or binary frames)")
 
     has_phase = np.isfinite(modulation)
     modulation = np.where(has_phase, modulation.astype(np.float64), np.nan)
@@ -366,7 +422,7 @@ def decode(
         "low_contrast": low_contrast,
         "unwrap": unwrap_bad,
     }
-    valid = ~(sat | low_mod | low_contrast | unwrap_bad)
+    valid = ~(sat | low_mod | low_contrast | unwrap_bad) & bool(coords)  # binary alone: none
     nan = np.full(shape, np.nan)
     x, y = (
         np.where(valid, coords[a].astype(np.float64), np.nan) if a in coords else nan

@@ -229,3 +229,46 @@ def test_gray_edges_under_blur_give_no_period_errors():
     # measured: 0.32 % of valid pixels a period off without the edge rule, none with it
     assert errs[0.0][1] > 0.001
     assert errs[0.3][1] == 0 and errs[0.3][0] > 0.99, errs
+
+
+def test_binary_fringes_refine_gray_stripes():
+    # Gray stripes of 8 px (7 bits over 1024) and complementary binary fringes of period 8:
+    # each stripe splits into its lit and dark half (4 px): the coordinate is that half's centre
+    frames = [FrameSpec("white"), FrameSpec("black")]
+    frames += [
+        FrameSpec("gray", axis="x", bit=b, bits=7, inverse=i)
+        for b in range(7)
+        for i in (False, True)
+    ]
+    frames += [FrameSpec("binary", axis="x", period=8, inverse=i) for i in (False, True)]
+    spec = CaptureSpec("display", 1024, 64, tuple(frames))
+    v, u = np.mgrid[0:20, 0:400].astype(float)
+    xs, ys = 3.0 + 2.4 * u, 5 + 0 * v
+    imgs = render(spec, xs, ys, noise=0.005)
+    d = decode(spec, imgs, CFG)
+    truth = np.floor(xs + 0.5)
+    # the half of pixel s: lit s = 8m .. 8m + 3, centre 8m + 1.5; dark 8m + 4 .. 8m + 7
+    half_centre = np.floor(truth / 4) * 4 + 1.5
+    assert d.valid.all()
+    np.testing.assert_allclose(d.x, half_centre)
+    gray_only = CaptureSpec("display", 1024, 64, tuple(frames[:-2]))
+    g = decode(gray_only, imgs[:-2], CFG)
+    np.testing.assert_allclose(g.x, np.floor(truth / 8) * 8 + 3.5)
+    # a binary fringe that contradicts the Gray stripe (period 16 shifted by 8): rejected
+    spec16 = CaptureSpec(
+        "display",
+        1024,
+        64,
+        (
+            *frames[:-2],
+            *(FrameSpec("binary", axis="x", period=16, inverse=i) for i in (False, True)),
+        ),
+    )
+    shifted = imgs.copy()
+    shifted[-2:] = render(spec16, xs + 8, ys, noise=0.005)[-2:]
+    c = decode(spec16, shifted, CFG)
+    assert c.masks["unwrap"].mean() > 0.95 and not c.valid.any()
+    # binary frames alone are accepted: nothing decoded
+    only = CaptureSpec("display", 1024, 64, tuple(frames[-2:]))
+    b = decode(only, imgs[-2:], CFG)
+    assert not b.valid.any() and np.isnan(b.x).all()
