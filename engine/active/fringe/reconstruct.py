@@ -4,8 +4,10 @@ For each projector grid pixel (xp, yp) and each camera: the sub-pixel camera pos
 where the camera's decoded source coordinates equal (xp, yp) (homologous points by equal absolute
 phase). Each camera pixel with a valid local Jacobian J = d(x, y)/d(u, v) proposes the four grid
 points around its decoded (x, y), reached by one Newton step (u, v) + J^-1 ((xp, yp) - (x, y));
-a grid point keeps the proposal with the shortest step, and a step that leaves the pixel's
-neighbourhood (more than one pixel) or a near-singular J is no proposal.
+a grid point keeps the proposal with the shortest step. No proposal from a step that leaves the
+pixel's neighbourhood (more than one pixel), a near-singular J, a kink in the decoded map (an
+occlusion edge, a wrong unwrapping; J is smoothed over 5 x 5 valid pixels elsewhere), or a J far
+from the camera's usual area ratio (mixed pixels across a blurred depth edge).
 
 Each point is the weighted least-squares intersection (intersect.py) of the projector's ray at
 (xp, yp) and the rays of the K-1 cameras with the highest modulation there:
