@@ -276,3 +276,35 @@ def test_bad_input():
         reconstruct(rig, dec[:3], FringeScanConfig())
     with pytest.raises(InputError, match="cameras"):
         reconstruct(rig, dec, FringeScanConfig(), cameras=[4])
+
+
+def test_mixed_pixels_at_a_blurred_edge_give_no_outliers():
+    """Defocus blurs camera 0's view of the step's occlusion edge: its decoded map runs as a
+    ramp from the base's coordinates to the top's over a few pixels instead of jumping across
+    the dark wall (mixed pixels, each a plausible but wrong position; no kink inside the ramp).
+    Camera 0 alone (no other camera to vote) gives no point more than 50 um off the surface and
+    keeps the flat parts."""
+    rig = make_rig()
+    dec = decode_truth(rig, step_scene(), [0.25] * 4, 0.002, seed=9)
+    d = dec[0]
+    x, y, valid = d.x.copy(), d.y.copy(), d.valid.copy()
+    ramps = 0
+    for c in range(CW):  # camera 0's rows (v) run along x, across the wall
+        ok = np.nonzero(valid[:, c])[0]
+        gaps = np.nonzero(np.diff(ok) > 1)[0]
+        for g in gaps:  # the dark wall between two valid runs: a ramp 3 pixels beyond each side
+            a, b = ok[g] - 3, ok[g + 1] + 3
+            if a < 0 or b >= CH or not (valid[a, c] and valid[b, c]):
+                continue
+            t = np.linspace(0, 1, b - a + 1)
+            x[a : b + 1, c] = x[a, c] + t * (x[b, c] - x[a, c])
+            y[a : b + 1, c] = y[a, c] + t * (y[b, c] - y[a, c])
+            valid[a : b + 1, c] = True
+            ramps += 1
+    assert ramps > CW // 2
+    dec[0] = Dec(x, y, d.modulation, valid)
+    res = reconstruct(rig, dec, FringeScanConfig(), cameras=[0])
+    P = res.points
+    err = np.abs(P[:, 2] - np.where(P[:, 0] >= STEP_X, -STEP_H, 0.0))
+    assert err.max() < 50e-6, np.sort(err)[-5:]
+    assert res.report["coverage"]["merged"] > 0.8
