@@ -61,6 +61,7 @@ SUPERSAMPLE = 2
 # Defocus blur stack: sigmas (camera pixels) the per-pixel blur blends between.
 BLUR_LEVELS = np.array([0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 13.0, 16.0])
 BISECTIONS = 13
+DISPLAY_BLUR = 0.5  # display pixels
 
 
 def _rot(axis: str, deg: float) -> F64:
@@ -134,20 +135,33 @@ class Telecentric:
     def rays(self, u: npt.ArrayLike, v: npt.ArrayLike) -> tuple[F64, F64]:
         """World rays of pixels: origins on z = 0 (N, 3) and directions scaled to d_z = 1."""
         u, v = np.broadcast_arrays(np.asarray(u, float), np.asarray(v, float))
-        q = np.stack([u.ravel() - self.cx, v.ravel() - self.cy], -1)
-        qd = self.distort(q @ self.A.T)
-        o = qd @ self.R[:, :2].T + self.centre
-        d = (self.spread * qd) @ self.R[:, :2].T + self.R[:, 2]
+        du, dv = u.ravel() - self.cx, v.ravel() - self.cy
+        (a, b), (c, e) = self.A
+        qd = self.distort(np.stack([a * du + b * dv, c * du + e * dv], -1))
+        x, y = qd[:, 0], qd[:, 1]
+        o = np.empty((len(x), 3))
+        d = np.empty((len(x), 3))
+        for k in range(3):  # world = centre + R @ device, per coordinate (fast for large N)
+            r0, r1, r2 = self.R[k]
+            o[:, k] = self.centre[k] + r0 * x + r1 * y
+            d[:, k] = self.spread * (r0 * x + r1 * y) + r2
         d /= d[:, 2:]
         o -= o[:, 2:] * d
         return o, d
 
     def pixels(self, X: F64) -> F64:
         """Pixel coordinates (N, 2) of world points X (N, 3): the inverse of `rays`."""
-        P = (np.asarray(X, float) - self.centre) @ self.R
-        qd = P[:, :2] / (1 + self.spread * P[:, 2:])
+        X = np.asarray(X, float)
+        x, y, z = (X[:, k] - self.centre[k] for k in range(3))
+        R = self.R
+        s = 1 + self.spread * (R[0, 2] * x + R[1, 2] * y + R[2, 2] * z)
+        qd = np.stack([(R[0, 0] * x + R[1, 0] * y + R[2, 0] * z) / s,
+                       (R[0, 1] * x + R[1, 1] * y + R[2, 1] * z) / s], -1)  # fmt: skip
         q = self.undistort(qd)
-        return q @ np.linalg.inv(self.A).T + [self.cx, self.cy]
+        (a, b), (c, e) = np.linalg.inv(self.A)
+        return np.stack(
+            [a * q[:, 0] + b * q[:, 1] + self.cx, c * q[:, 0] + e * q[:, 1] + self.cy], -1
+        )
 
     @property
     def axis(self) -> F64:
@@ -822,9 +836,10 @@ def _specular_weight(rig: SimRig, i: int, specimen: Specimen, view: _View) -> np
     return w
 
 
-def _projector_images(spec: CaptureSpec, blur: float, pad: int = 6) -> list[np.ndarray]:
-    """Every frame over the projector's pixels (the contract's values), zero-padded by pad and
-    blurred by the projection optics (float32)."""
+def _source_images(spec: CaptureSpec, blur: float, pad: int = 6) -> list[np.ndarray]:
+    """Every frame over the source's pixels (the contract's values), zero-padded by pad and
+    blurred by the source's optics (float32). Sampled bilinearly at source coordinates, an edge
+    between two source pixels stays exactly half-way between them."""
     ys, xs = np.mgrid[-pad : spec.height + pad, -pad : spec.width + pad].astype(np.float64)
     out = []
     for f in spec.frames:
@@ -838,7 +853,7 @@ def _lit_frames(
 ) -> list[np.ndarray]:
     """Per camera (F, H, W) codes of a projector-lit scene."""
     pad = 6
-    pats = _projector_images(spec, rig.projector_blur, pad)
+    pats = _source_images(spec, rig.projector_blur, pad)
     out = []
     for i, v in enumerate(views):
         rng = np.random.default_rng([seed, i, 1])
@@ -929,18 +944,24 @@ def render_calibration_pose(
     pspec = projector_spec or scan_sequence(rig.projector.width, rig.projector.height)
     nonuni = _texture(seed + 11, 0.93, 1.0, 4)
     matt = _texture(seed + 12, 0.55, 0.65, 6)
+    # The display's pixels through the camera's in-focus optics and pixel area: a Gaussian of
+    # DISPLAY_BLUR display pixels on the source grid, sampled bilinearly.
+    pad = 6
+    pats = _source_images(dspec, DISPLAY_BLUR, pad)
     dviews, images = [], []
     for i in range(len(rig.cameras)):
         v = _plane_view(rig, i, T_world_target, "display")
         dviews.append(v)
         rng = np.random.default_rng([seed, i, 2])
-        xd, yd = v.src[..., 0].astype(float), v.src[..., 1].astype(float)
+        xd, yd = v.src[..., 0], v.src[..., 1]
         on = (xd > -0.5) & (xd < disp.width - 0.5) & (yd > -0.5) & (yd < disp.height - 0.5)
-        g = rig.display_gain * nonuni(xd * disp.pitch, yd * disp.pitch)
+        g = rig.display_gain * nonuni(xd * disp.pitch, yd * disp.pitch).astype(np.float32)
+        a0 = (on * rig.display_dark).astype(np.float32)
         frames = []
-        for f in dspec.frames:
-            img = on * rig.display_dark + g * pattern_values(f, disp.width, disp.height, xd, yd)
-            frames.append(_quantise(_defocus(_down(img), v.plan), rig, rng))
+        for P in pats:
+            p = cv2.remap(P, xd + pad, yd + pad, cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)  # fmt: skip
+            frames.append(_quantise(_defocus(_down(a0 + g * p), v.plan), rig, rng))
         images.append(np.stack(frames))
     display = SimScan(dspec, images, [v.truth for v in dviews], rig.bit_depth)
     pviews = [_plane_view(rig, i, T_world_target, "projector") for i in range(len(rig.cameras))]
