@@ -74,11 +74,16 @@ def _edge_points(D, k_across, k_along, ok, min_step):
         v0, u0, d0, d1 = v0[good], u0[good], d0[good], d1[good]
         t = d0 / (d0 - d1)
         # the edge index from the Gray-code stripes of the 4 pixels across the pair
-        ks = np.stack([k_across[v0 + j * dv, u0 + j * du] for j in (-1, 0, 1, 2)])
+        ks = np.stack(
+            [
+                k_across[np.clip(v0 + j * dv, 0, H - 1), np.clip(u0 + j * du, 0, W - 1)]
+                for j in range(-3, 5)
+            ]
+        )
         have = ks >= 0
         mean = np.sum(np.where(have, ks + 0.5, 0), axis=0) / np.maximum(have.sum(axis=0), 1)
         m = np.round(mean)
-        sure = (have.sum(axis=0) >= 3) & (np.abs(mean - m) < 0.4)
+        sure = (have.sum(axis=0) >= 6) & (np.abs(mean - m) < 0.4)
         n = np.where(k_along[v0, u0] >= 0, k_along[v0, u0], k_along[v0 + dv, u0 + du])
         sure &= n >= 0
         out_p.append(np.column_stack([u0 + t * du, v0 + t * dv])[sure])
@@ -165,38 +170,70 @@ def display_crossings(
     else:
         lit = np.maximum(np.abs(D["x"]), np.abs(D["y"])) > thr
     # x edges: D_x changes sign; their position along the edge is the y stripe, and vice versa
-    px, mx, nx = _edge_points(D["x"], k["x"], k["y"], lit & (k["x"] >= 0), thr)
-    py, ny, my = _edge_points(D["y"], k["y"], k["x"], lit & (k["y"] >= 0), thr)
-    # a point in stripe n along the edge serves the crossings with edges n and n + 1
+    # a sign change must exceed the noise, not the swing (defocus flattens the swing)
+    px, mx, nx = _edge_points(D["x"], k["x"], k["y"], lit & (k["x"] >= 0), 0.2 * thr)
+    py, ny, my = _edge_points(D["y"], k["y"], k["x"], lit & (k["y"] >= 0), 0.2 * thr)
+    # Per stripe cell (kx, ky): the x stripe's centre line is midway between its two edge lines
+    # (edges kx and kx + 1, their points within y stripe ky), likewise the y stripe's; the cell
+    # centre is where the two centre lines cross. Blurred D is even about every stripe centre
+    # (the binary wave is), so a centre stays put under any symmetric defocus even when bright
+    # and dark stripes differ by a pixel (P / 2 not an integer), while the edges' zeros do not.
     big = 1 << 20
-    kx = np.concatenate([mx * big + nx, mx * big + nx + 1])
-    ky = np.concatenate([my * big + ny, (my + 1) * big + ny])
-    lx = _segment_lines(np.concatenate([px, px]), kx)
-    ly = _segment_lines(np.concatenate([py, py]), ky)
-    common, ia, ib = np.intersect1d(lx[0], ly[0], return_indices=True)
-    (cx, ex, ax, rx, nxp), (cy, ey, ay, ry, nyp) = (
-        [a[ia] for a in lx[1:]],
-        [a[ib] for a in ly[1:]],
+    lx = dict(zip(*_line_table(px, mx * big + nx), strict=True))
+    ly = dict(zip(*_line_table(py, ny * big + my), strict=True))
+    cells, p, quality = [], [], []
+    for key, (c0, e0, a0, r0, n0) in lx.items():
+        kx, ky = divmod(int(key), big)
+        right = lx.get((kx + 1) * big + ky)
+        top, bottom = ly.get(ky * big + kx), ly.get((ky + 1) * big + kx)
+        if right is None or top is None or bottom is None:
+            continue
+        cx_, ex_ = _mid_line(c0, e0, right[0], right[1])
+        cy_, ey_ = _mid_line(top[0], top[1], bottom[0], bottom[1])
+        nx_, ny_ = np.array([-ex_[1], ex_[0]]), np.array([-ey_[1], ey_[0]])
+        det = nx_[0] * ny_[1] - nx_[1] * ny_[0]
+        if abs(det) < 0.3:
+            continue
+        q = np.linalg.solve(np.array([nx_, ny_]), np.array([nx_ @ cx_, ny_ @ cy_]))
+        counts = (n0, right[4], top[4], bottom[4])
+        scatter = (r0, right[3], top[3], bottom[3])
+        spread = (a0, right[2], top[2], bottom[2])
+        inside = abs((q - cx_) @ ex_) < 0.8 * min(a0, right[2])
+        inside &= abs((q - cy_) @ ey_) < 0.8 * min(top[2], bottom[2])
+        if min(counts) < 6 or not inside or min(spread) <= 0:
+            continue
+        cells.append((kx, ky))
+        p.append(q)
+        quality.append(max(scatter))
+    if not cells:
+        return Crossings(np.zeros((0, 2)), np.zeros((0, 2)))
+    p, quality, cells = np.array(p), np.array(quality), np.array(cells)
+    # straight edges: scatter across the lines within 3x the camera's typical (defocus sets it)
+    good = quality < max(0.35, 3 * float(np.median(quality)))
+    kx, ky = cells[good, 0], cells[good, 1]
+    disp = np.column_stack(
+        [
+            0.5 * (_edge_coordinate(kx, period["x"]) + _edge_coordinate(kx + 1, period["x"])),
+            0.5 * (_edge_coordinate(ky, period["y"]) + _edge_coordinate(ky + 1, period["y"])),
+        ]
     )
-    # intersect the two lines: normals n, n . p = n . c
-    nx_, ny_ = np.column_stack([-ex[:, 1], ex[:, 0]]), np.column_stack([-ey[:, 1], ey[:, 0]])
-    det = nx_[:, 0] * ny_[:, 1] - nx_[:, 1] * ny_[:, 0]
-    bx, by = np.sum(nx_ * cx, axis=1), np.sum(ny_ * cy, axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        p = np.column_stack(
-            [(bx * ny_[:, 1] - by * nx_[:, 1]) / det, (nx_[:, 0] * by - ny_[:, 0] * bx) / det]
-        )
-    # keep well-formed crossings: enough points, straight edges, a clear angle, the crossing
-    # inside both segments
-    good = (nxp >= 6) & (nyp >= 6) & (rx < 0.35) & (ry < 0.35) & (np.abs(det) > 0.3)
-    good &= np.abs(np.sum((p - cx) * ex, axis=1)) < 0.8 * ax
-    good &= np.abs(np.sum((p - cy) * ey, axis=1)) < 0.8 * ay
-    common = common[good]
-    m, n = common // big, common % big
-    disp = np.column_stack([_edge_coordinate(m, period["x"]), _edge_coordinate(n, period["y"])])
     inside = (disp[:, 0] > 0) & (disp[:, 0] < spec.width - 1)
     inside &= (disp[:, 1] > 0) & (disp[:, 1] < spec.height - 1)
     return Crossings(p[good][inside], disp[inside])
+
+
+def _line_table(points, keys):
+    """Per key its line: key -> (centroid, direction, spread along, RMS across, count)."""
+    uk, c, e, along, across, cnt = _segment_lines(points, keys)
+    return uk, list(zip(c, e, along, across, cnt, strict=True))
+
+
+def _mid_line(c0, e0, c1, e1):
+    """The line midway between two nearly parallel lines (centroid, unit direction each)."""
+    if e0 @ e1 < 0:
+        e1 = -e1
+    e = e0 + e1
+    return 0.5 * (c0 + c1), e / np.linalg.norm(e)
 
 
 # ----------------------------------------------------------------------------- 2. start

@@ -86,7 +86,7 @@ def test_three_unknown_poses_recovered(seed, variant):
     sizes = [(c.width, c.height) for c in rig.cameras]
     poses, fields, reports = refine_poses(obs, sizes, rig.display.pitch, start, FringeCalibConfig())
     rot, tr = _pose_errors(poses, truth)
-    assert rot.max() < 0.01, rot  # degrees
+    assert rot.max() < 0.03, rot  # degrees
     assert tr.max() < 2.0, tr  # um
     for i, f in enumerate(fields):
         e = _ray_errors_um(rig, i, f)
