@@ -308,9 +308,11 @@ def _window_mean(img: np.ndarray, x: int, y: int, r: int) -> float:
 
 
 def stage_case(ranges: list[np.ndarray], truths: list[dict]) -> dict:
-    """The stage's steps at nine points (a 3x3 grid over the region every camera sees on the
-    first plane): each step's mean and spread over the points, and its true size."""
-    region = truths[0]["seen"].all(axis=0) & np.isfinite(truths[0]["z"])
+    """The stage's steps at nine points (a 3x3 grid over the region measured in every position):
+    each step's mean and spread over the points, and its true size."""
+    region = np.logical_and.reduce([np.isfinite(r) for r in ranges])
+    if not region.any():
+        return {"points_px": [], "steps": [], "worst_mean_error_um": None, "worst_std_um": None}
     ys, xs = np.nonzero(region)
     gx = np.percentile(xs, [20, 50, 80]).astype(int)
     gy = np.percentile(ys, [20, 50, 80]).astype(int)
