@@ -317,3 +317,26 @@ def test_cli_bad_input_is_one_line(tmp_path):
     assert lines == ["endofuse: error: unknown specimen 'bogus', expected one of "
                      + ", ".join(F.KINDS)]  # fmt: skip
     assert not (tmp_path / "o").exists()
+
+
+def test_sixteen_bit_rig_and_determinism():
+    rig = F.make_rig(0, "fine")
+    assert rig.bit_depth == 16
+    z0 = rig.cameras[2].focus_z
+    plane = F.specimens("plane", centre=rig.centre, z=z0, tilt_deg=0.0)
+    p = rig.projector
+    spec = CaptureSpec("projector", p.width, p.height, (FrameSpec("white"), FrameSpec("black")))
+    a = F.render_scan(rig, plane, spec, seed=5, cameras=[2])
+    b = F.render_scan(rig, plane, spec, seed=5, cameras=[2])
+    c = F.render_scan(rig, plane, spec, seed=6, cameras=[2])
+    assert a.images[0].dtype == np.uint16
+    np.testing.assert_array_equal(a.images[0], b.images[0])
+    assert not np.array_equal(a.images[0], c.images[0])
+    # white - black = albedo x gain at 16 bit; noise rig.noise x 257 codes
+    cam = rig.cameras[2]
+    vs, us = np.mgrid[60 : cam.height - 60 : 4, 60 : cam.width - 60 : 4]
+    X = _plane_hits(rig, 2, z0, us.ravel(), vs.ravel())
+    alb = plane.albedo(X[:, 0], X[:, 1])
+    img = a.images[0][:, vs.ravel(), us.ravel()].astype(float)
+    r = (img[0] - img[1]) / 65535 - alb * rig.gain
+    assert abs(np.median(r)) < 2e-3 and np.std(r) < 3 * rig.noise / 255
