@@ -105,11 +105,12 @@ def calibrated_rig(fs, rig_true, name: str, seed: int):
     (the calibration folder and the rig cached); returns (FringeRig, calibration seconds)."""
     from frontends.fringe_rig_io import read_rig
 
+    calib_key = _key(name, seed)
     calib = _cached(
-        CACHE / f"{name}-calib-{_key(name, seed)}",
+        CACHE / f"{name}-calib-{calib_key}",
         lambda d: fs.write_calibration(rig_true, d / "CALIB", seed=seed),
     )
-    base = CACHE / f"{name}-{_key(name, seed, code=_CALIB_CODE)}"
+    base = CACHE / f"{name}-{_key(name, seed, calib_key, code=_CALIB_CODE)}"
     t0 = time.perf_counter()
     seconds = None
 
