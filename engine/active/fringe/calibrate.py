@@ -258,11 +258,11 @@ def start_poses(
 
     A telecentric camera c maps a world point X to A_c X + b_c (A_c 2 x 3); the target in pose
     k puts display point (x, y) at R_k (x, y, 0) + t_k, so its affine map has M_ck = A_c
-    R_k[:, :2] and m_ck = A_c t_k + b_c; pose0 = identity gives A_c[:, :2] = M_c0. The third
-    columns of A_c and the rotations are solved jointly over all cameras by nonlinear least
-    squares (multi-start); the mirror solution (A_c S, S R_k S, S = diag(1, 1, -1)) is resolved
-    so that the display centre has z < 0 in every pose but pose0; then b_c = m_c0 and
-    A_c t_k = m_ck - m_c0 over all cameras gives t_k.
+    R_k[:, :2] and m_ck = A_c t_k + b_c, pose0 = identity (A_c[:, :2] = M_c0 for a camera that
+    sees pose0; a camera too defocused there joins through the other poses). The A_c and the
+    rotations are solved jointly over all cameras by nonlinear least squares (multi-start); the
+    mirror solution (A_c S, S R_k S, S = diag(1, 1, -1)) is resolved so that the display centre
+    has z < 0 in every pose but pose0; then A_c t_k + b_c = m_ck, linear, gives t_k and b_c.
 
     Args:
         obs: obs[c][k] the crossings of camera c in pose k (None when too few).
@@ -281,51 +281,59 @@ def start_poses(
         for k in range(K):
             if obs[c][k] is not None:
                 M[c][k], mo[c][k], rms[c][k] = _affine(obs[c][k].display * pitch, obs[c][k].uv)
-    cams = [c for c in range(C) if M[c][0] is not None]
-    if not cams:
+    cams = [c for c in range(C) if sum(m is not None for m in M[c]) >= 2]
+    if not any(M[c][0] is not None for c in cams):
         raise CalibrationError("no camera sees the target in pose0 (the world frame)")
+    seen = {c: [k for k in range(K) if M[c][k] is not None] for c in cams}
+    scale = {c: np.linalg.norm(M[c][seen[c][0]]) for c in cams}
 
     def unpack(x):
-        a3 = {c: x[2 * j : 2 * j + 2] for j, c in enumerate(cams)}
-        rv = x[2 * len(cams) :].reshape(K - 1, 3)
-        return a3, [np.eye(3)] + [Rotation.from_rotvec(r).as_matrix() for r in rv]
+        A = {c: x[6 * j : 6 * j + 6].reshape(2, 3) for j, c in enumerate(cams)}
+        rv = x[6 * len(cams) :].reshape(K - 1, 3)
+        return A, [np.eye(3)] + [Rotation.from_rotvec(r).as_matrix() for r in rv]
 
     def resid(x):
-        a3, R = unpack(x)
-        out = []
-        for c in cams:
-            A = np.column_stack([M[c][0], a3[c]])
-            s = np.linalg.norm(M[c][0])
-            for k in range(1, K):
-                if M[c][k] is not None:
-                    out.append(((M[c][k] - A @ R[k][:, :2]) / s).ravel())
-        return np.concatenate(out)
+        A, R = unpack(x)
+        return np.concatenate(
+            [((M[c][k] - A[c] @ R[k][:, :2]) / scale[c]).ravel() for c in cams for k in seen[c]]
+        )
 
     rng = np.random.default_rng(seed)
     best = None
     for _ in range(48):
-        scale = [np.linalg.norm(M[c][0]) / math.sqrt(2) for c in cams]
-        a3 = np.concatenate([rng.normal(0, s, 2) for s in scale])
-        rv = rng.normal(0, 0.2, (K - 1, 3))
-        r = least_squares(resid, np.concatenate([a3, rv.ravel()]), method="lm")
+        # a camera's first two columns start from its affine map in its first pose (pose0's
+        # when it sees it: exact there), the third and the rotations at random
+        x0 = [
+            np.column_stack([M[c][seen[c][0]], rng.normal(0, scale[c] / math.sqrt(2), 2)]).ravel()
+            for c in cams
+        ]
+        x0.append(rng.normal(0, 0.2, 3 * (K - 1)))
+        r = least_squares(resid, np.concatenate(x0), method="lm")
         if best is None or r.cost < best.cost:
             best = r
         if np.sqrt(np.mean(best.fun**2)) < 0.02:  # 2 % of the affine maps: the basin found
             break
-    a3, R = unpack(best.x)
-    A = {c: np.column_stack([M[c][0], a3[c]]) for c in cams}
-    b = {c: mo[c][0] for c in cams}
+    A, R = unpack(best.x)
 
-    def translations(A, R):
-        t = [np.zeros(3)]
-        for k in range(1, K):
-            rows = [A[c] for c in cams if mo[c][k] is not None]
-            rhs = [mo[c][k] - b[c] for c in cams if mo[c][k] is not None]
-            t.append(np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0])
-        return t
+    def translations(A):
+        # A_c t_k + b_c = m_ck over every camera and pose seen, t_0 = 0: linear in t and b
+        nt = 3 * (K - 1)
+        rows, rhs = [], []
+        for j, c in enumerate(cams):
+            for k in seen[c]:
+                row = np.zeros((2, nt + 2 * len(cams)))
+                if k > 0:
+                    row[:, 3 * (k - 1) : 3 * k] = A[c]
+                row[:, nt + 2 * j : nt + 2 * j + 2] = np.eye(2)
+                rows.append(row)
+                rhs.append(mo[c][k])
+        sol = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+        t = [np.zeros(3)] + list(sol[:nt].reshape(K - 1, 3))
+        return t, {c: sol[nt + 2 * j : nt + 2 * j + 2] for j, c in enumerate(cams)}
 
-    t = translations(A, R)
-    centre = np.array([*np.median(obs[cams[0]][0].display, axis=0) * pitch, 0.0])
+    t, b = translations(A)
+    ref = next(c for c in cams if M[c][0] is not None)
+    centre = np.array([*np.median(obs[ref][0].display, axis=0) * pitch, 0.0])
     zc = np.array([(R[k] @ centre + t[k])[2] for k in range(1, K)])
     if np.sum(zc > 0) > np.sum(zc < 0):
         # the mirror image through the pose0 plane: A S, S R S, S t
@@ -703,11 +711,10 @@ def calibrate(
             )
     for c in range(C):
         seen = [k for k in range(K) if obs[c][k] is not None]
-        if len(seen) < 2 or obs[c][0] is None:
+        if len(seen) < 2:
             raise CalibrationError(
-                f"cam{c}: {MIN_CROSSINGS} or more crossings in {len(seen)} poses"
-                + ("" if obs[c][0] is not None else ", not in pose0")
-                + ": expected pose0 and at least one other"
+                f"cam{c}: {MIN_CROSSINGS} or more display crossings in {len(seen)} poses: "
+                "expected at least 2"
             )
     # 2. the parametric start
     poses, parametric = start_poses(obs, pitch)
