@@ -259,6 +259,30 @@ def test_calibration_folder_per_contract(tmp_path):
         assert len(disp.images) == len(proj.images) == 4
         img = cv2.imread(str(out / f"pose{k}" / "display" / "cam0" / "000.png"), -1)
         assert img.dtype == np.uint8 and img.shape == (480, 640)
+    # values, read back by OpenCV: in pose 1 camera 2 sees the display's white frame where its
+    # true rays meet the display (the dark frame there), nothing where they miss it
+    T = F.calibration_poses(rig, 3, seed=0)[1]
+    cam, disp = rig.cameras[2], rig.display
+    v, u = np.mgrid[4 : cam.height : 6, 4 : cam.width : 6]
+    o, d = F.true_camera_rays(rig, 2, u, v)
+    n, t = T[:3, 2], T[:3, 3]
+    xt = (o + (((t - o) @ n) / (d @ n))[:, None] * d - t) @ T[:3, :3] / disp.pitch
+    margin = np.minimum.reduce(
+        [xt[:, 0], disp.width - 1 - xt[:, 0], xt[:, 1], disp.height - 1 - xt[:, 1]]
+    )
+    frames = [
+        cv2.imread(str(out / "pose1" / "display" / "cam2" / f"{k:03d}.png"), -1) for k in (0, 1)
+    ]
+    white, black = (f[v.ravel(), u.ravel()] / 255 for f in frames)
+    inside, outside = margin > 30, margin < -30
+    assert inside.mean() > 0.5
+    lo = rig.display_dark + 0.93 * rig.display_gain - 0.04
+    assert np.all(white[inside] > lo) and np.all(
+        white[inside] < rig.display_dark + rig.display_gain + 0.04
+    )
+    assert np.abs(black[inside] - rig.display_dark).max() < 0.04
+    if outside.any():
+        assert np.all(white[outside] < 0.04)
 
 
 def test_display_edges_through_the_true_optics():
