@@ -45,6 +45,7 @@ class Crossings:
 
     uv: np.ndarray
     display: np.ndarray
+    sigma: np.ndarray | None = None  # (N,) estimated position noise (pixels); None: equal
 
 
 # ----------------------------------------------------------------------------- 1. crossings
@@ -181,7 +182,7 @@ def display_crossings(
     big = 1 << 20
     lx = dict(zip(*_line_table(px, mx * big + nx), strict=True))
     ly = dict(zip(*_line_table(py, ny * big + my), strict=True))
-    cells, p, quality = [], [], []
+    cells, p, quality, precision = [], [], [], []
     for key, (c0, e0, a0, r0, n0) in lx.items():
         kx, ky = divmod(int(key), big)
         right = lx.get((kx + 1) * big + ky)
@@ -205,9 +206,11 @@ def display_crossings(
         cells.append((kx, ky))
         p.append(q)
         quality.append(max(scatter))
+        precision.append(max(scatter) / math.sqrt(min(counts)))
     if not cells:
         return Crossings(np.zeros((0, 2)), np.zeros((0, 2)))
     p, quality, cells = np.array(p), np.array(quality), np.array(cells)
+    precision = np.array(precision) + 0.003  # the floor: what line fits never beat
     # straight edges: scatter across the lines within 3x the camera's typical (defocus sets it)
     good = quality < max(0.35, 3 * float(np.median(quality)))
     kx, ky = cells[good, 0], cells[good, 1]
@@ -219,7 +222,7 @@ def display_crossings(
     )
     inside = (disp[:, 0] > 0) & (disp[:, 0] < spec.width - 1)
     inside &= (disp[:, 1] > 0) & (disp[:, 1] < spec.height - 1)
-    return Crossings(p[good][inside], disp[inside])
+    return Crossings(p[good][inside], disp[inside], precision[good][inside])
 
 
 def _line_table(points, keys):
@@ -405,9 +408,10 @@ class _Moments:
 
     MONO = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))
 
-    def __init__(self, design, P, pose, inliers, K, smoothing, zs):
-        self.w = inliers.astype(float)
-        wn = self.w / self.w.sum()
+    def __init__(self, design, P, pose, weights, K, smoothing, zs):
+        self.sw = np.sqrt(weights)
+        inliers = weights > 0
+        wn = weights / weights.sum()
         self.nb = design.B.shape[1]
         self.G, self.h = {}, {}
         for k in range(K):
@@ -485,10 +489,14 @@ def refine_poses(
         P = np.concatenate([_target_points(o.display, pitch) for _, o in parts])
         pose = np.concatenate([np.full(len(o.uv), k) for k, o in parts])
         design = RayDesign(uv[:, 0], uv[:, 1], *sizes[c], cfg.knots)
-        data.append((uv, P, pose, design, np.ones(len(uv), bool)))
+        # inverse-variance weights: a defocused camera's noisier crossings count less
+        sig = np.concatenate(
+            [o.sigma if o.sigma is not None else np.full(len(o.uv), 0.05) for _, o in parts]
+        )
+        data.append((uv, P, pose, design, np.ones(len(uv), bool), 1.0 / sig**2 / 400.0))
 
     def world(c, ps):
-        uv, P, pose, _, _ = data[c]
+        uv, P, pose = data[c][:3]
         X = np.empty_like(P)
         for k in range(K):
             s = pose == k
@@ -499,17 +507,17 @@ def refine_poses(
         ps = _poses_from(x)
         res = []
         for c in range(C):
-            uv, _, _, design, _ = data[c]
+            design = data[c][3]
             X = world(c, ps)
             g = design.B @ moments[c].solve(ps)
             xy = g[:, :2] + g[:, 2:] * X[:, 2:]
-            res.append(((X[:, :2] - xy) * moments[c].w[:, None]).ravel() * 1e6)  # micrometres
+            res.append(((X[:, :2] - xy) * moments[c].sw[:, None]).ravel() * 1e6)  # um
         return np.concatenate(res)
 
     def fields(x, inliers):
         ps = _poses_from(x)
         return [
-            data[c][3].fit(world(c, ps), cfg.smoothing, inliers[c].astype(float)) for c in range(C)
+            data[c][3].fit(world(c, ps), cfg.smoothing, inliers[c] * data[c][5]) for c in range(C)
         ]
 
     x = _pose_params(poses)
@@ -519,7 +527,15 @@ def refine_poses(
             ps = _poses_from(x)
             zs = [float(np.std(world(c, ps)[:, 2])) for c in range(C)]
             moments = [
-                _Moments(data[c][3], data[c][1], data[c][2], inliers[c], K, cfg.smoothing, zs[c])
+                _Moments(
+                    data[c][3],
+                    data[c][1],
+                    data[c][2],
+                    inliers[c] * data[c][5],
+                    K,
+                    cfg.smoothing,
+                    zs[c],
+                )  # fmt: skip
                 for c in range(C)
             ]
             r = least_squares(
