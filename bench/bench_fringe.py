@@ -51,6 +51,9 @@ OUTLIER_M = 50 * UM
 ERODE_PX = 3  # region edges left out of the flat and level regions (projector pixels)
 STAGE_WINDOW = 5  # half width of the window a stage point's height is averaged over (pixels)
 RAMP_BIN_M = 50 * UM
+# `calibrate fringe` settings: 3 pose / ray-field rounds (the default 10 take 150 s each on this
+# loaded machine; the camera ray RMS moved from 0.71-0.89 to 0.45-0.78 um from round 1 to 2).
+CALIB = {"iterations": 3}
 KINDS = ("plane", "stage", "two_step", "ramp", "components", "coin")
 BOUND_POINTS = 20000  # flat-region points the bound's RMS is taken over
 TARGETS = {
@@ -110,14 +113,17 @@ def calibrated_rig(fs, rig_true, name: str, seed: int):
         CACHE / f"{name}-calib-{calib_key}",
         lambda d: fs.write_calibration(rig_true, d / "CALIB", seed=seed),
     )
-    base = CACHE / f"{name}-{_key(name, seed, calib_key, code=_CALIB_CODE)}"
+    base = CACHE / f"{name}-{_key(name, seed, calib_key, CALIB, code=_CALIB_CODE)}"
     t0 = time.perf_counter()
     seconds = None
 
     def make(d: Path) -> None:
         nonlocal seconds
         exe = Path(sys.executable).with_name("endofuse")
+        conf = d / "calib.toml"
+        conf.write_text("".join(f"[fringe.calib]\n{k} = {v}\n" for k, v in CALIB.items()))
         cmd = [str(exe), "calibrate", "fringe", str(calib / "CALIB"), "--out", str(d / "rig")]
+        cmd += ["--config", str(conf)]
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode:
             raise RuntimeError(f"calibrate fringe failed: {r.stderr.strip()[-400:]}")
@@ -460,7 +466,7 @@ def rig_case(fs, variant: str, seed: int, cfg: FringeConfig, kinds=KINDS) -> dic
         "rig": name,
         "noise_grey_levels_8bit": rig_true.noise,
         "bit_depth": rig_true.bit_depth,
-        "calibration": {"seconds": calib_s, "residuals_um": rig.residuals_um},
+        "calibration": {"seconds": calib_s, "config": CALIB, "residuals_um": rig.residuals_um},
         "specimens": {},
     }
     pw, ph = rig.projector.width, rig.projector.height
