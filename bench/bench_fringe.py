@@ -105,7 +105,8 @@ def _cached(folder: Path, make) -> Path:
 
 def calibrated_rig(fs, rig_true, name: str, seed: int):
     """The rig calibrated from its simulated calibration captures by `endofuse calibrate fringe`
-    (the calibration folder and the rig cached); returns (FringeRig, calibration seconds)."""
+    (the calibration folder and the rig cached); returns (FringeRig, calibration seconds, the
+    key of the calibration code that made it)."""
     from frontends.fringe_rig_io import read_rig
 
     calib_key = _key(name, seed)
@@ -113,7 +114,8 @@ def calibrated_rig(fs, rig_true, name: str, seed: int):
         CACHE / f"{name}-calib-{calib_key}",
         lambda d: fs.write_calibration(rig_true, d / "CALIB", seed=seed),
     )
-    base = CACHE / f"{name}-{_key(name, seed, calib_key, CALIB, code=_CALIB_CODE)}"
+    # Keyed on the captures and the settings; the calibration code's hash is recorded beside.
+    base = CACHE / f"{name}-{_key(name, seed, calib_key, CALIB, code=())}"
     t0 = time.perf_counter()
     seconds = None
 
@@ -129,11 +131,12 @@ def calibrated_rig(fs, rig_true, name: str, seed: int):
             raise RuntimeError(f"calibrate fringe failed: {r.stderr.strip()[-400:]}")
         seconds = round(time.perf_counter() - t0, 1)
         (d / "seconds").write_text(str(seconds))
+        (d / "code").write_text(_key(code=_CALIB_CODE))
 
     rig_dir = _cached(base.with_name(base.name + "-rig"), make)
     if seconds is None:
         seconds = float((rig_dir / "seconds").read_text())
-    return read_rig(rig_dir / "rig"), seconds
+    return read_rig(rig_dir / "rig"), seconds, (rig_dir / "code").read_text()
 
 
 def scan_folder(fs, rig_true, name: str, specimen, tag: str, seed: int) -> Path:
@@ -460,13 +463,18 @@ def rig_case(fs, variant: str, seed: int, cfg: FringeConfig, kinds=KINDS) -> dic
 
     name = f"{variant}-s{seed}"
     rig_true = fs.make_rig(seed=seed, variant=variant)
-    rig, calib_s = calibrated_rig(fs, rig_true, name, seed)
+    rig, calib_s, calib_code = calibrated_rig(fs, rig_true, name, seed)
     sigma_i = rig_true.noise / 255.0  # grey levels at 8 bit, as a fraction of full scale
     out: dict = {
         "rig": name,
         "noise_grey_levels_8bit": rig_true.noise,
         "bit_depth": rig_true.bit_depth,
-        "calibration": {"seconds": calib_s, "config": CALIB, "residuals_um": rig.residuals_um},
+        "calibration": {
+            "seconds": calib_s,
+            "config": CALIB,
+            "code_key": calib_code,  # _key of the calibration code that made the rig
+            "residuals_um": rig.residuals_um,
+        },
         "specimens": {},
     }
     pw, ph = rig.projector.width, rig.projector.height
