@@ -397,8 +397,21 @@ def ramp_case(res, tr) -> dict:
     def short(r):
         return {k: r[k] for k in ("range_m", "noise_m", "from_m", "to_m")}
 
+    # One threshold for all: 2x the worst branch's in-focus noise.
+    common = max(b["noise_m"] for b in branches.values())
+    merged_c = ev.depth_range(zt, res.range_image, RAMP_BIN_M, noise=common)
+    best_c = max(
+        ev.depth_range(zt, r, RAMP_BIN_M, noise=common)["range_m"]
+        for r in res.branch_range.values()
+    )
     return {
         "true_z_span_mm": round(float(np.nanmax(zt) - np.nanmin(zt)) * 1e3, 3),
+        "common_noise": {
+            "noise_m": common,
+            "merged_m": merged_c["range_m"],
+            "best_branch_m": best_c,
+            "ratio": round(merged_c["range_m"] / best_c, 3) if best_c > 0 else None,
+        },
         "merged": short(merged),
         "branches": {k: short(v) for k, v in branches.items()},
         "ratio": round(merged["range_m"] / best, 3) if best > 0 else None,
