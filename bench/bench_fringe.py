@@ -416,7 +416,32 @@ def ramp_case(res, tr) -> dict:
         "branches": {k: short(v) for k, v in branches.items()},
         "ratio": round(merged["range_m"] / best, 3) if best > 0 else None,
         "bins_merged": merged["bins"],
+        "bins_branches": {k: v["bins"] for k, v in branches.items()},
     }
+
+
+def plot_ramp(ramp: dict, path: Path) -> None:
+    """RMS error against true height on the ramp, merged and per branch (a PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    curves = {"merged": ramp["bins_merged"], **ramp["bins_branches"]}
+    for name, bins in curves.items():
+        b = np.array([x for x in bins if x[2] >= 0.5])  # measured on half the bin at least
+        if len(b):
+            ax.plot(-b[:, 0] * 1e3, b[:, 1] / UM, "k-" if name == "merged" else "-", label=name)
+    ax.set_xlabel("height above z = 0 (mm, towards the rig)")
+    ax.set_ylabel("RMS error (um)")
+    ax.set_ylim(0, 12)
+    ax.set_title("ramp: depth error by height, merged and each branch")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def outliers(res, specimen) -> dict:
@@ -611,6 +636,9 @@ def main(out_dir: Path | None = None, rigs=RIGS, kinds=KINDS) -> dict:
         "seconds": round(time.perf_counter() - t0, 1),
     }
     (out_dir / "bench_fringe.json").write_text(json.dumps(result, indent=2, default=float))
+    for name, r in per.items():
+        if "ramp" in r:
+            plot_ramp(r["ramp"], out_dir / f"bench_fringe_ramp_{name}.png")
     for k, v in result["summary"].items():
         print(f"{k:40s} {v}")
     return result
