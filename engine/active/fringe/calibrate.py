@@ -549,9 +549,11 @@ def refine_poses(
         new = []
         for c in range(C):
             uv = data[c][0]
-            dist = ray_distances(fits[c], uv, world(c, ps))
+            # distances in units of each crossing's own noise: a defocused pose's crossings
+            # are noisier, not outliers
+            dist = ray_distances(fits[c], uv, world(c, ps)) * np.sqrt(data[c][5])
             sigma = _robust_sigma(dist[inliers[c]])
-            keep = dist < cfg.outlier_sigma * max(sigma, 1e-9)
+            keep = dist < cfg.outlier_sigma * max(sigma, 1e-12)
             changed += int(np.count_nonzero(keep != inliers[c]))
             new.append(keep)
         inliers = new
