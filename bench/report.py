@@ -679,7 +679,7 @@ def _peer_cell(p: dict | None) -> str:
 
 def _fringe_rows(name: str, r: dict) -> list[str]:
     out = []
-    noise = f"{r['noise_grey_levels_8bit']:g} grey levels (8 bit)"
+    noise = f"noise {r['noise_grey_levels_8bit']:g} grey levels at 8 bit"
     k = r["plane"]["k"]
     ks = sorted(k, key=int)
     std = " / ".join(_um(k[x]["std_um"]) for x in ks)
