@@ -718,6 +718,13 @@ def _fringe_rows(name: str, r: dict) -> list[str]:
             f"{ramp['merged']['range_m'] * 1e3:.2f}; {best * 1e3:.2f} mm "
             f"({ramp['ratio'] if ramp['ratio'] is not None else '-'}) | about 2.5 / 1 mm; >= 2.5x |"
         )
+        c = ramp.get("common_noise")
+        if c:
+            out.append(
+                f"| {name} | same, one threshold for all (2 x the worst branch's in-focus noise, "
+                f"{2 * c['noise_m'] * 1e6:.1f} um): merged; best branch (ratio) | "
+                f"{c['merged_m'] * 1e3:.2f}; {c['best_branch_m'] * 1e3:.2f} mm ({c['ratio']}) | |"
+            )
     off = {n: s["outliers"]["pct"] or 0 for n, s in r["specimens"].items()}
     out.append(
         f"| {name} | points > 50 um off the surface: "
