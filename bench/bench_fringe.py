@@ -604,6 +604,17 @@ def summary(rigs: dict) -> dict:
             ],
         ),
         "ramp_range_ratio": each("ramp", lambda r: r["ratio"]),
+        # One error threshold for merged and branches alike (2x the worst branch's in-focus
+        # noise): the merged image mixes cameras of different noise, so "its own in-focus noise"
+        # is its best camera's, and the own-noise ratio above understates its range.
+        "ramp_range_common_merged_best_branch_mm": each(
+            "ramp",
+            lambda r: [
+                round(r["common_noise"]["merged_m"] * 1e3, 3),
+                round(r["common_noise"]["best_branch_m"] * 1e3, 3),
+            ],
+        ),
+        "ramp_range_common_ratio": each("ramp", lambda r: r["common_noise"]["ratio"]),
         "outliers_pct_max": each(
             "specimens", lambda sp: max(s["outliers"]["pct"] or 0 for s in sp.values())
         ),

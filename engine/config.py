@@ -625,7 +625,8 @@ class FringeDecodeConfig(_Stage):
 
 
 class FringeCalibConfig(_Stage):
-    """`endofuse calibrate fringe`: display-target crossings, pose recovery, per-pixel ray fields."""
+    """`endofuse calibrate fringe`: display-target benchmarks, pose recovery, per-pixel ray
+    fields."""
 
     knots: tuple[int, int] = Field(
         (8, 6), description="B-spline intervals of a ray field across the pixel grid (x, y)"
@@ -648,6 +649,13 @@ class FringeScanConfig(_Stage):
         20.0, gt=0, description="a ray farther than this from its point is dropped, then re-solved"
     )
     min_rays: int = Field(2, ge=2, description="points need at least this many rays")
+    max_noise_ratio: float = Field(
+        3.0,
+        ge=0,
+        description="a point is kept where its predicted noise is at most this many times an "
+        "in-focus camera's: 1 / sqrt(sum over its cameras of (m / m_focus)^2) <= ratio, m the "
+        "camera's modulation there, m_focus its 95th percentile over the capture (0: keep all)",
+    )
     projector_weight: float = Field(
         100.0,
         gt=0,

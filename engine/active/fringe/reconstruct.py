@@ -25,6 +25,11 @@ gap exceeds the threshold or which disagrees with the point the other cameras ag
 more rays) where they see it. Where all the cameras that see a point disagree with no majority,
 the --max-rays result and every branch reject it too.
 
+Noise: a camera's phase noise goes as 1 / modulation, and defocus lowers the modulation. A point
+whose predicted noise, 1 / sqrt(sum over its cameras of (m / m_focus)^2) in units of an
+in-focus camera's (m_focus: the camera's 95th-percentile modulation in the capture), exceeds
+cfg.max_noise_ratio is not reported (merged and branches alike).
+
 Branch i = the projector + camera i alone; the merged range image holds the K-ray points.
 """
 
@@ -357,6 +362,14 @@ def reconstruct(
     ok, disagree = checked(P, W, ok)
     n_rays = (W > 0).sum(axis=0)
     ok &= n_rays >= cfg.min_rays
+    # Predicted noise against an in-focus camera's: defocus lowers a camera's modulation, and
+    # its phase noise rises as 1 / modulation; a point only defocused cameras see is dropped.
+    m_focus = np.array([np.nanpercentile(decoded[i].modulation[decoded[i].valid], 95)
+                        if decoded[i].valid.any() else np.inf for i in ids])  # fmt: skip
+    info = (np.where(W[1:] > 0, m, 0.0) / m_focus[:, None]) ** 2
+    noise_ratio = 1.0 / np.sqrt(np.maximum(info.sum(axis=0), 1e-12))
+    noisy = ok & (cfg.max_noise_ratio > 0) & (noise_ratio > cfg.max_noise_ratio)
+    ok &= ~noisy
     branch_range: dict[int, np.ndarray] = {}
     branch_cov: dict[str, float] = {}
     for k, i in enumerate(ids):
@@ -366,6 +379,8 @@ def reconstruct(
         bD = np.stack([D[0][:, rows], D[k + 1][:, rows]])
         bP, _, bW, bok = _robust(bO, bD, weights(wcam[[k]][:, rows]), thr)
         bok, _ = checked(bP, bW, bok, rows)
+        if cfg.max_noise_ratio > 0:
+            bok &= m_focus[k] / m[k, rows] <= cfg.max_noise_ratio
         img = np.full(gh * gw, np.nan, np.float32)
         img[g[rows[bok]]] = bP[2, bok]
         branch_range[i] = img.reshape(gh, gw)
@@ -404,6 +419,7 @@ def reconstruct(
             "seen": int(len(g)),
             "outlier_or_too_few_rays": int(len(g) - ok.sum() - disagree),
             "disagree_with_other_cameras": disagree,
+            "noise_over_max_ratio": int(noisy.sum()),
         },
         "residual_um": _stats(resid),
         "timings_s": {k[:-2]: round(v, 4) for k, v in timings.items()},

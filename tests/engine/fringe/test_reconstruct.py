@@ -308,3 +308,44 @@ def test_mixed_pixels_at_a_blurred_edge_give_no_outliers():
     err = np.abs(P[:, 2] - np.where(P[:, 0] >= STEP_X, -STEP_H, 0.0))
     assert err.max() < 50e-6, np.sort(err)[-5:]
     assert res.report["coverage"]["merged"] > 0.8
+
+
+def test_points_only_defocused_cameras_see_are_not_reported():
+    """Camera 1 alone sees a patch where it is defocused (modulation a fifth of its in-focus
+    value, so five times the noise): with max_noise_ratio 3 the patch is left out of the merged
+    image and of camera 1's branch; with 0 (keep all) it is reported, with the larger error."""
+    rig, zf = make_rig(), plane()
+    dec = decode_truth(rig, plane_scene(zf), [0.25] * 4, 0.005, seed=9)
+    patch = np.zeros((CH, CW), bool)
+    patch[30:70, 40:90] = True
+    d1 = dec[1]
+    rng = np.random.default_rng(3)
+    noise = rng.normal(size=(2, CH, CW)) * 0.005 * 4 / 0.05  # the extra noise at modulation 0.05
+    x = np.where(patch, d1.x + noise[0], d1.x)
+    y = np.where(patch, d1.y + noise[1], d1.y)
+    dec[1] = Dec(x, y, np.where(patch, 0.05, d1.modulation), d1.valid)
+    for i in (0, 2, 3):  # the other cameras do not see the patch
+        d = dec[i]
+        hide = np.zeros((CH, CW), bool)
+        px = np.round(np.nan_to_num(d.x, nan=-1)).astype(int)
+        py = np.round(np.nan_to_num(d.y, nan=-1)).astype(int)
+        inside = (px >= 0) & (py >= 0) & (px < PW) & (py < PH)
+        seen_by_1 = np.zeros((PH, PW), bool)
+        v1, u1 = np.nonzero(patch & d1.valid)
+        seen_by_1[np.round(d1.y[v1, u1]).astype(int), np.round(d1.x[v1, u1]).astype(int)] = True
+        hide[inside] = seen_by_1[py[inside], px[inside]]
+        dec[i] = Dec(np.where(hide, np.nan, d.x), np.where(hide, np.nan, d.y), d.modulation,
+                     d.valid & ~hide)  # fmt: skip
+    kept = reconstruct(rig, dec, FringeScanConfig(max_noise_ratio=0))
+    cut = reconstruct(rig, dec, FringeScanConfig(max_noise_ratio=3))
+    lone = np.isfinite(kept.range_image) & ~np.isfinite(cut.range_image)
+    assert lone.sum() > 150, lone.sum()  # the patch, reported without the cut
+    assert cut.report["rejected"]["noise_over_max_ratio"] > 150
+    yy, xx = np.nonzero(lone)
+    err_lone = np.abs(kept.range_image[yy, xx] - zf(xx * PITCH, yy * PITCH))
+    P = cut.points
+    err_cut = np.abs(P[:, 2] - zf(P[:, 0], P[:, 1]))
+    assert np.median(err_lone) > 3 * np.median(err_cut), (np.median(err_lone), np.median(err_cut))
+    # Camera 1's branch leaves its defocused patch out too.
+    b_kept, b_cut = kept.branch_range[1], cut.branch_range[1]
+    assert (np.isfinite(b_kept) & ~np.isfinite(b_cut)).sum() > 150
