@@ -51,6 +51,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from texture.evaluate import best_gain, read_textured_obj, read_vertex_colour_mesh
+
 ROOT = Path(__file__).resolve().parents[1]
 RECORDING = ROOT / "recordings" / "default"
 N_HELD_OUT = 8
@@ -75,58 +77,11 @@ def _variant(run: Path, name: str) -> Path:
     return d
 
 
-def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, np.ndarray]:
-    """The exported OBJ: vertices, faces, face-corner uv (F, 3, 2), atlas pages, page per face."""
-    verts, uvs, faces, fuv, page = [], [], [], [], []
-    mats: dict[str, int] = {}
-    cur = -1
-    for line in path.read_text().splitlines():
-        if line.startswith("v "):
-            verts.append([float(x) for x in line.split()[1:4]])
-        elif line.startswith("vt "):
-            uvs.append([float(x) for x in line.split()[1:3]])
-        elif line.startswith("usemtl "):
-            cur = mats.setdefault(line.split()[1], len(mats))
-        elif line.startswith("f "):
-            c = [w.split("/") for w in line.split()[1:4]]
-            faces.append([int(a) - 1 for a, _ in c])
-            fuv.append([int(b) - 1 for _, b in c])
-            page.append(cur)
-    # Material name -> atlas PNG, from the MTL file.
-    pngs, name = {}, None
-    for line in path.with_suffix(".mtl").read_text().splitlines():
-        if line.startswith("newmtl "):
-            name = line.split()[1]
-        elif line.startswith("map_Kd "):
-            pngs[name] = cv2.imread(str(path.parent / line.split()[1]), cv2.IMREAD_COLOR)
-    pages = [pngs[n] for n, _ in sorted(mats.items(), key=lambda kv: kv[1])]
-    uv = np.asarray(uvs)[np.asarray(fuv)]
-    return np.asarray(verts), np.asarray(faces, np.int64), uv, pages, np.asarray(page)
-
-
-def _read_ply_colors(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Vertices, faces and BGR vertex colours (0..255) of a PLY mesh."""
-    import open3d as o3d
-
-    m = o3d.io.read_triangle_mesh(str(path))
-    rgb = np.asarray(m.vertex_colors) * 255.0
-    return np.asarray(m.vertices), np.asarray(m.triangles, np.int64), rgb[:, ::-1].copy()
-
-
 def _truth(renderer, T_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Albedo truth of a frame: optics blur and gamma as the camera, float BGR 0..255."""
     albedo, depth = renderer.render_albedo(T_gt)
     img = cv2.GaussianBlur(albedo, (0, 0), 0.6)
     return 255.0 * np.clip(img, 0.0, 1.0) ** (1.0 / 2.2), np.isfinite(depth)
-
-
-def _best_gain(R: np.ndarray, A: np.ndarray) -> float:
-    """The gain g minimising sum |g R - A|: the R-weighted median of A / R."""
-    ok = R > 1.0
-    r, w = A[ok] / R[ok], R[ok]
-    order = np.argsort(r)
-    cw = np.cumsum(w[order])
-    return float(r[order][np.searchsorted(cw, 0.5 * cw[-1])])
 
 
 def _photometric(renders: dict, truths: list, masks: list) -> dict:
@@ -135,7 +90,7 @@ def _photometric(renders: dict, truths: list, masks: list) -> dict:
     for name, imgs in renders.items():
         R = np.concatenate([im[m].reshape(-1) for im, m in zip(imgs, masks, strict=True)])
         A = np.concatenate([t[m].reshape(-1) for t, m in zip(truths, masks, strict=True)])
-        g = _best_gain(R.astype(np.float64), A)
+        g = best_gain(R.astype(np.float64), A)
         out[name] = {
             "mae_gain": round(float(np.mean(np.abs(g * R - A))), 3),
             "rmse_gain": round(float(np.sqrt(np.mean((g * R - A) ** 2))), 3),
@@ -289,7 +244,7 @@ def main(out_dir: Path | None = None) -> dict:
             tex = trun.main(d, **kw)
             texture_json[name] = json.loads((tex / "texture.json").read_text())
             texture_json[name]["wall_s"] = round(time.perf_counter() - t0, 2)
-            models[name] = _read_obj(tex / "model.obj")
+            models[name] = read_textured_obj(tex / "model.obj")
         peer_colors, peer_s = _peer_colormap(run, run / "mesh.ply")
         seams = _seam_figures(run)
         model_jumps = _model_jumps(run, models)
@@ -301,7 +256,7 @@ def main(out_dir: Path | None = None) -> dict:
         held = [int(i) for i in cand if i not in kf_frames]
         src = SyntheticStereoSource(seed=meta["seed"], n_frames=meta["n_frames"], scene="tube")
         cam = src.rig.left
-        a_v, a_f, a_c = _read_ply_colors(run / "mesh.ply")
+        a_v, a_f, a_c = read_vertex_colour_mesh(run / "mesh.ply")
         tsdf_rc = MeshRaycaster(a_v, a_f)
         rcs = {k: MeshRaycaster(m[0], m[1]) for k, m in models.items()}
         renders: dict = {"a_vertex_colours": [], "peer": [], **{k: [] for k in models}}

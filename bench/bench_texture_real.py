@@ -31,8 +31,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from bench.bench_texture import _best_gain, _read_obj, _read_ply_colors, _variant
+from bench.bench_texture import _variant
 from engine.errors import EndofuseError
+from texture.evaluate import keyframe_view, read_textured_obj, render_models, view_figures
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -44,7 +45,6 @@ HAMLYN = DATA / "stereo-endo" / "hamlyn-f7-heart"
 OPENCV = DATA / "calib" / "opencv-stereo-chessboard"
 OPENCV_PAIR = "01"
 # One stereo frame per set: each voxel sees one observation, so mesh from a weight of 0.3.
-METHODS = ("a_vertex_colours", "b_best_view", "c_full", "d_albedo")
 # texture.run.main settings of the textured methods.
 VARIANTS = {
     "b_best_view": {"color_correction": False, "albedo": True},
@@ -72,66 +72,16 @@ def _texture(run: Path, surface: str = "tsdf", faces: int | None = None) -> tupl
         tex = trun.main(d, surface=surface, faces=faces, **kw)
         figures[name] = json.loads((tex / "texture.json").read_text())
         figures[name]["wall_s"] = round(time.perf_counter() - t0, 2)
-        models[name] = _read_obj(tex / "model.obj")
+        models[name] = read_textured_obj(tex / "model.obj")
     return models, figures
 
 
-def _render_all(run: Path, models: dict, cam, T_world_cam: np.ndarray) -> dict:
-    """Each method's render (float BGR) and hit mask in one camera."""
-    from texture.render import MeshRaycaster, render_atlas, render_vertex_colors
-
-    v, f, c = _read_ply_colors(run / "mesh.ply")
-    out = {
-        "a_vertex_colours": render_vertex_colors(MeshRaycaster(v, f).cast(cam, T_world_cam), f, c)
-    }
-    for k, (mv, mf, uv, pages, page) in models.items():
-        out[k] = render_atlas(MeshRaycaster(mv, mf).cast(cam, T_world_cam), uv, pages, page)
-    return {k: (np.asarray(r, np.float64), np.asarray(m, bool)) for k, (r, m) in out.items()}
-
-
 def _view_figures(name: str, real: np.ndarray, valid: np.ndarray, renders: dict, out_dir: Path):
-    """Coverage and photometric error of one view; writes real | (a) | (b) | (c) as PNG."""
-    from engine.masks import specular_mask
-
-    common = valid & (specular_mask(real, dilate_px=3) == 0)
-    for _, m in renders.values():
-        common &= m
-    A = real.astype(np.float64)[common].reshape(-1)
-    fig: dict = {
-        "valid_px": int(valid.sum()),
-        "coverage": {
-            k: round(float((m & valid).sum() / max(valid.sum(), 1)), 4)
-            for k, (_, m) in renders.items()
-        },  # fmt: skip
-        "pixels_compared": int(common.sum()),
-        "photometric_mae_gain": {},
-        "gain": {},
-    }
-    row = [real.astype(np.float64)]
-    for k in METHODS:
-        R = renders[k][0][common].reshape(-1)
-        g = _best_gain(R, A) if len(R) else 1.0
-        fig["photometric_mae_gain"][k] = (
-            round(float(np.mean(np.abs(g * R - A))), 3) if len(R) else None
-        )
-        fig["gain"][k] = round(g, 4)
-        row.append(np.where(renders[k][1][..., None], g * renders[k][0], 0.0))
-    strip = np.concatenate([np.clip(r, 0, 255) for r in row], axis=1).astype(np.uint8)
+    """Coverage and photometric error of one view; writes real | (a) | (b) | (c) | (d) as PNG."""
     path = out_dir / f"texture_{name}.png"
-    cv2.imwrite(str(path), strip)
+    fig = view_figures(real, valid, renders, png=path)
     fig["png"] = str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
     return fig
-
-
-def _keyframe_view(run: Path, index: int | None = None):
-    """(camera, T_world_cam, image, lit mask, keyframe id) of a keyframe (default: the middle)."""
-    from engine.types import CameraModel
-    from texture import run as trun
-
-    views = trun.load_views(run)
-    i = len(views.images) // 2 if index is None else index
-    cam = CameraModel(K=views.K, D=np.zeros(5), width=views.width, height=views.height)
-    return cam, views.T_world_image[i], views.images[i], views.valid, views.ids[i]
 
 
 def _set_sinus(tmp: Path, out_dir: Path) -> dict:
@@ -161,14 +111,14 @@ def _set_sinus(tmp: Path, out_dir: Path) -> dict:
     valid = cv2.remap(src.mask, *maps, cv2.INTER_NEAREST) > 0 if src.mask is not None else (
         valid_region_mask(real) > 0)  # fmt: skip
     cam = CameraModel(K=K, D=np.zeros(5), width=w, height=h)
-    kcam, kT, kimg, kvalid, kid = _keyframe_view(run)
+    kcam, kT, kimg, kvalid, kid = keyframe_view(run)
     views = {
         f"sinus35_kf{kid}": _view_figures(
-            f"sinus35_kf{kid}", kimg, kvalid, _render_all(run, models, kcam, kT), out_dir
+            f"sinus35_kf{kid}", kimg, kvalid, render_models(run, models, kcam, kT), out_dir
         ),
         f"sinus35_heldout_frame{held:02d}": _view_figures(
             f"sinus35_heldout_frame{held:02d}", real, valid,
-            _render_all(run, models, cam, by_t[round(frames[held].timestamp, 6)]), out_dir,
+            render_models(run, models, cam, by_t[round(frames[held].timestamp, 6)]), out_dir,
         ),
     }  # fmt: skip
     return _set_figures("sinus-35 (mono)", run, wall, tex, views)
@@ -193,14 +143,14 @@ def _set_kitchen(tmp: Path, out_dir: Path) -> dict:
     held = int(round(float(ts[j]) * 30))
     real = cv2.imread(str(KITCHEN / f"frame-{held:06d}.color.jpg"))
     cam = CameraModel(K=K, D=np.zeros(5), width=w, height=h)
-    kcam, kT, kimg, kvalid, kid = _keyframe_view(run)
+    kcam, kT, kimg, kvalid, kid = keyframe_view(run)
     views = {
         f"kitchen_kf{kid}": _view_figures(
-            f"kitchen_kf{kid}", kimg, kvalid, _render_all(run, models, kcam, kT), out_dir
+            f"kitchen_kf{kid}", kimg, kvalid, render_models(run, models, kcam, kT), out_dir
         ),
         f"kitchen_heldout_frame{held:02d}": _view_figures(
             f"kitchen_heldout_frame{held:02d}", real, np.ones((h, w), bool),
-            _render_all(run, models, cam, poses[j]), out_dir,
+            render_models(run, models, cam, poses[j]), out_dir,
         ),
     }  # fmt: skip
     return _set_figures("7-Scenes redkitchen (RGB-D)", run, wall, tex, views)
@@ -225,14 +175,14 @@ def _set_stereo(
     _, poses = read_tum(run / "trajectory.tum")
     T_world_right = poses[0] @ pose_inverse(rig.T_right_left)
     right = cv2.imread(str(right_image))
-    kcam, kT, kimg, kvalid, kid = _keyframe_view(run)
+    kcam, kT, kimg, kvalid, kid = keyframe_view(run)
     views = {
         f"{name}_kf{kid}": _view_figures(
-            f"{name}_kf{kid}", kimg, kvalid, _render_all(run, models, kcam, kT), out_dir
+            f"{name}_kf{kid}", kimg, kvalid, render_models(run, models, kcam, kT), out_dir
         ),
         f"{name}_heldout_right": _view_figures(
             f"{name}_heldout_right", right, valid_region_mask(right) > 0,
-            _render_all(run, models, rig.right, T_world_right), out_dir,
+            render_models(run, models, rig.right, T_world_right), out_dir,
         ),
     }  # fmt: skip
     return _set_figures(name, run, wall, tex, views)

@@ -84,19 +84,36 @@ def test_hamlyn_texture_covers_view_and_beats_vertex_colours(tmp_path):
     """Hamlyn heart, one stereo frame: the textured model covers most of the lit keyframe view,
     and rendered into the right camera (a real image the texture never saw) its masked error
     after a global gain is no worse than the TSDF mesh's vertex colours."""
-    from bench import bench_texture_real as btr
+    import cv2
+
+    from engine.camera import pose_inverse
+    from engine.io.trajectory import read_tum
+    from engine.masks import valid_region_mask
+    from frontends.calib_io import load_calibration
+    from texture import run as trun
+    from texture.evaluate import keyframe_view, read_textured_obj, render_models, view_figures
 
     folder = require_data("stereo-endo", "hamlyn-f7-heart")
-    right = sorted(folder.glob("*_R_*.png"))[0]
-    res = btr._set_stereo(tmp_path, tmp_path, "hamlyn", folder, right, None)
-    kf = next(v for k, v in res["views"].items() if "_kf" in k)
-    held = res["views"]["hamlyn_heldout_right"]
+    right_image = sorted(folder.glob("*_R_*.png"))[0]
+    run = tmp_path / "run"
+    _cli("run", str(folder), "--out", str(run))
+    # One frame leaves stereo holes in the TSDF mesh; the Poisson surface bridges them.
+    tex = trun.main(run, surface="poisson")
+    models = {"c_full": read_textured_obj(tex / "model.obj")}
+    rig = load_calibration(run / "calibration.yaml")
+    _, poses = read_tum(run / "trajectory.tum")
+    T_world_right = poses[0] @ pose_inverse(rig.T_right_left)
+    right = cv2.imread(str(right_image))
+    kcam, kT, kimg, kvalid, _ = keyframe_view(run)
+    kf = view_figures(kimg, kvalid, render_models(run, models, kcam, kT))
+    held = view_figures(
+        right, valid_region_mask(right) > 0, render_models(run, models, rig.right, T_world_right)
+    )
     assert kf["coverage"]["c_full"] >= 0.6, kf["coverage"]
     assert held["coverage"]["c_full"] >= 0.6, held["coverage"]
     assert held["pixels_compared"] > 10000
     mae = held["photometric_mae_gain"]
     assert mae["c_full"] <= mae["a_vertex_colours"], mae
-    assert (tmp_path / "texture_hamlyn_heldout_right.png").is_file()
 
 
 def test_sinus_mono_surface_covers_keyframe_views(sinus_run):
