@@ -4,6 +4,8 @@ is absent and fail instead when ENDOFUSE_REQUIRE_DATA=1 (CI sets it)."""
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -44,3 +46,15 @@ def scan_dots_cli(image, rig, folder: Path) -> tuple[Path, Path]:
     r = CliRunner().invoke(scan_app, args)
     assert r.exit_code == 0, r.output
     return rig_file, folder / "points.ply"
+
+
+def endofuse_cli(
+    *args: object, check: bool = True, timeout: float = 1800
+) -> subprocess.CompletedProcess:
+    """Run `endofuse ARGS` as a user does (a subprocess from the project root); with check, a
+    non-zero exit fails the test with the command's output."""
+    cmd = [sys.executable, "-m", "frontends.cli", *map(str, args)]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    if check and p.returncode != 0:
+        raise AssertionError(f"endofuse {' '.join(map(str, args))} failed:\n{p.stdout}\n{p.stderr}")
+    return p

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,7 @@ import trimesh
 
 from engine.camera import pose_inverse
 from engine.io.trajectory import read_tum, write_tum
-from tests.conftest import require_data
+from tests.conftest import endofuse_cli, require_data
 
 pytestmark = [pytest.mark.realdata, pytest.mark.slow]
 
@@ -32,15 +31,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    p = subprocess.run(
-        [sys.executable, "-m", "frontends.cli", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=1800,
-    )
-    assert p.returncode == 0, f"endofuse {' '.join(args)} failed:\n{p.stdout}\n{p.stderr}"
-    return p
+    return endofuse_cli(*args)
 
 
 def _run_and_eval(

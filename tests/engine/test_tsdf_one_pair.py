@@ -8,8 +8,6 @@ by Open3D from the keyframe's camera (the rectified left one, as `endofuse stere
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +18,7 @@ import trimesh
 
 from engine.types import CameraModel, StereoRig
 from frontends.calib_io import save_calibration
-from tests.conftest import require_data
+from tests.conftest import endofuse_cli, require_data
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -28,14 +26,7 @@ pytestmark = [pytest.mark.realdata, pytest.mark.slow]
 
 
 def _cli(*args: object) -> None:
-    p = subprocess.run(
-        [sys.executable, "-m", "frontends.cli", *map(str, args)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert p.returncode == 0, f"endofuse {' '.join(map(str, args))}:\n{p.stdout}\n{p.stderr}"
+    endofuse_cli(*args, timeout=600)
 
 
 def _mesh_over_stereo(run: Path, pair: Path) -> tuple[float, float, float]:

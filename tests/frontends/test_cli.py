@@ -16,22 +16,14 @@ import rerun as rr
 from engine.eval.trajectory import evaluate
 from engine.io.trajectory import read_tum
 from frontends.sources.sim.synthetic import render_recording
+from tests.conftest import endofuse_cli
 
 ROOT = Path(__file__).resolve().parents[2]
 N = 40
 
 
 def _cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    p = subprocess.run(
-        [sys.executable, "-m", "frontends.cli", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    if check and p.returncode != 0:
-        raise AssertionError(f"endofuse {' '.join(args)} failed:\n{p.stdout}\n{p.stderr}")
-    return p
+    return endofuse_cli(*args, check=check, timeout=600)
 
 
 @pytest.fixture(scope="module")

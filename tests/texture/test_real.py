@@ -5,8 +5,6 @@ recording)."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,16 +12,13 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from tests.conftest import require_data
+from tests.conftest import endofuse_cli, require_data
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _cli(*args: str) -> None:
-    quiet = ["--no-progress"] if args[0] == "run" else []
-    cmd = [sys.executable, "-m", "frontends.cli", *args, *quiet]
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
-    assert p.returncode == 0, f"endofuse {' '.join(args)} failed:\n{p.stdout}\n{p.stderr}"
+    endofuse_cli(*args, *(["--no-progress"] if args[0] == "run" else []), timeout=900)
 
 
 @pytest.fixture(scope="module")
