@@ -41,7 +41,6 @@ class SlamEngine(Protocol):
     def finish(self) -> Reconstruction: ...
 
 
-
 def make_engine(cfg: Any, calibration: Any, mask: np.ndarray | None = None) -> SlamEngine:
     """The engine for cfg.run.mode: the monocular engine for "mono", else the stereo / RGB-D one.
 
@@ -63,6 +62,7 @@ def make_engine(cfg: Any, calibration: Any, mask: np.ndarray | None = None) -> S
     from engine.slam.pipeline import Engine
 
     return Engine(cfg, calibration, mask=mask)
+
 
 def keyframe_cameras(
     K: F64,
