@@ -98,7 +98,7 @@ def main(out_dir: Path | None = None, minutes: float = 10.0) -> dict:
             "wall_s": round(run.wall_s, 1),
             "fps": round(run.frames / run.wall_s, 2),
             "rss_by_video_minute": marks,
-            "tsdf_blocks": engine.slam.mapper.tsdf.n_blocks,
+            "tsdf_blocks": engine.mapper.tsdf.n_blocks,
             "landmarks_held": len(engine.map.positions),
             "pose_graph_window": len(engine.graph.window),
             "peak_rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1),

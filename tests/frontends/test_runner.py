@@ -114,7 +114,7 @@ def test_mono_cameras_keyframes_and_mesh_agree_on_the_final_poses(mono_run):
     vol, n_fused = None, 0
     for k in sorted(poses):
         try:
-            d = engine.slam.mapper.kept_depth(k)
+            d = engine.mapper.kept_depth(k)
         except KeyError:  # no dense depth (the first keyframe: no earlier view)
             continue
         if vol is None:  # the voxel size from the first fused keyframe, as the run's
